@@ -1,0 +1,519 @@
+"""Frame sources: video files, image folders, TUM RGB-D, 7-Scenes and COLMAP layouts.
+
+Every source yields :class:`Frame` records lazily, after ``stride`` and ``max_frames`` are applied and the
+images are resized to the tracking resolution (intrinsics scaled with them). :func:`open_source` picks the
+source from what the path holds.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from rrto_slam import geometry
+from rrto_slam.camera import Intrinsics
+from rrto_slam.errors import InputError
+from rrto_slam.file_interface import (
+    associate,
+    find_colmap_model,
+    natural_key,
+    read_colmap_model,
+    read_file_list,
+    read_tum_trajectory,
+)
+
+log = logging.getLogger(__name__)
+
+INVALID_DEPTH = 0.0
+"""Depth value of pixels without a measurement (depth maps are z-depth in metres, float32)."""
+
+VIDEO_EXTENSIONS = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
+IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+DEFAULT_FOV_DEG = 79.0  # CF-3DGS's guess for custom data without calibration
+MAX_ORTHONORMALITY_ERROR = 1e-2  # reference rotations further from SO(3) than this are rejected
+
+# Calibrations of the TUM RGB-D benchmark's three Kinects (colour camera, 640x480).
+TUM_INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+}
+
+
+@dataclass
+class Frame:
+    """One frame of a sequence.
+
+    Attributes:
+        index: position in the source sequence before stride (frame number of a video, line of rgb.txt).
+        timestamp: seconds (the source's own; ``index / fps`` where it has none).
+        rgb: (H, W, 3) float32 in [0, 1].
+        depth: (H, W) float32 z-depth in metres, ``INVALID_DEPTH`` (0) where unmeasured; None without depth.
+        pose_c2w: (4, 4) float64 reference camera-to-world pose, or None.
+    """
+
+    index: int
+    timestamp: float
+    rgb: np.ndarray
+    depth: np.ndarray | None = None
+    pose_c2w: np.ndarray | None = None
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """``"160x120"`` -> (160, 120)."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
+        raise InputError(f"resolution must look like 160x120, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
+    """Validate a reference camera-to-world pose and re-orthonormalise its rotation (returns a copy)."""
+    pose = np.array(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise InputError(f"{where}: a pose must be 4x4, got shape {pose.shape}")
+    if not np.all(np.isfinite(pose)):
+        raise InputError(f"{where}: pose holds NaN or infinite values")
+    rot = torch.from_numpy(pose[:3, :3].copy())
+    err = float(geometry.orthonormality_error(rot))
+    if err > MAX_ORTHONORMALITY_ERROR or np.linalg.det(pose[:3, :3]) <= 0:
+        raise InputError(f"{where}: rotation is not a rotation (|R^T R - I| = {err:.3g})")
+    pose[:3, :3] = geometry.orthonormalize(rot).numpy()
+    pose[3] = (0, 0, 0, 1)
+    return pose
+
+
+class FrameSource:
+    """Base class: subclasses list their native frames; this class applies stride, max_frames and resizing.
+
+    Subclasses set ``self._native_size`` (W, H), ``self._native_intrinsics`` and ``self._timestamps`` and
+    implement ``_load(i) -> (rgb uint8 (H, W, 3) RGB, depth float32 metres or None)`` for native index ``i``;
+    they may override ``_pose(i)``.
+    """
+
+    kind = "frames"
+    has_depth = False
+    has_poses = False
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        stride: int = 1,
+        max_frames: int | None = None,
+        resolution: tuple[int, int] | None = None,
+        intrinsics: Intrinsics | None = None,
+    ) -> None:
+        if stride < 1:
+            raise InputError(f"stride must be >= 1, got {stride}")
+        if max_frames is not None and max_frames < 1:
+            raise InputError(f"max-frames must be >= 1, got {max_frames}")
+        self.path = Path(path)
+        self.stride = stride
+        self.max_frames = max_frames
+        self._requested_resolution = resolution
+        self._intrinsics_override = intrinsics
+
+    def _finish_init(self) -> None:
+        """Called by subclasses once the native size, intrinsics and timestamps are known."""
+        w0, h0 = self._native_size
+        if self._requested_resolution is None:
+            self.resolution = (w0, h0)
+        else:
+            w, h = self._requested_resolution
+            if w > w0 or h > h0:
+                raise InputError(f"{self.path}: --resolution {w}x{h} is larger than the source's {w0}x{h0}")
+            self.resolution = (w, h)
+        native = self._intrinsics_override
+        if native is not None and (native.width, native.height) != (w0, h0):
+            # intrinsics given at the tracking resolution: bring them to native size for a single convention
+            native = native.scaled(w0, h0)
+        self.native_intrinsics = native or self._native_intrinsics
+        self.intrinsics = self.native_intrinsics.scaled(*self.resolution)
+        n = len(self._timestamps)
+        self._indices = list(range(0, n, self.stride))[: self.max_frames]
+
+    # -- public --------------------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for k in range(len(self)):
+            yield self[k]
+
+    def __getitem__(self, k: int) -> Frame:
+        i = self._indices[k]
+        rgb, depth = self._load(i)
+        rgb, depth = self._resize(rgb, depth, i)
+        return Frame(i, float(self._timestamps[i]), rgb, depth, self._pose(i))
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.asarray([self._timestamps[i] for i in self._indices], dtype=np.float64)
+
+    def describe(self) -> str:
+        w, h = self.resolution
+        return f"{self.kind} {self.path} ({len(self)} frames at {w}x{h}, depth: {'yes' if self.has_depth else 'no'})"
+
+    # -- for subclasses --------------------------------------------------------------------------------------
+    def _pose(self, i: int) -> np.ndarray | None:
+        return None
+
+    def _resize(self, rgb: np.ndarray, depth: np.ndarray | None, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        w0, h0 = self._native_size
+        if rgb.shape[:2] != (h0, w0):
+            raise InputError(
+                f"{self._frame_name(i)}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence's first is {w0}x{h0}"
+            )
+        if depth is not None and depth.shape != rgb.shape[:2]:
+            raise InputError(
+                f"{self._frame_name(i)}: depth is {depth.shape[1]}x{depth.shape[0]} but colour is {w0}x{h0}"
+            )
+        w, h = self.resolution
+        if (w, h) != (w0, h0):
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            if depth is not None:
+                # nearest keeps invalid pixels invalid instead of blending them with their neighbours
+                depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        out = rgb.astype(np.float32) / 255.0
+        return out, None if depth is None else depth.astype(np.float32)
+
+    def _frame_name(self, i: int) -> str:
+        return f"{self.path} frame {i}"
+
+
+def _read_image(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"{path}: not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _read_depth_png(path: Path, scale: float, invalid_raw: tuple[int, ...] = (0,)) -> np.ndarray:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise InputError(f"{path}: not a readable depth image")
+    if raw.ndim != 2:
+        raise InputError(f"{path}: depth image must have one channel, found {raw.shape[2]}")
+    depth = raw.astype(np.float32) / scale
+    for v in invalid_raw:
+        depth[raw == v] = INVALID_DEPTH
+    return depth
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    img = _read_image(path)
+    return img.shape[1], img.shape[0]
+
+
+def _folder_intrinsics(folder: Path, size: tuple[int, int], names: tuple[str, ...]) -> Intrinsics | None:
+    for name in names:
+        if (folder / name).is_file():
+            return Intrinsics.from_file(folder / name, *size)
+    return None
+
+
+def _fov_guess(path: Path, size: tuple[int, int]) -> Intrinsics:
+    log.warning(
+        "%s: no intrinsics given or found; guessing a %.0f degree horizontal field of view "
+        "(pass --intrinsics fx,fy,cx,cy or --intrinsics-file for a calibrated camera)", path, DEFAULT_FOV_DEG
+    )
+    return Intrinsics.from_fov(*size, fov_deg=DEFAULT_FOV_DEG)
+
+
+class VideoSource(FrameSource):
+    """A video file read with OpenCV (mp4, avi, mkv, mov, ...). Timestamps are ``frame / fps``.
+
+    Intrinsics: the argument, else ``<video stem>.intrinsics.txt`` beside the file, else a field-of-view guess.
+    """
+
+    kind = "video"
+
+    def __init__(self, path: str | Path, *, fps: float | None = None, **kw) -> None:
+        super().__init__(path, **kw)
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: video file not found")
+        cap = cv2.VideoCapture(str(self.path))
+        ok, first = cap.read() if cap.isOpened() else (False, None)
+        if not ok or first is None:
+            cap.release()
+            raise InputError(f"{self.path}: not a readable video (OpenCV could not decode a frame)")
+        rate = fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        cap.release()
+        if count <= 0:
+            count = self._count_frames()
+        self.fps = float(rate)
+        self._native_size = (first.shape[1], first.shape[0])
+        self._native_intrinsics = (
+            self._intrinsics_override
+            or _folder_intrinsics(self.path.parent, self._native_size, (f"{self.path.stem}.intrinsics.txt",))
+            or _fov_guess(self.path, self._native_size)
+        )
+        self._timestamps = np.arange(count) / self.fps
+        self._cap: cv2.VideoCapture | None = None
+        self._next = 0
+        self._finish_init()
+
+    def _count_frames(self) -> int:
+        cap = cv2.VideoCapture(str(self.path))
+        n = 0
+        while cap.grab():
+            n += 1
+        cap.release()
+        return n
+
+    def _load(self, i: int) -> tuple[np.ndarray, None]:
+        # Sequential reads are the common case; seek only when the caller jumps backwards or far ahead.
+        if self._cap is None or i < self._next or i - self._next > 2 * self.stride + 30:
+            if self._cap is not None:
+                self._cap.release()
+            self._cap = cv2.VideoCapture(str(self.path))
+            if i > 0:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            self._next = int(self._cap.get(cv2.CAP_PROP_POS_FRAMES))
+        while self._next < i:
+            if not self._cap.grab():
+                break
+            self._next += 1
+        ok, img = self._cap.read()
+        if not ok or img is None:
+            raise InputError(f"{self.path}: could not decode frame {i} (truncated or corrupt video?)")
+        self._next = i + 1
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), None
+
+    def __del__(self) -> None:
+        if getattr(self, "_cap", None) is not None:
+            self._cap.release()
+
+
+class ImageFolderSource(FrameSource):
+    """A folder of images in natural sort order, all of one size; optional ``intrinsics.txt`` beside them."""
+
+    kind = "image folder"
+
+    def __init__(self, path: str | Path, *, fps: float = 30.0, **kw) -> None:
+        super().__init__(path, **kw)
+        folder = self.path / "images" if (self.path / "images").is_dir() else self.path
+        self._files = sorted(
+            (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()),
+            key=lambda p: natural_key(p.name),
+        )
+        if not self._files:
+            raise InputError(f"{self.path}: no images found ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+        self._native_size = _image_size(self._files[0])
+        self._native_intrinsics = (
+            self._intrinsics_override
+            or _folder_intrinsics(self.path, self._native_size, ("intrinsics.txt", "camera-intrinsics.txt"))
+            or _fov_guess(self.path, self._native_size)
+        )
+        self._timestamps = np.arange(len(self._files)) / fps
+        self._finish_init()
+
+    def _load(self, i: int) -> tuple[np.ndarray, None]:
+        return _read_image(self._files[i]), None
+
+    def _frame_name(self, i: int) -> str:
+        return str(self._files[i])
+
+
+class TumRgbdSource(FrameSource):
+    """TUM RGB-D layout: rgb.txt, depth.txt (16-bit PNG, factor 5000), optional groundtruth.txt.
+
+    Depth and ground truth are associated to each colour frame by nearest timestamp within
+    ``max_difference`` seconds (0.02, as the benchmark's associate.py). Intrinsics come from the argument,
+    ``intrinsics.txt`` in the folder, the benchmark's calibration when the folder name says freiburg1/2/3,
+    or a field-of-view guess, in that order.
+    """
+
+    kind = "TUM RGB-D"
+    DEPTH_FACTOR = 5000.0
+
+    def __init__(self, path: str | Path, *, max_difference: float = 0.02, **kw) -> None:
+        super().__init__(path, **kw)
+        rgb_list = read_file_list(self.path / "rgb.txt")
+        if not rgb_list:
+            raise InputError(f"{self.path / 'rgb.txt'}: lists no images")
+        self._rgb_ts = np.array([t for t, _ in rgb_list])
+        self._rgb_files = [self.path / f for _, f in rgb_list]
+        self._depth_files: list[Path | None] = [None] * len(rgb_list)
+        if (self.path / "depth.txt").is_file():
+            depth_list = read_file_list(self.path / "depth.txt")
+            match = associate(self._rgb_ts, np.array([t for t, _ in depth_list]), max_difference)
+            self._depth_files = [self.path / depth_list[j][1] if j >= 0 else None for j in match]
+            self.has_depth = any(f is not None for f in self._depth_files)
+        self._gt: list[np.ndarray | None] = [None] * len(rgb_list)
+        if (self.path / "groundtruth.txt").is_file():
+            gt_ts, gt_poses = read_tum_trajectory(self.path / "groundtruth.txt")
+            match = associate(self._rgb_ts, gt_ts, max_difference)
+            where = str(self.path / "groundtruth.txt")
+            self._gt = [check_pose(gt_poses[j], where) if j >= 0 else None for j in match]
+            self.has_poses = any(p is not None for p in self._gt)
+        self._native_size = _image_size(self._rgb_files[0])
+        self._native_intrinsics = (
+            self._intrinsics_override
+            or _folder_intrinsics(self.path, self._native_size, ("intrinsics.txt",))
+            or self._benchmark_intrinsics()
+            or _fov_guess(self.path, self._native_size)
+        )
+        self._timestamps = self._rgb_ts
+        self._finish_init()
+
+    def _benchmark_intrinsics(self) -> Intrinsics | None:
+        for key, vals in TUM_INTRINSICS.items():
+            if key in self.path.resolve().name:
+                return Intrinsics(*vals, 640, 480).scaled(*self._native_size)
+        return None
+
+    def _load(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        rgb = _read_image(self._rgb_files[i])
+        f = self._depth_files[i]
+        depth = _read_depth_png(f, self.DEPTH_FACTOR) if f is not None else None
+        if depth is None and self.has_depth:
+            depth = np.full(rgb.shape[:2], INVALID_DEPTH, np.float32)  # frame without associated depth
+        return rgb, depth
+
+    def _pose(self, i: int) -> np.ndarray | None:
+        return self._gt[i]
+
+    def _frame_name(self, i: int) -> str:
+        return str(self._rgb_files[i])
+
+
+class SevenScenesSource(FrameSource):
+    """7-Scenes layout: frame-XXXXXX.color.{jpg,png}, .depth.png (mm; 0 and 65535 invalid), .pose.txt.
+
+    Poses are camera-to-world; their rotations (orthonormal only to ~1e-4) are re-orthonormalised. Intrinsics
+    come from camera-intrinsics.txt, else the dataset's nominal 585/585/320/240 at 640x480. 30 Hz timestamps.
+    """
+
+    kind = "7-Scenes"
+    NOMINAL = (585.0, 585.0, 320.0, 240.0)
+    _COLOR = re.compile(r"frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
+
+    def __init__(self, path: str | Path, **kw) -> None:
+        super().__init__(path, **kw)
+        frames = sorted(
+            ((int(m.group(1)), p) for p in self.path.iterdir() if (m := self._COLOR.match(p.name))),
+            key=lambda x: x[0],
+        )
+        if not frames:
+            raise InputError(f"{self.path}: no frame-XXXXXX.color.jpg/png files")
+        self._ids = [i for i, _ in frames]
+        self._color = [p for _, p in frames]
+        self._depth = [self.path / f"frame-{i:06d}.depth.png" for i in self._ids]
+        self._pose_files = [self.path / f"frame-{i:06d}.pose.txt" for i in self._ids]
+        self.has_depth = self._depth[0].is_file()
+        self.has_poses = self._pose_files[0].is_file()
+        self._native_size = _image_size(self._color[0])
+        self._native_intrinsics = (
+            self._intrinsics_override
+            or _folder_intrinsics(self.path, self._native_size, ("camera-intrinsics.txt",))
+            or Intrinsics(*self.NOMINAL, 640, 480).scaled(*self._native_size)
+        )
+        self._timestamps = np.array(self._ids, dtype=np.float64) / 30.0
+        self._finish_init()
+
+    def _load(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        rgb = _read_image(self._color[i])
+        depth = None
+        if self.has_depth:
+            if not self._depth[i].is_file():
+                raise InputError(f"{self._depth[i]}: depth image missing")
+            depth = _read_depth_png(self._depth[i], 1000.0, invalid_raw=(0, 65535))
+        return rgb, depth
+
+    def _pose(self, i: int) -> np.ndarray | None:
+        if not self.has_poses:
+            return None
+        f = self._pose_files[i]
+        try:
+            vals = np.array(f.read_text().split(), dtype=np.float64)
+        except FileNotFoundError:
+            raise InputError(f"{f}: pose file missing") from None
+        except ValueError:
+            raise InputError(f"{f}: pose file holds non-numeric values") from None
+        if vals.size != 16:
+            raise InputError(f"{f}: expected a 4x4 matrix (16 numbers), found {vals.size}")
+        return check_pose(vals.reshape(4, 4), str(f))
+
+    def _frame_name(self, i: int) -> str:
+        return str(self._color[i])
+
+
+class ColmapSource(FrameSource):
+    """A COLMAP model (``sparse/0`` or ``sparse``, text or binary) beside an ``images/`` folder.
+
+    The layout CF-3DGS uses for Tanks and Temples. Intrinsics and reference poses come from the model; frames
+    are the model's images in natural name order. Distortion parameters are ignored with a warning.
+    """
+
+    kind = "COLMAP"
+    has_poses = True
+
+    def __init__(self, path: str | Path, *, fps: float = 30.0, **kw) -> None:
+        super().__init__(path, **kw)
+        model_dir = find_colmap_model(self.path)
+        if model_dir is None:
+            raise InputError(f"{self.path}: no COLMAP model under sparse/0 or sparse")
+        model = read_colmap_model(model_dir)
+        if not model.images:
+            raise InputError(f"{model_dir}: the COLMAP model holds no images")
+        image_dir = self.path / "images"
+        self._files = [image_dir / im.name for im in model.images]
+        missing = [f for f in self._files if not f.is_file()]
+        if missing:
+            raise InputError(f"{missing[0]}: image named in the COLMAP model is missing ({len(missing)} missing)")
+        cams = {im.camera_id for im in model.images}
+        if len(cams) > 1:
+            log.warning("%s: %d cameras in the model; using the first image's camera for all", model_dir, len(cams))
+        cam = model.cameras[model.images[0].camera_id]
+        if cam.has_distortion:
+            log.warning("%s: camera model %s has distortion, which is ignored", model_dir, cam.model)
+        self._native_size = _image_size(self._files[0])
+        self._native_intrinsics = self._intrinsics_override or cam.intrinsics().scaled(*self._native_size)
+        self._gt = [check_pose(geometry.invert(torch.from_numpy(im.world_to_camera)).numpy(), f"{model_dir} {im.name}")
+                    for im in model.images]
+        self._timestamps = np.arange(len(self._files)) / fps
+        self._finish_init()
+
+    def _load(self, i: int) -> tuple[np.ndarray, None]:
+        return _read_image(self._files[i]), None
+
+    def _pose(self, i: int) -> np.ndarray:
+        return self._gt[i]
+
+    def _frame_name(self, i: int) -> str:
+        return str(self._files[i])
+
+
+def detect_source(path: str | Path) -> type[FrameSource]:
+    """The source class for ``path``; raises InputError naming what was looked for."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder")
+    if p.is_file():
+        if p.suffix.lower() in VIDEO_EXTENSIONS:
+            return VideoSource
+        raise InputError(f"{p}: not a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) and not a folder")
+    if (p / "rgb.txt").is_file():
+        return TumRgbdSource
+    if any(SevenScenesSource._COLOR.match(q.name) for q in p.iterdir()):
+        return SevenScenesSource
+    if find_colmap_model(p) is not None and (p / "images").is_dir():
+        return ColmapSource
+    if any(q.suffix.lower() in IMAGE_EXTENSIONS for q in p.iterdir()) or (p / "images").is_dir():
+        return ImageFolderSource
+    raise InputError(f"{p}: not a TUM RGB-D, 7-Scenes, COLMAP or image folder (nothing recognised inside)")
+
+
+def open_source(path: str | Path, **options) -> FrameSource:
+    """Open ``path`` as the source it looks like. ``options``: stride, max_frames, resolution, intrinsics."""
+    return detect_source(path)(path, **options)

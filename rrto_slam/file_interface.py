@@ -1,0 +1,363 @@
+"""Every file format rrto-slam reads or writes: TUM trajectories, COLMAP models, intrinsics files.
+
+Pose conventions at this boundary:
+- TUM files hold camera-to-world poses ``timestamp tx ty tz qx qy qz qw``; functions here take and return
+  camera-to-world 4x4 float64 arrays.
+- COLMAP ``images.txt`` / ``images.bin`` hold world-to-camera poses ``qw qx qy qz tx ty tz``; the reader returns
+  them as world-to-camera 4x4 (named ``world_to_camera``).
+- COLMAP puts the centre of the top-left pixel at (0.5, 0.5); rrto-slam (OpenCV) puts it at (0, 0). The reader
+  subtracts 0.5 from the principal point and the writer adds it back.
+
+Malformed files raise :class:`~rrto_slam.errors.InputError` naming the file and line.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rrto_slam import geometry
+from rrto_slam.camera import Intrinsics
+from rrto_slam.errors import InputError
+
+# -- TUM trajectories ---------------------------------------------------------------------------------------
+
+
+def _numeric_rows(path: Path, min_cols: int) -> list[tuple[int, list[str]]]:
+    """Non-comment lines of a whitespace/comma separated file with at least ``min_cols`` fields."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file") from None
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) < min_cols:
+            raise InputError(f"{path}:{lineno}: expected {min_cols} columns, found {len(parts)}")
+        rows.append((lineno, parts))
+    return rows
+
+
+def _floats(path: Path, lineno: int, parts: list[str]) -> np.ndarray:
+    try:
+        vals = np.array([float(p) for p in parts], dtype=np.float64)
+    except ValueError:
+        raise InputError(f"{path}:{lineno}: non-numeric value in {' '.join(parts)!r}") from None
+    if not np.all(np.isfinite(vals)):
+        raise InputError(f"{path}:{lineno}: NaN or infinite value")
+    return vals
+
+
+def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory. Returns ``timestamps (N,)`` and camera-to-world poses ``(N, 4, 4)`` float64."""
+    path = Path(path)
+    rows = _numeric_rows(path, 8)
+    if not rows:
+        raise InputError(f"{path}: no poses in trajectory file")
+    data = np.stack([_floats(path, n, p[:8]) for n, p in rows])
+    quat = data[:, 4:8]
+    norms = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1) > 1e-2)
+    if bad.size:
+        raise InputError(f"{path}:{rows[bad[0]][0]}: quaternion norm {norms[bad[0]]:.4f} is far from 1")
+    rot = geometry.quat_to_rotmat(torch.from_numpy(quat)).numpy()
+    poses = np.tile(np.eye(4), (len(data), 1, 1))
+    poses[:, :3, :3] = rot
+    poses[:, :3, 3] = data[:, 1:4]
+    return data[:, 0], poses
+
+
+def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
+    """TUM text for camera-to-world poses ``(N, 4, 4)`` and timestamps ``(N,)``."""
+    poses_c2w = np.asarray(poses_c2w, dtype=np.float64)
+    quat = geometry.rotmat_to_quat(torch.from_numpy(poses_c2w[:, :3, :3].copy())).numpy()
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for ts, pose, q in zip(np.asarray(timestamps, dtype=np.float64), poses_c2w, quat):
+        t = pose[:3, 3]
+        lines.append(f"{ts:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+    return "\n".join(lines) + "\n"
+
+
+def write_tum_trajectory(path: str | Path, timestamps: np.ndarray, poses_c2w: np.ndarray) -> None:
+    """Write camera-to-world poses as a TUM trajectory (atomically: temporary file, then rename)."""
+    write_text_atomic(path, format_tum_trajectory(timestamps, poses_c2w))
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+# -- plain timestamped file lists (TUM RGB-D rgb.txt / depth.txt) --------------------------------------------
+
+
+def read_file_list(path: str | Path) -> list[tuple[float, str]]:
+    """``timestamp filename`` lines of a TUM RGB-D list file."""
+    path = Path(path)
+    out = []
+    for lineno, parts in _numeric_rows(path, 2):
+        out.append((float(_floats(path, lineno, parts[:1])[0]), parts[1]))
+    return out
+
+
+def associate(query: np.ndarray, reference: np.ndarray, max_difference: float) -> np.ndarray:
+    """For each query timestamp the index of the nearest reference timestamp, or -1 beyond ``max_difference``."""
+    reference = np.asarray(reference, dtype=np.float64)
+    query = np.asarray(query, dtype=np.float64)
+    if reference.size == 0:
+        return np.full(len(query), -1)
+    order = np.argsort(reference)
+    ref_sorted = reference[order]
+    pos = np.clip(np.searchsorted(ref_sorted, query), 1, len(ref_sorted) - 1) if len(ref_sorted) > 1 else np.zeros(len(query), int)
+    left = np.clip(pos - 1, 0, len(ref_sorted) - 1)
+    pick = np.where(np.abs(ref_sorted[left] - query) <= np.abs(ref_sorted[pos] - query), left, pos)
+    idx = order[pick]
+    return np.where(np.abs(reference[idx] - query) <= max_difference, idx, -1)
+
+
+# -- intrinsics ------------------------------------------------------------------------------------------------
+
+
+def write_intrinsics(path: str | Path, intr: Intrinsics) -> None:
+    """3x3 K, one row per line, the layout of 7-Scenes' camera-intrinsics.txt."""
+    write_text_atomic(path, "\n".join(" ".join(f"{v:.10g}" for v in row) for row in intr.K) + "\n")
+
+
+# -- COLMAP models -----------------------------------------------------------------------------------------------
+
+# model id -> (name, number of parameters); the order of COLMAP's src/colmap/sensor/models.h
+COLMAP_CAMERA_MODELS = {
+    0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5), 4: ("OPENCV", 8),
+    5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
+    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
+}
+_MODEL_BY_NAME = {name: (mid, n) for mid, (name, n) in COLMAP_CAMERA_MODELS.items()}
+_SINGLE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"}
+
+
+@dataclass
+class ColmapCamera:
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+
+    def intrinsics(self) -> Intrinsics:
+        """Pinhole part of the model, converted to the OpenCV pixel-centre convention (distortion dropped)."""
+        p = self.params
+        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if self.model in _SINGLE_FOCAL else (p[0], p[1], p[2], p[3])
+        return Intrinsics(float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5, self.width, self.height)
+
+    @property
+    def has_distortion(self) -> bool:
+        n_pinhole = 3 if self.model in _SINGLE_FOCAL else 4
+        return bool(np.any(self.params[n_pinhole:] != 0))
+
+
+@dataclass
+class ColmapImage:
+    image_id: int
+    name: str
+    camera_id: int
+    world_to_camera: np.ndarray  # (4, 4) float64
+
+
+@dataclass
+class ColmapModel:
+    cameras: dict[int, ColmapCamera]
+    images: list[ColmapImage]
+    points_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    points_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+
+
+def _pose_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    q = np.asarray(qvec_wxyz, dtype=np.float64)
+    pose = np.eye(4)
+    pose[:3, :3] = geometry.quat_to_rotmat(torch.from_numpy(np.r_[q[1:4], q[0]])).numpy()
+    pose[:3, 3] = tvec
+    return pose
+
+
+def find_colmap_model(root: str | Path) -> Path | None:
+    """The folder holding cameras/images files under ``root`` (``sparse/0``, ``sparse`` or ``root``)."""
+    root = Path(root)
+    for cand in (root / "sparse" / "0", root / "sparse", root):
+        for ext in (".bin", ".txt"):
+            if (cand / f"cameras{ext}").is_file() and (cand / f"images{ext}").is_file():
+                return cand
+    return None
+
+
+def read_colmap_model(model_dir: str | Path) -> ColmapModel:
+    """Read a COLMAP sparse model folder, binary (``*.bin``) or text (``*.txt``); points3D is optional."""
+    d = Path(model_dir)
+    if (d / "cameras.bin").is_file() and (d / "images.bin").is_file():
+        model = ColmapModel(_read_cameras_bin(d / "cameras.bin"), _read_images_bin(d / "images.bin"))
+        if (d / "points3D.bin").is_file():
+            model.points_xyz, model.points_rgb = _read_points_bin(d / "points3D.bin")
+    elif (d / "cameras.txt").is_file() and (d / "images.txt").is_file():
+        model = ColmapModel(_read_cameras_txt(d / "cameras.txt"), _read_images_txt(d / "images.txt"))
+        if (d / "points3D.txt").is_file():
+            model.points_xyz, model.points_rgb = _read_points_txt(d / "points3D.txt")
+    else:
+        raise InputError(f"{d}: no COLMAP model (cameras.bin/images.bin or cameras.txt/images.txt)")
+    for img in model.images:
+        if img.camera_id not in model.cameras:
+            raise InputError(f"{d}: image {img.name!r} refers to camera {img.camera_id}, which is not defined")
+    model.images.sort(key=lambda im: natural_key(im.name))
+    return model
+
+
+def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
+    cams = {}
+    for lineno, parts in _numeric_rows(path, 5):
+        name = parts[1]
+        if name not in _MODEL_BY_NAME:
+            raise InputError(f"{path}:{lineno}: unknown camera model {name!r}")
+        n = _MODEL_BY_NAME[name][1]
+        if len(parts) < 4 + n:
+            raise InputError(f"{path}:{lineno}: camera model {name} needs {n} parameters, found {len(parts) - 4}")
+        vals = _floats(path, lineno, [parts[0], *parts[2 : 4 + n]])
+        cams[int(vals[0])] = ColmapCamera(int(vals[0]), name, int(vals[1]), int(vals[2]), vals[3:])
+    return cams
+
+
+def _read_images_txt(path: Path) -> list[ColmapImage]:
+    images = []
+    rows = _numeric_rows_keep_empty(path)
+    # images.txt alternates a pose line and a 2D-points line (which may be empty).
+    i = 0
+    while i < len(rows):
+        lineno, parts = rows[i]
+        if len(parts) < 10:
+            raise InputError(f"{path}:{lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
+        vals = _floats(path, lineno, parts[:9])
+        images.append(ColmapImage(int(vals[0]), " ".join(parts[9:]), int(vals[8]), _pose_from_colmap(vals[1:5], vals[5:8])))
+        i += 2
+    return images
+
+
+def _numeric_rows_keep_empty(path: Path) -> list[tuple[int, list[str]]]:
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file") from None
+    return [(n, line.split()) for n, line in enumerate(text.splitlines(), start=1) if not line.startswith("#")]
+
+
+def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    rows = _numeric_rows(path, 7)
+    if not rows:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    vals = np.stack([_floats(path, n, p[1:7]) for n, p in rows])
+    return vals[:, :3], vals[:, 3:6].astype(np.uint8)
+
+
+class _Reader:
+    def __init__(self, path: Path):
+        self.path = path
+        self.buf = path.read_bytes()
+        self.pos = 0
+
+    def read(self, fmt: str) -> tuple:
+        size = struct.calcsize("<" + fmt)
+        if self.pos + size > len(self.buf):
+            raise InputError(f"{self.path}: truncated COLMAP binary file")
+        out = struct.unpack_from("<" + fmt, self.buf, self.pos)
+        self.pos += size
+        return out
+
+    def read_cstring(self) -> str:
+        end = self.buf.find(b"\0", self.pos)
+        if end < 0:
+            raise InputError(f"{self.path}: truncated COLMAP binary file")
+        s = self.buf[self.pos : end].decode("utf-8")
+        self.pos = end + 1
+        return s
+
+
+def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
+    r = _Reader(path)
+    cams = {}
+    for _ in range(r.read("Q")[0]):
+        cam_id, model_id, w, h = r.read("iiQQ")
+        if model_id not in COLMAP_CAMERA_MODELS:
+            raise InputError(f"{path}: unknown camera model id {model_id}")
+        name, n = COLMAP_CAMERA_MODELS[model_id]
+        cams[cam_id] = ColmapCamera(cam_id, name, int(w), int(h), np.array(r.read("d" * n)))
+    return cams
+
+
+def _read_images_bin(path: Path) -> list[ColmapImage]:
+    r = _Reader(path)
+    images = []
+    for _ in range(r.read("Q")[0]):
+        vals = r.read("idddddddi")
+        name = r.read_cstring()
+        n_pts = r.read("Q")[0]
+        r.pos += n_pts * struct.calcsize("<ddq")
+        images.append(ColmapImage(vals[0], name, vals[8], _pose_from_colmap(np.array(vals[1:5]), np.array(vals[5:8]))))
+    return images
+
+
+def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    r = _Reader(path)
+    xyz, rgb = [], []
+    for _ in range(r.read("Q")[0]):
+        vals = r.read("QdddBBBd")
+        xyz.append(vals[1:4])
+        rgb.append(vals[4:7])
+        track_len = r.read("Q")[0]
+        r.pos += track_len * struct.calcsize("<ii")
+    return np.array(xyz, dtype=np.float64).reshape(-1, 3), np.array(rgb, dtype=np.uint8).reshape(-1, 3)
+
+
+def write_colmap_text(model_dir: str | Path, model: ColmapModel) -> None:
+    """Write ``cameras.txt``, ``images.txt`` (no 2D points) and ``points3D.txt`` (empty tracks)."""
+    d = Path(model_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    cam_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    for cam in model.cameras.values():
+        cam_lines.append(f"{cam.camera_id} {cam.model} {cam.width} {cam.height} " + " ".join(f"{p:.10g}" for p in cam.params))
+    img_lines = ["# Image list with two lines of data per image:",
+                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+    for img in model.images:
+        q = geometry.rotmat_to_quat(torch.from_numpy(img.world_to_camera[:3, :3].copy())).numpy()
+        t = img.world_to_camera[:3, 3]
+        img_lines.append(f"{img.image_id} {q[3]:.12g} {q[0]:.12g} {q[1]:.12g} {q[2]:.12g} "
+                         f"{t[0]:.12g} {t[1]:.12g} {t[2]:.12g} {img.camera_id} {img.name}")
+        img_lines.append("")
+    pt_lines = ["# 3D point list with one line of data per point:", "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]"]
+    for i, (p, c) in enumerate(zip(model.points_xyz, model.points_rgb), start=1):
+        pt_lines.append(f"{i} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {int(c[0])} {int(c[1])} {int(c[2])} 0")
+    write_text_atomic(d / "cameras.txt", "\n".join(cam_lines) + "\n")
+    write_text_atomic(d / "images.txt", "\n".join(img_lines) + "\n")
+    write_text_atomic(d / "points3D.txt", "\n".join(pt_lines) + "\n")
+
+
+def colmap_camera_from_intrinsics(camera_id: int, intr: Intrinsics) -> ColmapCamera:
+    """A PINHOLE camera for ``intr`` (COLMAP's pixel-centre convention)."""
+    return ColmapCamera(camera_id, "PINHOLE", intr.width, intr.height,
+                        np.array([intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5]))
+
+
+# -- helpers -----------------------------------------------------------------------------------------------------
+
+
+def natural_key(name: str) -> list:
+    """Sort key under which ``img2`` precedes ``img10``."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+

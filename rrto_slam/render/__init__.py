@@ -1,0 +1,133 @@
+"""Differentiable Gaussian rasterisation: one entry point, :func:`render`, over interchangeable backends.
+
+Backends:
+- ``torch``: pure-PyTorch tiled reference (any device); the oracle the others are tested against.
+- ``cpu``: Numba-compiled multi-threaded compositor with a hand-written backward (default on CPU).
+- ``gsplat``: gsplat's CUDA rasteriser, when gsplat is installed and the tensors live on a CUDA device.
+- ``auto``: ``gsplat`` on CUDA when available, else ``cpu``.
+
+Projection (world -> camera -> EWA 2D conics) is PyTorch for ``torch`` and ``cpu``, so gradients w.r.t. the
+camera pose come from autograd; gsplat computes pose gradients itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from rrto_slam.camera import Intrinsics
+from rrto_slam.render.composite import TileBins, bin_splats, composite_torch
+from rrto_slam.render.gaussians import SH_C0, GaussianCloud
+from rrto_slam.render.projection import EPS_2D, Splats, project
+
+Tensor = torch.Tensor
+
+BACKENDS = ("auto", "torch", "cpu", "gsplat")
+DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 8}
+
+
+@dataclass
+class RenderOutput:
+    """What :func:`render` returns.
+
+    Attributes:
+        rgb: (H, W, 3) composited colour (plus ``(1 - alpha) * background`` when a background is given).
+        depth: (H, W) accumulated depth ``sum_i w_i z_i`` (camera z, NOT divided by alpha): it fades to 0 where
+            the image is empty. :meth:`expected_depth` gives the alpha-normalised depth.
+        alpha: (H, W) accumulated opacity in [0, 1).
+        splats: the projected Gaussians (``None`` for gsplat), e.g. for densification statistics on ``means2d``.
+    """
+
+    rgb: Tensor
+    depth: Tensor
+    alpha: Tensor
+    splats: Splats | None = None
+
+    def expected_depth(self, min_alpha: float = 1e-3) -> Tensor:
+        """Depth divided by alpha, 0 where alpha < ``min_alpha``."""
+        return torch.where(self.alpha >= min_alpha, self.depth / self.alpha.clamp_min(min_alpha),
+                           torch.zeros_like(self.depth))
+
+
+def gsplat_available() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except ImportError:
+        return False
+    return torch.cuda.is_available()
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "gsplat" if device.type == "cuda" and gsplat_available() else "cpu"
+    if backend == "cpu" and device.type != "cpu":
+        raise ValueError("the 'cpu' render backend needs CPU tensors; use 'gsplat' or 'torch' on CUDA")
+    if backend == "gsplat" and not gsplat_available():
+        raise ValueError("the 'gsplat' render backend needs the gsplat package and a CUDA device")
+    return backend
+
+
+def render(
+    cloud: GaussianCloud,
+    camera: Intrinsics,
+    world_to_camera: Tensor,
+    *,
+    backend: str = "auto",
+    background: Tensor | None = None,
+    near: float = 0.01,
+    tile_size: int | None = None,
+) -> RenderOutput:
+    """Render ``cloud`` seen by ``camera`` at ``world_to_camera`` (4, 4), differentiably.
+
+    Gradients flow to every tensor of the cloud and to ``world_to_camera`` (give it ``requires_grad`` or build
+    it from a tangent-space update, e.g. ``se3_exp(xi) @ pose``). ``background`` is an optional (3,) colour
+    blended behind the splats.
+    """
+    name = resolve_backend(backend, cloud.means.device)
+    if name == "gsplat":
+        out = _render_gsplat(cloud, camera, world_to_camera, near)
+    else:
+        splats = project(cloud, camera, world_to_camera, near=near)
+        bins = bin_splats(
+            splats.means2d.detach().cpu().numpy(), splats.radii.cpu().numpy(), splats.depths.detach().cpu().numpy(),
+            camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE[name],
+        )
+        if name == "cpu":
+            from rrto_slam.render.composite_cpu import composite_cpu as composite
+        else:
+            composite = composite_torch
+        rgb, depth, alpha = composite(splats.means2d, splats.conics, splats.opacities, splats.colors,
+                                      splats.depths, bins, camera.width, camera.height)
+        out = RenderOutput(rgb, depth, alpha, splats)
+    if background is not None:
+        out.rgb = out.rgb + (1 - out.alpha)[..., None] * background.to(out.rgb)
+    return out
+
+
+def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, near: float) -> RenderOutput:
+    from gsplat import rasterization
+
+    dev, dtype = cloud.means.device, cloud.means.dtype
+    # gsplat puts pixel centres at +0.5; rrto-slam (OpenCV) at integers.
+    k = torch.tensor([[camera.fx, 0, camera.cx + 0.5], [0, camera.fy, camera.cy + 0.5], [0, 0, 1]],
+                     dtype=dtype, device=dev)
+    colors = cloud.colors
+    sh_degree = None
+    if cloud.sh_rest is not None:
+        colors = torch.cat([((cloud.colors - 0.5) / SH_C0)[:, None], cloud.sh_rest], dim=1)
+        sh_degree = cloud.sh_degree
+    img, alpha, _ = rasterization(
+        cloud.means, cloud.quats, torch.exp(cloud.log_scales), torch.sigmoid(cloud.opacity_logits), colors,
+        world_to_camera.to(dtype)[None], k[None], camera.width, camera.height, near_plane=near,
+        eps2d=EPS_2D, sh_degree=sh_degree, render_mode="RGB+D", packed=False,
+    )
+    return RenderOutput(img[0, ..., :3], img[0, ..., 3], alpha[0, ..., 0], None)
+
+
+__all__ = [
+    "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats", "gsplat_available",
+    "project", "render", "resolve_backend",
+]

@@ -1,0 +1,138 @@
+"""Front-to-back alpha compositing of 2D splats: tile binning, the pure-PyTorch reference, the shared rules.
+
+The compositing rules are those of 3DGS and gsplat, and every backend follows them exactly:
+- splats are sorted by camera depth within each tile;
+- ``alpha = min(0.99, opacity * exp(power))`` with ``power = -(a dx^2 + c dy^2)/2 - b dx dy`` and
+  ``(dx, dy) = mean2d - pixel``; a splat with ``power > 0`` or ``alpha < 1/255`` is skipped;
+- a pixel stops at the first splat that would bring its transmittance below ``1e-4`` (that splat is not drawn).
+
+Outputs: ``rgb = sum w_i c_i``, ``depth = sum w_i z_i`` (accumulated, NOT divided by alpha) and
+``alpha = 1 - prod (1 - alpha_i)`` with ``w_i = alpha_i T_i``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import torch
+
+Tensor = torch.Tensor
+
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4
+
+
+@dataclass
+class TileBins:
+    """Splat-to-tile assignment.
+
+    Attributes:
+        tile_size: tile side in pixels.
+        tiles_x, tiles_y: tile grid.
+        ranges: (tiles_y * tiles_x + 1,) int64 offsets: tile t owns entries ``ranges[t]:ranges[t+1]``.
+        ids: (E,) int64 splat indices, ordered by tile then front to back.
+    """
+
+    tile_size: int
+    tiles_x: int
+    tiles_y: int
+    ranges: np.ndarray
+    ids: np.ndarray
+
+
+def bin_splats(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width: int, height: int,
+               tile_size: int = 16) -> TileBins:
+    """Assign each splat to every tile its 3-sigma square touches, each tile's list sorted by depth.
+
+    Args: ``means2d`` (M, 2), ``radii`` (M,), ``depths`` (M,) as numpy; the image size in pixels.
+    """
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    order = np.argsort(depths, kind="stable")
+    ranges, ids = _bin_kernel(np.ascontiguousarray(means2d, dtype=np.float64), np.ascontiguousarray(radii, dtype=np.float64),
+                              order.astype(np.int64), tile_size, tiles_x, tiles_y)
+    return TileBins(tile_size, tiles_x, tiles_y, ranges, ids)
+
+
+@numba.njit(cache=True, nogil=True)
+def _tile_rect(mx, my, r, tile_size, tiles_x, tiles_y):
+    x0 = min(max(int(math.floor((mx - r) / tile_size)), 0), tiles_x - 1)
+    x1 = min(max(int(math.floor((mx + r) / tile_size)), 0), tiles_x - 1)
+    y0 = min(max(int(math.floor((my - r) / tile_size)), 0), tiles_y - 1)
+    y1 = min(max(int(math.floor((my + r) / tile_size)), 0), tiles_y - 1)
+    return x0, x1, y0, y1
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_kernel(means2d, radii, order, tile_size, tiles_x, tiles_y):
+    # Counting sort by tile over splats visited front to back: each tile's list comes out depth-sorted.
+    n_tiles = tiles_x * tiles_y
+    counts = np.zeros(n_tiles, np.int64)
+    for g in order:
+        x0, x1, y0, y1 = _tile_rect(means2d[g, 0], means2d[g, 1], radii[g], tile_size, tiles_x, tiles_y)
+        for ty in range(y0, y1 + 1):
+            for tx in range(x0, x1 + 1):
+                counts[ty * tiles_x + tx] += 1
+    ranges = np.zeros(n_tiles + 1, np.int64)
+    for t in range(n_tiles):
+        ranges[t + 1] = ranges[t] + counts[t]
+    cursor = ranges[:-1].copy()
+    ids = np.empty(ranges[n_tiles], np.int64)
+    for g in order:
+        x0, x1, y0, y1 = _tile_rect(means2d[g, 0], means2d[g, 1], radii[g], tile_size, tiles_x, tiles_y)
+        for ty in range(y0, y1 + 1):
+            for tx in range(x0, x1 + 1):
+                t = ty * tiles_x + tx
+                ids[cursor[t]] = g
+                cursor[t] += 1
+    return ranges, ids
+
+
+def composite_torch(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,
+                    bins: TileBins, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Reference compositor in plain PyTorch: one dense (pixels x splats) block per tile, autograd backward.
+
+    Slow and memory-hungry, but obviously right: the oracle the compiled backends are tested against.
+    Returns rgb (H, W, 3), depth (H, W), alpha (H, W).
+    """
+    dtype, dev = means2d.dtype, means2d.device
+    ts = bins.tile_size
+    rgb = torch.zeros(height, width, 3, dtype=dtype, device=dev)
+    depth = torch.zeros(height, width, dtype=dtype, device=dev)
+    alpha_out = torch.zeros(height, width, dtype=dtype, device=dev)
+    ids_all = torch.from_numpy(bins.ids).to(dev)
+    rgb_tiles, depth_tiles, alpha_tiles, where = [], [], [], []
+    for t in range(bins.tiles_x * bins.tiles_y):
+        s, e = int(bins.ranges[t]), int(bins.ranges[t + 1])
+        if s == e:
+            continue
+        ty, tx = divmod(t, bins.tiles_x)
+        ys = torch.arange(ty * ts, min(height, (ty + 1) * ts), device=dev)
+        xs = torch.arange(tx * ts, min(width, (tx + 1) * ts), device=dev)
+        py, px = torch.meshgrid(ys, xs, indexing="ij")
+        pix = torch.stack([px.reshape(-1), py.reshape(-1)], dim=-1).to(dtype)  # (P, 2) as (u, v)
+        ids = ids_all[s:e]
+        d = means2d[ids][None, :, :] - pix[:, None, :]  # (P, K, 2)
+        con = conics[ids]
+        power = -0.5 * (con[:, 0] * d[..., 0] ** 2 + con[:, 2] * d[..., 1] ** 2) - con[:, 1] * d[..., 0] * d[..., 1]
+        alpha = torch.clamp(opacities[ids] * torch.exp(power), max=ALPHA_MAX)
+        alpha = torch.where((power <= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
+        t_incl = torch.cumprod(1 - alpha, dim=1)  # transmittance after each splat
+        t_excl = torch.cat([torch.ones_like(t_incl[:, :1]), t_incl[:, :-1]], dim=1)
+        drawn = (t_incl >= T_MIN).to(dtype)  # a prefix of each row: transmittance only falls
+        w = alpha * t_excl * drawn
+        rgb_tiles.append(w @ colors[ids])
+        depth_tiles.append(w @ depths[ids])
+        alpha_tiles.append(1 - torch.prod(1 - alpha * drawn, dim=1))
+        where.append((py.reshape(-1), px.reshape(-1)))
+    if where:
+        py = torch.cat([w_[0] for w_ in where])
+        px = torch.cat([w_[1] for w_ in where])
+        rgb = rgb.index_put((py, px), torch.cat(rgb_tiles))
+        depth = depth.index_put((py, px), torch.cat(depth_tiles))
+        alpha_out = alpha_out.index_put((py, px), torch.cat(alpha_tiles))
+    return rgb, depth, alpha_out

@@ -1,0 +1,239 @@
+"""Procedural textured scenes with exact ground truth, ray-cast in NumPy.
+
+A room (textured walls, floor and ceiling) holding a few spheres and boxes, each surface with its own
+band-limited procedural texture (sums of random 3D gratings, several scales, per-channel mixes: no flat
+colours), seen along a known camera path. Everything is deterministic from the seed.
+
+World frame: y points down (OpenCV-like), the floor is at y = +ROOM_HALF[1]. Poses written are
+camera-to-world, camera axes OpenCV.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rrto_slam.camera import Intrinsics
+
+ROOM_HALF = np.array([3.0, 1.5, 3.0])  # half extents of the room box (m)
+STEP_M = 0.03  # nominal camera travel per frame (m)
+TEXTURE_FREQS = (0.6, 12.0)  # grating frequencies, cycles per metre: band-limited for 2 cm pixels at 2 m
+DEPTH_FACTOR = 5000.0  # TUM RGB-D depth PNG scale
+FPS = 30.0
+
+
+@dataclass
+class _Surface:
+    base: np.ndarray  # (3,) mean colour
+    dirs: np.ndarray  # (K, 3) grating directions scaled by 2 pi f
+    phases: np.ndarray  # (K,)
+    mix: np.ndarray  # (K, 3) per-channel amplitude
+
+
+@dataclass
+class Scene:
+    spheres: np.ndarray  # (S, 4) centre xyz, radius
+    boxes: np.ndarray  # (B, 6) min xyz, max xyz
+    surfaces: list[_Surface]  # 6 room faces, then spheres, then boxes
+
+
+def make_scene(seed: int) -> Scene:
+    # Objects stand in the far half of the room (z >= 1.5), clear of every camera path camera_path() makes.
+    rng = np.random.default_rng(seed)
+    spheres = []
+    for _ in range(3):
+        r = rng.uniform(0.25, 0.5)
+        c = np.array([rng.uniform(-2.2, 2.2), ROOM_HALF[1] - r - rng.uniform(0, 0.6), rng.uniform(1.6 + r, 2.9 - r)])
+        spheres.append([*c, r])
+    boxes = []
+    for _ in range(3):
+        size = rng.uniform([0.4, 0.4, 0.4], [1.0, 1.2, 1.0])
+        lo = np.array([rng.uniform(-2.8, 2.8 - size[0]), ROOM_HALF[1] - size[1], rng.uniform(1.5, 2.9 - size[2])])
+        boxes.append([*lo, *(lo + size)])
+    n_surf = 6 + len(spheres) + len(boxes)
+    surfaces = []
+    for _ in range(n_surf):
+        k = 24
+        d = rng.normal(size=(k, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        f = np.exp(rng.uniform(np.log(TEXTURE_FREQS[0]), np.log(TEXTURE_FREQS[1]), size=k))
+        # mostly luminance texture with some chroma, amplitude falling with frequency (natural-image-like)
+        amp = 0.35 * (f / TEXTURE_FREQS[0]) ** -0.35 / np.sqrt(k)
+        mix = amp[:, None] * (rng.normal(size=(k, 1)) + 0.35 * rng.normal(size=(k, 3)))
+        surfaces.append(_Surface(rng.uniform(0.25, 0.75, size=3), d * (2 * np.pi * f)[:, None],
+                                 rng.uniform(0, 2 * np.pi, size=k), mix))
+    return Scene(np.array(spheres), np.array(boxes), surfaces)
+
+
+def _shade(scene: Scene, surf_id: np.ndarray, points: np.ndarray) -> np.ndarray:
+    out = np.zeros(points.shape, np.float64)
+    for s, surf in enumerate(scene.surfaces):
+        sel = surf_id == s
+        if not sel.any():
+            continue
+        waves = np.sin(points[sel] @ surf.dirs.T + surf.phases)  # (P, K)
+        out[sel] = surf.base + waves @ surf.mix
+    return np.clip(out, 0.02, 0.98)
+
+
+def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-cast ``dirs`` (P, 3) from ``origin`` (3,); returns ray parameter t (P,) and surface id (P,)."""
+    t_best = np.full(len(dirs), np.inf)
+    sid = np.full(len(dirs), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # room faces, seen from inside: for each axis the wall the ray is heading to
+        for axis in range(3):
+            d = dirs[:, axis]
+            for sign, face in ((1, 2 * axis), (-1, 2 * axis + 1)):
+                t = (sign * ROOM_HALF[axis] - origin[axis]) / d
+                hit = (t > 0) & (t < t_best)
+                t_best[hit], sid[hit] = t[hit], face
+        for i, (cx, cy, cz, r) in enumerate(scene.spheres):
+            oc = origin - np.array([cx, cy, cz])
+            a = (dirs * dirs).sum(1)
+            b = 2 * dirs @ oc
+            c = oc @ oc - r * r
+            disc = b * b - 4 * a * c
+            t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+            hit = (disc > 0) & (t > 1e-6) & (t < t_best)
+            t_best[hit], sid[hit] = t[hit], 6 + i
+        for i, box in enumerate(scene.boxes):
+            t0 = (box[:3] - origin) / dirs
+            t1 = (box[3:] - origin) / dirs
+            tmin = np.minimum(t0, t1).max(1)
+            tmax = np.maximum(t0, t1).min(1)
+            hit = (tmax >= tmin) & (tmin > 1e-6) & (tmin < t_best)
+            t_best[hit], sid[hit] = tmin[hit], 6 + len(scene.spheres) + i
+    return t_best, sid
+
+
+def render_view(scene: Scene, camera: Intrinsics, cam_to_world: np.ndarray, supersample: int = 2
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (H, W, 3) float32 in [0, 1] (box-filtered over ``supersample``^2 rays) and z-depth (H, W)."""
+    h, w, s = camera.height, camera.width, supersample
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    v, u = np.meshgrid(np.arange(h)[:, None] + offs[None, :], np.arange(w)[:, None] + offs[None, :], indexing="ij")
+    u, v = u.reshape(h, s, w, s).transpose(0, 2, 1, 3), v.reshape(h, s, w, s).transpose(0, 2, 1, 3)
+    rays_cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    rot, origin = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    t, sid = cast(scene, origin, rays_cam @ rot.T)
+    pts = origin + t[:, None] * (rays_cam @ rot.T)
+    rgb = _shade(scene, sid, pts).reshape(h, w, s * s, 3).mean(2)
+    # exact z-depth at the pixel centre (the ray with camera-z component 1 has t == z)
+    tc, _ = cast(scene, origin, (np.stack([(np.arange(w)[None, :] - camera.cx) / camera.fx * np.ones((h, 1)),
+                                           (np.arange(h)[:, None] - camera.cy) / camera.fy * np.ones((1, w)),
+                                           np.ones((h, w))], -1).reshape(-1, 3)) @ rot.T)
+    return rgb.astype(np.float32), tc.reshape(h, w).astype(np.float32)
+
+
+def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose at ``position`` looking at ``target``, image y towards world +y (down)."""
+    fwd = target - position
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(np.array([0.0, 1.0, 0.0]), fwd)
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, fwd], axis=1)
+    pose[:3, 3] = position
+    return pose
+
+
+def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
+    """(N, 4, 4) camera-to-world poses: about ``STEP_M`` of travel and 1 degree of turn per frame.
+
+    ``smooth``: a slow Lissajous drift with a gently swinging gaze. ``jerky``: the same speed, but the travel
+    direction and the gaze swing change abruptly every 4-8 frames (what a gated motion prior must survive).
+    """
+    if motion not in ("smooth", "jerky"):
+        raise ValueError(f"motion must be 'smooth' or 'jerky', got {motion!r}")
+    rng = np.random.default_rng(seed + 1)
+    pos = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.1), rng.uniform(-1.2, -0.6)])
+    yaw = rng.uniform(-0.4, 0.4)
+    poses = []
+    if motion == "smooth":
+        phase = rng.uniform(0, 2 * np.pi, size=4)
+        for k in range(n_frames):
+            s = k * STEP_M
+            p = pos + np.array([0.9 * np.sin(s / 0.9 + phase[0]) - 0.9 * np.sin(phase[0]),
+                                0.15 * np.sin(s / 0.5 + phase[1]) - 0.15 * np.sin(phase[1]),
+                                0.6 * np.sin(s / 1.3 + phase[2]) - 0.6 * np.sin(phase[2])])
+            a = yaw + 0.5 * np.sin(s / 1.7 + phase[3])
+            pitch = 0.12 * np.sin(s / 1.1)
+            poses.append(look_at(p, p + np.array([np.sin(a), pitch, np.cos(a)])))
+    else:
+        vel = np.array([1.0, 0.0, 0.3])
+        yaw_rate = 0.0
+        p = pos.copy()
+        a = yaw
+        next_change = 0
+        for k in range(n_frames):
+            if k == next_change:
+                d = rng.normal(size=3) * [1.0, 0.25, 1.0]
+                vel = d / np.linalg.norm(d)
+                yaw_rate = rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 1.5) * np.pi / 180
+                next_change = k + int(rng.integers(4, 9))
+            new_p = p + STEP_M * vel
+            if np.any(np.abs(new_p) > ROOM_HALF * [0.45, 0.3, 0.45]):
+                vel = -vel  # bounce off the allowed volume: another abrupt change
+                new_p = p + STEP_M * vel
+            p, a = new_p, a + yaw_rate
+            poses.append(look_at(p, p + np.array([np.sin(a), 0.05, np.cos(a)])))
+    return np.stack(poses)
+
+
+def default_intrinsics(width: int, height: int) -> Intrinsics:
+    return Intrinsics.from_fov(width, height, fov_deg=60.0)
+
+
+def path_length(poses_c2w: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(poses_c2w[:, :3, 3], axis=0), axis=1).sum())
+
+
+def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
+                   motion: str = "smooth", video: bool = True) -> dict:
+    """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
+
+    Returns the metadata written to scene.json (intrinsics, path length, frames, seed, motion).
+    """
+    from rrto_slam.file_interface import format_tum_trajectory, write_intrinsics, write_text_atomic
+
+    if frames < 2:
+        raise ValueError("a sequence needs at least 2 frames")
+    out = Path(out)
+    (out / "rgb").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    scene = make_scene(seed)
+    cam = default_intrinsics(width, height)
+    poses = camera_path(frames, seed, motion)
+    stamps = np.arange(frames) / FPS
+    writer = None
+    if video:
+        writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
+    rgb_lines, depth_lines = ["# timestamp filename"], ["# timestamp filename"]
+    for k, pose in enumerate(poses):
+        rgb, depth = render_view(scene, cam, pose)
+        bgr = cv2.cvtColor((rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(out / "rgb" / f"{k:06d}.png"), bgr)
+        raw = np.clip(np.round(depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(out / "depth" / f"{k:06d}.png"), raw)
+        rgb_lines.append(f"{stamps[k]:.6f} rgb/{k:06d}.png")
+        depth_lines.append(f"{stamps[k]:.6f} depth/{k:06d}.png")
+        if writer is not None:
+            writer.write(bgr)
+    if writer is not None:
+        writer.release()
+    write_text_atomic(out / "rgb.txt", "\n".join(rgb_lines) + "\n")
+    write_text_atomic(out / "depth.txt", "\n".join(depth_lines) + "\n")
+    write_text_atomic(out / "groundtruth.txt", format_tum_trajectory(stamps, poses))
+    write_intrinsics(out / "intrinsics.txt", cam)
+    if video:
+        write_intrinsics(out / "video.intrinsics.txt", cam)
+    meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion,
+            "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "path_length_m": path_length(poses), "fps": FPS}
+    write_text_atomic(out / "scene.json", json.dumps(meta, indent=2) + "\n")
+    return meta

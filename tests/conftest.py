@@ -1,0 +1,43 @@
+"""Shared fixtures. Real data lives in ../shared/data (skipped cleanly when absent); synthetic data comes
+from the project's own generator, rendered once per session into a temporary folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SEVEN_SCENES = SHARED_DATA / "7scenes-redkitchen-dev"
+EVO_TRAJECTORIES = SHARED_DATA / "evo-trajectories"
+
+
+@pytest.fixture
+def seven_scenes() -> Path:
+    if not (SEVEN_SCENES / "frame-000000.color.jpg").is_file():
+        pytest.skip(f"7-Scenes dev data not found at {SEVEN_SCENES}")
+    return SEVEN_SCENES
+
+
+@pytest.fixture
+def evo_trajectories() -> Path:
+    if not (EVO_TRAJECTORIES / "freiburg1_xyz-groundtruth.txt").is_file():
+        pytest.skip(f"evo trajectories not found at {EVO_TRAJECTORIES}")
+    return EVO_TRAJECTORIES
+
+
+@pytest.fixture(scope="session")
+def synth_smooth(tmp_path_factory) -> Path:
+    from rrto_slam.synthetic import write_sequence
+
+    out = tmp_path_factory.mktemp("synth_smooth")
+    write_sequence(out, frames=12, width=80, height=60, seed=3, motion="smooth")
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+    np.random.seed(0)

@@ -1,0 +1,190 @@
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam import geometry
+from rrto_slam.camera import Intrinsics
+from rrto_slam.data import (
+    INVALID_DEPTH,
+    ColmapSource,
+    ImageFolderSource,
+    SevenScenesSource,
+    TumRgbdSource,
+    VideoSource,
+    open_source,
+    parse_resolution,
+)
+from rrto_slam.errors import InputError
+from rrto_slam.file_interface import ColmapImage, ColmapModel, colmap_camera_from_intrinsics, read_tum_trajectory
+from rrto_slam.file_interface import write_colmap_text
+
+
+def test_seven_scenes_dev_stride_and_resolution(seven_scenes):
+    src = open_source(seven_scenes, stride=5, resolution=(160, 120))
+    assert isinstance(src, SevenScenesSource)
+    assert len(src) == 60 and src.has_depth and src.has_poses
+    assert src.intrinsics.fx == pytest.approx(146.25) and src.intrinsics.width == 160
+    f = src[3]
+    assert f.index == 15 and f.timestamp == pytest.approx(15 / 30)
+    assert f.rgb.shape == (120, 160, 3) and f.rgb.dtype == np.float32 and 0 <= f.rgb.min() and f.rgb.max() <= 1
+    assert f.depth.shape == (120, 160) and f.depth.dtype == np.float32
+    assert (f.depth == INVALID_DEPTH).any() and 0.3 < np.median(f.depth[f.depth > 0]) < 5.0
+    rot = torch.from_numpy(f.pose_c2w[:3, :3])
+    assert float(geometry.orthonormality_error(rot)) < 1e-12  # re-orthonormalised
+    raw = np.loadtxt(seven_scenes / "frame-000015.pose.txt")
+    assert np.abs(f.pose_c2w - raw).max() < 1e-3
+
+
+def test_seven_scenes_max_frames_and_native_size(seven_scenes):
+    src = open_source(seven_scenes, max_frames=3)
+    assert len(src) == 3 and src.resolution == (640, 480)
+    frames = list(src)
+    assert [fr.index for fr in frames] == [0, 1, 2]
+    assert frames[0].depth.max() < 10.0  # 65535 "no measurement" is masked, not 65.5 m
+
+
+def test_synthetic_tum_layout_has_exact_depth_and_poses(synth_smooth):
+    src = open_source(synth_smooth)
+    assert isinstance(src, TumRgbdSource) and src.has_depth and src.has_poses
+    meta = json.loads((synth_smooth / "scene.json").read_text())
+    assert src.intrinsics.fx == pytest.approx(meta["intrinsics"][0])
+    f = src[2]
+    assert f.depth.shape == (60, 80) and (f.depth > 0).all()
+    _, gt = read_tum_trajectory(synth_smooth / "groundtruth.txt")
+    assert np.abs(f.pose_c2w - gt[2]).max() < 1e-8
+
+
+def test_tum_depth_association_and_missing_depth(tmp_path, synth_smooth):
+    d = tmp_path / "tum"
+    shutil.copytree(synth_smooth, d)
+    # shift depth timestamps by 10 ms: still associated; drop one depth line: that frame gets no measurement
+    lines = (d / "depth.txt").read_text().splitlines()
+    shifted = [lines[0]] + [f"{float(l.split()[0]) + 0.01:.6f} {l.split()[1]}" for l in lines[1:] if "000004" not in l]
+    (d / "depth.txt").write_text("\n".join(shifted) + "\n")
+    src = TumRgbdSource(d)
+    assert (src[3].depth > 0).all()
+    assert (src[4].depth == INVALID_DEPTH).all()
+
+
+def test_tum_benchmark_intrinsics_by_folder_name(tmp_path, synth_smooth):
+    d = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    shutil.copytree(synth_smooth, d)
+    (d / "intrinsics.txt").unlink()
+    src = TumRgbdSource(d)
+    assert src.intrinsics.fx == pytest.approx(517.3 * 80 / 640)
+
+
+def test_video_source_reads_frames_lazily_and_resizes(synth_smooth):
+    src = open_source(synth_smooth / "video.mp4", stride=2, resolution=(40, 30))
+    assert isinstance(src, VideoSource)
+    assert len(src) == 6 and not src.has_depth
+    assert src.intrinsics.width == 40 and src.intrinsics.fx == pytest.approx(
+        json.loads((synth_smooth / "scene.json").read_text())["intrinsics"][0] / 2)
+    frames = list(src)
+    assert [f.index for f in frames] == [0, 2, 4, 6, 8, 10]
+    assert frames[1].rgb.shape == (30, 40, 3)
+    png = cv2.cvtColor(cv2.imread(str(synth_smooth / "rgb" / "000004.png")), cv2.COLOR_BGR2RGB)
+    png = cv2.resize(png, (40, 30), interpolation=cv2.INTER_AREA) / 255.0
+    assert np.abs(frames[2].rgb - png).mean() < 0.03  # lossy codec, same frame
+    assert np.abs(src[1].rgb - frames[1].rgb).max() == 0  # random access equals sequential
+
+
+def test_video_without_intrinsics_guesses_fov(tmp_path, synth_smooth, caplog):
+    shutil.copy(synth_smooth / "video.mp4", tmp_path / "clip.mp4")
+    src = VideoSource(tmp_path / "clip.mp4")
+    assert "guessing a 79 degree" in caplog.text
+    assert src.intrinsics.fx == pytest.approx(Intrinsics.from_fov(80, 60, 79.0).fx)
+
+
+def test_corrupt_video_is_a_clear_error(tmp_path):
+    (tmp_path / "notes.mp4").write_text("this is not a video\n")
+    with pytest.raises(InputError, match="not a readable video"):
+        open_source(tmp_path / "notes.mp4")
+
+
+def test_image_folder_natural_sort(tmp_path, synth_smooth):
+    for k in (0, 1, 2, 10):
+        shutil.copy(synth_smooth / "rgb" / f"{k:06d}.png", tmp_path / f"img{k}.png")
+    src = open_source(tmp_path)
+    assert isinstance(src, ImageFolderSource)
+    assert [p.name for p in src._files] == ["img0.png", "img1.png", "img2.png", "img10.png"]
+    assert len(list(src)) == 4
+
+
+def test_image_folder_with_mixed_sizes_names_the_file(tmp_path):
+    cv2.imwrite(str(tmp_path / "a1.png"), np.zeros((20, 30, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "a2.png"), np.zeros((21, 30, 3), np.uint8))
+    src = open_source(tmp_path, intrinsics=Intrinsics(20, 20, 15, 10, 30, 20))
+    src[0]
+    with pytest.raises(InputError, match="a2.png"):
+        src[1]
+
+
+def test_depth_of_other_resolution_is_rejected(tmp_path, synth_smooth):
+    d = tmp_path / "tum"
+    shutil.copytree(synth_smooth, d)
+    cv2.imwrite(str(d / "depth" / "000001.png"), np.ones((30, 40), np.uint16))
+    with pytest.raises(InputError, match="depth is 40x30 but colour is 80x60"):
+        open_source(d)[1]
+
+
+def _write_colmap_scene(root, synth_smooth, n=5):
+    (root / "images").mkdir(parents=True)
+    _, gt = read_tum_trajectory(synth_smooth / "groundtruth.txt")
+    cam = Intrinsics.from_file(synth_smooth / "intrinsics.txt", 80, 60)
+    images = []
+    for k in range(n):
+        shutil.copy(synth_smooth / "rgb" / f"{k:06d}.png", root / "images" / f"frame{k}.png")
+        images.append(ColmapImage(k + 1, f"frame{k}.png", 1, np.linalg.inv(gt[k])))
+    write_colmap_text(root / "sparse" / "0", ColmapModel({1: colmap_camera_from_intrinsics(1, cam)}, images))
+    return gt, cam
+
+
+def test_colmap_layout(tmp_path, synth_smooth):
+    gt, cam = _write_colmap_scene(tmp_path / "scene", synth_smooth)
+    src = open_source(tmp_path / "scene")
+    assert isinstance(src, ColmapSource) and len(src) == 5
+    assert src.intrinsics.cx == pytest.approx(cam.cx) and src.intrinsics.fx == pytest.approx(cam.fx)
+    assert np.abs(src[3].pose_c2w - gt[3]).max() < 1e-8
+
+
+@pytest.mark.parametrize("content, message", [("1 2 3", "16 numbers"), ("a " * 16, "non-numeric")])
+def test_malformed_seven_scenes_pose(tmp_path, synth_smooth, content, message):
+    cv2.imwrite(str(tmp_path / "frame-000000.color.png"), cv2.imread(str(synth_smooth / "rgb" / "000000.png")))
+    (tmp_path / "frame-000000.pose.txt").write_text(content)
+    with pytest.raises(InputError, match=message):
+        open_source(tmp_path)[0]
+
+
+def test_far_from_orthonormal_rotation_is_rejected(tmp_path, synth_smooth):
+    cv2.imwrite(str(tmp_path / "frame-000000.color.png"), cv2.imread(str(synth_smooth / "rgb" / "000000.png")))
+    pose = np.eye(4)
+    pose[0, 0] = 1.3
+    np.savetxt(tmp_path / "frame-000000.pose.txt", pose)
+    with pytest.raises(InputError, match="not a rotation"):
+        open_source(tmp_path)[0]
+
+
+def test_detection_errors(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        open_source(tmp_path / "missing")
+    (tmp_path / "x.txt").write_text("hello")
+    with pytest.raises(InputError, match="not a video"):
+        open_source(tmp_path / "x.txt")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="nothing recognised"):
+        open_source(tmp_path / "empty")
+
+
+def test_resolution_parsing_and_limits(synth_smooth):
+    assert parse_resolution("160x120") == (160, 120)
+    with pytest.raises(InputError):
+        parse_resolution("160*120")
+    with pytest.raises(InputError, match="larger than the source"):
+        open_source(synth_smooth, resolution=(160, 120))
+    with pytest.raises(InputError, match="stride"):
+        open_source(synth_smooth, stride=0)
