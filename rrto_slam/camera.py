@@ -47,7 +47,7 @@ class Intrinsics:
 
     # -- construction ---------------------------------------------------------------------------------------
     @classmethod
-    def from_fov(cls, width: int, height: int, fov_deg: float = 79.0, axis: str = "x") -> "Intrinsics":
+    def from_fov(cls, width: int, height: int, fov_deg: float = 79.0, axis: str = "x") -> Intrinsics:
         """Square pixels, centred principal point, field of view ``fov_deg`` along ``axis`` ('x' or 'y')."""
         if not 0 < fov_deg < 180:
             raise IntrinsicsError(f"field of view must be in (0, 180) degrees, got {fov_deg}")
@@ -56,14 +56,14 @@ class Intrinsics:
         return cls(f, f, (width - 1) / 2, (height - 1) / 2, width, height)
 
     @classmethod
-    def from_matrix(cls, k: np.ndarray, width: int, height: int) -> "Intrinsics":
+    def from_matrix(cls, k: np.ndarray, width: int, height: int) -> Intrinsics:
         k = np.asarray(k, dtype=np.float64)
         if k.shape != (3, 3):
             raise IntrinsicsError(f"K must be 3x3, got shape {k.shape}")
         return cls(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(width), int(height))
 
     @classmethod
-    def parse(cls, text: str, width: int, height: int) -> "Intrinsics":
+    def parse(cls, text: str, width: int, height: int) -> Intrinsics:
         """From a ``"fx,fy,cx,cy"`` string (commas or spaces)."""
         parts = text.replace(",", " ").split()
         try:
@@ -75,7 +75,7 @@ class Intrinsics:
         return cls(*vals, int(width), int(height))
 
     @classmethod
-    def from_file(cls, path: str | Path, width: int, height: int) -> "Intrinsics":
+    def from_file(cls, path: str | Path, width: int, height: int) -> Intrinsics:
         """From a file holding a 3x3 K (7-Scenes' camera-intrinsics.txt) or one line ``fx fy cx cy``."""
         path = Path(path)
         try:
@@ -95,7 +95,7 @@ class Intrinsics:
     def K(self) -> np.ndarray:  # noqa: N802 - the field's name for it
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
-    def scaled(self, width: int, height: int) -> "Intrinsics":
+    def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera seen at another image size (pixel-centre convention, see module docstring)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(

@@ -120,7 +120,7 @@ def associate(query: np.ndarray, reference: np.ndarray, max_difference: float) -
         return np.full(len(query), -1)
     order = np.argsort(reference)
     ref_sorted = reference[order]
-    pos = np.clip(np.searchsorted(ref_sorted, query), 1, len(ref_sorted) - 1) if len(ref_sorted) > 1 else np.zeros(len(query), int)
+    pos = np.clip(np.searchsorted(ref_sorted, query), 0, len(ref_sorted) - 1)
     left = np.clip(pos - 1, 0, len(ref_sorted) - 1)
     pick = np.where(np.abs(ref_sorted[left] - query) <= np.abs(ref_sorted[pos] - query), left, pos)
     idx = order[pick]
@@ -245,7 +245,8 @@ def _read_images_txt(path: Path) -> list[ColmapImage]:
         if len(parts) < 10:
             raise InputError(f"{path}:{lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
         vals = _floats(path, lineno, parts[:9])
-        images.append(ColmapImage(int(vals[0]), " ".join(parts[9:]), int(vals[8]), _pose_from_colmap(vals[1:5], vals[5:8])))
+        pose = _pose_from_colmap(vals[1:5], vals[5:8])
+        images.append(ColmapImage(int(vals[0]), " ".join(parts[9:]), int(vals[8]), pose))
         i += 2
     return images
 
@@ -331,7 +332,8 @@ def write_colmap_text(model_dir: str | Path, model: ColmapModel) -> None:
     d.mkdir(parents=True, exist_ok=True)
     cam_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
     for cam in model.cameras.values():
-        cam_lines.append(f"{cam.camera_id} {cam.model} {cam.width} {cam.height} " + " ".join(f"{p:.10g}" for p in cam.params))
+        params = " ".join(f"{p:.10g}" for p in cam.params)
+        cam_lines.append(f"{cam.camera_id} {cam.model} {cam.width} {cam.height} {params}")
     img_lines = ["# Image list with two lines of data per image:",
                  "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
     for img in model.images:

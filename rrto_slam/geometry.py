@@ -157,19 +157,20 @@ def rotmat_to_quat(rot: Tensor) -> Tensor:
     Shepperd's method: the largest of the four candidate denominators is used, so it is exact near pi too.
     """
     m = rot
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    diag = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 + m11 - m00 - m22, 1 + m22 - m00 - m11], -1)
     cands = torch.stack(
-        [
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
-            torch.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
-            torch.stack([m[..., 0, 1] + m[..., 1, 0], 1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1], m[..., 1, 0] - m[..., 0, 1]], -1),
+        [  # row k is 4 q_k * (qx, qy, qz, qw) for k = w, x, y, z
+            torch.stack([m21 - m12, m02 - m20, m10 - m01, diag[..., 0]], -1),
+            torch.stack([diag[..., 1], m01 + m10, m02 + m20, m21 - m12], -1),
+            torch.stack([m01 + m10, diag[..., 2], m12 + m21, m02 - m20], -1),
+            torch.stack([m02 + m20, m12 + m21, diag[..., 3], m10 - m01], -1),
         ],
         dim=-2,
-    )  # (..., 4, 4): each row is 4 * q_k * q for one choice of k
-    pick = torch.stack([1 + tr, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                        1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2],
-                        1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1]], -1).argmax(-1)
+    )
+    pick = diag.argmax(-1)
     q = torch.take_along_dim(cands, pick[..., None, None].expand(*pick.shape, 1, 4), dim=-2)[..., 0, :]
     q = q / torch.linalg.norm(q, dim=-1, keepdim=True)
     return torch.where(q[..., 3:4] < 0, -q, q)

@@ -19,8 +19,13 @@ from rrto_slam.data import (
     parse_resolution,
 )
 from rrto_slam.errors import InputError
-from rrto_slam.file_interface import ColmapImage, ColmapModel, colmap_camera_from_intrinsics, read_tum_trajectory
-from rrto_slam.file_interface import write_colmap_text
+from rrto_slam.file_interface import (
+    ColmapImage,
+    ColmapModel,
+    colmap_camera_from_intrinsics,
+    read_tum_trajectory,
+    write_colmap_text,
+)
 
 
 def test_seven_scenes_dev_stride_and_resolution(seven_scenes):
@@ -63,7 +68,8 @@ def test_tum_depth_association_and_missing_depth(tmp_path, synth_smooth):
     shutil.copytree(synth_smooth, d)
     # shift depth timestamps by 10 ms: still associated; drop one depth line: that frame gets no measurement
     lines = (d / "depth.txt").read_text().splitlines()
-    shifted = [lines[0]] + [f"{float(l.split()[0]) + 0.01:.6f} {l.split()[1]}" for l in lines[1:] if "000004" not in l]
+    shifted = [lines[0]] + [f"{float(ln.split()[0]) + 0.01:.6f} {ln.split()[1]}" for ln in lines[1:]
+                            if "000004" not in ln]
     (d / "depth.txt").write_text("\n".join(shifted) + "\n")
     src = TumRgbdSource(d)
     assert (src[3].depth > 0).all()

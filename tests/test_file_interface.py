@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from rrto_slam import geometry
+from rrto_slam.camera import Intrinsics
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
     ColmapImage,
@@ -16,7 +17,6 @@ from rrto_slam.file_interface import (
     write_colmap_text,
     write_tum_trajectory,
 )
-from rrto_slam.camera import Intrinsics
 
 
 def _random_poses(n, seed=0):

@@ -24,7 +24,7 @@ from rrto_slam.render.projection import EPS_2D, Splats, project
 Tensor = torch.Tensor
 
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
-DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 8}
+DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 16}
 
 
 @dataclass

@@ -53,8 +53,9 @@ def bin_splats(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     order = np.argsort(depths, kind="stable")
-    ranges, ids = _bin_kernel(np.ascontiguousarray(means2d, dtype=np.float64), np.ascontiguousarray(radii, dtype=np.float64),
-                              order.astype(np.int64), tile_size, tiles_x, tiles_y)
+    ranges, ids = _bin_kernel(np.ascontiguousarray(means2d, dtype=np.float64),
+                              np.ascontiguousarray(radii, dtype=np.float64), order.astype(np.int64),
+                              tile_size, tiles_x, tiles_y)
     return TileBins(tile_size, tiles_x, tiles_y, ranges, ids)
 
 

@@ -1,8 +1,9 @@
 """Compiled multi-threaded CPU compositor (Numba) with a hand-written backward pass.
 
-Same rules as :mod:`rrto_slam.render.composite`. Forward runs front to back per pixel with early termination
+Same rules as :mod:`rrto_slam.render.composite`. Forward runs front to back with per-pixel early termination
 and stores the final transmittance and the last drawn entry; backward walks the same splats back to front,
 recovering each transmittance by division (as the 3DGS CUDA kernels do) instead of storing per-splat state.
+Inside a tile the loops are splat-major: each splat touches only the pixels of its exact footprint.
 Tiles run in parallel; gradients are written per (tile, splat) entry, so no two threads touch one value, and
 summed per splat afterwards, which keeps the result deterministic. Arithmetic inside the kernels is float64.
 """
@@ -27,78 +28,143 @@ _N_GRAD = 10  # gradient columns: every record field but _PMIN
 _PMIN_MARGIN = 1e-6
 
 
+@numba.njit(cache=True, inline="always")
+def _footprint(rec, k, x0, x1, y0, y1):
+    """Pixel box (inclusive) of entry k inside the tile [x0, x1) x [y0, y1): where power >= _PMIN can hold.
+
+    power >= pmin is the ellipse d^T conic d <= -2 pmin, whose bounding box has half-widths
+    sqrt(-2 pmin * cov_xx) and sqrt(-2 pmin * cov_yy); cov = conic^-1. Outside it alpha < ALPHA_MIN.
+    """
+    a = rec[k, _CA]
+    b = rec[k, _CB]
+    c = rec[k, _CC]
+    det = a * c - b * b
+    e2 = -2.0 * rec[k, _PMIN]
+    if det <= 0.0 or e2 <= 0.0:
+        return 0, -1, 0, -1
+    rx = math.sqrt(e2 * c / det) + 1e-6
+    ry = math.sqrt(e2 * a / det) + 1e-6
+    mx = rec[k, _MX]
+    my = rec[k, _MY]
+    bx0 = max(x0, int(math.ceil(mx - rx)))
+    bx1 = min(x1 - 1, int(math.floor(mx + rx)))
+    by0 = max(y0, int(math.ceil(my - ry)))
+    by1 = min(y1 - 1, int(math.floor(my + ry)))
+    return bx0, bx1, by0, by1
+
+
 @numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
 def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last):
+    # Splat-major inside a tile: each splat visits only the pixels of its footprint, each pixel keeps its own
+    # transmittance and stops (``done``) at the first splat that would push it below T_MIN.
     n_tiles = ranges.shape[0] - 1
     for t in numba.prange(n_tiles):
-        s = ranges[t]
-        e = ranges[t + 1]
         ty = t // tiles_x
         tx = t - ty * tiles_x
-        for py in range(ty * tile_size, min(height, (ty + 1) * tile_size)):
-            for px in range(tx * tile_size, min(width, (tx + 1) * tile_size)):
-                trans = 1.0
-                cr = 0.0
-                cg = 0.0
-                cb = 0.0
-                cz = 0.0
-                last = -1
-                for k in range(s, e):
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        x1 = min(width, x0 + tile_size)
+        y1 = min(height, y0 + tile_size)
+        w = x1 - x0
+        n_pix = w * (y1 - y0)
+        trans = np.ones(n_pix)
+        acc = np.zeros((n_pix, 4))
+        last = np.full(n_pix, -1, np.int64)
+        done = np.zeros(n_pix, np.bool_)
+        active = n_pix
+        for k in range(ranges[t], ranges[t + 1]):
+            if active == 0:
+                break
+            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
+            for py in range(by0, by1 + 1):
+                dy = rec[k, _MY] - py
+                for px in range(bx0, bx1 + 1):
+                    p = (py - y0) * w + (px - x0)
+                    if done[p]:
+                        continue
                     dx = rec[k, _MX] - px
-                    dy = rec[k, _MY] - py
                     power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
                     if power > 0.0 or power < rec[k, _PMIN]:
                         continue
                     alpha = min(ALPHA_MAX, rec[k, _OP] * math.exp(power))
                     if alpha < ALPHA_MIN:
                         continue
-                    t_next = trans * (1.0 - alpha)
+                    t_next = trans[p] * (1.0 - alpha)
                     if t_next < T_MIN:
-                        break
-                    w = alpha * trans
-                    cr += w * rec[k, _R]
-                    cg += w * rec[k, _G]
-                    cb += w * rec[k, _B]
-                    cz += w * rec[k, _Z]
-                    trans = t_next
-                    last = k
-                out_rgb[py, px, 0] = cr
-                out_rgb[py, px, 1] = cg
-                out_rgb[py, px, 2] = cb
-                out_depth[py, px] = cz
-                out_t[py, px] = trans
-                out_last[py, px] = last
+                        done[p] = True
+                        active -= 1
+                        continue
+                    wt = alpha * trans[p]
+                    acc[p, 0] += wt * rec[k, _R]
+                    acc[p, 1] += wt * rec[k, _G]
+                    acc[p, 2] += wt * rec[k, _B]
+                    acc[p, 3] += wt * rec[k, _Z]
+                    trans[p] = t_next
+                    last[p] = k
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                p = (py - y0) * w + (px - x0)
+                out_rgb[py, px, 0] = acc[p, 0]
+                out_rgb[py, px, 1] = acc[p, 1]
+                out_rgb[py, px, 2] = acc[p, 2]
+                out_depth[py, px] = acc[p, 3]
+                out_t[py, px] = trans[p]
+                out_last[py, px] = last[p]
 
 
 @numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
 def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_last,
                      g_rgb, g_depth, g_alpha, grad):
-    """grad (E, _N_GRAD) receives dL/d(rec) per entry: mean2d (2), conic (3), opacity, rgb (3), depth."""
+    """grad (E, _N_GRAD) receives dL/d(rec) per entry: mean2d (2), conic (3), opacity, rgb (3), depth.
+
+    Walks each tile's splats back to front from the last drawn one; per pixel it keeps the transmittance
+    (recovered by division) and the colour/depth of everything behind the current splat.
+    """
     n_tiles = ranges.shape[0] - 1
     for t in numba.prange(n_tiles):
-        s = ranges[t]
         ty = t // tiles_x
         tx = t - ty * tiles_x
-        for py in range(ty * tile_size, min(height, (ty + 1) * tile_size)):
-            for px in range(tx * tile_size, min(width, (tx + 1) * tile_size)):
-                last = out_last[py, px]
-                if last < 0:
-                    continue
-                t_final = out_t[py, px]
-                gr = g_rgb[py, px, 0]
-                gg = g_rgb[py, px, 1]
-                gb = g_rgb[py, px, 2]
-                gz = g_depth[py, px]
-                ga = g_alpha[py, px]
-                trans = t_final
-                # colour / depth of everything behind the current splat, composited from full transmittance
-                br = 0.0
-                bg = 0.0
-                bb = 0.0
-                bz = 0.0
-                for k in range(last, s - 1, -1):
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        x1 = min(width, x0 + tile_size)
+        y1 = min(height, y0 + tile_size)
+        w = x1 - x0
+        n_pix = w * (y1 - y0)
+        trans = np.empty(n_pix)
+        behind = np.zeros((n_pix, 4))
+        last = np.empty(n_pix, np.int64)
+        g_pix = np.empty((n_pix, 5))
+        k_max = -1
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                p = (py - y0) * w + (px - x0)
+                trans[p] = out_t[py, px]
+                last[p] = out_last[py, px]
+                k_max = max(k_max, last[p])
+                g_pix[p, 0] = g_rgb[py, px, 0]
+                g_pix[p, 1] = g_rgb[py, px, 1]
+                g_pix[p, 2] = g_rgb[py, px, 2]
+                g_pix[p, 3] = g_depth[py, px]
+                g_pix[p, 4] = g_alpha[py, px] * out_t[py, px]  # dL/dA * T_final, reused per splat
+        for k in range(k_max, ranges[t] - 1, -1):
+            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
+            g_mx = 0.0
+            g_my = 0.0
+            g_ca = 0.0
+            g_cb = 0.0
+            g_cc = 0.0
+            g_op = 0.0
+            g_r = 0.0
+            g_g = 0.0
+            g_b = 0.0
+            g_z = 0.0
+            for py in range(by0, by1 + 1):
+                dy = rec[k, _MY] - py
+                for px in range(bx0, bx1 + 1):
+                    p = (py - y0) * w + (px - x0)
+                    if k > last[p]:
+                        continue
                     dx = rec[k, _MX] - px
-                    dy = rec[k, _MY] - py
                     power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
                     if power > 0.0 or power < rec[k, _PMIN]:
                         continue
@@ -108,27 +174,39 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
                     if alpha < ALPHA_MIN:
                         continue
                     one_m = 1.0 - alpha
-                    trans = trans / one_m  # transmittance in front of this splat
-                    w = alpha * trans
-                    grad[k, _R] += w * gr
-                    grad[k, _G] += w * gg
-                    grad[k, _B] += w * gb
-                    grad[k, _Z] += w * gz
-                    d_alpha = trans * (gr * (rec[k, _R] - br) + gg * (rec[k, _G] - bg) + gb * (rec[k, _B] - bb)
-                                       + gz * (rec[k, _Z] - bz)) + ga * t_final / one_m
-                    br = alpha * rec[k, _R] + one_m * br
-                    bg = alpha * rec[k, _G] + one_m * bg
-                    bb = alpha * rec[k, _B] + one_m * bb
-                    bz = alpha * rec[k, _Z] + one_m * bz
+                    trans[p] = trans[p] / one_m  # transmittance in front of this splat
+                    wt = alpha * trans[p]
+                    g_r += wt * g_pix[p, 0]
+                    g_g += wt * g_pix[p, 1]
+                    g_b += wt * g_pix[p, 2]
+                    g_z += wt * g_pix[p, 3]
+                    d_alpha = trans[p] * (g_pix[p, 0] * (rec[k, _R] - behind[p, 0])
+                                          + g_pix[p, 1] * (rec[k, _G] - behind[p, 1])
+                                          + g_pix[p, 2] * (rec[k, _B] - behind[p, 2])
+                                          + g_pix[p, 3] * (rec[k, _Z] - behind[p, 3])) + g_pix[p, 4] / one_m
+                    behind[p, 0] = alpha * rec[k, _R] + one_m * behind[p, 0]
+                    behind[p, 1] = alpha * rec[k, _G] + one_m * behind[p, 1]
+                    behind[p, 2] = alpha * rec[k, _B] + one_m * behind[p, 2]
+                    behind[p, 3] = alpha * rec[k, _Z] + one_m * behind[p, 3]
                     if raw > ALPHA_MAX:
                         continue  # clamped: no gradient to opacity or shape
-                    grad[k, _OP] += d_alpha * gauss
+                    g_op += d_alpha * gauss
                     d_power = d_alpha * raw
-                    grad[k, _MX] += -d_power * (rec[k, _CA] * dx + rec[k, _CB] * dy)
-                    grad[k, _MY] += -d_power * (rec[k, _CB] * dx + rec[k, _CC] * dy)
-                    grad[k, _CA] += -0.5 * d_power * dx * dx
-                    grad[k, _CB] += -d_power * dx * dy
-                    grad[k, _CC] += -0.5 * d_power * dy * dy
+                    g_mx -= d_power * (rec[k, _CA] * dx + rec[k, _CB] * dy)
+                    g_my -= d_power * (rec[k, _CB] * dx + rec[k, _CC] * dy)
+                    g_ca -= 0.5 * d_power * dx * dx
+                    g_cb -= d_power * dx * dy
+                    g_cc -= 0.5 * d_power * dy * dy
+            grad[k, _MX] = g_mx
+            grad[k, _MY] = g_my
+            grad[k, _CA] = g_ca
+            grad[k, _CB] = g_cb
+            grad[k, _CC] = g_cc
+            grad[k, _OP] = g_op
+            grad[k, _R] = g_r
+            grad[k, _G] = g_g
+            grad[k, _B] = g_b
+            grad[k, _Z] = g_z
 
 
 def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,

@@ -39,7 +39,8 @@ class GaussianCloud:
         }
         for name, shape in shapes.items():
             if tuple(getattr(self, name).shape) != shape:
-                raise ValueError(f"GaussianCloud.{name} must have shape {shape}, got {tuple(getattr(self, name).shape)}")
+                got = tuple(getattr(self, name).shape)
+                raise ValueError(f"GaussianCloud.{name} must have shape {shape}, got {got}")
         if self.sh_rest is not None and (self.sh_rest.shape[0] != n or self.sh_rest.shape[2] != 3):
             raise ValueError(f"GaussianCloud.sh_rest must be (N, K-1, 3), got {tuple(self.sh_rest.shape)}")
 
@@ -47,7 +48,7 @@ class GaussianCloud:
     @classmethod
     def from_points(
         cls, points: Tensor, colors: Tensor, scales: Tensor, opacity: float = 0.9
-    ) -> "GaussianCloud":
+    ) -> GaussianCloud:
         """Isotropic Gaussians: ``points`` (N, 3) world, ``colors`` (N, 3), ``scales`` (N,) standard deviations."""
         n = points.shape[0]
         dtype, dev = points.dtype, points.device
@@ -79,29 +80,29 @@ class GaussianCloud:
     def tensors(self) -> dict[str, Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
 
-    def map(self, fn) -> "GaussianCloud":
+    def map(self, fn) -> GaussianCloud:
         """A new cloud with ``fn`` applied to every tensor (``detach``, ``clone``, ``.to(device)``...)."""
         return GaussianCloud(**{k: fn(v) for k, v in self.tensors().items()})
 
-    def detach(self) -> "GaussianCloud":
+    def detach(self) -> GaussianCloud:
         return self.map(lambda t: t.detach())
 
-    def clone(self) -> "GaussianCloud":
+    def clone(self) -> GaussianCloud:
         return self.map(lambda t: t.detach().clone())
 
-    def to(self, *args, **kwargs) -> "GaussianCloud":
+    def to(self, *args, **kwargs) -> GaussianCloud:
         return self.map(lambda t: t.to(*args, **kwargs))
 
-    def select(self, index: Tensor) -> "GaussianCloud":
+    def select(self, index: Tensor) -> GaussianCloud:
         """The Gaussians picked by a boolean mask or an index tensor over N."""
         return self.map(lambda t: t[index])
 
     @staticmethod
-    def cat(clouds: list["GaussianCloud"]) -> "GaussianCloud":
+    def cat(clouds: list[GaussianCloud]) -> GaussianCloud:
         keys = clouds[0].tensors().keys()
         return GaussianCloud(**{k: torch.cat([c.tensors()[k] for c in clouds]) for k in keys})
 
-    def requires_grad_(self, flag: bool = True, names: tuple[str, ...] | None = None) -> "GaussianCloud":
+    def requires_grad_(self, flag: bool = True, names: tuple[str, ...] | None = None) -> GaussianCloud:
         for k, v in self.tensors().items():
             if names is None or k in names:
                 v.requires_grad_(flag)

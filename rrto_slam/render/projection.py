@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 
 from rrto_slam.camera import Intrinsics
+from rrto_slam.render.composite import ALPHA_MIN
 from rrto_slam.render.gaussians import GaussianCloud
 
 Tensor = torch.Tensor
@@ -32,7 +33,7 @@ class Splats:
         means2d: (M, 2) pixel coordinates (u, v) of the centres.
         conics: (M, 3) upper triangle (a, b, c) of the inverse 2D covariance: power = -(a dx^2 + c dy^2)/2 - b dx dy.
         depths: (M,) camera-frame z.
-        radii: (M,) integer pixel radius of the 3-sigma footprint (detached).
+        radii: (M,) integer pixel radius beyond which the splat's alpha is below 1/255 (detached).
         opacities: (M,) in (0, 1).
         colors: (M, 3) view-dependent RGB.
     """
@@ -121,11 +122,16 @@ def project(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, n
     c = cov[:, 1, 1] + EPS_2D
     det = a * c - b * b
     with torch.no_grad():
+        # Footprint: the distance along the major axis where opacity * exp(power) falls to ALPHA_MIN, so no
+        # pixel outside it is ever drawn and the image does not depend on the tiling (a fixed 3 sigma would cut
+        # splats off between 3 and 3.33 sigma, differently for each tile layout).
         mid = 0.5 * (a + c)
         lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
-        radii = torch.ceil(3.0 * torch.sqrt(lam))
+        op = torch.sigmoid(cloud.opacity_logits[keep])
+        extent = torch.sqrt(2.0 * torch.log(torch.clamp(op / ALPHA_MIN, min=1.0)))
+        radii = torch.ceil(extent * torch.sqrt(lam))
         ok = (
-            (det > 0)
+            (det > 0) & (radii > 0)
             & (u + radii >= -0.5) & (u - radii <= camera.width - 0.5)
             & (v + radii >= -0.5) & (v - radii <= camera.height - 0.5)
         )

@@ -1,0 +1,73 @@
+import json
+
+import cv2
+import numpy as np
+import torch
+
+from rrto_slam import geometry
+from rrto_slam.data import open_source
+from rrto_slam.synthetic import STEP_M, camera_path, default_intrinsics, make_scene, render_view, write_sequence
+
+
+def test_same_seed_same_sequence(tmp_path):
+    a = write_sequence(tmp_path / "a", frames=3, width=40, height=30, seed=5, video=False)
+    b = write_sequence(tmp_path / "b", frames=3, width=40, height=30, seed=5, video=False)
+    assert a == b
+    for name in ("rgb/000002.png", "depth/000001.png", "groundtruth.txt"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    c = write_sequence(tmp_path / "c", frames=3, width=40, height=30, seed=6, video=False)
+    assert (tmp_path / "a" / "rgb/000000.png").read_bytes() != (tmp_path / "c" / "rgb/000000.png").read_bytes()
+    assert c["seed"] == 6
+
+
+def test_layout_and_contents(synth_smooth):
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt", "intrinsics.txt", "video.mp4", "scene.json"):
+        assert (synth_smooth / name).is_file(), name
+    meta = json.loads((synth_smooth / "scene.json").read_text())
+    assert meta["frames"] == 12 and meta["path_length_m"] > 0
+    raw = cv2.imread(str(synth_smooth / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.shape == (60, 80)
+
+
+def test_depth_is_exact_z_of_the_surface(synth_smooth):
+    src = open_source(synth_smooth)
+    f = src[5]
+    scene = make_scene(3)
+    _, z = render_view(scene, src.intrinsics, f.pose_c2w, supersample=1)
+    assert np.abs(f.depth - z).max() <= 0.5 / 5000 + 1e-6  # 16-bit quantisation only
+    # back-projecting depth through the pose lands on the room / object surfaces: check the walls' bounds
+    pts = src.intrinsics.backproject_depth(torch.from_numpy(f.depth).double()).reshape(-1, 3).numpy()
+    world = pts @ f.pose_c2w[:3, :3].T + f.pose_c2w[:3, 3]
+    assert np.all(np.abs(world) <= np.array([3.0, 1.5, 3.0]) + 1e-3)
+
+
+def test_textures_are_not_flat(synth_smooth):
+    img = open_source(synth_smooth)[0].rgb
+    gray = img.mean(-1)
+    # local contrast everywhere: every 10x10 block varies
+    blocks = gray[:60, :80].reshape(6, 10, 8, 10).transpose(0, 2, 1, 3).reshape(48, 100)
+    assert blocks.std(1).min() > 0.01
+    assert np.abs(img[..., 0] - img[..., 1]).mean() > 0.01  # colour, not grey
+
+
+def test_paths_smooth_and_jerky():
+    smooth = camera_path(40, 0, "smooth")
+    jerky = camera_path(40, 0, "jerky")
+    for poses in (smooth, jerky):
+        steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        assert np.all(steps < 2 * STEP_M) and steps.mean() > 0.5 * STEP_M
+        rots = torch.from_numpy(poses[:, :3, :3])
+        assert float(geometry.orthonormality_error(rots).max()) < 1e-12
+
+    def turn_angles(poses):
+        v = np.diff(poses[:, :3, 3], axis=0)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        return np.degrees(np.arccos(np.clip((v[1:] * v[:-1]).sum(1), -1, 1)))
+
+    assert turn_angles(smooth).max() < 10  # gentle curve
+    assert (turn_angles(jerky) > 30).sum() >= 3  # several abrupt changes of direction
+
+
+def test_default_intrinsics_are_centred():
+    cam = default_intrinsics(160, 120)
+    assert cam.cx == 79.5 and cam.cy == 59.5 and cam.fx == cam.fy
