@@ -28,20 +28,71 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from rrto_slam.camera import Intrinsics
-    from rrto_slam.data import open_source, parse_resolution
-
-    resolution = parse_resolution(args.resolution) if args.resolution else None
-    src = open_source(args.input, stride=args.stride, max_frames=args.max_frames, resolution=resolution)
-    if args.intrinsics:
-        src = open_source(args.input, stride=args.stride, max_frames=args.max_frames, resolution=resolution,
-                          intrinsics=Intrinsics.parse(args.intrinsics, *src.resolution))
+    src = _open_input(args, args.stride, args.max_frames, args.resolution)
     first = src[0]
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),
         "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth, "poses": src.has_poses,
         "first_timestamp": first.timestamp,
     }))
+    return 0
+
+
+def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, resolution: str | None):
+    """Open INPUT with the command line's stride, frame cap, resolution and intrinsics."""
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.data import open_source, parse_resolution
+
+    res = parse_resolution(resolution) if resolution else None
+    intr_text = getattr(args, "intrinsics", None)
+    intr_file = getattr(args, "intrinsics_file", None)
+    if intr_text and intr_file:
+        from rrto_slam.errors import InputError
+
+        raise InputError("give either --intrinsics or --intrinsics-file, not both")
+    src = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res)
+    if intr_text or intr_file:
+        w, h = src.resolution
+        intr = Intrinsics.parse(intr_text, w, h) if intr_text else Intrinsics.from_file(intr_file, w, h)
+        src = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
+    return src
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from rrto_slam.config import load_config
+    from rrto_slam.pipeline import track_sequence
+
+    overrides = list(args.set or [])
+    for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
+                     ("depth", args.depth), ("device", args.device), ("seed", args.seed)):
+        if val is not None:
+            overrides.append(f"{key}={val}")
+    cfg = load_config(args.config or "default", overrides, variant=args.variant)
+    if cfg.device != "cpu":
+        import torch
+
+        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+            from rrto_slam.errors import InputError
+
+            raise InputError(f"--device {cfg.device}: no CUDA device is available")
+    src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
+    log.info("input: %s", src.describe())
+    result = track_sequence(src, cfg, args.out, progress=not args.no_progress)
+    s = result.summary
+    print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
+          f"({s['seconds_per_frame']:.2f} s/frame); outputs in {args.out}/ "
+          "(trajectory.txt, gaussians.ply, run.json, frames.csv)")
+    if "ate_rmse_sim3_m" in s:
+        print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse_sim3_m']:.4f} m "
+              f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length_m']:.2f} m reference path")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from rrto_slam.export import export_run
+
+    out = export_run(args.run, args.format, args.out, images=not args.no_images)
+    print(f"wrote {args.format} export to {out}")
     return 0
 
 
@@ -68,6 +119,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", default=None, help="WxH tracking resolution")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
     p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("track", help="track a sequence into a trajectory and a Gaussian scene")
+    p.add_argument("input", type=Path, help="video, image folder, TUM RGB-D, 7-Scenes or COLMAP folder")
+    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("--variant", default=None, help="variant preset (photometric)")
+    p.add_argument("--config", default=None, help="preset name in configs/ or a YAML file (default: default)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. "
+                   "tracking.lambda_depth=0 (repeatable)")
+    p.add_argument("--stride", type=int, default=None)
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
+    p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
+    p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size)")
+    p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
+    p.add_argument("--device", default=None, help="cpu or cuda")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_track)
+
+    p = sub.add_parser("export", help="export a run as tum, colmap, nerfstudio or ply")
+    p.add_argument("run", type=Path)
+    p.add_argument("--format", required=True, choices=("tum", "colmap", "nerfstudio", "ply"))
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--no-images", action="store_true", help="colmap / nerfstudio: do not write the frames")
+    p.set_defaults(func=_cmd_export)
     return ap
 
 

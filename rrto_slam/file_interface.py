@@ -363,3 +363,98 @@ def natural_key(name: str) -> list:
     """Sort key under which ``img2`` precedes ``img10``."""
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
 
+
+
+# -- 3DGS PLY ----------------------------------------------------------------------------------------------------
+
+
+def write_gaussian_ply(path: str | Path, cloud) -> None:
+    """The standard 3DGS layout (binary little-endian): x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2
+    rot_0..3, with ``f_dc = (rgb - 0.5) / SH_C0``, opacity as a logit, log scales, quaternion (w, x, y, z)."""
+    from rrto_slam.render.gaussians import SH_C0
+
+    c = cloud.detach().to("cpu")
+    n = len(c)
+    cols = [c.means.numpy(), np.zeros((n, 3), np.float32), ((c.colors - 0.5) / SH_C0).numpy()]
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    if c.sh_rest is not None:
+        # 3DGS orders f_rest channel-major: all coefficients of R, then G, then B
+        rest = c.sh_rest.permute(0, 2, 1).reshape(n, -1).numpy()
+        cols.append(rest)
+        names += [f"f_rest_{i}" for i in range(rest.shape[1])]
+    cols += [c.opacity_logits.numpy()[:, None], c.log_scales.numpy(), c.quats.numpy()]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    data = np.concatenate([np.asarray(a, np.float32).reshape(n, -1) for a in cols], axis=1)
+    header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
+    header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(np.ascontiguousarray(data, dtype="<f4").tobytes())
+    tmp.replace(path)
+
+
+def read_gaussian_ply(path: str | Path):
+    """Read a 3DGS PLY (binary little-endian, float properties) back into a GaussianCloud."""
+    from rrto_slam.render.gaussians import SH_C0, GaussianCloud
+
+    path = Path(path)
+    raw = path.read_bytes()
+    end = raw.find(b"end_header\n")
+    if not raw.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file")
+    header = raw[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise InputError(f"{path}: only binary little-endian PLY is supported")
+    n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+    names = [h.split()[2] for h in header if h.startswith("property float")]
+    data = np.frombuffer(raw[end + len(b"end_header\n"):], dtype="<f4")
+    if data.size != n * len(names):
+        raise InputError(f"{path}: truncated PLY ({data.size} values for {n} x {len(names)})")
+    data = data.reshape(n, len(names))
+    col = {nm: i for i, nm in enumerate(names)}
+
+    def take(*keys):
+        try:
+            return torch.from_numpy(data[:, [col[k] for k in keys]].copy())
+        except KeyError as exc:
+            raise InputError(f"{path}: PLY lacks property {exc.args[0]!r}") from None
+
+    rest_keys = sorted((k for k in col if k.startswith("f_rest_")), key=lambda k: int(k.split("_")[2]))
+    sh_rest = take(*rest_keys).reshape(n, 3, -1).permute(0, 2, 1).contiguous() if rest_keys else None
+    return GaussianCloud(take("x", "y", "z"), take("rot_0", "rot_1", "rot_2", "rot_3"),
+                         take("scale_0", "scale_1", "scale_2"), take("opacity")[:, 0],
+                         take("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5, sh_rest)
+
+
+# -- nerfstudio ---------------------------------------------------------------------------------------------------
+
+_OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def write_nerfstudio(path: str | Path, intr: Intrinsics, file_paths: list[str], poses_c2w: np.ndarray) -> None:
+    """nerfstudio ``transforms.json``: OpenGL camera axes (x right, y up, z back), pixel centres at +0.5."""
+    import json
+
+    frames = [{"file_path": fp, "transform_matrix": (np.asarray(p) @ _OPENCV_TO_OPENGL).tolist()}
+              for fp, p in zip(file_paths, poses_c2w)]
+    doc = {"camera_model": "OPENCV", "fl_x": intr.fx, "fl_y": intr.fy, "cx": intr.cx + 0.5, "cy": intr.cy + 0.5,
+           "w": intr.width, "h": intr.height, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+
+
+def read_nerfstudio(path: str | Path) -> tuple[Intrinsics, list[str], np.ndarray]:
+    """Inverse of :func:`write_nerfstudio`: intrinsics, file paths and camera-to-world poses (OpenCV axes)."""
+    import json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        intr = Intrinsics(float(doc["fl_x"]), float(doc["fl_y"]), float(doc["cx"]) - 0.5, float(doc["cy"]) - 0.5,
+                          int(doc["w"]), int(doc["h"]))
+        frames = doc["frames"]
+        poses = np.array([np.asarray(f["transform_matrix"], dtype=np.float64) @ _OPENCV_TO_OPENGL for f in frames])
+        return intr, [f["file_path"] for f in frames], poses.reshape(-1, 4, 4)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a nerfstudio transforms.json ({exc})") from None

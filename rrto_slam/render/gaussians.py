@@ -110,7 +110,7 @@ class GaussianCloud:
 
 
 def lift_rgbd(rgb: Tensor, depth: Tensor, camera, camera_to_world: Tensor | None = None,
-              opacity: float = 0.9, mask: Tensor | None = None) -> GaussianCloud:
+              opacity: float = 0.9, mask: Tensor | None = None, scale_factor: float = 1.0) -> GaussianCloud:
     """One isotropic Gaussian per pixel, back-projected from a depth map (DESIGN section 1, step 1).
 
     Args:
@@ -118,12 +118,13 @@ def lift_rgbd(rgb: Tensor, depth: Tensor, camera, camera_to_world: Tensor | None
         camera: :class:`~rrto_slam.camera.Intrinsics` of the image.
         camera_to_world: (4, 4) pose of the image; identity (camera frame) when omitted.
         mask: optional (H, W) bool, the pixels to lift.
-    Scale: the pixel footprint ``depth / mean(fx, fy)``, so neighbouring splats just overlap.
+    Scale: ``scale_factor`` times the pixel footprint ``depth / mean(fx, fy)``; at 1 neighbouring splats overlap
+    by about a pixel, smaller values blend less across depth edges and slanted surfaces.
     """
     pts = camera.backproject_depth(depth)
     if camera_to_world is not None:
         c2w = camera_to_world.to(pts.dtype)
         pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
-    scales = depth / (0.5 * (camera.fx + camera.fy))
+    scales = scale_factor * depth / (0.5 * (camera.fx + camera.fy))
     sel = (depth > 0) if mask is None else (mask & (depth > 0))
     return GaussianCloud.from_points(pts[sel], rgb.to(pts.dtype)[sel], scales[sel], opacity)

@@ -1,0 +1,10 @@
+# Default preset: the fast coarse-to-fine Levenberg-Marquardt tracker, with the depth term on for RGB-D input.
+variant: photometric
+tracking:
+  solver: gn
+  lambda_depth: 1.0
+local:
+  max_iters: 40
+  psnr_target: 30.0
+mapping:
+  replay_iters: 10

@@ -1,0 +1,184 @@
+"""Configuration: one dataclass tree, filled from YAML presets in ``configs/`` and ``--set key=value``.
+
+A preset is data: it names values to change from the defaults below, and may ``base:`` another preset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rrto_slam.errors import InputError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+@dataclass
+class LocalModelConfig:
+    """DESIGN section 1 step 1: lift one Gaussian per pixel of the reference frame, fit with positions frozen."""
+
+    max_iters: int = 40  # the paper caps at 1000
+    psnr_target: float = 30.0  # stop early above this (CF-3DGS: 35 dB)
+    lr_color: float = 0.02
+    lr_opacity: float = 0.05
+    lr_scale: float = 0.01
+    opacity: float = 0.9  # initial opacity of lifted Gaussians
+    # initial scale as a fraction of the pixel footprint: at 1.0 a pixel blends splats from about two pixels
+    # around, which biases rendered depth towards the nearest of them on slanted surfaces
+    scale_factor: float = 0.5
+
+
+@dataclass
+class TrackingConfig:
+    """DESIGN section 1 step 2: relative pose of frame k against the frozen local model of frame k-1."""
+
+    solver: str = "gn"  # "gn": coarse-to-fine Levenberg-Marquardt; "adam": the paper's protocol
+    lambda_ssim: float = 0.2  # L_photo = (1 - lambda) L1 + lambda (1 - SSIM), for "adam"
+    lambda_depth: float = 0.0  # weight of the depth term (L1 between rendered and sensor depth)
+    # adam
+    iters: int = 300
+    lr: float = 1e-3
+    # gn
+    pyramid: list[int] = field(default_factory=lambda: [4, 2, 1])  # downsampling factor of each level
+    gn_iters: list[int] = field(default_factory=lambda: [12, 8, 5])  # iteration cap per level
+    huber_photo: float = 0.1  # Huber threshold of colour residuals (intensity units)
+    cutoff_photo: float = 0.3  # colour residuals beyond this are outliers (weight 0)
+    huber_depth: float = 0.02  # Huber threshold of depth residuals (metres)
+    cutoff_depth: float = 0.1  # depth residuals beyond this are outliers (occlusion edges)
+    fd_step_rot: float = 2e-3  # finite-difference step for the Jacobian, radians
+    fd_step_trans: float = 2e-3  # ... and as a fraction of the median scene depth
+    lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
+    tol: float = 1e-5  # stop a level when the update is below this (tangent norm)
+    min_alpha: float = 0.5  # pixels the model covers less than this are not compared
+
+
+@dataclass
+class MappingConfig:
+    """DESIGN section 1 step 5: grow the global model and replay-train it with poses frozen."""
+
+    enabled: bool = True
+    replay_iters: int = 10  # Adam steps per new frame
+    recent_fraction: float = 0.7  # replay frames drawn from the recent half of the sequence (CF-3DGS)
+    insert_alpha: float = 0.5  # pixels rendered with less alpha than this get new Gaussians
+    insert_depth_ratio: float = 0.1  # ... or whose rendered depth is off by more than this fraction
+    lr_means: float = 1e-4  # scaled by the scene extent
+    lr_color: float = 0.0025
+    lr_opacity: float = 0.05
+    lr_scale: float = 0.005
+    lr_quat: float = 0.001
+    lambda_ssim: float = 0.2
+    densify_every: int = 50  # replay steps between densify / prune rounds
+    densify_grad: float = 2e-4  # mean screen-space gradient above which a Gaussian is cloned or split
+    prune_opacity: float = 0.005
+    max_gaussians: int = 400_000
+
+
+@dataclass
+class Config:
+    variant: str = "photometric"
+    seed: int = 0
+    device: str = "cpu"
+    backend: str = "auto"
+    depth: str = "auto"  # "auto", "sensor" (or "none" for a clear error until monocular depth lands)
+    stride: int = 1
+    max_frames: int | None = None
+    resolution: str | None = None  # "WxH"; None keeps the source's size
+    local: LocalModelConfig = field(default_factory=LocalModelConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _apply(obj: Any, key: str, value: Any, where: str) -> None:
+    parts = key.split(".")
+    target = obj
+    for p in parts[:-1]:
+        if not dataclasses.is_dataclass(target) or not hasattr(target, p):
+            raise InputError(f"{where}: unknown configuration key {key!r}")
+        target = getattr(target, p)
+    name = parts[-1]
+    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+        raise InputError(f"{where}: unknown configuration key {key!r}")
+    current = getattr(target, name)
+    if dataclasses.is_dataclass(current):
+        if not isinstance(value, dict):
+            raise InputError(f"{where}: {key!r} is a section; give it a mapping")
+        for k, v in value.items():
+            _apply(obj, f"{key}.{k}", v, where)
+        return
+    setattr(target, name, _coerce(current, value, key, where))
+
+
+def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
+    if isinstance(value, str) and not isinstance(current, str):
+        try:
+            value = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise InputError(f"{where}: cannot parse a value for {key!r}: {value!r}") from None
+    if current is None or value is None:
+        return value
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise InputError(f"{where}: {key!r} must be true or false, got {value!r}")
+        return value
+    if isinstance(current, int | float) and isinstance(value, int | float) and not isinstance(value, bool):
+        return type(current)(value) if isinstance(current, float) or float(value).is_integer() else value
+    if isinstance(current, list) and isinstance(value, list):
+        return value
+    if isinstance(current, str):
+        return str(value)
+    raise InputError(f"{where}: {key!r} expects a {type(current).__name__}, got {value!r}")
+
+
+def preset_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") and p.is_file():
+        return p
+    cand = CONFIG_DIR / f"{name_or_path}.yaml"
+    if cand.is_file():
+        return cand
+    known = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")))
+    raise InputError(f"{name_or_path}: no such config file or preset (presets: {known})")
+
+
+def load_config(preset: str | Path | None = "default", overrides: list[str] | None = None,
+                variant: str | None = None) -> Config:
+    """Defaults, then the preset (following ``base:``), then a variant preset, then ``key=value`` overrides."""
+    cfg = Config()
+    chain: list[Path] = []
+    if preset is not None:
+        p = preset_path(preset)
+        while p is not None:
+            if p in chain:
+                raise InputError(f"{p}: 'base:' presets form a cycle")
+            chain.append(p)
+            data = _read_yaml(p)
+            p = preset_path(data["base"]) if data.get("base") else None
+    if variant is not None:
+        chain.insert(0, preset_path(variant))
+    for p in reversed(chain):
+        for k, v in _read_yaml(p).items():
+            if k != "base":
+                _apply(cfg, k, v, str(p))
+    for item in overrides or []:
+        if "=" not in item:
+            raise InputError(f"--set expects key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        _apply(cfg, k.strip(), v.strip(), "--set")
+    return cfg
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a config file must be a mapping of keys to values")
+    return data

@@ -1,0 +1,188 @@
+"""The global Gaussian model (DESIGN section 1, step 5): growth at committed poses and replay training.
+
+Poses are frozen here: the map only learns Gaussians. Densification follows 3DGS's rule in a small strategy
+object: Gaussians whose mean screen-space gradient is large are cloned (small ones) or split (large ones),
+faint ones are pruned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from rrto_slam.camera import Intrinsics
+from rrto_slam.config import MappingConfig
+from rrto_slam.geometry import invert
+from rrto_slam.losses import photometric_loss
+from rrto_slam.render import GaussianCloud, render
+from rrto_slam.render.gaussians import lift_rgbd
+from rrto_slam.render.projection import quat_wxyz_to_rotmat
+
+Tensor = torch.Tensor
+
+_PARAMS = ("means", "quats", "log_scales", "opacity_logits", "colors")
+
+
+@dataclass
+class DensifyStrategy:
+    """3DGS-style clone / split / prune driven by accumulated screen-space gradients."""
+
+    grad_threshold: float
+    prune_opacity: float
+    max_gaussians: int
+    split_scale: float  # a Gaussian larger than this (world units) is split rather than cloned
+    grad_sum: Tensor = field(default_factory=lambda: torch.zeros(0))
+    count: Tensor = field(default_factory=lambda: torch.zeros(0))
+
+    def reset(self, n: int) -> None:
+        self.grad_sum = torch.zeros(n)
+        self.count = torch.zeros(n)
+
+    def accumulate(self, index: Tensor, means2d_grad: Tensor | None) -> None:
+        if means2d_grad is None:
+            return
+        self.grad_sum.index_add_(0, index, means2d_grad.norm(dim=-1).to(self.grad_sum.dtype))
+        self.count.index_add_(0, index, torch.ones(len(index)))
+
+    def step(self, cloud: GaussianCloud, gen: torch.Generator) -> tuple[Tensor, GaussianCloud]:
+        """Returns ``keep`` (bool over the current Gaussians) and the new Gaussians to append."""
+        with torch.no_grad():
+            avg = self.grad_sum / self.count.clamp_min(1)
+            big_grad = avg > self.grad_threshold
+            room = max(self.max_gaussians - len(cloud), 0)
+            if int(big_grad.sum()) > room:
+                big_grad &= avg >= torch.topk(avg, room).values.min() if room > 0 else torch.zeros_like(big_grad)
+            large = cloud.scales.max(-1).values > self.split_scale
+            clone_idx = torch.nonzero(big_grad & ~large).squeeze(1)
+            split_idx = torch.nonzero(big_grad & large).squeeze(1)
+            clones = cloud.select(clone_idx).clone()
+            # split: two samples from each large Gaussian, scales shrunk by 1.6 (3DGS)
+            src = cloud.select(split_idx).clone()
+            rot = quat_wxyz_to_rotmat(src.quats)
+            halves = []
+            for _ in range(2):
+                noise = torch.randn(len(src), 3, generator=gen, dtype=src.means.dtype) * src.scales
+                part = src.clone()
+                part.means = src.means + (rot @ noise[..., None])[..., 0]
+                part.log_scales = src.log_scales - np.log(1.6)
+                halves.append(part)
+            keep = torch.sigmoid(cloud.opacity_logits) >= self.prune_opacity
+            keep[split_idx] = False
+            new = GaussianCloud.cat([clones, *halves])
+        return keep, new
+
+
+class GlobalMap:
+    """World-frame Gaussians grown from committed frames and trained by replaying them with frozen poses."""
+
+    def __init__(self, camera: Intrinsics, cfg: MappingConfig, backend: str = "auto", seed: int = 0):
+        self.camera, self.cfg, self.backend = camera, cfg, backend
+        self.cloud: GaussianCloud | None = None
+        self.frames: list[tuple[Tensor, Tensor]] = []  # (rgb (H, W, 3), world_to_camera (4, 4)) per committed frame
+        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.opt: torch.optim.Adam | None = None
+        self.extent = 1.0
+        self.steps = 0
+        self.strategy = DensifyStrategy(cfg.densify_grad, cfg.prune_opacity, cfg.max_gaussians, split_scale=0.0)
+
+    def __len__(self) -> int:
+        return 0 if self.cloud is None else len(self.cloud)
+
+    # -- growth ------------------------------------------------------------------------------------------------
+    def add_frame(self, rgb: Tensor, depth: Tensor | None, world_to_camera: Tensor) -> int:
+        """Commit a frame: insert Gaussians for what the map does not explain, then replay-train.
+
+        Args: ``rgb`` (H, W, 3), ``depth`` (H, W) metres with 0 = invalid (None: nothing is inserted),
+        ``world_to_camera`` (4, 4). Returns the number of Gaussians inserted.
+        """
+        self.frames.append((rgb, world_to_camera.to(rgb.dtype)))
+        inserted = 0
+        if depth is not None:
+            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype))
+        if self.cloud is not None and self.cfg.replay_iters > 0:
+            self.replay(self.cfg.replay_iters)
+        return inserted
+
+    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor) -> int:
+        valid = depth > 0
+        if self.cloud is None:
+            new_mask = valid
+            self.extent = float(depth[valid].median()) if valid.any() else 1.0
+            self.strategy.split_scale = 0.01 * self.extent
+        else:
+            with torch.no_grad():
+                out = render(self.cloud, self.camera, w2c, backend=self.backend)
+            rendered = out.expected_depth()
+            new_mask = valid & ((out.alpha < self.cfg.insert_alpha)
+                                | (depth < rendered * (1 - self.cfg.insert_depth_ratio)))
+        n = int(new_mask.sum())
+        if n == 0:
+            return 0
+        new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
+        self._append(new)
+        return n
+
+    def _append(self, new: GaussianCloud, keep: Tensor | None = None) -> None:
+        """Add Gaussians (and optionally drop some), carrying Adam's moments for the ones that stay."""
+        old = self.cloud
+        state = {}
+        if old is not None and self.opt is not None:
+            for name, p in zip(_PARAMS, (getattr(old, k) for k in _PARAMS)):
+                st = self.opt.state.get(p, {})
+                if st:
+                    state[name] = st
+        if old is None:
+            merged = new.detach()
+        else:
+            kept = old.detach() if keep is None else old.detach().select(keep)
+            merged = GaussianCloud.cat([kept, new.detach().to(kept.means.dtype)])
+        self.cloud = merged.map(lambda t: t.clone().requires_grad_(True))
+        lr = {"means": self.cfg.lr_means * self.extent, "quats": self.cfg.lr_quat, "log_scales": self.cfg.lr_scale,
+              "opacity_logits": self.cfg.lr_opacity, "colors": self.cfg.lr_color}
+        self.opt = torch.optim.Adam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k} for k in _PARAMS],
+                                    eps=1e-15)
+        for name, st in state.items():
+            p = getattr(self.cloud, name)
+            n_new = len(self.cloud) - (len(old) if keep is None else int(keep.sum()))
+            carried = {}
+            for key in ("exp_avg", "exp_avg_sq"):
+                prev = st[key] if keep is None else st[key][keep]
+                carried[key] = torch.cat([prev, torch.zeros(n_new, *prev.shape[1:], dtype=prev.dtype)])
+            carried["step"] = st["step"]
+            self.opt.state[p] = carried
+        self.strategy.reset(len(self.cloud))
+
+    # -- training -------------------------------------------------------------------------------------------------
+    def _sample_frame(self) -> int:
+        """CF-3DGS's replay: ``recent_fraction`` of draws from the newer half of the frames, the rest older."""
+        n = len(self.frames)
+        if n == 1:
+            return 0
+        half = n // 2
+        if half == 0 or self.rng.random() < self.cfg.recent_fraction:
+            return int(self.rng.integers(half, n))
+        return int(self.rng.integers(0, half))
+
+    def replay(self, iters: int) -> float:
+        """``iters`` Adam steps on the Gaussians over sampled committed frames (poses frozen). Returns the last loss."""
+        loss_value = float("nan")
+        for _ in range(iters):
+            rgb, w2c = self.frames[self._sample_frame()]
+            self.opt.zero_grad(set_to_none=True)
+            out = render(self.cloud, self.camera, w2c, backend=self.backend)
+            if out.splats is not None:
+                out.splats.means2d.retain_grad()
+            loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim)
+            loss.backward()
+            self.opt.step()
+            loss_value = float(loss)
+            if out.splats is not None:
+                self.strategy.accumulate(out.splats.index, out.splats.means2d.grad)
+            self.steps += 1
+            if self.cfg.densify_every > 0 and self.steps % self.cfg.densify_every == 0:
+                keep, new = self.strategy.step(self.cloud.detach(), self.gen)
+                self._append(new, keep)
+        return loss_value

@@ -1,0 +1,236 @@
+"""Relative pose tracking against a frozen local model (DESIGN section 1, step 2).
+
+The unknown is ``Delta_{ref->k}``: the pose that maps the reference frame's camera coordinates (where the local
+model lives) to frame k's camera coordinates, so rendering the model at ``Delta`` should reproduce frame k.
+
+Two solvers:
+- ``adam``: the paper's protocol. ``Delta = exp(xi) Delta_0``, Adam on xi in se(3), photometric loss
+  ``(1 - l) L1 + l (1 - SSIM)`` (+ optional depth L1), fixed iteration count.
+- ``gn``: coarse-to-fine Levenberg-Marquardt on the same 6 DoF, robust (Huber) least squares on colour
+  residuals and, with sensor depth, on the depth of the splat centres against the target depth map. The Jacobian comes from central finite differences (twelve extra forward renders, no
+  backward pass), and each pyramid level stops when the update falls below ``tol``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rrto_slam.camera import Intrinsics
+from rrto_slam.config import TrackingConfig
+from rrto_slam.geometry import se3_exp
+from rrto_slam.losses import depth_l1, photometric_loss
+from rrto_slam.render import GaussianCloud, render
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class TrackResult:
+    """Outcome of one tracking solve.
+
+    Attributes:
+        delta: (4, 4) float64 ``Delta_{ref->k}`` (reference camera -> camera k).
+        loss: final photometric loss at full resolution (L1 over covered pixels), for reporting.
+        iters: optimiser iterations run (summed over pyramid levels).
+        converged: whether every level stopped on its tolerance rather than its cap (always True for adam).
+    """
+
+    delta: Tensor
+    loss: float
+    iters: int
+    converged: bool
+
+
+def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
+               cfg: TrackingConfig, backend: str = "auto", median_depth: float = 1.0) -> TrackResult:
+    """Estimate ``Delta_{ref->k}`` for target image ``rgb`` (H, W, 3) and optional sensor ``depth`` (H, W, 0 =
+    invalid), starting from ``init`` (4, 4). ``median_depth`` sets the translation scale of the GN steps."""
+    if cfg.solver == "adam":
+        return _track_adam(model, camera, rgb, depth, init, cfg, backend)
+    if cfg.solver == "gn":
+        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth)
+    raise ValueError(f"unknown tracking solver {cfg.solver!r} (choose 'gn' or 'adam')")
+
+
+def _final_loss(model, camera, rgb, delta, backend, min_alpha) -> float:
+    with torch.no_grad():
+        out = render(model, camera, delta.to(rgb.dtype), backend=backend)
+        mask = out.alpha > min_alpha
+        return float(photometric_loss(out.rgb, rgb, 0.0, mask))
+
+
+# -- adam (paper protocol) -----------------------------------------------------------------------------------------
+
+
+def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -> TrackResult:
+    xi = torch.zeros(6, dtype=rgb.dtype, requires_grad=True)
+    opt = torch.optim.Adam([xi], lr=cfg.lr)
+    base = init.to(rgb.dtype)
+    valid = depth > 0 if depth is not None else None
+    for _ in range(cfg.iters):
+        opt.zero_grad(set_to_none=True)
+        out = render(model, camera, se3_exp(xi) @ base, backend=backend)
+        loss = photometric_loss(out.rgb, rgb, cfg.lambda_ssim)
+        if cfg.lambda_depth > 0 and valid is not None:
+            loss = loss + cfg.lambda_depth * depth_l1(out.expected_depth(), depth, valid & (out.alpha > cfg.min_alpha))
+        loss.backward()
+        opt.step()
+    delta = (se3_exp(xi.detach().double()) @ init.double())
+    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), cfg.iters, True)
+
+
+# -- coarse-to-fine Levenberg-Marquardt ---------------------------------------------------------------------------
+
+
+def _huber_weights(r: Tensor, k: float, cutoff: float) -> Tensor:
+    """IRLS weights of the truncated Huber kernel: 1 inside k, k/|r| up to ``cutoff``, 0 beyond (outliers)."""
+    a = r.abs()
+    w = torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
+    return torch.where(a <= cutoff, w, torch.zeros_like(w))
+
+
+def _huber_cost(r: Tensor, k: float, cutoff: float) -> Tensor:
+    """Huber cost, constant beyond ``cutoff``: occlusion edges and disocclusions must not pull the pose."""
+    a = r.abs().clamp_max(cutoff)
+    return torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
+
+
+def _pool(img: Tensor, factor: int) -> Tensor:
+    """Area-average (H, W[, C]) by ``factor`` (the image is cropped to a multiple of it)."""
+    if factor == 1:
+        return img
+    x = img if img.dim() == 3 else img[..., None]
+    x = F.avg_pool2d(x.permute(2, 0, 1)[None], factor)[0].permute(1, 2, 0)
+    return x if img.dim() == 3 else x[..., 0]
+
+
+class _Level:
+    """One pyramid level. The model is always rendered at full resolution; render and target are then
+    area-averaged by the same factor, so a coarse level is a low-passed version of the same cost (rendering the
+    splats directly at low resolution would point-sample them and keep the basin of convergence narrow)."""
+
+    def __init__(self, model, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, factor: int,
+                 cfg: TrackingConfig, backend: str):
+        self.factor = factor
+        self.camera, self.model, self.cfg, self.backend = camera, model, cfg, backend
+        self.rgb = _pool(rgb, factor)
+        self.use_depth = depth is not None and cfg.lambda_depth > 0
+        if self.use_depth:
+            # target depth and validity as (1, 1, H, W) images for bilinear look-ups at the splat centres
+            self.depth_img = depth.to(torch.float64)[None, None]
+            self.valid_img = (depth > 0).to(torch.float64)[None, None]
+            self.means = model.means.detach().to(torch.float64)
+
+    def residuals(self, delta: Tensor, mask: tuple[Tensor, Tensor | None] | None = None):
+        """Stacked residual vector at ``delta``, and the masks it used (colour pixels, depth splats).
+
+        With ``mask`` given (for the finite-difference renders) the same pixels / splats are compared.
+        """
+        with torch.no_grad():
+            out = render(self.model, self.camera, delta.to(self.rgb.dtype), backend=self.backend)
+        rgb = _pool(out.rgb, self.factor)
+        depth_res = None
+        if self.use_depth:
+            depth_res, depth_ok = self._depth_residuals(delta)
+        if mask is None:
+            covered = _pool((out.alpha > self.cfg.min_alpha).to(rgb.dtype), self.factor) > 0.999
+            mask = (covered, depth_ok if self.use_depth else None)
+        parts = [((rgb - self.rgb) * mask[0][..., None]).reshape(-1).double()]
+        if self.use_depth:
+            parts.append(depth_res * mask[1])
+        return torch.cat(parts), mask
+
+    def _depth_residuals(self, delta: Tensor) -> tuple[Tensor, Tensor]:
+        """Per splat: camera-k z of its centre minus the sensor depth where it projects (bilinear).
+
+        Geometry is compared at the splat centres rather than through the composited depth, which alpha
+        blending biases towards the nearest of the overlapping splats (by centimetres on slanted surfaces).
+        Returns residuals (N,) in metres and which splats have a valid look-up.
+        """
+        cam = self.camera
+        p = self.means @ delta[:3, :3].T + delta[:3, 3]
+        z = p[:, 2]
+        zs = torch.where(z > 1e-3, z, torch.ones_like(z))
+        u = cam.fx * p[:, 0] / zs + cam.cx
+        v = cam.fy * p[:, 1] / zs + cam.cy
+        # grid_sample's align_corners=True maps -1 / +1 to the centres of the first / last pixel
+        grid = torch.stack([2 * u / max(cam.width - 1, 1) - 1, 2 * v / max(cam.height - 1, 1) - 1], -1)
+        grid = grid[None, :, None, :]
+        d = F.grid_sample(self.depth_img, grid, mode="bilinear", align_corners=True)[0, 0, :, 0]
+        ok = F.grid_sample(self.valid_img, grid, mode="bilinear", align_corners=True)[0, 0, :, 0] > 0.999
+        ok &= (z > 1e-3) & (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
+        return torch.where(ok, z - d, torch.zeros_like(z)), ok
+
+    def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
+        """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
+
+        Costs are only compared between residuals taken over the same masks: a cost that counted pixels
+        entering or leaving the model's coverage would reward poses for the coverage, not the fit.
+        """
+        n_col = mask[0].numel() * 3
+        cfg = self.cfg
+        w = torch.empty_like(r)
+        c = _huber_cost(r[:n_col], cfg.huber_photo, cfg.cutoff_photo).sum()
+        w[:n_col] = _huber_weights(r[:n_col], cfg.huber_photo, cfg.cutoff_photo)
+        if self.use_depth:
+            # per splat, scaled so a full set of depth residuals weighs like one colour channel per pixel
+            scale = cfg.lambda_depth * n_col / (3 * max(mask[1].numel(), 1))
+            c = c + scale * _huber_cost(r[n_col:], cfg.huber_depth, cfg.cutoff_depth).sum()
+            w[n_col:] = scale * _huber_weights(r[n_col:], cfg.huber_depth, cfg.cutoff_depth)
+        return float(c) / n_col, w
+
+
+def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth) -> TrackResult:
+    delta = init.double()
+    steps = torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
+                         dtype=torch.float64)
+    total_iters = 0
+    converged = True
+    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+        level = _Level(model, camera, rgb, depth, factor, cfg, backend)
+        r, mask = level.residuals(delta)
+        cost, w = level.cost(r, mask)
+        lam = cfg.lm_lambda
+        level_converged = False
+        for _ in range(cap):
+            total_iters += 1
+            jac = torch.empty(r.numel(), 6, dtype=torch.float64)
+            for i in range(6):
+                # central differences: one-sided ones carry an h/2 curvature term that fine texture makes large
+                e = torch.zeros(6, dtype=torch.float64)
+                e[i] = steps[i]
+                r_plus, _ = level.residuals(se3_exp(e) @ delta, mask)
+                r_minus, _ = level.residuals(se3_exp(-e) @ delta, mask)
+                jac[:, i] = (r_plus - r_minus) / (2 * steps[i])
+            jw = jac * w[:, None]
+            hess = jac.T @ jw
+            grad = jw.T @ r
+            improved = False
+            for _attempt in range(4):
+                a = hess + lam * torch.diag(torch.diag(hess).clamp_min(1e-9))
+                try:
+                    step = -torch.linalg.solve(a, grad)
+                except RuntimeError:
+                    lam *= 10
+                    continue
+                cand = se3_exp(step) @ delta
+                r_c, _ = level.residuals(cand, mask)
+                cost_c, _ = level.cost(r_c, mask)
+                if np.isfinite(cost_c) and cost_c < cost:
+                    delta = cand
+                    r, mask = level.residuals(delta)  # the masks follow the accepted pose
+                    cost, w = level.cost(r, mask)
+                    lam = max(lam / 3, 1e-7)
+                    improved = True
+                    break
+                lam *= 4
+            if not improved or float(step.norm()) < cfg.tol:
+                level_converged = True
+                break
+        converged &= level_converged
+    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged)
