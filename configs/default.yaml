@@ -4,7 +4,7 @@ tracking:
   solver: gn
   lambda_depth: 1.0
 local:
-  max_iters: 40
-  psnr_target: 30.0
+  max_iters: 100
+  psnr_target: 40.0
 mapping:
   replay_iters: 10

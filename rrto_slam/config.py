@@ -21,8 +21,8 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 class LocalModelConfig:
     """DESIGN section 1 step 1: lift one Gaussian per pixel of the reference frame, fit with positions frozen."""
 
-    max_iters: int = 40  # the paper caps at 1000
-    psnr_target: float = 30.0  # stop early above this (CF-3DGS: 35 dB)
+    max_iters: int = 100  # the paper caps at 1000
+    psnr_target: float = 40.0  # stop early above this (CF-3DGS: 35 dB); a sharper local model tracks better
     lr_color: float = 0.02
     lr_opacity: float = 0.05
     lr_scale: float = 0.01

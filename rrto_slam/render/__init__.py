@@ -79,20 +79,28 @@ def render(
     background: Tensor | None = None,
     near: float = 0.01,
     tile_size: int | None = None,
+    sort_depths: Tensor | None = None,
 ) -> RenderOutput:
     """Render ``cloud`` seen by ``camera`` at ``world_to_camera`` (4, 4), differentiably.
 
     Gradients flow to every tensor of the cloud and to ``world_to_camera`` (give it ``requires_grad`` or build
     it from a tangent-space update, e.g. ``se3_exp(xi) @ pose``). ``background`` is an optional (3,) colour
     blended behind the splats.
+
+    ``sort_depths`` (N,) replaces the camera depths as the compositing order (``torch`` and ``cpu`` backends).
+    Finite differences need it: near-equal depths (a fronto-parallel wall) swap order under any tiny rotation,
+    which makes the image jump where the autograd derivative, taken at a fixed order, sees nothing.
     """
     name = resolve_backend(backend, cloud.means.device)
     if name == "gsplat":
+        if sort_depths is not None:
+            raise ValueError("the gsplat backend sorts by camera depth itself; sort_depths is not supported")
         out = _render_gsplat(cloud, camera, world_to_camera, near)
     else:
         splats = project(cloud, camera, world_to_camera, near=near)
+        order = splats.depths if sort_depths is None else sort_depths[splats.index]
         bins = bin_splats(
-            splats.means2d.detach().cpu().numpy(), splats.radii.cpu().numpy(), splats.depths.detach().cpu().numpy(),
+            splats.means2d.detach().cpu().numpy(), splats.radii.cpu().numpy(), order.detach().cpu().numpy(),
             camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE[name],
         )
         if name == "cpu":

@@ -126,13 +126,23 @@ class _Level:
             self.valid_img = (depth > 0).to(torch.float64)[None, None]
             self.means = model.means.detach().to(torch.float64)
 
+    def linearise_at(self, delta: Tensor) -> None:
+        """Fix the compositing order at ``delta`` (camera depth of every splat) for the renders that follow."""
+        d = delta.to(self.model.means.dtype)
+        self.order = (self.model.means.detach() @ d[2, :3] + d[2, 3]).detach()
+
     def residuals(self, delta: Tensor, mask: tuple[Tensor, Tensor | None] | None = None):
         """Stacked residual vector at ``delta``, and the masks it used (colour pixels, depth splats).
 
-        With ``mask`` given (for the finite-difference renders) the same pixels / splats are compared.
+        Without ``mask`` the masks and the compositing order are taken at ``delta``; with it (the finite
+        differences and the trial steps of one iteration) the same pixels, splats and order are used, so the
+        residual is a smooth function of the pose around the linearisation point.
         """
+        if mask is None:
+            self.linearise_at(delta)
         with torch.no_grad():
-            out = render(self.model, self.camera, delta.to(self.rgb.dtype), backend=self.backend)
+            out = render(self.model, self.camera, delta.to(self.rgb.dtype), backend=self.backend,
+                         sort_depths=self.order)
         rgb = _pool(out.rgb, self.factor)
         depth_res = None
         if self.use_depth:

@@ -1,0 +1,42 @@
+import pytest
+
+from rrto_slam.config import CONFIG_DIR, load_config
+from rrto_slam.errors import InputError
+
+
+def test_every_preset_loads():
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+    assert {"default", "photometric", "paper-tanks", "paper-co3d", "fast"} <= set(names)
+    for name in names:
+        load_config(name)
+
+
+def test_paper_preset_is_the_published_protocol():
+    cfg = load_config("paper-tanks")
+    assert (cfg.tracking.solver, cfg.tracking.iters, cfg.tracking.lr) == ("adam", 300, 1e-3)
+    assert (cfg.local.max_iters, cfg.local.psnr_target, cfg.tracking.lambda_depth) == (1000, 35.0, 0.0)
+    assert load_config("paper-co3d").tracking.solver == "adam"  # via base:
+
+
+def test_overrides_and_types():
+    cfg = load_config("default", ["tracking.lambda_depth=0", "mapping.enabled=false", "tracking.pyramid=[2, 1]",
+                                  "seed=7"])
+    assert cfg.tracking.lambda_depth == 0.0 and isinstance(cfg.tracking.lambda_depth, float)
+    assert cfg.mapping.enabled is False and cfg.tracking.pyramid == [2, 1] and cfg.seed == 7
+
+
+def test_variant_preset_applies_last():
+    cfg = load_config("paper-tanks", variant="photometric")
+    assert cfg.variant == "photometric" and cfg.tracking.solver == "adam"
+
+
+@pytest.mark.parametrize("item, message", [("tracking.nope=1", "unknown configuration key"),
+                                           ("mapping.enabled=3", "true or false"), ("seed", "key=value")])
+def test_bad_overrides(item, message):
+    with pytest.raises(InputError, match=message):
+        load_config("default", [item])
+
+
+def test_unknown_preset_lists_the_known_ones():
+    with pytest.raises(InputError, match="presets: .*default"):
+        load_config("nonexistent")
