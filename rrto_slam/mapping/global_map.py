@@ -178,7 +178,7 @@ class GlobalMap:
             loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim)
             loss.backward()
             self.opt.step()
-            loss_value = float(loss)
+            loss_value = float(loss.detach())
             if out.splats is not None:
                 self.strategy.accumulate(out.splats.index, out.splats.means2d.grad)
             self.steps += 1

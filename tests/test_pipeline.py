@@ -1,0 +1,114 @@
+"""End to end on a tiny synthetic sequence: run folder contents, exports and their round trips, CLI errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam.cli import main
+from rrto_slam.config import load_config
+from rrto_slam.data import open_source
+from rrto_slam.errors import InputError
+from rrto_slam.export import export_run
+from rrto_slam.file_interface import read_colmap_model, read_gaussian_ply, read_nerfstudio, read_tum_trajectory
+from rrto_slam.file_interface import write_gaussian_ply
+from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
+from rrto_slam.render import GaussianCloud
+
+
+@pytest.fixture(scope="module")
+def tiny_run(synth_smooth, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    src = open_source(synth_smooth, max_frames=6)
+    cfg = load_config("fast")
+    result = track_sequence(src, cfg, out, progress=False)
+    return out, result, src
+
+
+def test_run_folder_contents(tiny_run):
+    out, result, src = tiny_run
+    for name in ("trajectory.txt", "gaussians.ply", "run.json", "frames.csv"):
+        assert (out / name).is_file(), name
+    ts, poses = read_tum_trajectory(out / "trajectory.txt")
+    assert len(ts) == 6 and np.allclose(ts, src.timestamps)
+    assert np.allclose(poses[0], np.eye(4), atol=1e-9)  # P_0 = I
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "complete" and meta["variant"] == "photometric"
+    assert meta["frames_tracked"] == 6 and meta["frames_failed"] == 0
+    for key in ("seconds_per_frame", "stage_seconds", "peak_rss_mb", "config", "versions"):
+        assert key in meta
+    assert meta["config"]["tracking"]["solver"] == "gn"
+    rows = read_frames_csv(out / "frames.csv")
+    assert len(rows) == 6 and list(rows[0]) == FRAME_COLUMNS
+    assert int(rows[0]["gaussians"]) > 0
+
+
+def test_tiny_run_tracks_the_synthetic_path(tiny_run):
+    _, result, _ = tiny_run
+    s = result.summary
+    # 6 frames, ~15 cm of travel: the trajectory is within a few percent of the exact path
+    assert s["reference_path_length_m"] > 0.1
+    assert s["ate_percent_of_path"] < 5.0, s
+
+
+def test_gaussian_ply_round_trip(tmp_path):
+    gen = torch.Generator().manual_seed(0)
+    n = 50
+    cloud = GaussianCloud(torch.randn(n, 3, generator=gen), torch.randn(n, 4, generator=gen),
+                          torch.randn(n, 3, generator=gen), torch.randn(n, generator=gen),
+                          torch.rand(n, 3, generator=gen), torch.randn(n, 15, 3, generator=gen))
+    write_gaussian_ply(tmp_path / "g.ply", cloud)
+    header = (tmp_path / "g.ply").read_bytes()[:2000].split(b"end_header")[0].decode()
+    for prop in ("x", "nx", "f_dc_0", "f_rest_44", "opacity", "scale_2", "rot_3"):
+        assert f"property float {prop}\n" in header
+    back = read_gaussian_ply(tmp_path / "g.ply")
+    for k, v in cloud.tensors().items():
+        assert torch.allclose(back.tensors()[k], v, atol=1e-6), k
+
+
+def test_exports_round_trip(tiny_run, tmp_path):
+    out, _, _ = tiny_run
+    _, poses = read_tum_trajectory(out / "trajectory.txt")
+    export_run(out, "tum", tmp_path / "t.txt")
+    assert np.abs(read_tum_trajectory(tmp_path / "t.txt")[1] - poses).max() < 1e-6
+    export_run(out, "colmap", tmp_path / "colmap")
+    model = read_colmap_model(tmp_path / "colmap" / "sparse" / "0")
+    c2w = np.stack([np.linalg.inv(im.world_to_camera) for im in model.images])
+    assert np.abs(c2w - poses).max() < 1e-6
+    assert len(model.points_xyz) > 0 and (tmp_path / "colmap" / "images" / "frame_000005.png").is_file()
+    export_run(out, "nerfstudio", tmp_path / "ns", images=False)
+    intr, files, ns_poses = read_nerfstudio(tmp_path / "ns" / "transforms.json")
+    assert np.abs(ns_poses - poses).max() < 1e-6 and files[0] == "images/frame_000000.png"
+    meta = json.loads((out / "run.json").read_text())
+    assert intr.fx == pytest.approx(meta["source"]["intrinsics"][0])
+    export_run(out, "ply", tmp_path / "g.ply")
+    assert len(read_gaussian_ply(tmp_path / "g.ply")) == meta["gaussians"]
+
+
+def test_export_of_a_non_run_folder(tmp_path):
+    with pytest.raises(InputError, match="not a run folder"):
+        export_run(tmp_path, "tum", tmp_path / "x.txt")
+
+
+def test_track_on_a_plain_video_names_the_depth_sources(synth_smooth, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(synth_smooth / "video.mp4"),
+                          "--out", str(tmp_path / "run"), "--no-progress"], capture_output=True, text=True)
+    assert res.returncode == 2
+    assert "has no depth" in res.stderr and "sensor" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_track_cli_prints_outputs_and_ate(synth_smooth, tmp_path, capsys):
+    assert main(["track", str(synth_smooth), "--out", str(tmp_path / "run"), "--max-frames", "3",
+                 "--config", "fast", "--no-progress", "--set", "mapping.replay_iters=1"]) == 0
+    out = capsys.readouterr().out
+    assert "tracked 3/3 frames" in out and str(tmp_path / "run") in out and "ATE RMSE" in out
+
+
+def test_unwritable_out_is_a_clear_error(synth_smooth, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(InputError, match="cannot write the run folder"):
+        track_sequence(open_source(synth_smooth, max_frames=2), load_config("fast"), blocker / "run", progress=False)
