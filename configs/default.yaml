@@ -2,7 +2,7 @@
 variant: photometric
 tracking:
   solver: gn
-  lambda_depth: 1.0
+  lambda_depth: 10.0
 local:
   max_iters: 100
   psnr_target: 40.0
