@@ -23,7 +23,7 @@ from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import InputError, RrtoError
-from rrto_slam.evaluation import ate_rmse, path_length
+from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert
 from rrto_slam.mapping.global_map import GlobalMap
@@ -163,8 +163,9 @@ def evaluate_against_reference(result: RunResult) -> dict:
     est, ref = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
     ate = ate_rmse(est, ref, "sim3")
     length = path_length(ref)
-    return {"ate_rmse_sim3_m": ate, "reference_path_length_m": length,
-            "ate_percent_of_path": 100 * ate / length if length > 0 else None}
+    rpe_t, rpe_r = rpe_rmse(est, ref, 1)
+    return {"ate_rmse_sim3_m": ate, "rpe_trans_rmse_m": rpe_t, "rpe_rot_rmse_deg": rpe_r,
+            "reference_path_length_m": length, "ate_percent_of_path": 100 * ate / length if length > 0 else None}
 
 
 def _prepare_out(out_dir: Path) -> None:

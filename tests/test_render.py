@@ -180,3 +180,25 @@ def test_lifted_synthetic_frame_fits(synth_smooth):
     f = src[0]
     psnr = fit_frame(torch.from_numpy(f.rgb), torch.from_numpy(f.depth), src.intrinsics, 100)
     assert psnr >= 30.0
+
+
+def test_pose_jacobian_pass_matches_autograd_gradient():
+    from rrto_slam.render import render_pose_jacobian
+
+    cloud = random_cloud(300, 11)
+    cloud.log_scales.copy_(torch.log(torch.full((300, 3), 0.05)))
+    pose = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.05, 0.02, 0.1]))
+    target = torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(4))
+    order = cloud.means @ pose[2, :3] + pose[2, 3]
+    rgb, alpha, jac = render_pose_jacobian(cloud, CAM, pose, sort_depths=order)
+    ref = render(cloud, CAM, pose, backend="cpu", sort_depths=order)
+    assert (rgb.float() - ref.rgb).abs().max() < 1e-6 and (alpha.float() - ref.alpha).abs().max() < 1e-6
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    out = render(cloud, CAM, (se3_exp(xi) @ pose.double()).float(), backend="cpu", sort_depths=order)
+    (0.5 * ((out.rgb - target) ** 2).sum()).backward()
+    g = torch.einsum("hwc,hwcj->j", rgb - target.double(), jac)
+    # rotations and sideways motion move texture through the splat centres, which the pass carries exactly;
+    # motion along the optical axis (v_z) also grows and shrinks splats, the documented left-out term
+    lateral = [0, 1, 2, 3, 4]
+    assert torch.allclose(g[lateral], xi.grad[lateral], rtol=0.05, atol=0.05 * xi.grad.abs().max()), (g, xi.grad)
+    assert torch.sign(g[5]) == torch.sign(xi.grad[5])

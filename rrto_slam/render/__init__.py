@@ -115,6 +115,41 @@ def render(
     return out
 
 
+def render_pose_jacobian(
+    cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, *, sort_depths: Tensor | None = None,
+    near: float = 0.01, tile_size: int | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Colour (H, W, 3), alpha (H, W) and the colour's Jacobian (H, W, 3, 6) w.r.t. a left perturbation
+    ``exp(xi) @ world_to_camera``, xi = [omega, v], in one forward-mode pass of the ``cpu`` compositor.
+
+    The Jacobian carries the motion of the splat centres on the image, which is what moves texture; the change
+    of each splat's 2D shape with the pose (a second-order effect for small splats) is left out. Float64, no
+    autograd. Used by the Gauss-Newton tracker in place of finite differences.
+    """
+    from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
+
+    with torch.no_grad():
+        splats = project(cloud, camera, world_to_camera, near=near)
+        w2c = world_to_camera.to(torch.float64)
+        p = cloud.means[splats.index].to(torch.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+        x, y, z = p.unbind(-1)
+        # d p / d xi for p' = p + omega x p + v:  d p / d omega_i = e_i x p,  d p / d v_i = e_i
+        zero, one = torch.zeros_like(x), torch.ones_like(x)
+        dp = torch.stack([
+            torch.stack([zero, z, -y, one, zero, zero], -1),  # d x / d xi
+            torch.stack([-z, zero, x, zero, one, zero], -1),  # d y / d xi
+            torch.stack([y, -x, zero, zero, zero, one], -1),  # d z / d xi
+        ], 1)  # (M, 3, 6)
+        inv_z = 1.0 / z
+        du = camera.fx * (dp[:, 0] * inv_z[:, None] - (x * inv_z * inv_z)[:, None] * dp[:, 2])
+        dv = camera.fy * (dp[:, 1] * inv_z[:, None] - (y * inv_z * inv_z)[:, None] * dp[:, 2])
+        order = splats.depths if sort_depths is None else sort_depths[splats.index]
+        bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
+                          camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
+        return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
+                                      splats.depths, torch.stack([du, dv], 1), bins, camera.width, camera.height)
+
+
 def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, near: float) -> RenderOutput:
     from gsplat import rasterization
 
@@ -137,5 +172,5 @@ def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Te
 
 __all__ = [
     "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats", "gsplat_available",
-    "project", "render", "resolve_backend",
+    "project", "render", "render_pose_jacobian", "resolve_backend",
 ]

@@ -53,6 +53,24 @@ def _footprint(rec, k, x0, x1, y0, y1):
     return bx0, bx1, by0, by1
 
 
+@numba.njit(cache=True, inline="always")
+def _alpha_at(rec, k, px, dy):
+    """Alpha of entry k at pixel column px (dy = mean_y - row), by the shared rules; -1 where it is skipped.
+
+    Returns (alpha, raw = opacity * gauss, gauss, dx).
+    """
+    dx = rec[k, _MX] - px
+    power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
+    if power > 0.0 or power < rec[k, _PMIN]:
+        return -1.0, 0.0, 0.0, dx
+    gauss = math.exp(power)
+    raw = rec[k, _OP] * gauss
+    alpha = min(ALPHA_MAX, raw)
+    if alpha < ALPHA_MIN:
+        return -1.0, raw, gauss, dx
+    return alpha, raw, gauss, dx
+
+
 @numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
 def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last):
     # Splat-major inside a tile: each splat visits only the pixels of its footprint, each pixel keeps its own
@@ -82,12 +100,8 @@ def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out
                     p = (py - y0) * w + (px - x0)
                     if done[p]:
                         continue
-                    dx = rec[k, _MX] - px
-                    power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
-                    if power > 0.0 or power < rec[k, _PMIN]:
-                        continue
-                    alpha = min(ALPHA_MAX, rec[k, _OP] * math.exp(power))
-                    if alpha < ALPHA_MIN:
+                    alpha, _, _, _ = _alpha_at(rec, k, px, dy)
+                    if alpha < 0.0:
                         continue
                     t_next = trans[p] * (1.0 - alpha)
                     if t_next < T_MIN:
@@ -164,14 +178,8 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
                     p = (py - y0) * w + (px - x0)
                     if k > last[p]:
                         continue
-                    dx = rec[k, _MX] - px
-                    power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
-                    if power > 0.0 or power < rec[k, _PMIN]:
-                        continue
-                    gauss = math.exp(power)
-                    raw = rec[k, _OP] * gauss
-                    alpha = min(ALPHA_MAX, raw)
-                    if alpha < ALPHA_MIN:
+                    alpha, raw, gauss, dx = _alpha_at(rec, k, px, dy)
+                    if alpha < 0.0:
                         continue
                     one_m = 1.0 - alpha
                     trans[p] = trans[p] / one_m  # transmittance in front of this splat
@@ -278,3 +286,83 @@ def warm_up() -> float:
     _forward_kernel(rec, ranges, 2, 2, 16, 1, img, d, tr, last)
     _backward_kernel(rec, ranges, 2, 2, 16, 1, tr, last, img, d, d, np.zeros((1, _N_GRAD)))
     return time.perf_counter() - t0
+
+
+@numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
+def _jvp_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb, out_t, out_jac):
+    """Forward pass that also carries d(rgb)/d(xi_j) for 6 tangent directions (forward-mode, exact for the
+    given per-splat tangents ``tan`` (E, 12): d mean2d x for the 6 directions, then d mean2d y)."""
+    n_tiles = ranges.shape[0] - 1
+    for t in numba.prange(n_tiles):
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        x1 = min(width, x0 + tile_size)
+        y1 = min(height, y0 + tile_size)
+        w = x1 - x0
+        n_pix = w * (y1 - y0)
+        trans = np.ones(n_pix)
+        d_trans = np.zeros((n_pix, 6))
+        acc = np.zeros((n_pix, 3))
+        d_acc = np.zeros((n_pix, 3, 6))
+        done = np.zeros(n_pix, np.bool_)
+        active = n_pix
+        for k in range(ranges[t], ranges[t + 1]):
+            if active == 0:
+                break
+            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
+            for py in range(by0, by1 + 1):
+                dy = rec[k, _MY] - py
+                for px in range(bx0, bx1 + 1):
+                    p = (py - y0) * w + (px - x0)
+                    if done[p]:
+                        continue
+                    alpha, raw, _, dx = _alpha_at(rec, k, px, dy)
+                    if alpha < 0.0:
+                        continue
+                    t_next = trans[p] * (1.0 - alpha)
+                    if t_next < T_MIN:
+                        done[p] = True
+                        active -= 1
+                        continue
+                    gx = -(rec[k, _CA] * dx + rec[k, _CB] * dy)  # d power / d mean2d
+                    gy = -(rec[k, _CB] * dx + rec[k, _CC] * dy)
+                    tp = trans[p]
+                    wt = alpha * tp
+                    for j in range(6):
+                        d_alpha = raw * (gx * tan[k, j] + gy * tan[k, 6 + j]) if raw <= ALPHA_MAX else 0.0
+                        d_w = d_alpha * tp + alpha * d_trans[p, j]
+                        d_acc[p, 0, j] += d_w * rec[k, _R]
+                        d_acc[p, 1, j] += d_w * rec[k, _G]
+                        d_acc[p, 2, j] += d_w * rec[k, _B]
+                        d_trans[p, j] = d_trans[p, j] * (1.0 - alpha) - tp * d_alpha
+                    acc[p, 0] += wt * rec[k, _R]
+                    acc[p, 1] += wt * rec[k, _G]
+                    acc[p, 2] += wt * rec[k, _B]
+                    trans[p] = t_next
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                p = (py - y0) * w + (px - x0)
+                for c in range(3):
+                    out_rgb[py, px, c] = acc[p, c]
+                    for j in range(6):
+                        out_jac[py, px, c, j] = d_acc[p, c, j]
+                out_t[py, px] = trans[p]
+
+
+def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor,
+                           depths: Tensor, tangents: Tensor, bins: TileBins, width: int, height: int):
+    """Forward compositing plus the Jacobian of the colour w.r.t. 6 pose directions.
+
+    ``tangents`` (M, 2, 6): d mean2d / d xi for each splat. Returns rgb (H, W, 3), alpha (H, W) and
+    jac (H, W, 3, 6), all float64 tensors (no autograd).
+    """
+    rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
+    tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()
+    tan = np.ascontiguousarray(tan[bins.ids])
+    rgb = np.empty((height, width, 3))
+    trans = np.empty((height, width))
+    jac = np.empty((height, width, 3, 6))
+    _jvp_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, trans, jac)
+    return torch.from_numpy(rgb), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 
 from rrto_slam.camera import Intrinsics
+from rrto_slam.geometry import quat_to_rotmat
 from rrto_slam.render.composite import ALPHA_MIN
 from rrto_slam.render.gaussians import GaussianCloud
 
@@ -49,16 +50,7 @@ class Splats:
 
 def quat_wxyz_to_rotmat(q: Tensor) -> Tensor:
     """(N, 4) quaternions in (w, x, y, z) order, any norm -> (N, 3, 3) rotation matrices."""
-    q = q / torch.linalg.norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
+    return quat_to_rotmat(q[..., [1, 2, 3, 0]] / torch.linalg.norm(q, dim=-1, keepdim=True).clamp_min(1e-12))
 
 
 def sh_colors(colors: Tensor, sh_rest: Tensor | None, dirs: Tensor) -> Tensor:

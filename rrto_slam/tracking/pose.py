@@ -7,13 +7,13 @@ Two solvers:
 - ``adam``: the paper's protocol. ``Delta = exp(xi) Delta_0``, Adam on xi in se(3), photometric loss
   ``(1 - l) L1 + l (1 - SSIM)`` (+ optional depth L1), fixed iteration count.
 - ``gn``: coarse-to-fine Levenberg-Marquardt on the same 6 DoF, robust (Huber) least squares on colour
-  residuals and, with sensor depth, on the depth of the splat centres against the target depth map. The Jacobian comes from central finite differences (twelve extra forward renders, no
-  backward pass), and each pyramid level stops when the update falls below ``tol``.
+  residuals and, with sensor depth, on the depth of the splat centres against the target depth map. The colour
+  Jacobian comes from one forward-mode pass of the CPU compositor (central differences on other backends);
+  each pyramid level stops when the update falls below ``tol``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +24,7 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
-from rrto_slam.render import GaussianCloud, render
+from rrto_slam.render import GaussianCloud, render, render_pose_jacobian, resolve_backend
 
 Tensor = torch.Tensor
 
@@ -155,6 +155,46 @@ class _Level:
             parts.append(depth_res * mask[1])
         return torch.cat(parts), mask
 
+    def linearize(self, delta: Tensor, steps: Tensor) -> tuple[Tensor, tuple, Tensor]:
+        """Residuals, masks and the (n, 6) Jacobian at ``delta`` for a left perturbation [omega, v].
+
+        The colour block comes from one forward-mode pass of the CPU compositor where that backend is in use,
+        else from central differences (twelve renders) at a frozen compositing order; the depth block, which
+        needs no rendering, always from central differences.
+        """
+        if resolve_backend(self.backend, self.model.means.device) != "cpu":
+            r, mask = self.residuals(delta)
+            jac = torch.empty(r.numel(), 6, dtype=torch.float64)
+            for i in range(6):
+                # central differences: one-sided ones carry an h/2 curvature term that fine texture makes large
+                e = torch.zeros(6, dtype=torch.float64)
+                e[i] = steps[i]
+                r_plus, _ = self.residuals(se3_exp(e) @ delta, mask)
+                r_minus, _ = self.residuals(se3_exp(-e) @ delta, mask)
+                jac[:, i] = (r_plus - r_minus) / (2 * steps[i])
+            return r, mask, jac
+        self.linearise_at(delta)
+        rgb, alpha, jac_rgb = render_pose_jacobian(self.model, self.camera, delta.to(self.rgb.dtype),
+                                                   sort_depths=self.order)
+        covered = _pool((alpha > self.cfg.min_alpha).to(torch.float64), self.factor) > 0.999
+        h, w = covered.shape
+        jac_c = _pool(jac_rgb.reshape(*jac_rgb.shape[:2], 18), self.factor).reshape(h, w, 3, 6)
+        parts_r = [((_pool(rgb, self.factor) - self.rgb.double()) * covered[..., None]).reshape(-1)]
+        parts_j = [(jac_c * covered[..., None, None]).reshape(-1, 6)]
+        depth_ok = None
+        if self.use_depth:
+            d_res, depth_ok = self._depth_residuals(delta)
+            jac_d = torch.empty(d_res.numel(), 6, dtype=torch.float64)
+            for i in range(6):
+                e = torch.zeros(6, dtype=torch.float64)
+                e[i] = steps[i]
+                d_plus, _ = self._depth_residuals(se3_exp(e) @ delta)
+                d_minus, _ = self._depth_residuals(se3_exp(-e) @ delta)
+                jac_d[:, i] = (d_plus - d_minus) / (2 * steps[i])
+            parts_r.append(d_res * depth_ok)
+            parts_j.append(jac_d * depth_ok[:, None])
+        return torch.cat(parts_r), (covered, depth_ok), torch.cat(parts_j)
+
     def _depth_residuals(self, delta: Tensor) -> tuple[Tensor, Tensor]:
         """Per splat: camera-k z of its centre minus the sensor depth where it projects (bilinear).
 
@@ -203,20 +243,12 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     converged = True
     for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
         level = _Level(model, camera, rgb, depth, factor, cfg, backend)
-        r, mask = level.residuals(delta)
+        r, mask, jac = level.linearize(delta, steps)
         cost, w = level.cost(r, mask)
         lam = cfg.lm_lambda
         level_converged = False
         for _ in range(cap):
             total_iters += 1
-            jac = torch.empty(r.numel(), 6, dtype=torch.float64)
-            for i in range(6):
-                # central differences: one-sided ones carry an h/2 curvature term that fine texture makes large
-                e = torch.zeros(6, dtype=torch.float64)
-                e[i] = steps[i]
-                r_plus, _ = level.residuals(se3_exp(e) @ delta, mask)
-                r_minus, _ = level.residuals(se3_exp(-e) @ delta, mask)
-                jac[:, i] = (r_plus - r_minus) / (2 * steps[i])
             jw = jac * w[:, None]
             hess = jac.T @ jw
             grad = jw.T @ r
@@ -233,8 +265,6 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
                 cost_c, _ = level.cost(r_c, mask)
                 if np.isfinite(cost_c) and cost_c < cost:
                     delta = cand
-                    r, mask = level.residuals(delta)  # the masks follow the accepted pose
-                    cost, w = level.cost(r, mask)
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
@@ -242,5 +272,7 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
             if not improved or float(step.norm()) < cfg.tol:
                 level_converged = True
                 break
+            r, mask, jac = level.linearize(delta, steps)  # masks and order follow the accepted pose
+            cost, w = level.cost(r, mask)
         converged &= level_converged
     return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged)

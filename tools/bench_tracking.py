@@ -1,0 +1,54 @@
+#!/usr/bin/env python3
+"""Tracking benchmark: runs `rrto-slam track` once per preset on the same input and prints one JSON line each.
+
+Keys: preset, frames, ate_rmse_sim3_m, rpe_trans_rmse_m, rpe_rot_rmse_deg, seconds_per_frame, peak_rss_mb,
+stage_seconds, plus `speedup_vs_first` (first preset's seconds per frame / this one's). Runs are sequential, so
+the ratios come from one machine in one session.
+
+    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets paper-tanks,default \\
+        --stride 5 --resolution 160x120
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("input")
+    ap.add_argument("--presets", default="default")
+    ap.add_argument("--stride", type=int, default=1)
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--resolution", default=None)
+    ap.add_argument("--out", default=None, help="keep the run folders here (default: a temporary folder)")
+    ap.add_argument("--set", action="append", default=[], help="extra overrides for every preset")
+    args = ap.parse_args(argv)
+    root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
+    first_spf = None
+    for preset in args.presets.split(","):
+        run = root / preset
+        cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
+               "--stride", str(args.stride), "--no-progress"]
+        if args.max_frames:
+            cmd += ["--max-frames", str(args.max_frames)]
+        if args.resolution:
+            cmd += ["--resolution", args.resolution]
+        for item in args.set:
+            cmd += ["--set", item]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        meta = json.loads((run / "run.json").read_text())
+        spf = meta["seconds_per_frame"]
+        first_spf = first_spf or spf
+        keys = ("frames_tracked", "ate_rmse_sim3_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "seconds_per_frame",
+                "peak_rss_mb", "stage_seconds")
+        print(json.dumps({"preset": preset, "run": str(run), **{k: meta.get(k) for k in keys},
+                          "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
