@@ -13,8 +13,13 @@ from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.errors import InputError
 from rrto_slam.export import export_run
-from rrto_slam.file_interface import read_colmap_model, read_gaussian_ply, read_nerfstudio, read_tum_trajectory
-from rrto_slam.file_interface import write_gaussian_ply
+from rrto_slam.file_interface import (
+    read_colmap_model,
+    read_gaussian_ply,
+    read_nerfstudio,
+    read_tum_trajectory,
+    write_gaussian_ply,
+)
 from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
 from rrto_slam.render import GaussianCloud
 

@@ -20,7 +20,7 @@ def _pair(synth, k=0):
 
 def _errors(delta, gt):
     e = se3_log(torch.linalg.inv(gt) @ delta)
-    return float(e[3:].norm()), float(np.degrees(e[:3].norm()))
+    return float(e[3:].norm()), float(np.degrees(float(e[:3].norm())))
 
 
 def test_local_model_fits_its_frame_with_positions_frozen(synth_smooth):
