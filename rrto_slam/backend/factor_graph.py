@@ -1,0 +1,113 @@
+"""GTSAM fixed-lag smoother over the trajectory (DESIGN section 1, step 6: the factor solve).
+
+Keys are ``gtsam.symbol('x', k)`` with timestamp k (the frame's position in the tracked sequence). GTSAM holds
+camera-to-world poses ``T_k = P_k^{-1}``; a tracked ``Delta_{a->b} = P_b P_a^{-1}`` (world-to-camera convention)
+is the between-measurement ``T_a^{-1} T_b = Delta_{a->b}^{-1}``. Noise models are built in one place
+(:class:`NoiseConfig`); tangent order is GTSAM's [rotation, translation].
+
+BatchFixedLagSmoother is used: it re-linearises the whole lag window every update, which with a 5-pose lag costs
+microseconds, and it has no iSAM2 ordering state that could go indeterminate when a pose is only weakly tied.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+
+def key(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+@dataclass
+class NoiseConfig:
+    """Standard deviations, [rotation (rad) x3, translation (scene units) x3]."""
+
+    base_sigmas: list[float] = field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])
+    prior_sigmas: list[float] = field(default_factory=lambda: [1e-6] * 6)
+    weak_scale: float = 100.0  # a deliberately weak factor: base sigmas times this
+    huber: float | None = None  # Huber threshold (in sigmas) on between factors; None = Gaussian
+
+    def between(self, confidence: float) -> gtsam.noiseModel.Base:
+        """Information proportional to the confidence: sigmas = base_sigmas / sqrt(c)."""
+        return self._wrap(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.base_sigmas) / np.sqrt(confidence)))
+
+    def sigmas(self, sigmas) -> gtsam.noiseModel.Base:
+        return self._wrap(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64)))
+
+    def weak(self) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.base_sigmas) * self.weak_scale)
+
+    def prior(self) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.prior_sigmas))
+
+    def _wrap(self, model):
+        if self.huber is None:
+            return model
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.huber), model)
+
+
+class PoseSmoother:
+    """Fixed-lag smoother fed with tracked transitions and extra relative-pose factors."""
+
+    def __init__(self, lag: float, noise: NoiseConfig | None = None, insert_threshold: float = 0.5):
+        self.noise = noise or NoiseConfig()
+        self.insert_threshold = insert_threshold
+        self.smoother = gtsam.BatchFixedLagSmoother(float(lag))
+        self.weak_factors = 0
+        self.between_factors = 0
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._stamps: dict[int, float] = {}
+        self._known: set[int] = set()
+
+    # -- building ----------------------------------------------------------------------------------------------
+    def add_first(self, k: int, world_to_camera: np.ndarray) -> None:
+        """The anchor: a tight prior on the first pose."""
+        self._add_pose(k, world_to_camera)
+        self._graph.add(gtsam.PriorFactorPose3(key(k), _pose(np.linalg.inv(world_to_camera)), self.noise.prior()))
+
+    def add_transition(self, k_prev: int, k: int, delta: np.ndarray, confidence: float,
+                       initial_world_to_camera: np.ndarray) -> bool:
+        """Pose k with the tracked ``Delta_{k_prev->k}``: a between factor with information ~ c when confident,
+        otherwise a deliberately weak one so that pose k is never unconstrained. Returns whether it was confident.
+        """
+        self._add_pose(k, initial_world_to_camera)
+        measured = _pose(np.linalg.inv(delta))
+        confident = confidence >= self.insert_threshold
+        noise = self.noise.between(confidence) if confident else self.noise.weak()
+        self._graph.add(gtsam.BetweenFactorPose3(key(k_prev), key(k), measured, noise))
+        if confident:
+            self.between_factors += 1
+        else:
+            self.weak_factors += 1
+        return confident
+
+    def add_relative(self, a: int, b: int, delta: np.ndarray, sigmas) -> None:
+        """Any other relative measurement ``Delta_{a->b}`` (e.g. the photometric window refinement's result)."""
+        self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), _pose(np.linalg.inv(delta)), self.noise.sigmas(sigmas)))
+
+    def _add_pose(self, k: int, world_to_camera: np.ndarray) -> None:
+        if k in self._known:
+            raise ValueError(f"pose {k} was already added")
+        self._known.add(k)
+        self._values.insert(key(k), _pose(np.linalg.inv(world_to_camera)))
+        self._stamps[key(k)] = float(k)
+
+    # -- solving ---------------------------------------------------------------------------------------------
+    def solve(self) -> dict[int, np.ndarray]:
+        """Push the pending factors and poses, optimise, return world-to-camera poses of the poses in the lag."""
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        for kk, t in self._stamps.items():
+            stamps[kk] = t
+        self.smoother.update(self._graph, self._values, stamps)
+        self._graph, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        est = self.smoother.calculateEstimate()
+        return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()}
+
+
+def _pose(matrix: np.ndarray) -> gtsam.Pose3:
+    m = np.asarray(matrix, dtype=np.float64)
+    return gtsam.Pose3(gtsam.Rot3(m[:3, :3]), m[:3, 3])

@@ -1,0 +1,61 @@
+"""Cycle-consistency confidence and the gated kinematic warm start (DESIGN section 1, steps 3 and 4).
+
+Poses here are world-to-camera relative transforms: ``Delta_{a->b} = P_b P_a^{-1}`` (4x4, float64).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+THETA0_DEG = 5.0
+EPS = 1e-3
+TAU_C = 0.85
+
+
+@dataclass(frozen=True)
+class CycleConfidence:
+    """``c`` in (0, 1] and the residuals it is made of: ``e_t`` (scene units), ``e_t_norm``, ``e_r`` (radians)."""
+
+    c: float
+    e_t: float
+    e_t_norm: float
+    e_r: float
+
+
+def cycle_confidence(delta_fwd: np.ndarray, delta_bwd: np.ndarray, theta0_deg: float = THETA0_DEG,
+                     eps: float = EPS) -> CycleConfidence:
+    """Reliability of a forward / backward tracked pair (RRTO's cycle check).
+
+    Args:
+        delta_fwd: (4, 4) ``Delta_{k-1->k}``, tracked against frame k-1's local model.
+        delta_bwd: (4, 4) ``Delta_{k->k-1}``, tracked independently against frame k's local model.
+    ``C = Delta_bwd Delta_fwd``; ``e_t = |t(C)|``; ``e_t_norm = e_t / max(|t(Delta_fwd)|, eps)``;
+    ``e_r = arccos(clip((tr R(C) - 1) / 2, -1, 1))``; ``c = exp(-(e_t_norm + e_r / theta0) / 2)``.
+    """
+    cyc = np.asarray(delta_bwd, np.float64) @ np.asarray(delta_fwd, np.float64)
+    e_t = float(np.linalg.norm(cyc[:3, 3]))
+    e_t_norm = e_t / max(float(np.linalg.norm(np.asarray(delta_fwd)[:3, 3])), eps)
+    # arccos(clip((tr R - 1) / 2)) as the paper writes it, evaluated as atan2(|sin|, cos): the same angle on
+    # [0, pi], without arccos's loss of precision next to 0 (exact inverses give exactly c = 1)
+    rot = cyc[:3, :3]
+    sin_t = 0.5 * np.linalg.norm([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    cos_t = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    e_r = float(np.arctan2(sin_t, cos_t))
+    c = math.exp(-0.5 * (e_t_norm + e_r / math.radians(theta0_deg)))
+    return CycleConfidence(c, e_t, e_t_norm, e_r)
+
+
+def motion_prior(prev_delta: np.ndarray | None, prev_confidence: float | None, tau_c: float = TAU_C,
+                 gated: bool = True) -> tuple[np.ndarray, bool]:
+    """Warm start for the next transition: the previous one when it was reliable, else identity.
+
+    Returns ``(init (4, 4), used_prior)``. ``gated=False`` (the mp-ungated variant) always reuses it.
+    """
+    if prev_delta is None:
+        return np.eye(4), False
+    if gated and (prev_confidence is None or prev_confidence < tau_c):
+        return np.eye(4), False
+    return np.array(prev_delta, dtype=np.float64), True
