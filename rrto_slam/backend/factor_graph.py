@@ -87,7 +87,8 @@ class PoseSmoother:
 
     def add_relative(self, a: int, b: int, delta: np.ndarray, sigmas) -> None:
         """Any other relative measurement ``Delta_{a->b}`` (e.g. the photometric window refinement's result)."""
-        self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), _pose(np.linalg.inv(delta)), self.noise.sigmas(sigmas)))
+        measured = _pose(np.linalg.inv(delta))
+        self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), measured, self.noise.sigmas(sigmas)))
 
     def _add_pose(self, k: int, world_to_camera: np.ndarray) -> None:
         if k in self._known:

@@ -26,6 +26,8 @@ _N_GRAD = 10  # gradient columns: every record field but _PMIN
 # Below power = log(ALPHA_MIN / opacity) a splat is too faint to draw; the kernels skip exp() there. The margin
 # keeps that shortcut strictly conservative, so the exact alpha test still makes every decision.
 _PMIN_MARGIN = 1e-6
+_NO_TANGENTS = np.zeros((0, 0))
+_NO_JAC = np.zeros((0, 0, 3, 0))
 
 
 @numba.njit(cache=True, inline="always")
@@ -72,9 +74,15 @@ def _alpha_at(rec, k, px, dy):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
-def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last):
-    # Splat-major inside a tile: each splat visits only the pixels of its footprint, each pixel keeps its own
-    # transmittance and stops (``done``) at the first splat that would push it below T_MIN.
+def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last,
+                    out_jac):
+    """Front-to-back compositing. Splat-major inside a tile: each splat visits only the pixels of its footprint,
+    each pixel keeps its own transmittance and stops (``done``) at the first splat that would push it below T_MIN.
+
+    With ``tan`` (E, 2 n) holding d mean2d x / d xi_j then d mean2d y / d xi_j for n directions, it also carries
+    d rgb / d xi_j forward (forward-mode, into ``out_jac`` (H, W, 3, n)); n = 0 is the plain forward pass.
+    """
+    n_dir = tan.shape[1] // 2
     n_tiles = ranges.shape[0] - 1
     for t in numba.prange(n_tiles):
         ty = t // tiles_x
@@ -89,6 +97,8 @@ def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out
         acc = np.zeros((n_pix, 4))
         last = np.full(n_pix, -1, np.int64)
         done = np.zeros(n_pix, np.bool_)
+        d_trans = np.zeros((n_pix, n_dir))
+        d_acc = np.zeros((n_pix, 3, n_dir))
         active = n_pix
         for k in range(ranges[t], ranges[t + 1]):
             if active == 0:
@@ -100,7 +110,7 @@ def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out
                     p = (py - y0) * w + (px - x0)
                     if done[p]:
                         continue
-                    alpha, _, _, _ = _alpha_at(rec, k, px, dy)
+                    alpha, raw, _, dx = _alpha_at(rec, k, px, dy)
                     if alpha < 0.0:
                         continue
                     t_next = trans[p] * (1.0 - alpha)
@@ -108,7 +118,18 @@ def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out
                         done[p] = True
                         active -= 1
                         continue
-                    wt = alpha * trans[p]
+                    tp = trans[p]
+                    wt = alpha * tp
+                    if n_dir > 0:
+                        gx = -(rec[k, _CA] * dx + rec[k, _CB] * dy)  # d power / d mean2d
+                        gy = -(rec[k, _CB] * dx + rec[k, _CC] * dy)
+                        for j in range(n_dir):
+                            d_alpha = raw * (gx * tan[k, j] + gy * tan[k, n_dir + j]) if raw <= ALPHA_MAX else 0.0
+                            d_w = d_alpha * tp + alpha * d_trans[p, j]
+                            d_acc[p, 0, j] += d_w * rec[k, _R]
+                            d_acc[p, 1, j] += d_w * rec[k, _G]
+                            d_acc[p, 2, j] += d_w * rec[k, _B]
+                            d_trans[p, j] = d_trans[p, j] * (1.0 - alpha) - tp * d_alpha
                     acc[p, 0] += wt * rec[k, _R]
                     acc[p, 1] += wt * rec[k, _G]
                     acc[p, 2] += wt * rec[k, _B]
@@ -118,9 +139,10 @@ def _forward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_rgb, out
         for py in range(y0, y1):
             for px in range(x0, x1):
                 p = (py - y0) * w + (px - x0)
-                out_rgb[py, px, 0] = acc[p, 0]
-                out_rgb[py, px, 1] = acc[p, 1]
-                out_rgb[py, px, 2] = acc[p, 2]
+                for c in range(3):
+                    out_rgb[py, px, c] = acc[p, c]
+                    for j in range(n_dir):
+                        out_jac[py, px, c, j] = d_acc[p, c, j]
                 out_depth[py, px] = acc[p, 3]
                 out_t[py, px] = trans[p]
                 out_last[py, px] = last[p]
@@ -242,7 +264,8 @@ class _CompositeCPU(torch.autograd.Function):
         depth = np.empty((height, width), np.float64)
         trans = np.empty((height, width), np.float64)
         last = np.empty((height, width), np.int64)
-        _forward_kernel(rec, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans, last)
+        _forward_kernel(rec, _NO_TANGENTS, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth,
+                        trans, last, _NO_JAC)
         ctx.bins, ctx.size, ctx.n = bins, (width, height), means2d.shape[0]
         ctx.rec, ctx.trans, ctx.last = rec, trans, last
         dtype, dev = means2d.dtype, means2d.device
@@ -283,72 +306,9 @@ def warm_up() -> float:
     d = np.zeros((2, 2))
     tr = np.zeros((2, 2))
     last = np.zeros((2, 2), np.int64)
-    _forward_kernel(rec, ranges, 2, 2, 16, 1, img, d, tr, last)
+    _forward_kernel(rec, _NO_TANGENTS, ranges, 2, 2, 16, 1, img, d, tr, last, _NO_JAC)
     _backward_kernel(rec, ranges, 2, 2, 16, 1, tr, last, img, d, d, np.zeros((1, _N_GRAD)))
     return time.perf_counter() - t0
-
-
-@numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
-def _jvp_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb, out_t, out_jac):
-    """Forward pass that also carries d(rgb)/d(xi_j) for 6 tangent directions (forward-mode, exact for the
-    given per-splat tangents ``tan`` (E, 12): d mean2d x for the 6 directions, then d mean2d y)."""
-    n_tiles = ranges.shape[0] - 1
-    for t in numba.prange(n_tiles):
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        x1 = min(width, x0 + tile_size)
-        y1 = min(height, y0 + tile_size)
-        w = x1 - x0
-        n_pix = w * (y1 - y0)
-        trans = np.ones(n_pix)
-        d_trans = np.zeros((n_pix, 6))
-        acc = np.zeros((n_pix, 3))
-        d_acc = np.zeros((n_pix, 3, 6))
-        done = np.zeros(n_pix, np.bool_)
-        active = n_pix
-        for k in range(ranges[t], ranges[t + 1]):
-            if active == 0:
-                break
-            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
-            for py in range(by0, by1 + 1):
-                dy = rec[k, _MY] - py
-                for px in range(bx0, bx1 + 1):
-                    p = (py - y0) * w + (px - x0)
-                    if done[p]:
-                        continue
-                    alpha, raw, _, dx = _alpha_at(rec, k, px, dy)
-                    if alpha < 0.0:
-                        continue
-                    t_next = trans[p] * (1.0 - alpha)
-                    if t_next < T_MIN:
-                        done[p] = True
-                        active -= 1
-                        continue
-                    gx = -(rec[k, _CA] * dx + rec[k, _CB] * dy)  # d power / d mean2d
-                    gy = -(rec[k, _CB] * dx + rec[k, _CC] * dy)
-                    tp = trans[p]
-                    wt = alpha * tp
-                    for j in range(6):
-                        d_alpha = raw * (gx * tan[k, j] + gy * tan[k, 6 + j]) if raw <= ALPHA_MAX else 0.0
-                        d_w = d_alpha * tp + alpha * d_trans[p, j]
-                        d_acc[p, 0, j] += d_w * rec[k, _R]
-                        d_acc[p, 1, j] += d_w * rec[k, _G]
-                        d_acc[p, 2, j] += d_w * rec[k, _B]
-                        d_trans[p, j] = d_trans[p, j] * (1.0 - alpha) - tp * d_alpha
-                    acc[p, 0] += wt * rec[k, _R]
-                    acc[p, 1] += wt * rec[k, _G]
-                    acc[p, 2] += wt * rec[k, _B]
-                    trans[p] = t_next
-        for py in range(y0, y1):
-            for px in range(x0, x1):
-                p = (py - y0) * w + (px - x0)
-                for c in range(3):
-                    out_rgb[py, px, c] = acc[p, c]
-                    for j in range(6):
-                        out_jac[py, px, c, j] = d_acc[p, c, j]
-                out_t[py, px] = trans[p]
 
 
 def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor,
@@ -359,10 +319,12 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
     jac (H, W, 3, 6), all float64 tensors (no autograd).
     """
     rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
-    tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()
+    tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()  # (M, [dx_0..5, dy_0..5])
     tan = np.ascontiguousarray(tan[bins.ids])
     rgb = np.empty((height, width, 3))
+    depth = np.empty((height, width))
     trans = np.empty((height, width))
+    last = np.empty((height, width), np.int64)
     jac = np.empty((height, width, 3, 6))
-    _jvp_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, trans, jac)
+    _forward_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans, last, jac)
     return torch.from_numpy(rgb), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)
