@@ -56,6 +56,15 @@ def _footprint(rec, k, x0, x1, y0, y1):
 
 
 @numba.njit(cache=True, inline="always")
+def _tile_bounds(t, tiles_x, tile_size, width, height):
+    """Pixel range [x0, x1) x [y0, y1) of tile t."""
+    ty = t // tiles_x
+    x0 = (t - ty * tiles_x) * tile_size
+    y0 = ty * tile_size
+    return x0, min(width, x0 + tile_size), y0, min(height, y0 + tile_size)
+
+
+@numba.njit(cache=True, inline="always")
 def _alpha_at(rec, k, px, dy):
     """Alpha of entry k at pixel column px (dy = mean_y - row), by the shared rules; -1 where it is skipped.
 
@@ -85,12 +94,7 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
     n_dir = tan.shape[1] // 2
     n_tiles = ranges.shape[0] - 1
     for t in numba.prange(n_tiles):
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        x1 = min(width, x0 + tile_size)
-        y1 = min(height, y0 + tile_size)
+        x0, x1, y0, y1 = _tile_bounds(t, tiles_x, tile_size, width, height)
         w = x1 - x0
         n_pix = w * (y1 - y0)
         trans = np.ones(n_pix)
@@ -158,12 +162,7 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
     """
     n_tiles = ranges.shape[0] - 1
     for t in numba.prange(n_tiles):
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        x1 = min(width, x0 + tile_size)
-        y1 = min(height, y0 + tile_size)
+        x0, x1, y0, y1 = _tile_bounds(t, tiles_x, tile_size, width, height)
         w = x1 - x0
         n_pix = w * (y1 - y0)
         trans = np.empty(n_pix)
