@@ -36,8 +36,8 @@ def _load_run(run: Path) -> tuple[dict, np.ndarray, np.ndarray]:
     return meta, ts, poses
 
 
-def _image_names(meta: dict, ts: np.ndarray) -> list[str]:
-    return [f"frame_{i:06d}.png" for i in range(len(ts))]
+def _image_names(n: int) -> list[str]:
+    return [f"frame_{i:06d}.png" for i in range(n)]
 
 
 def _write_images(meta: dict, out_images: Path, n: int) -> bool:
@@ -53,9 +53,9 @@ def _write_images(meta: dict, out_images: Path, n: int) -> bool:
         log.warning("images not exported: the run's source is not readable here (%s)", exc)
         return False
     out_images.mkdir(parents=True, exist_ok=True)
-    for k in range(min(n, len(src))):
+    for k, name in enumerate(_image_names(min(n, len(src)))):
         rgb = (src[k].rgb * 255 + 0.5).astype(np.uint8)
-        cv2.imwrite(str(out_images / f"frame_{k:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(out_images / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     return True
 
 
@@ -75,7 +75,7 @@ def export_run(run: str | Path, fmt: str, out: str | Path, images: bool = True) 
             raise InputError(f"{run}: the run has no gaussians.ply")
         shutil.copyfile(run / "gaussians.ply", out)
     elif fmt == "colmap":
-        names = _image_names(meta, ts)
+        names = _image_names(len(ts))
         imgs = [ColmapImage(k + 1, names[k], 1, np.linalg.inv(poses_c2w[k])) for k in range(len(ts))]
         model = ColmapModel({1: colmap_camera_from_intrinsics(1, intr)}, imgs)
         if (run / "gaussians.ply").is_file():
@@ -86,7 +86,7 @@ def export_run(run: str | Path, fmt: str, out: str | Path, images: bool = True) 
         if images:
             _write_images(meta, out / "images", len(ts))
     else:  # nerfstudio
-        names = [f"images/{n}" for n in _image_names(meta, ts)]
+        names = [f"images/{n}" for n in _image_names(len(ts))]
         out.mkdir(parents=True, exist_ok=True)
         write_nerfstudio(out / "transforms.json", intr, names, poses_c2w)
         if images:

@@ -95,8 +95,10 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     status, error = "complete", None
     bar = _progress(len(source), progress)
     local = None
+    current = None
     try:
         for k, frame in enumerate(source):
+            current = frame.index
             t0 = time.perf_counter()
             rgb = torch.from_numpy(frame.rgb)
             depth = torch.from_numpy(frame.depth) if frame.depth is not None else None
@@ -129,7 +131,8 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
             bar.update(1)
             bar.set_postfix(frame=frame.index, ms=f"{row['ms']:.0f}", loss=f"{row['tracking_loss']:.4f}")
     except (RrtoError, ValueError, RuntimeError) as exc:
-        status, error = "failed", f"{type(exc).__name__}: {exc}"
+        where = f"at source frame {current}: " if current is not None else ""
+        status, error = "failed", f"{where}{type(exc).__name__}: {exc}"
     except KeyboardInterrupt:
         status, error = "interrupted", "KeyboardInterrupt"
     finally:

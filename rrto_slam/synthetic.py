@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from rrto_slam.camera import Intrinsics
+from rrto_slam.evaluation import path_length
 
 ROOM_HALF = np.array([3.0, 1.5, 3.0])  # half extents of the room box (m)
 STEP_M = 0.03  # nominal camera travel per frame (m)
@@ -188,10 +189,6 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
 
 def default_intrinsics(width: int, height: int) -> Intrinsics:
     return Intrinsics.from_fov(width, height, fov_deg=60.0)
-
-
-def path_length(poses_c2w: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(poses_c2w[:, :3, 3], axis=0), axis=1).sum())
 
 
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,

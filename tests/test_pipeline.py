@@ -117,3 +117,19 @@ def test_unwritable_out_is_a_clear_error(synth_smooth, tmp_path):
     blocker.write_text("")
     with pytest.raises(InputError, match="cannot write the run folder"):
         track_sequence(open_source(synth_smooth, max_frames=2), load_config("fast"), blocker / "run", progress=False)
+
+
+def test_a_frame_that_cannot_be_processed_keeps_what_was_tracked(tmp_path):
+    import cv2
+
+    from rrto_slam.errors import RrtoError
+    from rrto_slam.synthetic import write_sequence
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=4, width=40, height=30, seed=1, video=False)
+    cv2.imwrite(str(seq / "depth" / "000002.png"), np.zeros((30, 40), np.uint16))  # no valid depth at all
+    with pytest.raises(RrtoError, match="after 2 of 4 frames .*source frame 2"):
+        track_sequence(open_source(seq), load_config("fast"), tmp_path / "run", progress=False)
+    meta = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert meta["status"] == "failed" and meta["frames_tracked"] == 2
+    assert len(read_tum_trajectory(tmp_path / "run" / "trajectory.txt")[0]) == 2
