@@ -1,5 +1,5 @@
 # Default preset: the fast coarse-to-fine Levenberg-Marquardt tracker, with the depth term on for RGB-D input.
-variant: photometric
+# The variant is the default of `track` (rrto-graph); `--variant NAME` picks another row of DESIGN section 2.
 tracking:
   solver: gn
   lambda_depth: 10.0

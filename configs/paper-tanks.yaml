@@ -12,3 +12,5 @@ local:
   scale_factor: 1.0
 mapping:
   replay_iters: 20
+window:
+  adam_iters: 30  # N_joint

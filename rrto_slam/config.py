@@ -13,6 +13,7 @@ from typing import Any
 import yaml
 
 from rrto_slam.errors import InputError
+from rrto_slam.variants import VARIANTS
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -78,8 +79,43 @@ class MappingConfig:
 
 
 @dataclass
+class ReliabilityConfig:
+    """DESIGN section 1 steps 3 and 4: the cycle-consistency confidence and the gate of the warm start."""
+
+    theta0_deg: float = 5.0
+    eps: float = 1e-3
+    tau_c: float = 0.85
+
+
+@dataclass
+class WindowConfig:
+    """DESIGN section 1 step 6: photometric refinement of the last ``size`` poses, anchor and Gaussians frozen."""
+
+    size: int = 5  # |W|, stride 1: refined after every frame once at least two poses exist
+    lambda_cons: float = 0.1  # weight of the confidence-weighted consistency loss
+    adam_iters: int = 30  # N_joint for the adam solver (Tanks and Temples 30, CO3D 100)
+    lr: float = 1e-3  # adam step on each pose's se(3) update
+    pyramid: list[int] = field(default_factory=lambda: [2, 1])  # gn solver: downsampling of each level
+    gn_iters: list[int] = field(default_factory=lambda: [3, 2])  # gn solver: iteration cap per level
+
+
+@dataclass
+class GraphConfig:
+    """DESIGN section 1 step 6: the GTSAM fixed-lag smoother (lag = the window)."""
+
+    rounds: int = 2  # photometric refinement / factor solve alternations per frame
+    insert_threshold: float = 0.5  # c_k at or above this enters as a between factor, else a weak factor
+    # [rotation (rad) x3, translation (scene units) x3]; a tracked transition's sigmas are these / sqrt(c_k)
+    base_sigmas: list[float] = field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])
+    # the window refinement's result (anchor -> each pose) enters with these fixed sigmas
+    refine_sigmas: list[float] = field(default_factory=lambda: [0.002, 0.002, 0.002, 0.004, 0.004, 0.004])
+    weak_scale: float = 100.0  # a deliberately weak factor: base sigmas times this
+    huber: float | None = None  # Huber threshold (in sigmas) on between factors; null = Gaussian
+
+
+@dataclass
 class Config:
-    variant: str = "photometric"
+    variant: str = "rrto-graph"
     seed: int = 0
     device: str = "cpu"
     backend: str = "auto"
@@ -90,6 +126,9 @@ class Config:
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -149,7 +188,7 @@ def preset_path(name_or_path: str | Path) -> Path:
 
 def load_config(preset: str | Path | None = "default", overrides: list[str] | None = None,
                 variant: str | None = None) -> Config:
-    """Defaults, then the preset (following ``base:``), then a variant preset, then ``key=value`` overrides."""
+    """Defaults, then the preset (following ``base:``), then ``key=value`` overrides, then ``variant``."""
     cfg = Config()
     chain: list[Path] = []
     if preset is not None:
@@ -160,8 +199,6 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
             chain.append(p)
             data = _read_yaml(p)
             p = preset_path(data["base"]) if data.get("base") else None
-    if variant is not None:
-        chain.insert(0, preset_path(variant))
     for p in reversed(chain):
         for k, v in _read_yaml(p).items():
             if k != "base":
@@ -171,6 +208,10 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
             raise InputError(f"--set expects key=value, got {item!r}")
         k, v = item.split("=", 1)
         _apply(cfg, k.strip(), v.strip(), "--set")
+    if variant is not None:
+        cfg.variant = variant
+    if cfg.variant not in VARIANTS:
+        raise InputError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
     return cfg
 
 

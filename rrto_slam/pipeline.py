@@ -1,8 +1,11 @@
 """The progressive tracking loop (DESIGN section 1) and the run folder it writes.
 
-For each frame k > 0: track ``Delta_{k-1->k}`` against the frozen local model of frame k-1, commit
-``P_k = Delta P_{k-1}`` (world-to-camera), grow and replay-train the global model, and build frame k's local
-model for the next step. The stages are separate functions of their own modules; this file only sequences them.
+For each frame k > 0: warm-start (step 4), track ``Delta_hat_{k-1->k}`` against the frozen local model of frame k-1
+(step 2), build frame k's local model and track backwards against it for the confidence c_k (step 3), commit
+``P_k = Delta_hat P_{k-1}`` (world-to-camera) and grow / replay-train the global model (step 5), then refine the
+last |W| poses against the frozen global model, alternating with the fixed-lag smoother (step 6). Which of these
+run is the variant's business (:mod:`rrto_slam.variants`). The stages are functions of their own modules; this file
+only sequences them.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import json
 import platform
 import resource
 import time
+from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +24,10 @@ import numpy as np
 import torch
 
 from rrto_slam import __version__
+from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
+from rrto_slam.backend.reliability import cycle_confidence, motion_prior
+from rrto_slam.backend.window import refine_window
+from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
@@ -28,9 +37,13 @@ from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, writ
 from rrto_slam.geometry import invert
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.tracking import build_local_model, track_pose
+from rrto_slam.variants import get_variant
 
-FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "local_fit_iters",
-                 "local_psnr", "gaussians", "inserted", "ms"]
+Tensor = torch.Tensor
+
+FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "gate", "backward_iters", "c",
+                 "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters", "window_loss",
+                 "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 
 SENSOR_DEPTH_HELP = ("depth sources available: 'sensor' (TUM RGB-D, 7-Scenes, and the synthetic generator's "
                      "exact depth); monocular depth for plain videos and image folders is not available yet")
@@ -44,6 +57,8 @@ class RunResult:
     poses_c2w: np.ndarray
     gt_c2w: list[np.ndarray | None]
     rows: list[dict] = field(default_factory=list)
+    deltas: list[np.ndarray | None] = field(default_factory=list)  # tracked Delta_hat_{k-1->k} (world-to-camera)
+    confidences: list[float | None] = field(default_factory=list)  # c_k, where the variant computes it
     summary: dict = field(default_factory=dict)
 
 
@@ -86,50 +101,20 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     np.random.seed(cfg.seed)
     if out_dir is not None:
         _prepare_out(out_dir)
-    cam = source.intrinsics
-    backend = cfg.backend
-    gmap = GlobalMap(cam, cfg.mapping, backend, cfg.seed) if cfg.mapping.enabled else None
-    timings = {"local_model": 0.0, "tracking": 0.0, "mapping": 0.0}
-    timestamps, poses_w2c, gt, rows = [], [], [], []
+    tracker = Tracker(source.intrinsics, cfg, n_frames=len(source))
     t_start = time.perf_counter()
     status, error = "complete", None
     bar = _progress(len(source), progress)
-    local = None
     current = None
     try:
-        for k, frame in enumerate(source):
+        for frame in source:
             current = frame.index
-            t0 = time.perf_counter()
-            rgb = torch.from_numpy(frame.rgb)
-            depth = torch.from_numpy(frame.depth) if frame.depth is not None else None
-            row = {"index": frame.index, "timestamp": frame.timestamp}
-            if k == 0:
-                pose = torch.eye(4, dtype=torch.float64)
-                row.update(tracking_loss=0.0, iterations=0, converged=True)
-            else:
-                t = time.perf_counter()
-                init = torch.eye(4, dtype=torch.float64)  # the photometric variant: identity initialisation
-                res = track_pose(local.cloud, cam, rgb, depth, init, cfg.tracking, backend, local.median_depth)
-                timings["tracking"] += time.perf_counter() - t
-                pose = res.delta @ poses_w2c[-1]
-                row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged)
-            t = time.perf_counter()
-            inserted = gmap.add_frame(rgb, depth, pose.float()) if gmap is not None else 0
-            timings["mapping"] += time.perf_counter() - t
-            t = time.perf_counter()
-            if k + 1 < len(source):  # the last frame's local model would never be used
-                filled = torch.from_numpy(fill_invalid(frame.depth, valid_mask(frame.depth)))
-                local = build_local_model(rgb, filled, cam, cfg.local, backend)
-                row.update(local_fit_iters=local.iters, local_psnr=local.psnr)
-            timings["local_model"] += time.perf_counter() - t
-            row.update(gaussians=len(gmap) if gmap is not None else 0, inserted=inserted,
-                       ms=(time.perf_counter() - t0) * 1000)
-            timestamps.append(frame.timestamp)
-            poses_w2c.append(pose)
-            gt.append(frame.pose_c2w)
-            rows.append(row)
+            row = tracker.step(frame)
             bar.update(1)
-            bar.set_postfix(frame=frame.index, ms=f"{row['ms']:.0f}", loss=f"{row['tracking_loss']:.4f}")
+            postfix = {"frame": frame.index, "ms": f"{row['ms']:.0f}", "loss": f"{row['tracking_loss']:.4f}"}
+            if row.get("c") not in (None, ""):
+                postfix["c"] = f"{row['c']:.2f}"
+            bar.set_postfix(**postfix)
     except (RrtoError, ValueError, RuntimeError) as exc:
         where = f"at source frame {current}: " if current is not None else ""
         status, error = "failed", f"{where}{type(exc).__name__}: {exc}"
@@ -138,24 +123,185 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
-    poses_c2w = np.stack([invert(p).numpy() for p in poses_w2c]) if poses_w2c else np.zeros((0, 4, 4))
-    result = RunResult(np.array(timestamps), poses_c2w, gt, rows)
+    result = tracker.result()
+    n = len(result.timestamps)
     result.summary = {
         "status": status, "error": error, "variant": cfg.variant, "frames_total": len(source),
-        "frames_tracked": len(poses_w2c), "frames_failed": len(source) - len(poses_w2c),
-        "seconds_per_frame": elapsed / max(len(poses_w2c), 1), "seconds_total": elapsed,
-        "stage_seconds": timings, "peak_rss_mb": _peak_rss_mb(),
-        "gaussians": len(gmap) if gmap is not None else 0,
+        "frames_tracked": n, "frames_failed": len(source) - n,
+        "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
+        "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
+        "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
+        "transitions": tracker.counts(),
     }
     result.summary.update(evaluate_against_reference(result))
     if out_dir is not None:
-        write_run(out_dir, source, cfg, result, gmap)
+        write_run(out_dir, source, cfg, result, tracker.gmap)
     if status == "failed":
-        raise RrtoError(f"tracking stopped after {len(poses_w2c)} of {len(source)} frames ({error}); "
+        raise RrtoError(f"tracking stopped after {n} of {len(source)} frames ({error}); "
                         f"the frames tracked so far are in {out_dir}" if out_dir else error)
     if status == "interrupted":
         raise KeyboardInterrupt
     return result
+
+
+class Tracker:
+    """The per-frame state machine of DESIGN section 1; :meth:`step` processes one frame.
+
+    State: committed world-to-camera poses, the tracked transitions ``Delta_hat_{k-1->k}`` and their confidences,
+    the last |W| frames (for the window), the local model of the latest frame, the global model and the smoother.
+    """
+
+    def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None):
+        self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
+        self.backend = cfg.backend
+        self.n_frames = n_frames
+        self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
+        self.timings = {"local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
+                        "window": 0.0, "graph": 0.0}
+        self.timestamps: list[float] = []
+        self.poses: list[Tensor] = []  # world-to-camera, float64, as committed and refined
+        self.deltas: list[Tensor | None] = []  # tracked Delta_hat_{k-1->k}
+        self.confidences: list[float | None] = []
+        self.gt: list[np.ndarray | None] = []
+        self.rows: list[dict] = []
+        self.frames: deque = deque(maxlen=max(cfg.window.size, 2))  # (rgb, depth) of the latest frames
+        self.local = None
+        self.smoother = None
+        if self.variant.graph:
+            g = cfg.graph
+            noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
+            self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
+        self._counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
+                        "window_refinements": 0}
+
+    # -- one frame ------------------------------------------------------------------------------------------------
+    def step(self, frame) -> dict:
+        t0 = time.perf_counter()
+        k = len(self.poses)
+        rgb = torch.from_numpy(frame.rgb)
+        depth = torch.from_numpy(frame.depth) if frame.depth is not None else None
+        row: dict = {"index": frame.index, "timestamp": frame.timestamp}
+        delta = conf = None
+        if k == 0:
+            pose = torch.eye(4, dtype=torch.float64)
+            row.update(tracking_loss=0.0, iterations=0, converged=True)
+        else:
+            init, gate = self._warm_start()
+            row["gate"] = gate
+            with self._timed("tracking"):
+                res = track_pose(self.local.cloud, self.cam, rgb, depth, init, self.cfg.tracking, self.backend,
+                                 self.local.median_depth)
+            delta = res.delta
+            pose = delta @ self.poses[-1]
+            row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged)
+        prev_frame = self.frames[-1] if self.frames else None
+        need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
+        if need_local:  # the last frame's local model is only needed for its backward tracking
+            with self._timed("local_model"):
+                filled = torch.from_numpy(fill_invalid(frame.depth, valid_mask(frame.depth)))
+                self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend)
+            row.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
+        if k > 0 and self.variant.needs_confidence:
+            conf = self._confidence(delta, init, prev_frame, row)
+        with self._timed("mapping"):
+            inserted = self.gmap.add_frame(rgb, depth, pose.float()) if self.gmap is not None else 0
+        self.timestamps.append(frame.timestamp)
+        self.poses.append(pose)
+        self.deltas.append(delta)
+        self.confidences.append(conf)
+        self.gt.append(frame.pose_c2w)
+        self.frames.append((rgb, depth))
+        if self.smoother is not None:
+            self._add_to_graph(k, delta, conf, pose, row)
+        if k > 0 and self.variant.window and self.gmap is not None:
+            self._refine(row)
+        row.update(gaussians=len(self.gmap) if self.gmap is not None else 0, inserted=inserted,
+                   ms=(time.perf_counter() - t0) * 1000)
+        self.rows.append(row)
+        return row
+
+    def _warm_start(self) -> tuple[Tensor, str]:
+        """DESIGN step 4: the previous transition when the variant uses a prior (and, gated, it was reliable)."""
+        prev = self.deltas[-1] if self.deltas else None
+        if not self.variant.motion_prior or prev is None:
+            return torch.eye(4, dtype=torch.float64), "identity"
+        init, used = motion_prior(prev.numpy(), self.confidences[-1], self.cfg.reliability.tau_c,
+                                  gated=self.variant.gate)
+        self._counts["warm_started" if used else "fell_back"] += 1
+        return torch.from_numpy(init), "prior" if used else "fallback"
+
+    def _confidence(self, delta: Tensor, init: Tensor, prev_frame, row: dict) -> float:
+        """DESIGN step 3: track frame k-1 against frame k's own local model, independently of the forward solve
+        (it starts from the inverse of the forward solve's start, not from the forward result)."""
+        prev_rgb, prev_depth = prev_frame
+        with self._timed("backward_tracking"):
+            back = track_pose(self.local.cloud, self.cam, prev_rgb, prev_depth, invert(init), self.cfg.tracking,
+                              self.backend, self.local.median_depth)
+        rel = self.cfg.reliability
+        cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
+        row.update(c=cc.c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
+        return cc.c
+
+    def _add_to_graph(self, k: int, delta, conf, pose: Tensor, row: dict) -> None:
+        with self._timed("graph"):
+            if k == 0:
+                self.smoother.add_first(0, pose.numpy())
+                return
+            confident = self.smoother.add_transition(k - 1, k, delta.numpy(), conf, pose.numpy())
+            row["factor"] = "between" if confident else "weak"
+            self._counts["between_factors" if confident else "weak_factors"] += 1
+
+    def _refine(self, row: dict) -> None:
+        """DESIGN step 6 over the last |W| poses: photometric refinement, alternating with the factor solve."""
+        k = len(self.poses) - 1
+        s = max(0, k - self.cfg.window.size + 1)
+        frames = list(self.frames)[-(k - s + 1):]
+        weights = None
+        if self.variant.consistency == "uniform":
+            weights = [1.0] * (k - s)
+        elif self.variant.consistency == "confidence":
+            weights = [float(c) for c in self.confidences[s + 1:]]
+        rounds = self.cfg.graph.rounds if self.smoother is not None else 1
+        iters = 0
+        for _ in range(rounds):
+            with self._timed("window"):
+                res = refine_window(self.gmap.cloud, self.cam, [f[0] for f in frames], [f[1] for f in frames],
+                                    self.poses[s:], self.deltas[s + 1:], weights, self.cfg.window,
+                                    self.cfg.tracking, self.backend, self.local.median_depth,
+                                    self.cfg.reliability.eps)
+            iters += res.iters
+            self.poses[s + 1:] = res.poses[1:]
+            if self.smoother is not None:
+                with self._timed("graph"):
+                    self.smoother.set_window(s, {s + j: p.numpy() for j, p in enumerate(res.poses)},
+                                             self.cfg.graph.refine_sigmas)
+                    for i, p in self.smoother.solve().items():
+                        if s <= i <= k:
+                            self.poses[i] = torch.from_numpy(p)
+        self._counts["window_refinements"] += 1
+        row.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
+
+    # -- bookkeeping ----------------------------------------------------------------------------------------------
+    @contextmanager
+    def _timed(self, stage: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[stage] += time.perf_counter() - t
+
+    def counts(self) -> dict:
+        out = dict(self._counts)
+        if self.smoother is not None:
+            out["weak_factors"] = self.smoother.weak_factors
+            out["between_factors"] = self.smoother.between_factors
+        return out
+
+    def result(self) -> RunResult:
+        poses_c2w = np.stack([invert(p).numpy() for p in self.poses]) if self.poses else np.zeros((0, 4, 4))
+        deltas = [d.numpy() if d is not None else None for d in self.deltas]
+        return RunResult(np.array(self.timestamps), poses_c2w, list(self.gt), list(self.rows), deltas=deltas,
+                         confidences=list(self.confidences))
 
 
 def evaluate_against_reference(result: RunResult) -> dict:

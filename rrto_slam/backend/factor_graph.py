@@ -62,6 +62,8 @@ class PoseSmoother:
         self._values = gtsam.Values()
         self._stamps: dict[int, float] = {}
         self._known: set[int] = set()
+        self._window_factors: list = []  # the latest window refinement's factors, already in the smoother
+        self._staged_window: list = []
 
     # -- building ----------------------------------------------------------------------------------------------
     def add_first(self, k: int, world_to_camera: np.ndarray) -> None:
@@ -90,6 +92,18 @@ class PoseSmoother:
         measured = _pose(np.linalg.inv(delta))
         self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), measured, self.noise.sigmas(sigmas)))
 
+    def set_window(self, anchor: int, world_to_camera: dict[int, np.ndarray], sigmas) -> None:
+        """The photometric window refinement's result: ``Delta_{anchor->i}`` for every other pose of the window,
+        with fixed ``sigmas``. It replaces the previous refinement's factors at the next :meth:`solve`, so a
+        window re-measured every round and every frame is counted once, not once per refinement.
+        """
+        p_s = world_to_camera[anchor]
+        noise = self.noise.sigmas(sigmas)
+        self._staged_window = [
+            gtsam.BetweenFactorPose3(key(anchor), key(i), _pose(p_s @ np.linalg.inv(p_i)), noise)
+            for i, p_i in sorted(world_to_camera.items()) if i != anchor
+        ]
+
     def _add_pose(self, k: int, world_to_camera: np.ndarray) -> None:
         if k in self._known:
             raise ValueError(f"pose {k} was already added")
@@ -103,10 +117,32 @@ class PoseSmoother:
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         for kk, t in self._stamps.items():
             stamps[kk] = t
-        self.smoother.update(self._graph, self._values, stamps)
+        remove: list[int] = []
+        if self._staged_window:
+            remove = self._factor_indices(self._window_factors)  # those not marginalised away meanwhile
+            for f in self._staged_window:
+                self._graph.add(f)
+            self._window_factors, self._staged_window = self._staged_window, []
+        self.smoother.update(self._graph, self._values, stamps, remove)
         self._graph, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         est = self.smoother.calculateEstimate()
         return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()}
+
+
+    def _factor_indices(self, factors: list) -> list[int]:
+        graph = self.smoother.getFactors()
+        found = []
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is not None and any(f.equals(g, 1e-12) for g in factors):
+                found.append(i)
+        return found
+
+    @property
+    def size(self) -> int:
+        """Factors held by the smoother (marginals included)."""
+        graph = self.smoother.getFactors()
+        return sum(graph.at(i) is not None for i in range(graph.size()))
 
 
 def _pose(matrix: np.ndarray) -> gtsam.Pose3:

@@ -109,7 +109,7 @@ def _pool(img: Tensor, factor: int) -> Tensor:
     return x if img.dim() == 3 else x[..., 0]
 
 
-class _Level:
+class AlignmentLevel:
     """One pyramid level. The model is always rendered at full resolution; render and target are then
     area-averaged by the same factor, so a coarse level is a low-passed version of the same cost (rendering the
     splats directly at low resolution would point-sample them and keep the basin of convergence narrow)."""
@@ -235,14 +235,19 @@ class _Level:
         return float(c) / n_col, w
 
 
+def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
+    """Finite-difference steps [omega x3, v x3] of the Jacobians; translation relative to the scene depth."""
+    return torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
+                        dtype=torch.float64)
+
+
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth) -> TrackResult:
     delta = init.double()
-    steps = torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
-                         dtype=torch.float64)
+    steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
     for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
-        level = _Level(model, camera, rgb, depth, factor, cfg, backend)
+        level = AlignmentLevel(model, camera, rgb, depth, factor, cfg, backend)
         r, mask, jac = level.linearize(delta, steps)
         cost, w = level.cost(r, mask)
         lam = cfg.lm_lambda

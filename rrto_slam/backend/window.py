@@ -1,0 +1,219 @@
+"""Retrospective window refinement with frozen geometry (DESIGN section 1, step 6, photometric part).
+
+The poses ``P_s .. P_e`` of the last |W| frames are refined against the frozen global Gaussian model; the anchor
+``P_s`` is fixed and no Gaussian parameter changes (gradients flow only into the poses). The loss is
+
+    L_window = mean_{i in W} L_photo(R(G, P_i), I_i) + lambda_cons * L_cons,
+    L_cons   = sum_i c_i (L_R^i + L_t^i) / max(sum_i c_i, eps),
+    L_R^i    = mean((R_pred R_hat^T - I)^2),   L_t^i = SmoothL1(t_pred / s_i, t_hat / s_i),   s_i = max(|t_hat|, eps),
+
+where ``(R_pred, t_pred)`` is the relative pose ``P_i P_{i-1}^{-1}`` the window currently implies and
+``(R_hat, t_hat)`` the tracked ``Delta_hat_{i-1->i}``. With the ``adam`` solver ``L_photo`` is the paper's
+``(1 - l) L1 + l (1 - SSIM)`` and Adam runs ``N_joint`` steps; with ``gn`` it is the tracker's robust colour (+ depth)
+cost and Levenberg-Marquardt solves for all free poses jointly: the photometric blocks of the normal equations are
+per pose (their Jacobians come from the tracker's :class:`AlignmentLevel`), the consistency loss couples neighbours
+and enters through its exact gradient and Hessian (autograd, projected to positive semi-definite).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rrto_slam.camera import Intrinsics
+from rrto_slam.config import TrackingConfig, WindowConfig
+from rrto_slam.geometry import invert, se3_exp
+from rrto_slam.losses import depth_l1, photometric_loss
+from rrto_slam.render import GaussianCloud, render
+from rrto_slam.tracking.pose import AlignmentLevel, fd_steps
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class WindowResult:
+    """Refined world-to-camera poses of the window (anchor first, unchanged), iterations run, loss before/after."""
+
+    poses: list[Tensor]
+    iters: int
+    loss_before: float
+    loss_after: float
+
+
+def consistency_loss(poses: Tensor, measured: Tensor, weights: Tensor, eps: float = 1e-3) -> Tensor:
+    """``L_cons`` of the window.
+
+    Args:
+        poses: (n + 1, 4, 4) world-to-camera poses, anchor first.
+        measured: (n, 4, 4) tracked ``Delta_hat_{i-1->i}`` for i = 1..n.
+        weights: (n,) the c_i (ones for the uniform variants).
+    """
+    rel = poses[1:] @ invert(poses[:-1])
+    r_pred, t_pred = rel[:, :3, :3], rel[:, :3, 3]
+    r_hat, t_hat = measured[:, :3, :3], measured[:, :3, 3]
+    eye = torch.eye(3, dtype=poses.dtype)
+    l_r = ((r_pred @ r_hat.transpose(-1, -2) - eye) ** 2).mean((-1, -2))
+    s = torch.linalg.norm(t_hat, dim=-1).clamp_min(eps)[:, None]
+    l_t = F.smooth_l1_loss(t_pred / s, t_hat / s, reduction="none").mean(-1)
+    return (weights * (l_r + l_t)).sum() / weights.sum().clamp_min(eps)
+
+
+def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor], depths: list[Tensor | None],
+                  poses: list[Tensor], measured: list[Tensor], weights: list[float] | None, cfg: WindowConfig,
+                  tracking: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
+                  eps: float = 1e-3) -> WindowResult:
+    """Refine ``poses[1:]`` of a window against the frozen ``cloud``; ``poses[0]`` is the anchor.
+
+    Args:
+        images / depths: frames of the window, in window order (depth ``None`` or 0 where invalid).
+        poses: world-to-camera (4, 4) poses, anchor first.
+        measured: the tracked ``Delta_hat_{i-1->i}`` for i = 1..n (len(poses) - 1 of them).
+        weights: c_i for the consistency loss, or ``None`` for the photometric-only variant (no consistency term).
+    """
+    n = len(poses) - 1
+    poses = [p.detach().double() for p in poses]
+    if n < 1:
+        return WindowResult(poses, 0, 0.0, 0.0)
+    frozen = cloud.detach()
+    meas = torch.stack([m.detach().double() for m in measured])
+    lam_cons = cfg.lambda_cons if weights is not None else 0.0
+    w = torch.tensor(weights if weights is not None else [1.0] * n, dtype=torch.float64)
+    if tracking.solver == "adam":
+        return _refine_adam(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend, eps)
+    if tracking.solver == "gn":
+        return _refine_gn(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend,
+                          median_depth, eps)
+    raise ValueError(f"unknown tracking solver {tracking.solver!r} (choose 'gn' or 'adam')")
+
+
+# -- adam (the paper's protocol) ------------------------------------------------------------------------------------
+
+
+def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps):
+    n = len(poses) - 1
+    base = torch.stack(poses)
+    xi = torch.zeros(n, 6, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([xi], lr=cfg.lr)
+
+    def loss_at(xi_):
+        cur = torch.cat([base[:1], se3_exp(xi_) @ base[1:]])
+        photo = 0.0
+        for i in range(1, n + 1):
+            out = render(cloud, camera, cur[i].to(images[i].dtype), backend=backend)
+            term = photometric_loss(out.rgb, images[i], tracking.lambda_ssim)
+            if tracking.lambda_depth > 0 and depths[i] is not None:
+                valid = (depths[i] > 0) & (out.alpha > tracking.min_alpha)
+                term = term + tracking.lambda_depth * depth_l1(out.expected_depth(), depths[i], valid)
+            photo = photo + term
+        # the anchor's photometric term is constant; it still counts in the mean over |W|
+        total = photo / (n + 1)
+        if lam_cons > 0:
+            total = total + lam_cons * consistency_loss(cur, meas, w, eps)
+        return total
+
+    before = None
+    for _ in range(cfg.adam_iters):
+        opt.zero_grad(set_to_none=True)
+        loss = loss_at(xi)
+        before = float(loss) if before is None else before
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(loss_at(xi))
+        refined = [poses[0]] + list(se3_exp(xi.detach()) @ base[1:])
+    return WindowResult(refined, cfg.adam_iters, before if before is not None else after, after)
+
+
+# -- joint Levenberg-Marquardt --------------------------------------------------------------------------------------
+
+
+class _Consistency:
+    """``lambda_cons * L_cons`` as a function of the stacked left updates of the free poses, with its exact
+    gradient and (PSD-projected) Hessian."""
+
+    def __init__(self, meas: Tensor, w: Tensor, lam: float, eps: float):
+        self.meas, self.w, self.lam, self.eps = meas, w, lam, eps
+
+    def value(self, poses: list[Tensor]) -> float:
+        if self.lam == 0:
+            return 0.0
+        return self.lam * float(consistency_loss(torch.stack(poses), self.meas, self.w, self.eps))
+
+    def derivatives(self, poses: list[Tensor]) -> tuple[Tensor, Tensor]:
+        n = len(poses) - 1
+        if self.lam == 0:
+            return torch.zeros(6 * n, dtype=torch.float64), torch.zeros(6 * n, 6 * n, dtype=torch.float64)
+        base = torch.stack(poses)
+
+        def f(x):
+            cur = torch.cat([base[:1], se3_exp(x.reshape(n, 6)) @ base[1:]])
+            return self.lam * consistency_loss(cur, self.meas, self.w, self.eps)
+
+        x0 = torch.zeros(6 * n, dtype=torch.float64)
+        grad = torch.autograd.functional.jacobian(f, x0)
+        hess = torch.autograd.functional.hessian(f, x0)
+        evals, evecs = torch.linalg.eigh(0.5 * (hess + hess.T))
+        return grad, (evecs * evals.clamp_min(0.0)) @ evecs.T
+
+
+def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend,
+               median_depth, eps):
+    n = len(poses) - 1
+    steps = fd_steps(tracking, median_depth)
+    cons = _Consistency(meas, w, lam_cons, eps)
+    iters = 0
+    before = None
+    total = 0.0
+    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+        levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, tracking, backend)
+                  for i in range(1, n + 1)]
+        lin = _linearize(levels, poses, steps, n)
+        total = lin["photo"] + cons.value(poses)
+        before = total if before is None else before
+        lam = tracking.lm_lambda
+        for _ in range(cap):
+            iters += 1
+            g_c, h_c = cons.derivatives(poses)
+            hess = torch.block_diag(*lin["hess"]) + h_c
+            grad = torch.cat(lin["grad"]) + g_c
+            improved = False
+            for _attempt in range(4):
+                a = hess + lam * torch.diag(torch.diag(hess).clamp_min(1e-12))
+                try:
+                    step = -torch.linalg.solve(a, grad).reshape(n, 6)
+                except RuntimeError:
+                    lam *= 10
+                    continue
+                cand = [poses[0]] + [se3_exp(step[i - 1]) @ poses[i] for i in range(1, n + 1)]
+                photo_c = sum(lvl.cost(lvl.residuals(cand[i + 1], lin["mask"][i])[0], lin["mask"][i])[0]
+                              for i, lvl in enumerate(levels)) / (n + 1)
+                total_c = photo_c + cons.value(cand)
+                if np.isfinite(total_c) and total_c < total:
+                    poses, total = cand, total_c
+                    lam = max(lam / 3, 1e-7)
+                    improved = True
+                    break
+                lam *= 4
+            if not improved or float(step.norm()) < tracking.tol:
+                break
+            lin = _linearize(levels, poses, steps, n)
+            total = lin["photo"] + cons.value(poses)
+    return WindowResult(poses, iters, before if before is not None else total, total)
+
+
+def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int) -> dict:
+    """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks."""
+    out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
+    for i, lvl in enumerate(levels):
+        r, mask, jac = lvl.linearize(poses[i + 1], steps)
+        cost, wts = lvl.cost(r, mask)
+        n_col = mask[0].numel() * 3
+        jw = jac * wts[:, None]
+        out["photo"] += cost / (n + 1)
+        out["grad"].append(jw.T @ r / (n_col * (n + 1)))
+        out["hess"].append(jac.T @ jw / (n_col * (n + 1)))
+        out["mask"].append(mask)
+    return out
