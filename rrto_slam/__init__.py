@@ -1,4 +1,21 @@
 """rrto-slam: COLMAP-free camera tracking and 3D Gaussian Splatting with reliability-regulated trajectory
 optimisation and a GTSAM fixed-lag backend."""
 
+import os as _os
+
 __version__ = "0.1.0"
+
+
+def _limit_torch_threads() -> None:
+    """One PyTorch intra-op thread unless ``RRTO_SLAM_TORCH_THREADS`` says otherwise.
+
+    The tensors here are small (tens of thousands of Gaussians), and the per-pixel work runs in the Numba
+    kernels' own threads. With two intra-op threads on two busy cores, projecting 20,000 Gaussians took 248 ms
+    instead of 5.5 ms (tools/bench_render.py reports the thread count it ran with).
+    """
+    import torch
+
+    torch.set_num_threads(int(_os.environ.get("RRTO_SLAM_TORCH_THREADS", "1")))
+
+
+_limit_torch_threads()

@@ -66,7 +66,10 @@ class MappingConfig:
     recent_fraction: float = 0.7  # replay frames drawn from the recent half of the sequence (CF-3DGS)
     insert_alpha: float = 0.5  # pixels rendered with less alpha than this get new Gaussians
     insert_depth_ratio: float = 0.1  # ... or whose rendered depth is off by more than this fraction
-    lr_means: float = 1e-4  # scaled by the scene extent
+    # Gaussian centres come from measured depth and stay put by default: Adam's first steps move every centre by
+    # about its learning rate whatever the gradient, which blurs the geometry the window refinement aligns to
+    # (on synthetic data, 1e-4 x extent turned window refinement from helping to hurting)
+    lr_means: float = 0.0  # scaled by the scene extent
     lr_color: float = 0.0025
     lr_opacity: float = 0.05
     lr_scale: float = 0.005

@@ -1,30 +1,130 @@
-"""Trajectory metrics against a reference (DESIGN section 6)."""
+"""Trajectory metrics against a reference (DESIGN section 6).
+
+Conventions follow evo (Grupp, "evo: Python package for the evaluation of odometry and SLAM"): poses are
+camera-to-world; association by nearest timestamp within ``max_diff`` seconds, starting from the trajectory with
+fewer poses; ATE is the RMSE of the translation part of ``ref_i^-1 est_i`` after Umeyama alignment of the
+positions (SE(3) or Sim(3)); RPE compares ``(ref_i^-1 ref_j)^-1 (est_i^-1 est_j)`` for pairs ``delta`` frames apart.
+The paper protocol is CF-3DGS's: both trajectories centred and scaled to unit norm, Sim(3)-aligned, ATE (RMSE),
+RPE over consecutive frames as means, translation x100 and rotation in degrees.
+"""
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
 import numpy as np
 
+from rrto_slam.file_interface import associate
 from rrto_slam.geometry import umeyama
 
+ALIGNMENTS = ("se3", "sim3", "none")
 
-def align_positions(est: np.ndarray, ref: np.ndarray, mode: str = "sim3") -> np.ndarray:
-    """``est`` (N, 3) positions aligned to ``ref`` (N, 3) by Umeyama: 'sim3', 'se3' or 'none'."""
+
+@dataclass
+class TrajectoryMetrics:
+    """What ``rrto-slam eval`` reports (metres and degrees; ``paper_*`` in the paper's normalised units)."""
+
+    ate_rmse: float
+    rpe_trans_rmse: float
+    rpe_rot_rmse_deg: float
+    paper_ate: float
+    paper_rpe_t: float
+    paper_rpe_r: float
+    pairs: int
+    align: str
+    delta: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def associate_trajectories(ts_est, est_c2w, ts_ref, ref_c2w, max_diff: float = 0.01):
+    """Matched ``(est (M, 4, 4), ref (M, 4, 4))`` by nearest timestamp within ``max_diff`` (evo's rule: each pose of
+    the shorter trajectory takes its nearest partner in the longer one)."""
+    ts_est, ts_ref = np.asarray(ts_est, np.float64), np.asarray(ts_ref, np.float64)
+    est_c2w, ref_c2w = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
+    if len(ts_ref) > len(ts_est):
+        idx = associate(ts_est, ts_ref, max_diff)
+        keep = idx >= 0
+        return est_c2w[keep], ref_c2w[idx[keep]]
+    idx = associate(ts_ref, ts_est, max_diff)
+    keep = idx >= 0
+    return est_c2w[idx[keep]], ref_c2w[keep]
+
+
+def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3") -> np.ndarray:
+    """``est`` poses moved (and for 'sim3' scaled) onto ``ref`` by Umeyama on the positions."""
+    if mode not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {mode!r}; choose one of {', '.join(ALIGNMENTS)}")
+    est = np.array(est_c2w, np.float64)
     if mode == "none":
         return est
-    s, r, t = umeyama(est, ref, with_scale=(mode == "sim3"))
-    return s * est @ r.T + t
+    s, r, t = umeyama(est[:, :3, 3], np.asarray(ref_c2w)[:, :3, 3], with_scale=(mode == "sim3"))
+    est[:, :3, 3] = s * est[:, :3, 3] @ r.T + t
+    est[:, :3, :3] = r @ est[:, :3, :3]
+    return est
+
+
+def rotation_angle(rot: np.ndarray) -> np.ndarray:
+    """Angle (radians) of rotation matrices (..., 3, 3), from the skew part and the trace (accurate near 0 and
+    pi alike, unlike arccos of the trace alone)."""
+    rot = np.asarray(rot, np.float64)
+    skew = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                     rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    sin_t = 0.5 * np.linalg.norm(skew, axis=-1)
+    cos_t = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return np.arctan2(sin_t, cos_t)
+
+
+def relative_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair (i, i + delta): translation error (scene units) and rotation error (degrees) of the relative pose."""
+    est, ref = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
+    if delta < 1:
+        raise ValueError(f"RPE delta must be at least 1, got {delta}")
+    if len(est) <= delta:
+        raise ValueError(f"RPE with delta {delta} needs more than {delta} matched poses")
+    rel_est = np.linalg.inv(est[:-delta]) @ est[delta:]
+    rel_ref = np.linalg.inv(ref[:-delta]) @ ref[delta:]
+    e = np.linalg.inv(rel_ref) @ rel_est
+    return np.linalg.norm(e[:, :3, 3], axis=-1), np.degrees(rotation_angle(e[:, :3, :3]))
+
+
+def paper_metrics(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> tuple[float, float, float]:
+    """CF-3DGS's protocol: ``(ATE, RPE_t x 100, RPE_r in degrees)`` on centred, unit-norm, Sim(3)-aligned paths."""
+    est, ref = np.array(est_c2w, np.float64), np.array(ref_c2w, np.float64)
+    for poses in (est, ref):
+        poses[:, :3, 3] -= poses[:, :3, 3].mean(0)
+        norm = np.linalg.norm(poses[:, :3, 3])
+        if norm > 0:
+            poses[:, :3, 3] /= norm
+    est = align_trajectory(est, ref, "sim3")
+    ate = float(np.sqrt(((est[:, :3, 3] - ref[:, :3, 3]) ** 2).sum(1).mean()))
+    t_err, r_err = relative_errors(est, ref, 1)
+    return ate, 100.0 * float(t_err.mean()), float(r_err.mean())
+
+
+def evaluate_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3",
+                        delta: int = 1) -> TrajectoryMetrics:
+    """All trajectory metrics for matched camera-to-world poses (N, 4, 4)."""
+    est, ref = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
+    if len(est) != len(ref):
+        raise ValueError(f"{len(est)} estimated and {len(ref)} reference poses: associate them first")
+    if len(est) < 3:
+        raise ValueError(f"trajectory metrics need at least 3 matched poses, got {len(est)}")
+    aligned = align_trajectory(est, ref, align)
+    ate = float(np.sqrt(((aligned[:, :3, 3] - ref[:, :3, 3]) ** 2).sum(1).mean()))
+    t_err, r_err = relative_errors(aligned, ref, delta)
+    paper = paper_metrics(est, ref)
+    return TrajectoryMetrics(ate, float(np.sqrt((t_err**2).mean())), float(np.sqrt((r_err**2).mean())), *paper,
+                             pairs=len(est), align=align, delta=delta)
 
 
 def ate_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3") -> float:
-    """Absolute trajectory error (RMSE of camera-centre distances, metres) after alignment, evo's convention.
-
-    Args: camera-to-world poses (N, 4, 4) of matched frames.
-    """
-    est, ref = np.asarray(est_c2w)[:, :3, 3], np.asarray(ref_c2w)[:, :3, 3]
-    if len(est) < 3:
+    """Absolute trajectory error (RMSE of camera-centre distances) after alignment; poses (N, 4, 4) matched."""
+    if len(est_c2w) < 3:
         raise ValueError("ATE needs at least 3 matched poses")
-    diff = align_positions(est, ref, align) - ref
-    return float(np.sqrt((diff**2).sum(1).mean()))
+    aligned = align_trajectory(est_c2w, ref_c2w, align)
+    return float(np.sqrt(((aligned[:, :3, 3] - np.asarray(ref_c2w)[:, :3, 3]) ** 2).sum(1).mean()))
 
 
 def path_length(c2w: np.ndarray) -> float:
@@ -32,18 +132,49 @@ def path_length(c2w: np.ndarray) -> float:
 
 
 def rpe_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[float, float]:
-    """Relative pose error over pairs ``delta`` frames apart: RMSE of translation (metres) and rotation (degrees).
+    """RMSE of the relative pose error over pairs ``delta`` frames apart: translation and rotation (degrees)."""
+    t_err, r_err = relative_errors(est_c2w, ref_c2w, delta)
+    return float(np.sqrt((t_err**2).mean())), float(np.sqrt((r_err**2).mean()))
 
-    Per pair: ``E = (R_i^-1 R_j)^-1 (E_i^-1 E_j)`` with R reference and E estimate camera-to-world poses.
+
+def transition_errors(deltas_w2c: list, ref_c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Error of each tracked transition ``Delta_hat_{k-1->k}`` (world-to-camera) against the reference motion.
+
+    Returns translation errors (scene units) and rotation errors (degrees) for k = 1..N-1; entries whose delta is
+    ``None`` are NaN.
     """
-    est, ref = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
-    if len(est) <= delta:
-        raise ValueError(f"RPE with delta {delta} needs more than {delta} matched poses")
-    t_err, r_err = [], []
-    for i in range(len(est) - delta):
-        j = i + delta
-        e = np.linalg.inv(np.linalg.inv(ref[i]) @ ref[j]) @ (np.linalg.inv(est[i]) @ est[j])
-        t_err.append(np.linalg.norm(e[:3, 3]))
-        cos = np.clip((np.trace(e[:3, :3]) - 1) / 2, -1.0, 1.0)
-        r_err.append(np.degrees(np.arccos(cos)))
-    return float(np.sqrt(np.mean(np.square(t_err)))), float(np.sqrt(np.mean(np.square(r_err))))
+    ref = np.asarray(ref_c2w, np.float64)
+    t_err, r_err = np.full(len(ref) - 1, np.nan), np.full(len(ref) - 1, np.nan)
+    for k in range(1, len(ref)):
+        d = deltas_w2c[k]
+        if d is None:
+            continue
+        true = np.linalg.inv(ref[k]) @ ref[k - 1]  # Delta_{k-1->k} = P_k P_{k-1}^{-1}, P = c2w^{-1}
+        e = np.linalg.inv(true) @ np.asarray(d, np.float64)
+        t_err[k - 1] = np.linalg.norm(e[:3, 3])
+        r_err[k - 1] = np.degrees(rotation_angle(e[:3, :3]))
+    return t_err, r_err
+
+
+def spearman(a, b) -> float:
+    """Spearman rank correlation (ties get their average rank); NaN pairs are dropped."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    keep = np.isfinite(a) & np.isfinite(b)
+    a, b = a[keep], b[keep]
+    if len(a) < 3:
+        return float("nan")
+    ra, rb = _ranks(a), _ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = np.sqrt((ra**2).sum() * (rb**2).sum())
+    return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(len(x), dtype=np.float64)
+    for v in np.unique(x):  # average rank over ties
+        tie = x == v
+        if tie.sum() > 1:
+            ranks[tie] = ranks[tie].mean()
+    return ranks

@@ -32,7 +32,7 @@ from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import InputError, RrtoError
-from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse
+from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert
 from rrto_slam.mapping.global_map import GlobalMap
@@ -204,7 +204,10 @@ class Tracker:
         if k > 0 and self.variant.needs_confidence:
             conf = self._confidence(delta, init, prev_frame, row)
         with self._timed("mapping"):
-            inserted = self.gmap.add_frame(rgb, depth, pose.float()) if self.gmap is not None else 0
+            inserted = 0
+            if self.gmap is not None:
+                local = self.local.cloud if need_local else None  # frame k's own fitted local model
+                inserted = self.gmap.add_frame(rgb, depth, pose.float(), local)
         self.timestamps.append(frame.timestamp)
         self.poses.append(pose)
         self.deltas.append(delta)
@@ -305,7 +308,8 @@ class Tracker:
 
 
 def evaluate_against_reference(result: RunResult) -> dict:
-    """ATE (Sim(3)-aligned, metres) and path length when the source carries reference poses."""
+    """ATE (Sim(3)-aligned, metres), RPE and path length when the source carries reference poses; where the
+    variant computes c_k, the Spearman correlation of c_k with the error of its tracked transition."""
     pairs = [(e, g) for e, g in zip(result.poses_c2w, result.gt_c2w) if g is not None]
     if len(pairs) < 3:
         return {}
@@ -313,8 +317,18 @@ def evaluate_against_reference(result: RunResult) -> dict:
     ate = ate_rmse(est, ref, "sim3")
     length = path_length(ref)
     rpe_t, rpe_r = rpe_rmse(est, ref, 1)
-    return {"ate_rmse_sim3_m": ate, "rpe_trans_rmse_m": rpe_t, "rpe_rot_rmse_deg": rpe_r,
-            "reference_path_length_m": length, "ate_percent_of_path": 100 * ate / length if length > 0 else None}
+    out = {"ate_rmse_sim3_m": ate, "rpe_trans_rmse_m": rpe_t, "rpe_rot_rmse_deg": rpe_r,
+           "reference_path_length_m": length, "ate_percent_of_path": 100 * ate / length if length > 0 else None}
+    if len(pairs) == len(result.poses_c2w) and any(c is not None for c in result.confidences):
+        t_err, r_err = transition_errors(result.deltas, ref)
+        conf = np.array([np.nan if c is None else c for c in result.confidences[1:]])
+        out["confidence_spearman_trans"] = _finite_or_none(spearman(conf, t_err))
+        out["confidence_spearman_rot"] = _finite_or_none(spearman(conf, r_err))
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if np.isfinite(x) else None
 
 
 def _prepare_out(out_dir: Path) -> None:

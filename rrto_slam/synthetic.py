@@ -147,8 +147,9 @@ def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
 def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     """(N, 4, 4) camera-to-world poses: about ``STEP_M`` of travel and 1 degree of turn per frame.
 
-    ``smooth``: a slow Lissajous drift with a gently swinging gaze. ``jerky``: the same speed, but the travel
-    direction and the gaze swing change abruptly every 4-8 frames (what a gated motion prior must survive).
+    ``smooth``: a slow Lissajous drift with a gently swinging gaze. ``jerky``: the same speed, but every 4-8 frames
+    the camera jolts (for one frame it stops and its gaze jumps by 4-8 degrees, as a hand-held camera shakes) and
+    then travels on in a new direction with a new swing: what a gated motion prior must survive.
     """
     if motion not in ("smooth", "jerky"):
         raise ValueError(f"motion must be 'smooth' or 'jerky', got {motion!r}")
@@ -170,7 +171,7 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
         vel = np.array([1.0, 0.0, 0.3])
         yaw_rate = 0.0
         p = pos.copy()
-        a = yaw
+        a, pitch = yaw, 0.05
         next_change = 0
         for k in range(n_frames):
             if k == next_change:
@@ -178,12 +179,17 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
                 vel = d / np.linalg.norm(d)
                 yaw_rate = rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 1.5) * np.pi / 180
                 next_change = k + int(rng.integers(4, 9))
+                if k > 0:  # the jolt: no travel, an abrupt turn of the gaze
+                    a += rng.choice([-1.0, 1.0]) * np.radians(rng.uniform(4.0, 8.0))
+                    pitch += np.radians(rng.uniform(-3.0, 3.0))
+                    poses.append(look_at(p, p + np.array([np.sin(a), pitch, np.cos(a)])))
+                    continue
             new_p = p + STEP_M * vel
             if np.any(np.abs(new_p) > ROOM_HALF * [0.45, 0.3, 0.45]):
                 vel = -vel  # bounce off the allowed volume: another abrupt change
                 new_p = p + STEP_M * vel
             p, a = new_p, a + yaw_rate
-            poses.append(look_at(p, p + np.array([np.sin(a), 0.05, np.cos(a)])))
+            poses.append(look_at(p, p + np.array([np.sin(a), pitch, np.cos(a)])))
     return np.stack(poses)
 
 

@@ -6,7 +6,7 @@ from rrto_slam.errors import InputError
 
 def test_every_preset_loads():
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-    assert {"default", "photometric", "paper-tanks", "paper-co3d", "fast"} <= set(names)
+    assert {"default", "paper-tanks", "paper-co3d", "fast"} <= set(names)
     for name in names:
         load_config(name)
 
@@ -25,9 +25,23 @@ def test_overrides_and_types():
     assert cfg.mapping.enabled is False and cfg.tracking.pyramid == [2, 1] and cfg.seed == 7
 
 
-def test_variant_preset_applies_last():
-    cfg = load_config("paper-tanks", variant="photometric")
+def test_variant_applies_last_and_rrto_graph_is_the_default():
+    cfg = load_config("paper-tanks", ["variant=rrto"], variant="photometric")
     assert cfg.variant == "photometric" and cfg.tracking.solver == "adam"
+    assert load_config("default").variant == "rrto-graph"
+    assert load_config("paper-co3d").window.adam_iters == 100 and load_config("paper-tanks").window.adam_iters == 30
+
+
+def test_every_design_variant_is_selectable():
+    from rrto_slam.variants import VARIANTS
+
+    design = ["photometric", "mp-ungated", "mp-gated", "wj-photo", "wj-uniform", "wj-fb", "full-uniform", "rrto",
+              "rrto-graph"]
+    assert list(VARIANTS) == design
+    for name in design:
+        assert load_config("default", variant=name).variant == name
+    with pytest.raises(InputError, match="unknown variant 'nope'; choose one of photometric"):
+        load_config("default", variant="nope")
 
 
 @pytest.mark.parametrize("item, message", [("tracking.nope=1", "unknown configuration key"),

@@ -74,3 +74,27 @@ def test_no_sequence_of_confidences_leaves_a_pose_unconstrained(confs):
         assert k in est
     assert sm.weak_factors == sum(c < 0.5 for c in confs)
     assert sm.between_factors + sm.weak_factors == len(confs)
+
+
+def test_window_factors_replace_the_previous_refinement():
+    """Refinement results re-measured every round enter once: the smoother's factor count does not grow with
+    the number of rounds, and the solution follows the latest refinement."""
+    poses = chain(6)
+    sm = PoseSmoother(lag=10.0)
+    sm.add_first(0, poses[0])
+    for k in range(1, 6):
+        sm.add_transition(k - 1, k, relative(poses[k - 1], poses[k]), 0.9, poses[k])
+    sm.solve()
+    base = sm.size
+    shifted = {i: p for i, p in enumerate(poses)}
+    shifted[5] = se3_exp(torch.tensor([0, 0, 0, 0.05, 0, 0], dtype=torch.float64)).numpy() @ poses[5]
+    sizes = []
+    for _ in range(3):
+        sm.set_window(1, {i: poses[i] for i in range(1, 6)}, [0.01] * 6)
+        sm.solve()
+        sizes.append(sm.size)
+    assert sizes == [base + 4] * 3
+    sm.set_window(1, {i: shifted[i] for i in range(1, 6)}, [1e-4] * 6)  # a tight, different refinement wins
+    est = sm.solve()
+    assert sm.size == base + 4
+    assert np.allclose(est[5], shifted[5], atol=1e-3)

@@ -68,3 +68,21 @@ def test_densify_and_prune_keep_the_optimiser_consistent(synth_smooth):
         if st:
             assert st["exp_avg"].shape == p.shape
     gmap.replay(2)  # still trains after the change of size
+
+
+def test_local_gaussians_moved_to_the_world_render_the_same_image():
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.geometry import invert, se3_exp
+    from rrto_slam.mapping.global_map import to_world
+    from rrto_slam.render import GaussianCloud, render
+
+    gen = torch.Generator().manual_seed(2)
+    n = 300
+    cam = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 2.0])
+    cloud = GaussianCloud(means, torch.randn(n, 4, generator=gen), torch.randn(n, 3, generator=gen) * 0.3 - 3,
+                          torch.randn(n, generator=gen), torch.rand(n, 3, generator=gen))
+    w2c = se3_exp(torch.tensor([0.3, -0.2, 0.5, 0.4, -0.1, 0.2]))
+    a = render(cloud, cam, torch.eye(4))
+    b = render(to_world(cloud, invert(w2c)), cam, w2c)
+    assert torch.allclose(a.rgb, b.rgb, atol=1e-4) and torch.allclose(a.depth, b.depth, atol=1e-4)

@@ -41,7 +41,7 @@ def test_run_folder_contents(tiny_run):
     assert len(ts) == 6 and np.allclose(ts, src.timestamps)
     assert np.allclose(poses[0], np.eye(4), atol=1e-9)  # P_0 = I
     meta = json.loads((out / "run.json").read_text())
-    assert meta["status"] == "complete" and meta["variant"] == "photometric"
+    assert meta["status"] == "complete" and meta["variant"] == "rrto-graph"
     assert meta["frames_tracked"] == 6 and meta["frames_failed"] == 0
     for key in ("seconds_per_frame", "stage_seconds", "peak_rss_mb", "config", "versions"):
         assert key in meta

@@ -118,7 +118,7 @@ def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: W
     for _ in range(cfg.adam_iters):
         opt.zero_grad(set_to_none=True)
         loss = loss_at(xi)
-        before = float(loss) if before is None else before
+        before = float(loss.detach()) if before is None else before
         loss.backward()
         opt.step()
     with torch.no_grad():

@@ -14,7 +14,7 @@ import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import MappingConfig
-from rrto_slam.geometry import invert
+from rrto_slam.geometry import invert, rotmat_to_quat
 from rrto_slam.losses import photometric_loss
 from rrto_slam.render import GaussianCloud, render
 from rrto_slam.render.gaussians import lift_rgbd
@@ -74,6 +74,24 @@ class DensifyStrategy:
         return keep, new
 
 
+def to_world(cloud: GaussianCloud, camera_to_world: Tensor) -> GaussianCloud:
+    """Gaussians given in a camera's coordinates, expressed in the world: means and orientations move."""
+    c2w = camera_to_world.to(cloud.means.dtype)
+    out = cloud.detach().clone()
+    out.means = cloud.means.detach() @ c2w[:3, :3].T + c2w[:3, 3]
+    q_pose = rotmat_to_quat(c2w[:3, :3].double())  # TUM order (x, y, z, w)
+    out.quats = _quat_mul(torch.cat([q_pose[3:], q_pose[:3]]).to(out.quats.dtype), cloud.quats.detach())
+    return out
+
+
+def _quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a * b`` of (w, x, y, z) quaternions; ``a`` (4,), ``b`` (N, 4)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
 class GlobalMap:
     """World-frame Gaussians grown from committed frames and trained by replaying them with frozen poses."""
 
@@ -92,21 +110,24 @@ class GlobalMap:
         return 0 if self.cloud is None else len(self.cloud)
 
     # -- growth ------------------------------------------------------------------------------------------------
-    def add_frame(self, rgb: Tensor, depth: Tensor | None, world_to_camera: Tensor) -> int:
+    def add_frame(self, rgb: Tensor, depth: Tensor | None, world_to_camera: Tensor,
+                  local: GaussianCloud | None = None) -> int:
         """Commit a frame: insert Gaussians for what the map does not explain, then replay-train.
 
         Args: ``rgb`` (H, W, 3), ``depth`` (H, W) metres with 0 = invalid (None: nothing is inserted),
-        ``world_to_camera`` (4, 4). Returns the number of Gaussians inserted.
+        ``world_to_camera`` (4, 4). ``local``: the frame's fitted local model (one Gaussian per pixel, in camera
+        coordinates); its Gaussians are inserted, moved to the world, instead of fresh unfitted lifts, so the map
+        renders the new frame as sharply as the local model does from the start. Returns the number inserted.
         """
         self.frames.append((rgb, world_to_camera.to(rgb.dtype)))
         inserted = 0
         if depth is not None:
-            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype))
+            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype), local)
         if self.cloud is not None and self.cfg.replay_iters > 0:
             self.replay(self.cfg.replay_iters)
         return inserted
 
-    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor) -> int:
+    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor, local: GaussianCloud | None) -> int:
         valid = depth > 0
         if self.cloud is None:
             new_mask = valid
@@ -121,7 +142,10 @@ class GlobalMap:
         n = int(new_mask.sum())
         if n == 0:
             return 0
-        new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
+        if local is not None and len(local) == new_mask.numel():
+            new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
+        else:
+            new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
         self._append(new)
         return n
 

@@ -1,0 +1,107 @@
+"""Trajectory metrics: equal to evo's on the shared TUM trajectories, the paper protocol, Spearman."""
+
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam.evaluation import (
+    associate_trajectories,
+    evaluate_trajectory,
+    paper_metrics,
+    relative_errors,
+    rotation_angle,
+    spearman,
+)
+from rrto_slam.file_interface import read_tum_trajectory
+from rrto_slam.geometry import se3_exp
+
+PAIRS = [("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt"),
+         ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-ORB_kf_mono.txt"),
+         ("fr2_desk_groundtruth.txt", "fr2_desk_ORB.txt")]
+
+
+def _evo(ref_path, est_path, align, delta=1):
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    ref = file_interface.read_tum_trajectory_file(str(ref_path))
+    est = file_interface.read_tum_trajectory_file(str(est_path))
+    ref, est = sync.associate_trajectories(ref, est, max_diff=0.01)
+    if align != "none":
+        est.align(ref, correct_scale=(align == "sim3"))
+    out = {"pairs": ref.num_poses}
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    out["ate"] = ape.get_statistic(metrics.StatisticsType.rmse)
+    for name, rel in (("rpe_t", metrics.PoseRelation.translation_part),
+                      ("rpe_r", metrics.PoseRelation.rotation_angle_deg)):
+        rpe = metrics.RPE(rel, delta=delta, delta_unit=metrics.Unit.frames, all_pairs=False)
+        rpe.process_data((ref, est))
+        out[name] = rpe.get_statistic(metrics.StatisticsType.rmse)
+    return out
+
+
+@pytest.mark.parametrize("ref_name, est_name", PAIRS)
+@pytest.mark.parametrize("align", ["se3", "sim3", "none"])
+def test_metrics_equal_evo(evo_trajectories, ref_name, est_name, align):
+    pytest.importorskip("evo")
+    ts_ref, ref = read_tum_trajectory(evo_trajectories / ref_name)
+    ts_est, est = read_tum_trajectory(evo_trajectories / est_name)
+    est_m, ref_m = associate_trajectories(ts_est, est, ts_ref, ref, max_diff=0.01)
+    ours = evaluate_trajectory(est_m, ref_m, align=align, delta=1)
+    theirs = _evo(evo_trajectories / ref_name, evo_trajectories / est_name, align)
+    assert ours.pairs == theirs["pairs"]
+    assert ours.ate_rmse == pytest.approx(theirs["ate"], abs=1e-6)
+    assert ours.rpe_trans_rmse == pytest.approx(theirs["rpe_t"], abs=1e-6)
+    assert ours.rpe_rot_rmse_deg == pytest.approx(theirs["rpe_r"], abs=1e-6)
+
+
+def _random_path(n, seed):
+    gen = torch.Generator().manual_seed(seed)
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        step = se3_exp(torch.cat([0.05 * torch.randn(3, generator=gen, dtype=torch.float64),
+                                  0.1 * torch.randn(3, generator=gen, dtype=torch.float64)])).numpy()
+        poses.append(poses[-1] @ step)
+    return np.stack(poses)
+
+
+def test_sim3_alignment_removes_an_exact_similarity_and_the_paper_protocol_is_scale_free():
+    ref = _random_path(30, 0)
+    sim_r = se3_exp(torch.tensor([0.3, -0.5, 1.0, 0, 0, 0], dtype=torch.float64)).numpy()[:3, :3]
+    est = ref.copy()
+    est[:, :3, 3] = 2.5 * ref[:, :3, 3] @ sim_r.T + np.array([1.0, -2.0, 0.5])
+    est[:, :3, :3] = sim_r @ ref[:, :3, :3]
+    m = evaluate_trajectory(est, ref, "sim3")
+    assert m.ate_rmse < 1e-9 and m.rpe_trans_rmse < 1e-9 and m.rpe_rot_rmse_deg < 1e-6
+    assert evaluate_trajectory(est, ref, "se3").ate_rmse > 0.1
+    assert all(v < 1e-7 for v in paper_metrics(est, ref))
+    # a perturbed estimate: the paper figures do not depend on the scale of either trajectory
+    noisy = est.copy()
+    noisy[:, :3, 3] += np.random.default_rng(0).normal(0, 0.05, (30, 3))
+    a = paper_metrics(noisy, ref)
+    ref_scaled = ref.copy()
+    ref_scaled[:, :3, 3] *= 7.0
+    assert np.allclose(a, paper_metrics(noisy, ref_scaled), rtol=1e-9)
+
+
+def test_relative_errors_and_angles():
+    ref = _random_path(10, 1)
+    est = ref.copy()
+    bump = se3_exp(torch.tensor([0, 0, np.radians(2.0), 0.01, 0, 0], dtype=torch.float64)).numpy()
+    est[5:] = ref[5] @ bump @ np.linalg.inv(ref[5]) @ ref[5:]  # a 2 degree, 1 cm error between frames 4 and 5
+    t_err, r_err = relative_errors(est, ref, 1)
+    assert np.allclose(np.delete(t_err, 4), 0, atol=1e-12) and t_err[4] == pytest.approx(np.linalg.norm(bump[:3, 3]), rel=1e-9)
+    assert r_err[4] == pytest.approx(2.0, rel=1e-9)
+    angles = np.array([0.0, 1e-9, 0.3, np.pi - 1e-9, np.pi])
+    rots = se3_exp(torch.from_numpy(np.stack([np.r_[0, 0, a, 0, 0, 0] for a in angles]))).numpy()[:, :3, :3]
+    assert np.allclose(rotation_angle(rots), angles, atol=1e-12)
+
+
+def test_spearman_matches_scipy():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=40)
+    b = np.round(a + rng.normal(size=40), 1)  # with ties
+    assert spearman(a, b) == pytest.approx(scipy_stats.spearmanr(a, b).statistic, abs=1e-12)
+    assert spearman([1, 2, 3, np.nan], [3, 2, 1, 0]) == pytest.approx(-1.0)

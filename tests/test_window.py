@@ -1,0 +1,81 @@
+"""Window refinement with frozen geometry (DESIGN section 1, step 6) on a synthetic window with exact poses."""
+
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam.backend.window import consistency_loss, refine_window
+from rrto_slam.config import load_config
+from rrto_slam.data import open_source
+from rrto_slam.geometry import se3_exp, se3_log
+from rrto_slam.tracking import build_local_model
+
+
+@pytest.fixture(scope="module")
+def window(synth_smooth):
+    """Frames 0-3, a model of frame 0 (world = camera 0), exact poses and perturbed ones."""
+    src = open_source(synth_smooth)
+    frames = [src[i] for i in range(4)]
+    c2w0 = frames[0].pose_c2w
+    gt = [torch.from_numpy(np.linalg.inv(f.pose_c2w) @ c2w0) for f in frames]
+    cfg = load_config("default")
+    model = build_local_model(torch.from_numpy(frames[0].rgb), torch.from_numpy(frames[0].depth), src.intrinsics,
+                              cfg.local).cloud
+    gen = torch.Generator().manual_seed(1)
+    noisy = [gt[0]] + [se3_exp(torch.cat([0.01 * torch.randn(3, generator=gen, dtype=torch.float64),
+                                           0.01 * torch.randn(3, generator=gen, dtype=torch.float64)])) @ p
+                       for p in gt[1:]]
+    images = [torch.from_numpy(f.rgb) for f in frames]
+    depths = [torch.from_numpy(f.depth) for f in frames]
+    measured = [gt[i] @ torch.linalg.inv(gt[i - 1]) for i in range(1, 4)]
+    return src.intrinsics, model, images, depths, gt, noisy, measured, cfg
+
+
+def _pose_errors(poses, gt):
+    return [float(se3_log(torch.linalg.inv(g) @ p).norm()) for p, g in zip(poses, gt)]
+
+
+@pytest.mark.parametrize("solver", ["gn", "adam"])
+def test_refinement_moves_poses_only_and_towards_the_truth(window, solver):
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    if solver == "adam":
+        cfg = load_config("paper-tanks", ["window.adam_iters=40", "window.lr=0.002"])
+    before = {k: v.clone() for k, v in model.tensors().items()}
+    res = refine_window(model, cam, images, depths, noisy, measured, [1.0, 0.9, 0.8], cfg.window, cfg.tracking,
+                        median_depth=float(depths[0].median()))
+    for k, v in model.tensors().items():  # the Gaussians are bitwise unchanged
+        assert torch.equal(v, before[k]), k
+    assert torch.equal(res.poses[0], noisy[0])  # the anchor does not move
+    assert res.loss_after < res.loss_before
+    err_before, err_after = _pose_errors(noisy[1:], gt[1:]), _pose_errors(res.poses[1:], gt[1:])
+    assert sum(err_after) < 0.5 * sum(err_before), (err_before, err_after)
+
+
+def test_consistency_loss_hand_computed():
+    eye = torch.eye(4, dtype=torch.float64)
+    t = torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64)
+    step = eye.clone()
+    step[:3, 3] = t
+    poses = torch.stack([eye, step, step @ step])
+    measured = torch.stack([step, step])
+    assert float(consistency_loss(poses, measured, torch.ones(2, dtype=torch.float64))) == 0.0
+    # second transition predicted 0.2 where 0.1 was tracked: |dt / s| = 1 -> SmoothL1 = (1 - 0.5) / 3 per axis mean
+    poses2 = torch.stack([eye, step, step @ step @ step])
+    w = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    assert float(consistency_loss(poses2, measured, w)) == pytest.approx(3.0 * (0.5 / 3) / 4.0)
+    # a rotation residual of angle a about z: mean((R - I)^2) = 4 (1 - cos a) / 9
+    a = 0.05
+    rot = se3_exp(torch.tensor([0, 0, a, 0, 0, 0], dtype=torch.float64))
+    poses3 = torch.stack([eye, rot @ step])
+    val = consistency_loss(poses3, measured[:1], torch.ones(1, dtype=torch.float64))
+    assert float(val) == pytest.approx(4 * (1 - np.cos(a)) / 9, rel=1e-9)
+
+
+def test_photometric_only_ignores_the_measurements(window):
+    """wj-photo: without weights the consistency term is absent, so wildly wrong measurements change nothing."""
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    wrong = [se3_exp(torch.tensor([0.2, 0, 0, 0.3, 0, 0], dtype=torch.float64)) @ m for m in measured]
+    a = refine_window(model, cam, images, depths, noisy, measured, None, cfg.window, cfg.tracking)
+    b = refine_window(model, cam, images, depths, noisy, wrong, None, cfg.window, cfg.tracking)
+    for p, q in zip(a.poses, b.poses):
+        assert torch.equal(p, q)
