@@ -5,6 +5,12 @@ import os as _os
 
 __version__ = "0.1.0"
 
+# OpenMP threads (Numba's kernels and PyTorch both use libgomp) sleep rather than spin between parallel regions.
+# Spinning threads of two processes on shared cores starve each other: under load, one render of 20,000
+# Gaussians at 160x120 took 305 ms with spinning threads and 27 ms with passive ones. libgomp reads this when it
+# is loaded, so it is set before torch is imported.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 
 def _limit_torch_threads() -> None:
     """One PyTorch intra-op thread unless ``RRTO_SLAM_TORCH_THREADS`` says otherwise.

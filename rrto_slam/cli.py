@@ -96,6 +96,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from rrto_slam.report import evaluate, format_table
+
+    metrics = evaluate(args.estimate, args.gt, args.align, args.delta, args.max_diff)
+    print(json.dumps(metrics) if args.json else format_table(metrics))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rrto-slam", description="COLMAP-free tracking and 3D Gaussian Splatting")
     ap.add_argument("--version", action="version", version=f"rrto-slam {__version__}")
@@ -137,6 +145,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_track)
+
+    p = sub.add_parser("eval", help="trajectory metrics (evo conventions) of a run or a TUM file against a reference")
+    p.add_argument("estimate", type=Path, help="run folder or TUM trajectory file")
+    p.add_argument("--gt", type=Path, default=None, help="TUM file or dataset folder with poses (default: the "
+                   "run's own source)")
+    p.add_argument("--align", choices=("se3", "sim3", "none"), default="sim3")
+    p.add_argument("--delta", type=int, default=1, help="RPE frame distance")
+    p.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
+    p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+    p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("export", help="export a run as tum, colmap, nerfstudio or ply")
     p.add_argument("run", type=Path)

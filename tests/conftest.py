@@ -3,7 +3,10 @@ from the project's own generator, rendered once per session into a temporary fol
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads libgomp; see rrto_slam/__init__.py
 
 import numpy as np
 import pytest

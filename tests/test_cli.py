@@ -25,3 +25,35 @@ def test_impossible_intrinsics_message(tmp_path, capsys):
     main(["synth", "--out", str(tmp_path / "s"), "--frames", "2", "--width", "40", "--height", "30", "--no-video"])
     assert main(["info", str(tmp_path / "s"), "--intrinsics=-5,5,20,15"]) == 2
     assert "focal lengths must be positive" in capsys.readouterr().err
+
+
+def test_eval_a_tum_file_against_a_reference(evo_trajectories, capsys):
+    est = evo_trajectories / "freiburg1_xyz-rgbdslam.txt"
+    gt = evo_trajectories / "freiburg1_xyz-groundtruth.txt"
+    assert main(["eval", str(est), "--gt", str(gt), "--json", "--align", "se3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "paper_ate", "paper_rpe_t", "paper_rpe_r",
+                "pairs", "align"):
+        assert key in out
+    assert out["align"] == "se3" and out["pairs"] > 700 and 0 < out["ate_rmse"] < 0.1
+    assert main(["eval", str(est), "--gt", str(gt)]) == 0
+    assert "ATE RMSE (m)" in capsys.readouterr().out
+
+
+def test_eval_against_a_seven_scenes_folder(seven_scenes, tmp_path, capsys):
+    """The reference's own poses (not exactly orthonormal) evaluated against the folder: zero error."""
+    from rrto_slam.data import open_source
+    from rrto_slam.file_interface import write_tum_trajectory
+
+    ts, poses = open_source(seven_scenes, stride=10).reference_poses()
+    write_tum_trajectory(tmp_path / "gt.txt", ts, poses)
+    assert main(["eval", str(tmp_path / "gt.txt"), "--gt", str(seven_scenes), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["pairs"] == len(ts) and out["ate_rmse"] < 1e-4 and out["rpe_rot_rmse_deg"] < 1e-3
+
+
+def test_eval_needs_a_reference_for_a_bare_file(tmp_path):
+    (tmp_path / "t.txt").write_text("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n")
+    res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "eval", str(tmp_path / "t.txt")],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "give --gt" in res.stderr

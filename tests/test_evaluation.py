@@ -91,7 +91,8 @@ def test_relative_errors_and_angles():
     bump = se3_exp(torch.tensor([0, 0, np.radians(2.0), 0.01, 0, 0], dtype=torch.float64)).numpy()
     est[5:] = ref[5] @ bump @ np.linalg.inv(ref[5]) @ ref[5:]  # a 2 degree, 1 cm error between frames 4 and 5
     t_err, r_err = relative_errors(est, ref, 1)
-    assert np.allclose(np.delete(t_err, 4), 0, atol=1e-12) and t_err[4] == pytest.approx(np.linalg.norm(bump[:3, 3]), rel=1e-9)
+    assert np.allclose(np.delete(t_err, 4), 0, atol=1e-12)
+    assert t_err[4] == pytest.approx(np.linalg.norm(bump[:3, 3]), rel=1e-9)
     assert r_err[4] == pytest.approx(2.0, rel=1e-9)
     angles = np.array([0.0, 1e-9, 0.3, np.pi - 1e-9, np.pi])
     rots = se3_exp(torch.from_numpy(np.stack([np.r_[0, 0, a, 0, 0, 0] for a in angles]))).numpy()[:, :3, :3]

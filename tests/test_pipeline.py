@@ -133,3 +133,11 @@ def test_a_frame_that_cannot_be_processed_keeps_what_was_tracked(tmp_path):
     meta = json.loads((tmp_path / "run" / "run.json").read_text())
     assert meta["status"] == "failed" and meta["frames_tracked"] == 2
     assert len(read_tum_trajectory(tmp_path / "run" / "trajectory.txt")[0]) == 2
+
+
+def test_eval_a_run_folder_uses_its_own_source(tiny_run, capsys):
+    out, result, _ = tiny_run
+    assert main(["eval", str(out), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["pairs"] == 6
+    assert metrics["ate_rmse"] == pytest.approx(result.summary["ate_rmse_sim3_m"], rel=1e-6)

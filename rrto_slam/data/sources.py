@@ -158,6 +158,17 @@ class FrameSource:
     def timestamps(self) -> np.ndarray:
         return np.asarray([self._timestamps[i] for i in self._indices], dtype=np.float64)
 
+    def reference_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (M,) and camera-to-world reference poses (M, 4, 4) of the selected frames that have one,
+        read without loading any image."""
+        ts, poses = [], []
+        for i in self._indices:
+            p = self._pose(i)
+            if p is not None:
+                ts.append(float(self._timestamps[i]))
+                poses.append(p)
+        return np.asarray(ts, dtype=np.float64), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+
     def describe(self) -> str:
         w, h = self.resolution
         return f"{self.kind} {self.path} ({len(self)} frames at {w}x{h}, depth: {'yes' if self.has_depth else 'no'})"

@@ -1,0 +1,87 @@
+"""Evaluating runs and trajectory files against references (``rrto-slam eval``).
+
+A reference can be a TUM trajectory file, or any input folder whose source carries poses (7-Scenes, TUM RGB-D,
+a COLMAP model, the synthetic generator's output). A run folder's own source is used when no reference is given.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from rrto_slam.errors import InputError
+from rrto_slam.evaluation import associate_trajectories, evaluate_trajectory
+from rrto_slam.file_interface import read_tum_trajectory
+
+
+def load_estimate(path: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
+    """``(timestamps, camera-to-world poses, run.json or None)`` of a run folder or a TUM trajectory file."""
+    path = Path(path)
+    if path.is_dir():
+        traj = path / "trajectory.txt"
+        if not traj.is_file():
+            raise InputError(f"{path}: not a run folder (no trajectory.txt)")
+        meta_path = path / "run.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+        ts, poses = read_tum_trajectory(traj)
+        return ts, poses, meta
+    if not path.is_file():
+        raise InputError(f"{path}: no such file or folder")
+    ts, poses = read_tum_trajectory(path)
+    return ts, poses, None
+
+
+def load_reference(path: Path, stride: int = 1, max_frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(timestamps, camera-to-world poses)`` of a TUM file or of a dataset folder that carries poses."""
+    from rrto_slam.data import open_source
+
+    path = Path(path)
+    if path.is_file() and path.suffix not in (".mp4", ".avi", ".mov", ".mkv"):
+        return read_tum_trajectory(path)
+    src = open_source(path, stride=stride, max_frames=max_frames)
+    if not src.has_poses:
+        raise InputError(f"{path}: this {src.kind} input carries no reference poses")
+    return src.reference_poses()
+
+
+def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta: int = 1,
+             max_diff: float = 0.01) -> dict:
+    """The JSON object ``rrto-slam eval --json`` prints."""
+    ts, est, meta = load_estimate(estimate)
+    if gt is None:
+        if meta is None:
+            raise InputError(f"{estimate}: give --gt (only a run folder knows its own source)")
+        src = meta["source"]
+        ref_ts, ref = load_reference(Path(src["path"]), src.get("stride", 1), src.get("max_frames"))
+        if len(ref_ts) == len(ts):  # one run over the same frames: pair by frame index
+            est_m, ref_m = est, ref
+        else:
+            est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
+    else:
+        ref_ts, ref = load_reference(gt)
+        est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
+    if len(est_m) < 3:
+        raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "
+                         "(at least 3 are needed)")
+    out = evaluate_trajectory(est_m, ref_m, align=align, delta=delta).to_dict()
+    if meta is not None and "novel_views" in meta:
+        out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})
+    return out
+
+
+def format_table(metrics: dict) -> str:
+    rows = [("pairs", f"{metrics['pairs']}"), ("alignment", metrics["align"]),
+            ("ATE RMSE (m)", f"{metrics['ate_rmse']:.4f}"),
+            (f"RPE trans RMSE (m, delta {metrics['delta']})", f"{metrics['rpe_trans_rmse']:.4f}"),
+            (f"RPE rot RMSE (deg, delta {metrics['delta']})", f"{metrics['rpe_rot_rmse_deg']:.3f}"),
+            ("paper ATE (normalised)", f"{metrics['paper_ate']:.4f}"),
+            ("paper RPE_t (x100)", f"{metrics['paper_rpe_t']:.4f}"),
+            ("paper RPE_r (deg)", f"{metrics['paper_rpe_r']:.4f}")]
+    for key in ("psnr", "ssim", "lpips"):
+        if key in metrics:
+            v = metrics[key]
+            rows.append((key.upper(), "n/a" if v is None else f"{v:.4f}"))
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
