@@ -14,6 +14,7 @@ from pathlib import Path
 
 from rrto_slam import __version__
 from rrto_slam.errors import RrtoError
+from rrto_slam.variants import VARIANTS
 
 log = logging.getLogger("rrto_slam")
 
@@ -58,16 +59,15 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
     return src
 
 
-def _cmd_track(args: argparse.Namespace) -> int:
+def _track_config(args: argparse.Namespace, variant: str | None):
     from rrto_slam.config import load_config
-    from rrto_slam.pipeline import track_sequence
 
     overrides = list(args.set or [])
     for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
                      ("depth", args.depth), ("device", args.device), ("seed", args.seed)):
         if val is not None:
             overrides.append(f"{key}={val}")
-    cfg = load_config(args.config or "default", overrides, variant=args.variant)
+    cfg = load_config(args.config or "default", overrides, variant=variant)
     if cfg.device != "cpu":
         import torch
 
@@ -75,16 +75,40 @@ def _cmd_track(args: argparse.Namespace) -> int:
             from rrto_slam.errors import InputError
 
             raise InputError(f"--device {cfg.device}: no CUDA device is available")
+    return cfg
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from rrto_slam.pipeline import track_sequence
+
+    cfg = _track_config(args, args.variant)
     src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
     log.info("input: %s", src.describe())
     result = track_sequence(src, cfg, args.out, progress=not args.no_progress)
     s = result.summary
     print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
-          f"({s['seconds_per_frame']:.2f} s/frame); outputs in {args.out}/ "
+          f"({s['seconds_per_frame']:.2f} s/frame, variant {cfg.variant}); outputs in {args.out}/ "
           "(trajectory.txt, gaussians.ply, run.json, frames.csv)")
     if "ate_rmse_sim3_m" in s:
         print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse_sim3_m']:.4f} m "
               f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length_m']:.2f} m reference path")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from rrto_slam.compare import compare
+
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not names:
+        from rrto_slam.errors import InputError
+
+        raise InputError("--variants needs at least one variant name")
+    configs = {name: _track_config(args, name) for name in names}
+    first = next(iter(configs.values()))
+    src = _open_input(args, first.stride, first.max_frames, first.resolution)
+    log.info("input: %s", src.describe())
+    compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress)
+    print((args.out / "compare.md").read_text())
     return 0
 
 
@@ -131,20 +155,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("track", help="track a sequence into a trajectory and a Gaussian scene")
     p.add_argument("input", type=Path, help="video, image folder, TUM RGB-D, 7-Scenes or COLMAP folder")
     p.add_argument("--out", required=True, type=Path, help="run folder to write")
-    p.add_argument("--variant", default=None, help="variant preset (photometric)")
-    p.add_argument("--config", default=None, help="preset name in configs/ or a YAML file (default: default)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. "
-                   "tracking.lambda_depth=0 (repeatable)")
-    p.add_argument("--stride", type=int, default=None)
-    p.add_argument("--max-frames", type=int, default=None)
-    p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
-    p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
-    p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size)")
-    p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
-    p.add_argument("--device", default=None, help="cpu or cuda")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--variant", default=None, help="a row of DESIGN section 2 (default rrto-graph): "
+                   + ", ".join(VARIANTS))
+    _add_track_options(p)
     p.set_defaults(func=_cmd_track)
+
+    p = sub.add_parser("compare", help="run several variants on the same frames; table and figures")
+    p.add_argument("input", type=Path, help="an input with reference poses (RGB-D dataset, synthetic, COLMAP)")
+    p.add_argument("--variants", required=True, help="comma-separated, e.g. photometric,rrto,rrto-graph")
+    p.add_argument("--out", required=True, type=Path, help="folder for compare.md / .json, figures, run folders")
+    p.add_argument("--with-open3d", action="store_true", help="add Open3D's RGB-D odometry (hybrid) as a row")
+    _add_track_options(p)
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("eval", help="trajectory metrics (evo conventions) of a run or a TUM file against a reference")
     p.add_argument("estimate", type=Path, help="run folder or TUM trajectory file")
@@ -163,6 +185,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-images", action="store_true", help="colmap / nerfstudio: do not write the frames")
     p.set_defaults(func=_cmd_export)
     return ap
+
+
+def _add_track_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="preset name in configs/ or a YAML file (default: default)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. "
+                   "tracking.lambda_depth=0 (repeatable)")
+    p.add_argument("--stride", type=int, default=None)
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
+    p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
+    p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size)")
+    p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
+    p.add_argument("--device", default=None, help="cpu or cuda")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def main(argv: list[str] | None = None) -> int:

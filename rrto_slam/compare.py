@@ -1,0 +1,167 @@
+"""``rrto-slam compare``: several variants on the same frames and settings, one table and two figures.
+
+Every variant's run folder is kept under the output folder, so any row can be re-evaluated with ``rrto-slam eval``.
+``--with-open3d`` adds Open3D's frame-to-frame RGB-D odometry (hybrid colour + depth term) as a reference row.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rrto_slam.config import Config
+from rrto_slam.data import FrameSource
+from rrto_slam.errors import InputError
+from rrto_slam.evaluation import align_trajectory, evaluate_trajectory, transition_errors
+from rrto_slam.file_interface import write_text_atomic, write_tum_trajectory
+from rrto_slam.pipeline import RunResult, track_sequence
+
+COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "SSIM", "{:.3f}"),
+           ("lpips", "LPIPS", "{:.3f}"), ("ate_rmse", "ATE (m)", "{:.4f}"), ("rpe_trans_rmse", "RPE_t (m)", "{:.4f}"),
+           ("rpe_rot_rmse_deg", "RPE_r (deg)", "{:.3f}"), ("paper_ate", "paper ATE", "{:.4f}"),
+           ("paper_rpe_t", "paper RPE_t", "{:.3f}"), ("paper_rpe_r", "paper RPE_r", "{:.3f}"),
+           ("confidence_spearman_trans", "Spearman(c, e_t)", "{:.2f}"), ("seconds_per_frame", "s/frame", "{:.2f}")]
+
+
+def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_open3d: bool = False,
+            progress: bool = True) -> list[dict]:
+    """Run each ``configs[name]`` on ``source`` into ``out/name``; write compare.md, compare.json and figures."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not source.has_poses:
+        raise InputError(f"{source.path}: compare needs reference poses to score the variants")
+    ref_ts, ref = source.reference_poses()
+    if len(ref_ts) != len(source):
+        raise InputError(f"{source.path}: {len(source) - len(ref_ts)} frames have no reference pose")
+    rows, results = [], {}
+    for name, cfg in configs.items():
+        res = track_sequence(source, cfg, out / name, progress=progress)
+        results[name] = res
+        rows.append(_row(name, res.poses_c2w, ref, res.summary))
+    if with_open3d:
+        if not source.has_depth:
+            raise InputError(f"{source.path}: the Open3D RGB-D odometry row needs depth")
+        poses, spf = open3d_odometry(source)
+        (out / "open3d").mkdir(exist_ok=True)
+        write_tum_trajectory(out / "open3d" / "trajectory.txt", source.timestamps, poses)
+        rows.append(_row("open3d-hybrid", poses, ref, {"seconds_per_frame": spf}))
+    write_text_atomic(out / "compare.json", json.dumps(rows, indent=2) + "\n")
+    write_text_atomic(out / "compare.md", format_markdown(rows, source))
+    plot_trajectories(out / "trajectories.png", ref, {r["variant"]: p for r, p in _trajectories(rows, results, out)})
+    with_c = {n: r for n, r in results.items() if any(c is not None for c in r.confidences)}
+    if with_c:
+        plot_confidence(out / "confidence.png", with_c, ref)
+    return rows
+
+
+def _row(name: str, poses: np.ndarray, ref: np.ndarray, summary: dict) -> dict:
+    m = evaluate_trajectory(poses, ref, "sim3", 1).to_dict()
+    row = {"variant": name, **{k: m[k] for k in ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "paper_ate",
+                                                 "paper_rpe_t", "paper_rpe_r")}}
+    row["seconds_per_frame"] = summary.get("seconds_per_frame")
+    row["confidence_spearman_trans"] = summary.get("confidence_spearman_trans")
+    nv = summary.get("novel_views")
+    for k in ("psnr", "ssim", "lpips"):
+        row[k] = nv.get(k) if nv else None
+    return row
+
+
+def _trajectories(rows, results: dict[str, RunResult], out: Path):
+    for r in rows:
+        if r["variant"] in results:
+            yield r, results[r["variant"]].poses_c2w
+        else:
+            from rrto_slam.file_interface import read_tum_trajectory
+
+            yield r, read_tum_trajectory(out / "open3d" / "trajectory.txt")[1]
+
+
+def format_markdown(rows: list[dict], source: FrameSource) -> str:
+    cols = [c for c in COLUMNS if any(r.get(c[0]) is not None for r in rows)]
+    w, h = source.resolution
+    lines = [f"# rrto-slam compare: {source.path.name}", "",
+             f"{len(source)} frames (stride {source.stride}) at {w}x{h}. ATE after Sim(3) alignment; RPE over "
+             "consecutive frames (RMSE); paper columns: CF-3DGS protocol (normalised trajectories, RPE_t x100, "
+             "means).", "",
+             "| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = ["–" if r.get(k) is None else fmt.format(r[k]) for k, _, fmt in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def open3d_odometry(source: FrameSource) -> tuple[np.ndarray, float]:
+    """Frame-to-frame RGB-D odometry with Open3D's hybrid (colour + depth) term, chained; camera-to-world poses
+    and seconds per frame of the odometry alone."""
+    import open3d as o3d
+
+    cam = source.intrinsics
+    intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    option = o3d.pipelines.odometry.OdometryOption()
+    jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
+    poses, prev, elapsed = [np.eye(4)], None, 0.0
+    for frame in source:
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray((frame.rgb * 255).astype(np.uint8))),
+            o3d.geometry.Image(np.ascontiguousarray(frame.depth.astype(np.float32))), depth_scale=1.0,
+            depth_trunc=1e3, convert_rgb_to_intensity=True)
+        if prev is not None:
+            t = time.perf_counter()
+            ok, trans, _ = o3d.pipelines.odometry.compute_rgbd_odometry(rgbd, prev, intr, np.eye(4), jac, option)
+            elapsed += time.perf_counter() - t
+            # trans maps the current camera's coordinates into the previous one's
+            poses.append(poses[-1] @ (trans if ok else np.eye(4)))
+        prev = rgbd
+    return np.stack(poses), elapsed / max(len(poses) - 1, 1)
+
+
+def plot_trajectories(path: Path, ref: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
+    """Reference and every estimate after Sim(3) alignment: top (x-z) and side (x-y) views."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    for ax, (i, j, title) in zip(axes, ((0, 2, "top (x-z)"), (0, 1, "side (x-y)"))):
+        ax.plot(ref[:, i, 3], ref[:, j, 3], "k-", lw=2, label="reference")
+        for name, est in estimates.items():
+            al = align_trajectory(est, ref, "sim3")
+            ax.plot(al[:, i, 3], al[:, j, 3], lw=1.2, label=name)
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_confidence(path: Path, results: dict[str, RunResult], ref: np.ndarray) -> None:
+    """c_k per frame above the translational and rotational errors of the tracked transitions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    for name, res in results.items():
+        c = np.array([np.nan if v is None else v for v in res.confidences])
+        t_err, r_err = transition_errors(res.deltas, ref)
+        k = np.arange(1, len(c))
+        axes[0].plot(k, c[1:], label=name)
+        axes[1].plot(k, 100 * t_err, label=name)
+        axes[2].plot(k, r_err, label=name)
+    axes[0].set_ylabel("c_k")
+    axes[1].set_ylabel("e_t of transition (cm)")
+    axes[2].set_ylabel("e_R of transition (deg)")
+    axes[2].set_xlabel("frame")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
