@@ -64,7 +64,8 @@ def _track_config(args: argparse.Namespace, variant: str | None):
 
     overrides = list(args.set or [])
     for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
-                     ("depth", args.depth), ("device", args.device), ("seed", args.seed)):
+                     ("depth", args.depth), ("device", args.device), ("seed", args.seed),
+                     ("eval_views", True if args.eval_views else None)):
         if val is not None:
             overrides.append(f"{key}={val}")
     cfg = load_config(args.config or "default", overrides, variant=variant)
@@ -199,6 +200,8 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
     p.add_argument("--device", default=None, help="cpu or cuda")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--eval-views", action="store_true", help="hold out every 8th frame (4, 12, ...) and score "
+                   "novel views (PSNR, SSIM, LPIPS) after tracking")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -36,6 +36,7 @@ from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, tran
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert
 from rrto_slam.mapping.global_map import GlobalMap
+from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.tracking import build_local_model, track_pose
 from rrto_slam.variants import get_variant
 
@@ -106,9 +107,16 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     status, error = "complete", None
     bar = _progress(len(source), progress)
     current = None
+    held: list = []
     try:
-        for frame in source:
+        for position in range(len(source)):
+            if cfg.eval_views and is_held_out(position):
+                held.append(position)
+                bar.update(1)
+                continue
+            frame = source[position]
             current = frame.index
+            tracker.positions.append(position)
             row = tracker.step(frame)
             bar.update(1)
             postfix = {"frame": frame.index, "ms": f"{row['ms']:.0f}", "loss": f"{row['tracking_loss']:.4f}"}
@@ -125,14 +133,21 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     elapsed = time.perf_counter() - t_start
     result = tracker.result()
     n = len(result.timestamps)
+    views = None
+    if held and status == "complete" and tracker.gmap is not None:
+        tracked = dict(zip(tracker.positions, tracker.poses))
+        views = evaluate_views(tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in held],
+                               tracked, cfg, out_dir, tracker.gmap.extent)
     result.summary = {
         "status": status, "error": error, "variant": cfg.variant, "frames_total": len(source),
-        "frames_tracked": n, "frames_failed": len(source) - n,
+        "frames_tracked": n, "frames_failed": len(source) - len(held) - n,
         "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
         "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
-        "transitions": tracker.counts(),
+        "transitions": tracker.counts(), "held_out": len(held),
     }
+    if views is not None:
+        result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
     if out_dir is not None:
         write_run(out_dir, source, cfg, result, tracker.gmap)
@@ -158,6 +173,7 @@ class Tracker:
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
         self.timings = {"local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
                         "window": 0.0, "graph": 0.0}
+        self.positions: list[int] = []  # position of each tracked frame in the source (held-out views skipped)
         self.timestamps: list[float] = []
         self.poses: list[Tensor] = []  # world-to-camera, float64, as committed and refined
         self.deltas: list[Tensor | None] = []  # tracked Delta_hat_{k-1->k}

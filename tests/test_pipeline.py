@@ -141,3 +141,28 @@ def test_eval_a_run_folder_uses_its_own_source(tiny_run, capsys):
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["pairs"] == 6
     assert metrics["ate_rmse"] == pytest.approx(result.summary["ate_rmse_sim3_m"], rel=1e-6)
+
+
+def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):
+    from rrto_slam.novel_views import interpolate_pose
+    from rrto_slam.geometry import se3_exp
+
+    a = se3_exp(torch.tensor([0.1, 0.0, 0.0, 0.2, 0.0, 0.0], dtype=torch.float64))
+    b = se3_exp(torch.tensor([0.3, 0.0, 0.0, 0.6, 0.0, 0.0], dtype=torch.float64))
+    mid = se3_exp(torch.tensor([0.2, 0.0, 0.0, 0.4, 0.0, 0.0], dtype=torch.float64))
+    assert torch.allclose(interpolate_pose(a, b, 0.5), mid, atol=1e-12)
+
+    src = open_source(synth_smooth, max_frames=6)
+    result = track_sequence(src, load_config("fast", ["eval_views=true"], variant="photometric"), tmp_path,
+                            progress=False)
+    s = result.summary
+    assert s["held_out"] == 1 and s["frames_tracked"] == 5 and s["status"] == "complete"
+    nv = s["novel_views"]
+    assert [v["index"] for v in nv["views"]] == [src[4].index]
+    assert nv["psnr"] > 25 and 0.8 < nv["ssim"] <= 1.0
+    assert nv["lpips"] is None and nv["lpips_reason"]  # no weights here, and none are downloaded
+    for name in ("render", "gt"):
+        assert (tmp_path / "novel_views" / f"{src[4].index:06d}.{name}.png").is_file()
+    assert main(["eval", str(tmp_path), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["pairs"] == 5 and metrics["psnr"] == pytest.approx(nv["psnr"]) and metrics["lpips"] is None
