@@ -144,8 +144,8 @@ def test_eval_a_run_folder_uses_its_own_source(tiny_run, capsys):
 
 
 def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):
-    from rrto_slam.novel_views import interpolate_pose
     from rrto_slam.geometry import se3_exp
+    from rrto_slam.novel_views import interpolate_pose
 
     a = se3_exp(torch.tensor([0.1, 0.0, 0.0, 0.2, 0.0, 0.0], dtype=torch.float64))
     b = se3_exp(torch.tensor([0.3, 0.0, 0.0, 0.6, 0.0, 0.0], dtype=torch.float64))
