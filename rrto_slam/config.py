@@ -55,6 +55,11 @@ class TrackingConfig:
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm)
     min_alpha: float = 0.5  # pixels the model covers less than this are not compared
+    # failure detection: a solve that moves further than these from its start, or ends with a loss this many
+    # times the starting one, is retried from identity with a smaller step, then marked failed
+    max_jump_trans: float = 0.5  # fraction of the median scene depth
+    max_jump_rot_deg: float = 30.0
+    max_loss_rise: float = 1.5
 
 
 @dataclass

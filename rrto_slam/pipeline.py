@@ -11,6 +11,7 @@ only sequences them.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import platform
 import resource
@@ -32,17 +33,18 @@ from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import InputError, RrtoError
-from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
+from rrto_slam.evaluation import ate_rmse, path_length, rotation_angle, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
-from rrto_slam.tracking import build_local_model, track_pose
+from rrto_slam.tracking import TrackResult, build_local_model, track_pose
+from rrto_slam.tracking.pose import photometric_fit
 from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
 
-FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "gate", "backward_iters", "c",
+FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate", "backward_iters", "c",
                  "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters", "window_loss",
                  "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 
@@ -188,7 +190,7 @@ class Tracker:
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
             self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
         self._counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
-                        "window_refinements": 0}
+                        "window_refinements": 0, "retries": 0, "failures": 0}
 
     # -- one frame ------------------------------------------------------------------------------------------------
     def step(self, frame) -> dict:
@@ -205,11 +207,11 @@ class Tracker:
             init, gate = self._warm_start()
             row["gate"] = gate
             with self._timed("tracking"):
-                res = track_pose(self.local.cloud, self.cam, rgb, depth, init, self.cfg.tracking, self.backend,
-                                 self.local.median_depth)
+                res, retried, failed = self._track_checked(rgb, depth, init)
             delta = res.delta
             pose = delta @ self.poses[-1]
-            row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged)
+            row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
+                       failed=failed)
         prev_frame = self.frames[-1] if self.frames else None
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
@@ -217,7 +219,10 @@ class Tracker:
                 filled = torch.from_numpy(fill_invalid(frame.depth, valid_mask(frame.depth)))
                 self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend)
             row.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
-        if k > 0 and self.variant.needs_confidence:
+        if k > 0 and row["failed"]:
+            conf = 0.0  # unreliable: no between factor, no warm start from it, no weight in the window
+            row["c"] = 0.0
+        elif k > 0 and self.variant.needs_confidence:
             conf = self._confidence(delta, init, prev_frame, row)
         with self._timed("mapping"):
             inserted = 0
@@ -239,6 +244,39 @@ class Tracker:
         self.rows.append(row)
         return row
 
+    def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor):
+        """Forward tracking with failure handling (NaN / Inf, a rising loss, an implausible jump).
+
+        A failed solve is retried once from identity with a smaller step (100x the Levenberg-Marquardt damping,
+        a tenth of Adam's learning rate). If that fails too, the transition is kept as identity and marked failed;
+        the caller gives it c = 0. Returns ``(result, retried, failed)``.
+        """
+        model, depth_scale = self.local.cloud, self.local.median_depth
+        res = track_pose(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale)
+        if self._plausible(res, model, rgb, init, depth_scale):
+            return res, False, False
+        self._counts["retries"] += 1
+        tc = self.cfg.tracking
+        careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
+        eye = torch.eye(4, dtype=torch.float64)
+        res = track_pose(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale)
+        if self._plausible(res, model, rgb, eye, depth_scale):
+            return res, True, False
+        self._counts["failures"] += 1
+        return TrackResult(eye, float("nan"), res.iters, False), True, True
+
+    def _plausible(self, res, model, rgb: Tensor, init: Tensor, depth_scale: float) -> bool:
+        """Finite, no larger a step than ``tracking.max_jump_*``, and no worse a fit than the starting pose."""
+        tc = self.cfg.tracking
+        if not (np.isfinite(res.loss) and bool(torch.isfinite(res.delta).all())):
+            return False
+        step = res.delta @ invert(init)
+        angle = float(np.degrees(rotation_angle(step[:3, :3].numpy())))
+        if float(step[:3, 3].norm()) > tc.max_jump_trans * depth_scale or angle > tc.max_jump_rot_deg:
+            return False
+        start = photometric_fit(model, self.cam, rgb, init, self.backend, tc.min_alpha)
+        return not (np.isfinite(start) and res.loss > tc.max_loss_rise * start + 1e-6)
+
     def _warm_start(self) -> tuple[Tensor, str]:
         """DESIGN step 4: the previous transition when the variant uses a prior (and, gated, it was reliable)."""
         prev = self.deltas[-1] if self.deltas else None
@@ -258,8 +296,9 @@ class Tracker:
                               self.backend, self.local.median_depth)
         rel = self.cfg.reliability
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
-        row.update(c=cc.c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
-        return cc.c
+        c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
+        row.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
+        return c
 
     def _add_to_graph(self, k: int, delta, conf, pose: Tensor, row: dict) -> None:
         with self._timed("graph"):
@@ -276,8 +315,9 @@ class Tracker:
         s = max(0, k - self.cfg.window.size + 1)
         frames = list(self.frames)[-(k - s + 1):]
         weights = None
-        if self.variant.consistency == "uniform":
-            weights = [1.0] * (k - s)
+        if self.variant.consistency == "uniform":  # c = 1, except for transitions whose tracking failed
+            weights = [0.0 if r.get("failed") else 1.0 for r in self.rows[s + 1:]] + [0.0 if row.get("failed")
+                                                                                      else 1.0]
         elif self.variant.consistency == "confidence":
             weights = [float(c) for c in self.confidences[s + 1:]]
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1

@@ -57,6 +57,12 @@ def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Ten
     raise ValueError(f"unknown tracking solver {cfg.solver!r} (choose 'gn' or 'adam')")
 
 
+def photometric_fit(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, delta: Tensor, backend: str = "auto",
+                    min_alpha: float = 0.5) -> float:
+    """L1 between the model rendered at ``delta`` and ``rgb`` over the pixels it covers (the reported loss)."""
+    return _final_loss(model, camera, rgb, delta, backend, min_alpha)
+
+
 def _final_loss(model, camera, rgb, delta, backend, min_alpha) -> float:
     with torch.no_grad():
         out = render(model, camera, delta.to(rgb.dtype), backend=backend)
