@@ -45,8 +45,8 @@ from rrto_slam.variants import get_variant
 Tensor = torch.Tensor
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
-                 "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters", "window_loss",
-                 "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
+                 "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters",
+                 "window_loss", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 
 SENSOR_DEPTH_HELP = ("depth sources available: 'sensor' (TUM RGB-D, 7-Scenes, and the synthetic generator's "
                      "exact depth); monocular depth for plain videos and image folders is not available yet")
