@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
-"""Tracking benchmark: runs `rrto-slam track` once per preset on the same input and prints one JSON line each.
+"""Tracking benchmark: runs `rrto-slam track` once per preset (and variant) on one input, one JSON line each.
 
-Keys: preset, frames, ate_rmse_sim3_m, rpe_trans_rmse_m, rpe_rot_rmse_deg, seconds_per_frame, peak_rss_mb,
+Keys: preset, variant, frames, ate_rmse_sim3_m, rpe_trans_rmse_m, rpe_rot_rmse_deg, seconds_per_frame, peak_rss_mb,
 stage_seconds, plus `speedup_vs_first` (first preset's seconds per frame / this one's). Runs are sequential, so
 the ratios come from one machine in one session.
 
     python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets paper-tanks,default \\
+        --stride 5 --resolution 160x120
+    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --variants photometric,rrto-graph \\
         --stride 5 --resolution 160x120
 """
 
@@ -21,6 +23,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("input")
     ap.add_argument("--presets", default="default")
+    ap.add_argument("--variants", default=None, help="comma-separated variants (default: each preset's own)")
     ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--resolution", default=None)
@@ -29,10 +32,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
     first_spf = None
-    for preset in args.presets.split(","):
-        run = root / preset
+    variants = args.variants.split(",") if args.variants else [None]
+    for preset, variant in [(p, v) for p in args.presets.split(",") for v in variants]:
+        run = root / (preset if variant is None else f"{preset}-{variant}")
         cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
                "--stride", str(args.stride), "--no-progress"]
+        if variant:
+            cmd += ["--variant", variant]
         if args.max_frames:
             cmd += ["--max-frames", str(args.max_frames)]
         if args.resolution:
@@ -44,8 +50,8 @@ def main(argv=None) -> int:
         spf = meta["seconds_per_frame"]
         first_spf = first_spf or spf
         keys = ("frames_tracked", "ate_rmse_sim3_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "seconds_per_frame",
-                "peak_rss_mb", "stage_seconds")
-        print(json.dumps({"preset": preset, "run": str(run), **{k: meta.get(k) for k in keys},
+                "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
+        print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **{k: meta.get(k) for k in keys},
                           "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
     return 0
 
