@@ -61,11 +61,19 @@ def test_paths_smooth_and_jerky():
 
     def turn_angles(poses):
         v = np.diff(poses[:, :3, 3], axis=0)
+        v = v[np.linalg.norm(v, axis=1) > 0]  # the jerky path's jolts do not travel
         v /= np.linalg.norm(v, axis=1, keepdims=True)
         return np.degrees(np.arccos(np.clip((v[1:] * v[:-1]).sum(1), -1, 1)))
 
+    def gaze_jumps(poses):  # degrees between consecutive optical axes
+        z = poses[:, :3, 2]
+        return np.degrees(np.arccos(np.clip((z[1:] * z[:-1]).sum(1), -1, 1)))
+
     assert turn_angles(smooth).max() < 10  # gentle curve
     assert (turn_angles(jerky) > 30).sum() >= 3  # several abrupt changes of direction
+    jolts = np.flatnonzero(np.linalg.norm(np.diff(jerky[:, :3, 3], axis=0), axis=1) == 0)
+    assert len(jolts) >= 3 and np.all(gaze_jumps(jerky)[jolts] > 3.5)  # the camera stops and its gaze jumps
+    assert gaze_jumps(smooth).max() < 2
 
 
 def test_default_intrinsics_are_centred():
