@@ -116,8 +116,8 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
                 held.append(position)
                 bar.update(1)
                 continue
+            current = source.source_index(position)  # set before loading: a frame that fails to load is named
             frame = source[position]
-            current = frame.index
             tracker.positions.append(position)
             row = tracker.step(frame)
             bar.update(1)

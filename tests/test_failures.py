@@ -98,3 +98,19 @@ def test_colour_only_tracking_flags_the_noise_frame(faulty_sequence):
     for k in (3, 4):  # into and out of the noise frame
         assert res.rows[k]["failed"] or res.rows[k]["c"] < cfg.reliability.tau_c, (k, res.rows[k])
     assert res.rows[2]["c"] > res.rows[3]["c"] or res.rows[3]["failed"]
+
+
+def test_depth_of_another_size_names_the_file_and_frame(tmp_path):
+    data = tmp_path / "seq"
+    write_sequence(data, frames=3, width=80, height=60, seed=1, video=False)
+    bad = sorted((data / "depth").iterdir())[1]
+    cv2.imwrite(str(bad), cv2.resize(cv2.imread(str(bad), cv2.IMREAD_UNCHANGED), (40, 30),
+                                     interpolation=cv2.INTER_NEAREST))
+    from rrto_slam.cli import main
+
+    out = tmp_path / "run"
+    code = main(["track", str(data), "--out", str(out), "--config", "fast", "--no-progress"])
+    assert code == 1
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "failed" and meta["frames_tracked"] == 1
+    assert "at source frame 1" in meta["error"] and "depth is 40x30 but colour is 80x60" in meta["error"]

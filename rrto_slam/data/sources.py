@@ -158,6 +158,10 @@ class FrameSource:
     def timestamps(self) -> np.ndarray:
         return np.asarray([self._timestamps[i] for i in self._indices], dtype=np.float64)
 
+    def source_index(self, k: int) -> int:
+        """The source's own frame number of the k-th selected frame (after stride and max_frames)."""
+        return self._indices[k]
+
     def reference_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (M,) and camera-to-world reference poses (M, 4, 4) of the selected frames that have one,
         read without loading any image."""
