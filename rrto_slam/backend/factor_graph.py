@@ -62,8 +62,8 @@ class PoseSmoother:
         self._values = gtsam.Values()
         self._stamps: dict[int, float] = {}
         self._known: set[int] = set()
-        self._window_factors: list = []  # the latest window refinement's factors, already in the smoother
-        self._staged_window: list = []
+        self._window_factors: dict[int, object] = {}  # pose -> its latest refinement prior, in the smoother
+        self._staged_window: dict[int, object] = {}
 
     # -- building ----------------------------------------------------------------------------------------------
     def add_first(self, k: int, world_to_camera: np.ndarray) -> None:
@@ -93,16 +93,17 @@ class PoseSmoother:
         self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), measured, self.noise.sigmas(sigmas)))
 
     def set_window(self, anchor: int, world_to_camera: dict[int, np.ndarray], sigmas) -> None:
-        """The photometric window refinement's result: ``Delta_{anchor->i}`` for every other pose of the window,
-        with fixed ``sigmas``. It replaces the previous refinement's factors at the next :meth:`solve`, so a
-        window re-measured every round and every frame is counted once, not once per refinement.
+        """The photometric window refinement's result: each refined pose (all but the fixed ``anchor``) aligned to
+        the frozen global model, which lives in the world frame, enters as a prior on that pose with fixed
+        ``sigmas``. At the next :meth:`solve` it replaces the previous refinement's prior on the same pose, so a
+        pose re-measured every round and every frame holds one such factor; a pose that leaves the window keeps its
+        last one until it is marginalised, so the map alignment is carried into the smoother's past.
         """
-        p_s = world_to_camera[anchor]
         noise = self.noise.sigmas(sigmas)
-        self._staged_window = [
-            gtsam.BetweenFactorPose3(key(anchor), key(i), _pose(p_s @ np.linalg.inv(p_i)), noise)
+        self._staged_window = {
+            i: gtsam.PriorFactorPose3(key(i), _pose(np.linalg.inv(p_i)), noise)
             for i, p_i in sorted(world_to_camera.items()) if i != anchor
-        ]
+        }
 
     def _add_pose(self, k: int, world_to_camera: np.ndarray) -> None:
         if k in self._known:
@@ -119,11 +120,15 @@ class PoseSmoother:
             stamps[kk] = t
         remove: list[int] = []
         if self._staged_window:
-            remove = self._factor_indices(self._window_factors)  # those not marginalised away meanwhile
-            for f in self._staged_window:
+            replaced = [self._window_factors[i] for i in self._staged_window if i in self._window_factors]
+            remove = self._factor_indices(replaced)  # those not marginalised away meanwhile
+            for f in self._staged_window.values():
                 self._graph.add(f)
-            self._window_factors, self._staged_window = self._staged_window, []
+            self._window_factors.update(self._staged_window)
+            self._staged_window = {}
         self.smoother.update(self._graph, self._values, stamps, remove)
+        held = {gtsam.Symbol(kk).index() for kk in self.smoother.timestamps()}
+        self._window_factors = {i: f for i, f in self._window_factors.items() if i in held}  # drop marginalised
         self._graph, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         est = self.smoother.calculateEstimate()
         return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()}
