@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from rrto_slam.file_interface import associate
-from rrto_slam.geometry import umeyama
+from rrto_slam.geometry import rotation_angle, umeyama
 
 ALIGNMENTS = ("se3", "sim3", "none")
 
@@ -63,17 +63,6 @@ def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3
     est[:, :3, 3] = s * est[:, :3, 3] @ r.T + t
     est[:, :3, :3] = r @ est[:, :3, :3]
     return est
-
-
-def rotation_angle(rot: np.ndarray) -> np.ndarray:
-    """Angle (radians) of rotation matrices (..., 3, 3), from the skew part and the trace (accurate near 0 and
-    pi alike, unlike arccos of the trace alone)."""
-    rot = np.asarray(rot, np.float64)
-    skew = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-                     rot[..., 1, 0] - rot[..., 0, 1]], -1)
-    sin_t = 0.5 * np.linalg.norm(skew, axis=-1)
-    cos_t = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.arctan2(sin_t, cos_t)
 
 
 def relative_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -234,3 +234,14 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     scale = float(np.trace(np.diag(d) @ fix) / sigma2) if with_scale else 1.0
     trans = mu_d - scale * rot @ mu_s
     return scale, rot, trans
+
+
+def rotation_angle(rot: np.ndarray) -> np.ndarray:
+    """Angle (radians) of rotation matrices (..., 3, 3), from the skew part and the trace (accurate near 0 and
+    pi alike, unlike arccos of the trace alone)."""
+    rot = np.asarray(rot, np.float64)
+    skew = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                     rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    sin_t = 0.5 * np.linalg.norm(skew, axis=-1)
+    cos_t = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return np.arctan2(sin_t, cos_t)

@@ -33,9 +33,9 @@ from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import InputError, RrtoError
-from rrto_slam.evaluation import ate_rmse, path_length, rotation_angle, rpe_rmse, spearman, transition_errors
+from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
-from rrto_slam.geometry import invert
+from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.tracking import TrackResult, build_local_model, track_pose

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rrto_slam.geometry import rotation_angle
+
 THETA0_DEG = 5.0
 EPS = 1e-3
 TAU_C = 0.85
@@ -40,10 +42,7 @@ def cycle_confidence(delta_fwd: np.ndarray, delta_bwd: np.ndarray, theta0_deg: f
     e_t_norm = e_t / max(float(np.linalg.norm(np.asarray(delta_fwd)[:3, 3])), eps)
     # arccos(clip((tr R - 1) / 2)) as the paper writes it, evaluated as atan2(|sin|, cos): the same angle on
     # [0, pi], without arccos's loss of precision next to 0 (exact inverses give exactly c = 1)
-    rot = cyc[:3, :3]
-    sin_t = 0.5 * np.linalg.norm([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    cos_t = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
-    e_r = float(np.arctan2(sin_t, cos_t))
+    e_r = float(rotation_angle(cyc[:3, :3]))
     c = math.exp(-0.5 * (e_t_norm + e_r / math.radians(theta0_deg)))
     return CycleConfidence(c, e_t, e_t_norm, e_r)
 
