@@ -65,7 +65,8 @@ def _track_config(args: argparse.Namespace, variant: str | None):
     overrides = list(args.set or [])
     for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
                      ("depth", args.depth), ("device", args.device), ("seed", args.seed),
-                     ("eval_views", True if args.eval_views else None)):
+                     ("eval_views", True if args.eval_views else None),
+                     ("checkpoint_every", getattr(args, "checkpoint_every", None))):
         if val is not None:
             overrides.append(f"{key}={val}")
     cfg = load_config(args.config or "default", overrides, variant=variant)
@@ -80,15 +81,23 @@ def _track_config(args: argparse.Namespace, variant: str | None):
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from rrto_slam.pipeline import track_sequence
+    from rrto_slam.errors import InputError
+    from rrto_slam.pipeline import resume_run, track_sequence
 
-    cfg = _track_config(args, args.variant)
-    src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
-    log.info("input: %s", src.describe())
-    result = track_sequence(src, cfg, args.out, progress=not args.no_progress)
+    if args.resume is not None:
+        if args.input is not None or args.out is not None:
+            raise InputError("--resume RUN continues RUN with its own input and settings; give it alone")
+        result, out = resume_run(args.resume, progress=not args.no_progress), args.resume
+    else:
+        if args.input is None or args.out is None:
+            raise InputError("track needs INPUT and --out RUN (or --resume RUN)")
+        cfg = _track_config(args, args.variant)
+        src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
+        log.info("input: %s", src.describe())
+        result, out = track_sequence(src, cfg, args.out, progress=not args.no_progress), args.out
     s = result.summary
     print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
-          f"({s['seconds_per_frame']:.2f} s/frame, variant {cfg.variant}); outputs in {args.out}/ "
+          f"({s['seconds_per_frame']:.2f} s/frame, variant {s['variant']}); outputs in {out}/ "
           "(trajectory.txt, gaussians.ply, run.json, frames.csv)")
     if "ate_rmse_sim3_m" in s:
         print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse_sim3_m']:.4f} m "
@@ -154,8 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser("track", help="track a sequence into a trajectory and a Gaussian scene")
-    p.add_argument("input", type=Path, help="video, image folder, TUM RGB-D, 7-Scenes or COLMAP folder")
-    p.add_argument("--out", required=True, type=Path, help="run folder to write")
+    p.add_argument("input", type=Path, nargs="?", help="video, image folder, TUM RGB-D, 7-Scenes or COLMAP folder")
+    p.add_argument("--out", type=Path, help="run folder to write")
+    p.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in RUN from its checkpoint "
+                   "(nothing else is given: RUN knows its input and settings)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                   help="checkpoint every N tracked frames (default 10; 0: never)")
     p.add_argument("--variant", default=None, help="a row of DESIGN section 2 (default rrto-graph): "
                    + ", ".join(VARIANTS))
     _add_track_options(p)

@@ -131,6 +131,7 @@ class Config:
     stride: int = 1
     max_frames: int | None = None
     resolution: str | None = None  # "WxH"; None keeps the source's size
+    checkpoint_every: int = 10  # tracked frames between checkpoints of a run with --out (0: none)
     eval_views: bool = False  # hold out every 8th frame (4, 12, 20, ...) and score novel views after the run
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import platform
 import resource
 import time
@@ -29,6 +30,8 @@ from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior
 from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
+from rrto_slam.checkpoint import (CHECKPOINT_NAME, LoopState, checkpoint_path, load_checkpoint,
+                                  open_checkpoint_source, restore_random_state, save_checkpoint)
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
@@ -43,6 +46,7 @@ from rrto_slam.tracking.pose import photometric_fit
 from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
+log = logging.getLogger("rrto_slam")
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
                  "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters",
@@ -96,22 +100,47 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     """Run the pipeline over ``source`` and, with ``out_dir``, write the run folder.
 
     The run folder holds trajectory.txt (TUM, camera-to-world), gaussians.ply (3DGS layout), run.json and
-    frames.csv. A run that fails part-way keeps the frames tracked so far in those files, with run.json's
-    ``status`` saying so.
+    frames.csv, each written atomically once the run ends; while it runs, run.json says ``running`` and
+    checkpoint.pt is renewed every ``cfg.checkpoint_every`` tracked frames (see :func:`resume_run`). A run that
+    fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so.
     """
     check_depth(source, cfg)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     if out_dir is not None:
         _prepare_out(out_dir)
+        _write_running(out_dir, source, cfg)
     tracker = Tracker(source.intrinsics, cfg, n_frames=len(source))
-    t_start = time.perf_counter()
+    return _run_loop(source, tracker, LoopState(), out_dir, progress)
+
+
+def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
+    """Continue the run in ``run_dir`` from its checkpoint (a run killed at any point, SIGKILL included).
+
+    The source is reopened as the checkpoint describes it; the tracker, its optimisers, the smoother and every
+    random generator continue where the checkpoint left them, so the run ends as an uninterrupted one would.
+    """
+    state = load_checkpoint(run_dir)
+    source = open_checkpoint_source(state)
+    tracker: Tracker = state["tracker"]
+    restore_random_state(state)
+    _prepare_out(run_dir)
+    log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
+             source.describe())
+    return _run_loop(source, tracker, state["loop"], run_dir, progress)
+
+
+def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: Path | None,
+              progress: bool) -> RunResult:
+    cfg = tracker.cfg
+    t_start = time.perf_counter() - loop.elapsed
     status, error = "complete", None
-    bar = _progress(len(source), progress)
+    bar = _progress(len(source), progress, initial=loop.next_position)
     current = None
-    held: list = []
+    held = loop.held
+    every = cfg.checkpoint_every if out_dir is not None else 0
     try:
-        for position in range(len(source)):
+        for position in range(loop.next_position, len(source)):
             if cfg.eval_views and is_held_out(position):
                 held.append(position)
                 bar.update(1)
@@ -125,6 +154,9 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
             if row.get("c") not in (None, ""):
                 postfix["c"] = f"{row['c']:.2f}"
             bar.set_postfix(**postfix)
+            if every and len(tracker.poses) % every == 0 and position + 1 < len(source):
+                state = LoopState(position + 1, list(held), time.perf_counter() - t_start)
+                save_checkpoint(out_dir, tracker, state, source)
     except (RrtoError, ValueError, RuntimeError) as exc:
         where = f"at source frame {current}: " if current is not None else ""
         status, error = "failed", f"{where}{type(exc).__name__}: {exc}"
@@ -153,6 +185,8 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     result.summary.update(evaluate_against_reference(result))
     if out_dir is not None:
         write_run(out_dir, source, cfg, result, tracker.gmap)
+        if status == "complete":
+            checkpoint_path(out_dir).unlink(missing_ok=True)
     if status == "failed":
         raise RrtoError(f"tracking stopped after {n} of {len(source)} frames ({error}); "
                         f"the frames tracked so far are in {out_dir}" if out_dir else error)
@@ -397,6 +431,23 @@ def _prepare_out(out_dir: Path) -> None:
         raise InputError(f"{out_dir}: cannot write the run folder ({exc.strerror})") from None
 
 
+RUN_OUTPUTS = ("trajectory.txt", "gaussians.ply", "frames.csv")
+
+
+def _write_running(out_dir: Path, source: FrameSource, cfg: Config) -> None:
+    """Mark the folder as a run in progress, and drop a previous run's outputs so none of them looks current."""
+    for name in RUN_OUTPUTS + (CHECKPOINT_NAME,):
+        (out_dir / name).unlink(missing_ok=True)
+    doc = {"status": "running", "variant": cfg.variant, "source": _source_doc(source), "config": cfg.to_dict()}
+    write_text_atomic(out_dir / "run.json", json.dumps(doc, indent=2) + "\n")
+
+
+def _source_doc(source: FrameSource) -> dict:
+    return {"kind": source.kind, "path": str(source.path.resolve()), "stride": source.stride,
+            "max_frames": source.max_frames, "resolution": list(source.resolution),
+            "intrinsics": [source.intrinsics.fx, source.intrinsics.fy, source.intrinsics.cx, source.intrinsics.cy]}
+
+
 def write_run(out_dir: Path, source: FrameSource, cfg: Config, result: RunResult, gmap: GlobalMap | None) -> None:
     if len(result.poses_c2w):
         write_tum_trajectory(out_dir / "trajectory.txt", result.timestamps, result.poses_c2w)
@@ -408,11 +459,7 @@ def write_run(out_dir: Path, source: FrameSource, cfg: Config, result: RunResult
     write_text_atomic(out_dir / "frames.csv", "\n".join(lines) + "\n")
     doc = {
         **result.summary,
-        "source": {"kind": source.kind, "path": str(source.path.resolve()), "stride": source.stride,
-                   "max_frames": source.max_frames, "resolution": list(source.resolution),
-                   "intrinsics": [source.intrinsics.fx, source.intrinsics.fy, source.intrinsics.cx,
-                                  source.intrinsics.cy]},
-        "config": cfg.to_dict(), "versions": _package_versions(),
+        "source": _source_doc(source), "config": cfg.to_dict(), "versions": _package_versions(),
     }
     write_text_atomic(out_dir / "run.json", json.dumps(doc, indent=2) + "\n")
 
@@ -439,9 +486,9 @@ class _NoBar:
         pass
 
 
-def _progress(total: int, enabled: bool):
+def _progress(total: int, enabled: bool, initial: int = 0):
     if not enabled:
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="frame", desc="tracking", dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, unit="frame", desc="tracking", dynamic_ncols=True)

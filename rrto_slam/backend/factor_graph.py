@@ -50,9 +50,16 @@ class NoiseConfig:
 
 
 class PoseSmoother:
-    """Fixed-lag smoother fed with tracked transitions and extra relative-pose factors."""
+    """Fixed-lag smoother fed with tracked transitions and extra relative-pose factors.
+
+    GTSAM's smoother cannot be serialised from Python, so a pickled PoseSmoother keeps the calls that built it
+    (their arguments are plain arrays) and unpickling replays them into a fresh smoother: the solver is
+    deterministic, so the replayed state is the same one (this is what a checkpoint stores).
+    """
 
     def __init__(self, lag: float, noise: NoiseConfig | None = None, insert_threshold: float = 0.5):
+        self._init_args = (lag, noise, insert_threshold)
+        self._calls: list[tuple[str, tuple]] = []
         self.noise = noise or NoiseConfig()
         self.insert_threshold = insert_threshold
         self.smoother = gtsam.BatchFixedLagSmoother(float(lag))
@@ -65,9 +72,21 @@ class PoseSmoother:
         self._window_factors: dict[int, object] = {}  # pose -> its latest refinement prior, in the smoother
         self._staged_window: dict[int, object] = {}
 
+    def __getstate__(self) -> dict:
+        return {"init_args": self._init_args, "calls": list(self._calls)}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(*state["init_args"])
+        for name, args in state["calls"]:
+            getattr(self, name)(*args)
+
+    def _log(self, name: str, *args) -> None:
+        self._calls.append((name, tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args)))
+
     # -- building ----------------------------------------------------------------------------------------------
     def add_first(self, k: int, world_to_camera: np.ndarray) -> None:
         """The anchor: a tight prior on the first pose."""
+        self._log("add_first", k, world_to_camera)
         self._add_pose(k, world_to_camera)
         self._graph.add(gtsam.PriorFactorPose3(key(k), _pose(np.linalg.inv(world_to_camera)), self.noise.prior()))
 
@@ -76,6 +95,7 @@ class PoseSmoother:
         """Pose k with the tracked ``Delta_{k_prev->k}``: a between factor with information ~ c when confident,
         otherwise a deliberately weak one so that pose k is never unconstrained. Returns whether it was confident.
         """
+        self._log("add_transition", k_prev, k, delta, confidence, initial_world_to_camera)
         self._add_pose(k, initial_world_to_camera)
         measured = _pose(np.linalg.inv(delta))
         confident = confidence >= self.insert_threshold
@@ -89,6 +109,7 @@ class PoseSmoother:
 
     def add_relative(self, a: int, b: int, delta: np.ndarray, sigmas) -> None:
         """Any other relative measurement ``Delta_{a->b}`` (e.g. the photometric window refinement's result)."""
+        self._log("add_relative", a, b, delta, sigmas)
         measured = _pose(np.linalg.inv(delta))
         self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), measured, self.noise.sigmas(sigmas)))
 
@@ -99,6 +120,8 @@ class PoseSmoother:
         pose re-measured every round and every frame holds one such factor; a pose that leaves the window keeps its
         last one until it is marginalised, so the map alignment is carried into the smoother's past.
         """
+        self._log("set_window", anchor, {i: np.array(p, copy=True) for i, p in world_to_camera.items()},
+                  list(sigmas))
         noise = self.noise.sigmas(sigmas)
         self._staged_window = {
             i: gtsam.PriorFactorPose3(key(i), _pose(np.linalg.inv(p_i)), noise)
@@ -115,6 +138,7 @@ class PoseSmoother:
     # -- solving ---------------------------------------------------------------------------------------------
     def solve(self) -> dict[int, np.ndarray]:
         """Push the pending factors and poses, optimise, return world-to-camera poses of the poses in the lag."""
+        self._log("solve")
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         for kk, t in self._stamps.items():
             stamps[kk] = t
@@ -132,7 +156,6 @@ class PoseSmoother:
         self._graph, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         est = self.smoother.calculateEstimate()
         return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()}
-
 
     def _factor_indices(self, factors: list) -> list[int]:
         graph = self.smoother.getFactors()

@@ -1,0 +1,110 @@
+"""Checkpoints of a running track, and resuming from them.
+
+A checkpoint (``RUN/checkpoint.pt``) holds the whole tracker: committed poses, tracked transitions and their
+confidences, the recent frames of the window, the latest local model, the global model with its Adam state and
+random generators, the smoother (as the calls that built it, replayed on load) and the process-wide torch / NumPy
+random states, plus where in the source the loop stands and how to reopen the source. It is written to a temporary
+file and renamed over the previous one, so a run killed at any moment (SIGKILL included) leaves either the old or
+the new checkpoint, never a torn one. Tracking is deterministic on the CPU, so a resumed run ends with the same
+trajectory as an uninterrupted one.
+
+A checkpoint is a pickle: load only checkpoints you wrote yourself.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rrto_slam import __version__
+from rrto_slam.errors import InputError
+
+CHECKPOINT_NAME = "checkpoint.pt"
+FORMAT = 1
+
+
+@dataclass
+class LoopState:
+    """Where the tracking loop stands: the next source position, the held-out positions so far, seconds spent."""
+
+    next_position: int = 0
+    held: list[int] = field(default_factory=list)
+    elapsed: float = 0.0
+
+
+def checkpoint_path(run_dir: Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_NAME
+
+
+def source_spec(source) -> dict:
+    """What :func:`rrto_slam.data.open_source` needs to reopen ``source`` with the same frames."""
+    i = source.intrinsics
+    return {"path": str(Path(source.path).resolve()), "stride": source.stride, "max_frames": source.max_frames,
+            "resolution": list(source.resolution), "intrinsics": [i.fx, i.fy, i.cx, i.cy], "frames": len(source)}
+
+
+def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
+    """Write the checkpoint atomically (temporary file, fsync, rename). Returns its path."""
+    path = checkpoint_path(run_dir)
+    state = {"format": FORMAT, "version": __version__, "source": source_spec(source), "loop": loop,
+             "tracker": tracker, "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(run_dir: Path) -> dict:
+    """Read ``RUN/checkpoint.pt``; raises :class:`InputError` when there is none or it is of another version."""
+    path = checkpoint_path(run_dir)
+    if not path.is_file():
+        status = _run_status(Path(run_dir))
+        why = f" (run.json says the run is {status})" if status else ""
+        raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{why}")
+    try:
+        state = torch.load(path, weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is the same problem for the user
+        raise InputError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise InputError(f"{path}: not an rrto-slam checkpoint of format {FORMAT}")
+    if state.get("version") != __version__:
+        raise InputError(f"{path}: written by rrto-slam {state.get('version')}, this is {__version__}; "
+                         "resume with that version or track again")
+    return state
+
+
+def restore_random_state(state: dict) -> None:
+    torch.set_rng_state(state["torch_rng"])
+    np.random.set_state(state["numpy_rng"])
+
+
+def open_checkpoint_source(state: dict):
+    """Reopen the source a checkpoint was tracking, with the same stride, frame cap, resolution and intrinsics."""
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.data import open_source
+
+    spec = state["source"]
+    w, h = spec["resolution"]
+    fx, fy, cx, cy = spec["intrinsics"]
+    src = open_source(spec["path"], stride=spec["stride"], max_frames=spec["max_frames"], resolution=(w, h),
+                      intrinsics=Intrinsics(fx, fy, cx, cy, w, h))
+    if len(src) != spec["frames"]:
+        raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the checkpoint was tracking "
+                         f"{spec['frames']}; it changed since, so the run cannot be resumed")
+    return src
+
+
+def _run_status(run_dir: Path) -> str | None:
+    import json
+
+    try:
+        return json.loads((run_dir / "run.json").read_text()).get("status")
+    except (OSError, ValueError):
+        return None
