@@ -69,6 +69,16 @@ class RunResult:
     summary: dict = field(default_factory=dict)
 
 
+def check_input(source: FrameSource, cfg: Config) -> None:
+    """Everything that can be checked before the first frame is tracked, so bad input ends before any output."""
+    if len(source) < 2:
+        raise InputError(f"{source.path}: {len(source)} frame(s) to track (after --stride / --max-frames); "
+                         "tracking needs at least 2")
+    check_depth(source, cfg)
+    if source.has_poses:
+        source.reference_poses()  # reads and validates every reference pose now, not when its frame comes
+
+
 def check_depth(source: FrameSource, cfg: Config) -> None:
     if cfg.depth not in ("auto", "sensor"):
         raise InputError(f"unknown depth source {cfg.depth!r}; {SENSOR_DEPTH_HELP}")
@@ -104,7 +114,7 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     checkpoint.pt is renewed every ``cfg.checkpoint_every`` tracked frames (see :func:`resume_run`). A run that
     fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so.
     """
-    check_depth(source, cfg)
+    check_input(source, cfg)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     if out_dir is not None:

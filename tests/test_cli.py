@@ -57,3 +57,35 @@ def test_eval_needs_a_reference_for_a_bare_file(tmp_path):
     res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "eval", str(tmp_path / "t.txt")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "give --gt" in res.stderr
+
+
+def _track(*argv):
+    return subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", *map(str, argv), "--no-progress"],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_one_frame_is_refused_before_any_output(tmp_path, synth_smooth):
+    res = _track(synth_smooth, "--out", tmp_path / "run", "--max-frames", "1")
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines()[-1].endswith("1 frame(s) to track (after --stride / --max-frames); "
+                                                        "tracking needs at least 2")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_bad_reference_pose_late_in_the_sequence_stops_the_run_before_it_starts(tmp_path, synth_smooth):
+    import cv2
+    import numpy as np
+
+    for k in range(4):
+        rgb = cv2.imread(str(synth_smooth / "rgb" / f"{k:06d}.png"))
+        cv2.imwrite(str(tmp_path / f"frame-{k:06d}.color.png"), rgb)
+        cv2.imwrite(str(tmp_path / f"frame-{k:06d}.depth.png"), np.full(rgb.shape[:2], 1500, np.uint16))
+        pose = np.eye(4)
+        if k == 3:
+            pose[0, 0] = 1.3
+        np.savetxt(tmp_path / f"frame-{k:06d}.pose.txt", pose)
+    res = _track(tmp_path, "--out", tmp_path / "run")
+    assert res.returncode == 2
+    assert "frame-000003.pose.txt: rotation is not a rotation" in res.stderr
+    assert len([ln for ln in res.stderr.splitlines() if "error" in ln]) == 1
+    assert not (tmp_path / "run").exists()

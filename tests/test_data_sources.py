@@ -124,10 +124,8 @@ def test_image_folder_natural_sort(tmp_path, synth_smooth):
 def test_image_folder_with_mixed_sizes_names_the_file(tmp_path):
     cv2.imwrite(str(tmp_path / "a1.png"), np.zeros((20, 30, 3), np.uint8))
     cv2.imwrite(str(tmp_path / "a2.png"), np.zeros((21, 30, 3), np.uint8))
-    src = open_source(tmp_path, intrinsics=Intrinsics(20, 20, 15, 10, 30, 20))
-    src[0]
-    with pytest.raises(InputError, match="a2.png"):
-        src[1]
+    with pytest.raises(InputError, match="a2.png: image is 30x21, the folder's first .a1.png. is 30x20"):
+        open_source(tmp_path, intrinsics=Intrinsics(20, 20, 15, 10, 30, 20))  # from the headers, before tracking
 
 
 def test_depth_of_other_resolution_is_rejected(tmp_path, synth_smooth):
@@ -194,3 +192,31 @@ def test_resolution_parsing_and_limits(synth_smooth):
         open_source(synth_smooth, resolution=(160, 120))
     with pytest.raises(InputError, match="stride"):
         open_source(synth_smooth, stride=0)
+
+
+def test_near_orthonormal_rotations_are_repaired_with_one_warning(tmp_path, synth_smooth, caplog):
+    rot = cv2.Rodrigues(np.array([0.1, 0.2, 0.3]))[0]
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"frame-{k:06d}.color.png"), np.zeros((20, 30, 3), np.uint8))
+        pose = np.eye(4)
+        pose[:3, :3] = rot * (1 + 2e-4)  # as 7-Scenes ships them: orthonormal to ~1e-4
+        np.savetxt(tmp_path / f"frame-{k:06d}.pose.txt", pose)
+    with caplog.at_level("WARNING"):
+        _, poses = open_source(tmp_path).reference_poses()
+    assert np.abs(poses[:, :3, :3].transpose(0, 2, 1) @ poses[:, :3, :3] - np.eye(3)).max() < 1e-12
+    assert np.abs(poses[0, :3, :3] - rot).max() < 1e-9
+    assert sum("re-orthonormalised" in r.message for r in caplog.records) == 1
+
+
+@pytest.mark.parametrize("line, message", [
+    ("1 1 0 0 0 0 0 0 1", "expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'"),
+    ("1 1 0 0 0 nan 0 0 1 frame0.png", "NaN"),
+    ("1 1 0 0 x 0 0 0 1 frame0.png", "non-numeric"),
+])
+def test_malformed_colmap_images_file(tmp_path, synth_smooth, line, message):
+    _write_colmap_scene(tmp_path / "scene", synth_smooth, n=2)
+    images = tmp_path / "scene" / "sparse" / "0" / "images.txt"
+    rows = [r for r in images.read_text().splitlines() if not r.startswith("#")]
+    images.write_text("\n".join([line, ""] + rows[2:]) + "\n")
+    with pytest.raises(InputError, match=message):
+        open_source(tmp_path / "scene")

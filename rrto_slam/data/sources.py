@@ -38,6 +38,8 @@ VIDEO_EXTENSIONS = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
 IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 DEFAULT_FOV_DEG = 79.0  # CF-3DGS's guess for custom data without calibration
 MAX_ORTHONORMALITY_ERROR = 1e-2  # reference rotations further from SO(3) than this are rejected
+REPAIR_WARN_ERROR = 1e-6  # re-orthonormalising a rotation further than this from SO(3) is reported (once)
+_warned_repairs: set[str] = set()
 
 # Calibrations of the TUM RGB-D benchmark's three Kinects (colour camera, 640x480).
 TUM_INTRINSICS = {
@@ -85,6 +87,12 @@ def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
     err = float(geometry.orthonormality_error(rot))
     if err > MAX_ORTHONORMALITY_ERROR or np.linalg.det(pose[:3, :3]) <= 0:
         raise InputError(f"{where}: rotation is not a rotation (|R^T R - I| = {err:.3g})")
+    if err > REPAIR_WARN_ERROR:
+        group = str(Path(where.split(":")[0]).parent)
+        if group not in _warned_repairs:
+            _warned_repairs.add(group)
+            log.warning("%s: reference rotations are orthonormal only to ~%.1g; re-orthonormalised (reported once "
+                        "per folder)", where, err)
     pose[:3, :3] = geometry.orthonormalize(rot).numpy()
     pose[3] = (0, 0, 0, 1)
     return pose
@@ -228,6 +236,21 @@ def _image_size(path: Path) -> tuple[int, int]:
     return img.shape[1], img.shape[0]
 
 
+def _check_same_size(files: list[Path], size: tuple[int, int]) -> None:
+    """Every image of a folder has the first one's size; read from the file headers only (Pillow), not decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    for f in files[1:]:
+        try:
+            with Image.open(f) as im:
+                other = im.size
+        except (OSError, UnidentifiedImageError):
+            raise InputError(f"{f}: not a readable image") from None
+        if other != size:
+            raise InputError(f"{f}: image is {other[0]}x{other[1]}, the folder's first ({files[0].name}) is "
+                             f"{size[0]}x{size[1]}; a sequence needs one image size")
+
+
 def _folder_intrinsics(folder: Path, size: tuple[int, int], names: tuple[str, ...]) -> Intrinsics | None:
     for name in names:
         if (folder / name).is_file():
@@ -324,6 +347,7 @@ class ImageFolderSource(FrameSource):
         if not self._files:
             raise InputError(f"{self.path}: no images found ({', '.join(sorted(IMAGE_EXTENSIONS))})")
         self._native_size = _image_size(self._files[0])
+        _check_same_size(self._files, self._native_size)
         self._native_intrinsics = (
             self._intrinsics_override
             or _folder_intrinsics(self.path, self._native_size, ("intrinsics.txt", "camera-intrinsics.txt"))
