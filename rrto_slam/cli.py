@@ -51,12 +51,25 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
         from rrto_slam.errors import InputError
 
         raise InputError("give either --intrinsics or --intrinsics-file, not both")
-    src = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res)
-    if intr_text or intr_file:
-        w, h = src.resolution
-        intr = Intrinsics.parse(intr_text, w, h) if intr_text else Intrinsics.from_file(intr_file, w, h)
-        src = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
-    return src
+    if not (intr_text or intr_file):
+        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res)
+    if intr_text and res is not None:  # given at the tracking resolution, which is known: open once
+        intr = Intrinsics.parse(intr_text, *res)
+        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
+    with _no_guess_warning():  # the size is needed first; the field-of-view guess this open makes is discarded
+        w, h = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res).resolution
+    intr = Intrinsics.parse(intr_text, w, h) if intr_text else Intrinsics.from_file(intr_file, w, h)
+    return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
+
+
+class _no_guess_warning:
+    def __enter__(self):
+        self.logger = logging.getLogger("rrto_slam.data.sources")
+        self.level = self.logger.level
+        self.logger.setLevel(logging.ERROR)
+
+    def __exit__(self, *exc):
+        self.logger.setLevel(self.level)
 
 
 def _track_config(args: argparse.Namespace, variant: str | None):
@@ -117,7 +130,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     first = next(iter(configs.values()))
     src = _open_input(args, first.stride, first.max_frames, first.resolution)
     log.info("input: %s", src.describe())
-    compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress)
+    reference = None
+    if args.gt is not None:
+        from rrto_slam.report import load_reference
+
+        reference = load_reference(args.gt)
+    compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress,
+            reference=reference)
     print((args.out / "compare.md").read_text())
     return 0
 
@@ -150,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--height", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--motion", choices=("smooth", "jerky"), default="smooth")
+    p.add_argument("--motion", choices=("smooth", "jerky", "pauses"), default="smooth",
+                   help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path")
     p.add_argument("--no-video", action="store_true")
     p.set_defaults(func=_cmd_synth)
 
@@ -179,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", required=True, help="comma-separated, e.g. photometric,rrto,rrto-graph")
     p.add_argument("--out", required=True, type=Path, help="folder for compare.md / .json, figures, run folders")
     p.add_argument("--with-open3d", action="store_true", help="add Open3D's RGB-D odometry (hybrid) as a row")
+    p.add_argument("--gt", type=Path, default=None, help="reference poses (TUM file or dataset folder) for an input "
+                   "without its own, e.g. a video of a dataset sequence; matched by timestamp")
     _add_track_options(p)
     p.set_defaults(func=_cmd_compare)
 

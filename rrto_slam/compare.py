@@ -27,15 +27,23 @@ COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "S
 
 
 def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_open3d: bool = False,
-            progress: bool = True) -> list[dict]:
-    """Run each ``configs[name]`` on ``source`` into ``out/name``; write compare.md, compare.json and figures."""
+            progress: bool = True, reference: tuple[np.ndarray, np.ndarray] | None = None,
+            max_diff: float = 0.01) -> list[dict]:
+    """Run each ``configs[name]`` on ``source`` into ``out/name``; write compare.md, compare.json and figures.
+
+    ``reference``: (timestamps, camera-to-world poses) to score against, for a source without its own poses (a
+    video of a dataset sequence); each tracked frame takes the nearest reference pose within ``max_diff`` s.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if not source.has_poses:
-        raise InputError(f"{source.path}: compare needs reference poses to score the variants")
-    ref_ts, ref = source.reference_poses()
-    if len(ref_ts) != len(source):
-        raise InputError(f"{source.path}: {len(source) - len(ref_ts)} frames have no reference pose")
+    if reference is not None:
+        ref = _reference_for(source, *reference, max_diff)
+    elif not source.has_poses:
+        raise InputError(f"{source.path}: compare needs reference poses to score the variants (give --gt)")
+    else:
+        ref_ts, ref = source.reference_poses()
+        if len(ref_ts) != len(source):
+            raise InputError(f"{source.path}: {len(source) - len(ref_ts)} frames have no reference pose")
     rows, results = [], {}
     for name, cfg in configs.items():
         res = track_sequence(source, cfg, out / name, progress=progress)
@@ -55,6 +63,16 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     if with_c:
         plot_confidence(out / "confidence.png", with_c, ref)
     return rows
+
+
+def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
+    from rrto_slam.file_interface import associate
+
+    idx = associate(source.timestamps, ref_ts, max_diff)
+    if (idx < 0).any():
+        raise InputError(f"{source.path}: {int((idx < 0).sum())} of {len(idx)} frames have no reference pose within "
+                         f"{max_diff} s")
+    return ref[idx]
 
 
 def _row(name: str, poses: np.ndarray, ref: np.ndarray, summary: dict) -> dict:

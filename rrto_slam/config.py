@@ -122,12 +122,29 @@ class GraphConfig:
 
 
 @dataclass
+class GeometricDepthConfig:
+    """Monocular depth from flow and triangulation (:mod:`rrto_slam.depth.geometric`)."""
+
+    init_max_frames: int = 12  # frames after the first searched for the initial pair
+    init_min_parallax_deg: float = 1.5  # median triangulation angle the initial pair needs
+    min_parallax_deg: float = 0.5  # a triangulated pixel needs at least this angle between its rays
+    flow_check_px: float = 1.0  # forward-backward flow disagreement beyond this masks a pixel
+    ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
+    min_valid_fraction: float = 0.2  # the initial pair must triangulate at least this fraction of pixels
+    coverage_alpha: float = 0.9  # rendered depth is used where the model's alpha reaches this
+    baseline_frames: int = 4  # later frames triangulate against the farthest of this many previous frames ...
+    min_baseline: float = 0.01  # ... if its camera centre is at least this fraction of the median depth away
+    max_scale_disagreement: float = 0.1  # triangulated / rendered depth (median where both exist) must be within
+    min_overlap: int = 50  # ... this of 1, checked where at least this many pixels have both
+
+
+@dataclass
 class Config:
     variant: str = "rrto-graph"
     seed: int = 0
     device: str = "cpu"
     backend: str = "auto"
-    depth: str = "auto"  # "auto", "sensor" (or "none" for a clear error until monocular depth lands)
+    depth: str = "auto"  # "auto" (sensor when the input has depth, else geometric), "sensor", "geometric"
     stride: int = 1
     max_frames: int | None = None
     resolution: str | None = None  # "WxH"; None keeps the source's size
@@ -139,6 +156,7 @@ class Config:
     reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -35,6 +35,7 @@ from rrto_slam.checkpoint import (CHECKPOINT_NAME, LoopState, checkpoint_path, l
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
+from rrto_slam.depth.geometric import complete_depth, initial_depth
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
@@ -50,10 +51,10 @@ log = logging.getLogger("rrto_slam")
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
                  "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters",
-                 "window_loss", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
+                 "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 
-SENSOR_DEPTH_HELP = ("depth sources available: 'sensor' (TUM RGB-D, 7-Scenes, and the synthetic generator's "
-                     "exact depth); monocular depth for plain videos and image folders is not available yet")
+DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic generator's exact depth), 'geometric' "
+              "(flow and triangulation, the default for input without depth)")
 
 
 @dataclass
@@ -74,16 +75,21 @@ def check_input(source: FrameSource, cfg: Config) -> None:
     if len(source) < 2:
         raise InputError(f"{source.path}: {len(source)} frame(s) to track (after --stride / --max-frames); "
                          "tracking needs at least 2")
-    check_depth(source, cfg)
+    depth_mode(source, cfg)
     if source.has_poses:
         source.reference_poses()  # reads and validates every reference pose now, not when its frame comes
 
 
-def check_depth(source: FrameSource, cfg: Config) -> None:
-    if cfg.depth not in ("auto", "sensor"):
-        raise InputError(f"unknown depth source {cfg.depth!r}; {SENSOR_DEPTH_HELP}")
-    if not source.has_depth:
-        raise InputError(f"{source.path}: the input has no depth; {SENSOR_DEPTH_HELP}")
+def depth_mode(source: FrameSource, cfg: Config) -> str:
+    """The depth source a run uses: ``sensor`` or ``geometric`` (``auto``: sensor when the input has depth)."""
+    mode = cfg.depth
+    if mode == "auto":
+        return "sensor" if source.has_depth else "geometric"
+    if mode not in ("sensor", "geometric"):
+        raise InputError(f"unknown depth source {mode!r}; {DEPTH_HELP}")
+    if mode == "sensor" and not source.has_depth:
+        raise InputError(f"{source.path}: --depth sensor, but the input has no depth; {DEPTH_HELP}")
+    return mode
 
 
 def _peak_rss_mb() -> float:
@@ -120,7 +126,7 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     if out_dir is not None:
         _prepare_out(out_dir)
         _write_running(out_dir, source, cfg)
-    tracker = Tracker(source.intrinsics, cfg, n_frames=len(source))
+    tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg))
     return _run_loop(source, tracker, LoopState(), out_dir, progress)
 
 
@@ -149,6 +155,14 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
     current = None
     held = loop.held
     every = cfg.checkpoint_every if out_dir is not None else 0
+    ahead: dict[int, object] = {}  # frames read ahead (the monocular initialisation), used once in order
+
+    def lookahead(position: int, n: int) -> list:
+        picks = [p for p in range(position + 1, len(source)) if not (cfg.eval_views and is_held_out(p))][:n]
+        for p in picks:
+            ahead.setdefault(p, source[p])
+        return [(p, ahead[p].rgb) for p in picks]
+
     try:
         for position in range(loop.next_position, len(source)):
             if cfg.eval_views and is_held_out(position):
@@ -156,9 +170,9 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
                 bar.update(1)
                 continue
             current = source.source_index(position)  # set before loading: a frame that fails to load is named
-            frame = source[position]
+            frame = ahead.pop(position) if position in ahead else source[position]
             tracker.positions.append(position)
-            row = tracker.step(frame)
+            row = tracker.step(frame, lambda n, p=position: lookahead(p, n))
             bar.update(1)
             postfix = {"frame": frame.index, "ms": f"{row['ms']:.0f}", "loss": f"{row['tracking_loss']:.4f}"}
             if row.get("c") not in (None, ""):
@@ -188,8 +202,10 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
         "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
         "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
-        "transitions": tracker.counts(), "held_out": len(held),
+        "transitions": tracker.counts(), "held_out": len(held), "depth": tracker.depth,
     }
+    if tracker.init_pair is not None:
+        result.summary["initial_pair"] = tracker.init_pair
     if views is not None:
         result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
@@ -212,12 +228,14 @@ class Tracker:
     the last |W| frames (for the window), the local model of the latest frame, the global model and the smoother.
     """
 
-    def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None):
+    def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor"):
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
+        self.depth = depth  # "sensor" or "geometric" (monocular: reference depth from the model and triangulation)
+        self.init_pair: dict | None = None
         self.backend = cfg.backend
         self.n_frames = n_frames
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
-        self.timings = {"local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
+        self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
                         "window": 0.0, "graph": 0.0}
         self.positions: list[int] = []  # position of each tracked frame in the source (held-out views skipped)
         self.timestamps: list[float] = []
@@ -237,11 +255,13 @@ class Tracker:
                         "window_refinements": 0, "retries": 0, "failures": 0}
 
     # -- one frame ------------------------------------------------------------------------------------------------
-    def step(self, frame) -> dict:
+    def step(self, frame, lookahead=None) -> dict:
+        """Track, commit and map one frame. ``lookahead(n)``: the next n (position, rgb) pairs of the sequence,
+        which the monocular initialisation pairs frame 0 with."""
         t0 = time.perf_counter()
         k = len(self.poses)
         rgb = torch.from_numpy(frame.rgb)
-        depth = torch.from_numpy(frame.depth) if frame.depth is not None else None
+        depth = torch.from_numpy(frame.depth) if self.depth == "sensor" and frame.depth is not None else None
         row: dict = {"index": frame.index, "timestamp": frame.timestamp}
         delta = conf = None
         if k == 0:
@@ -257,10 +277,11 @@ class Tracker:
             row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
                        failed=failed)
         prev_frame = self.frames[-1] if self.frames else None
+        lift_depth = frame.depth if self.depth == "sensor" else self._geometric_depth(frame.rgb, pose, lookahead, row)
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             with self._timed("local_model"):
-                filled = torch.from_numpy(fill_invalid(frame.depth, valid_mask(frame.depth)))
+                filled = torch.from_numpy(fill_invalid(lift_depth, valid_mask(lift_depth)))
                 self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend)
             row.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
         if k > 0 and row["failed"]:
@@ -272,7 +293,8 @@ class Tracker:
             inserted = 0
             if self.gmap is not None:
                 local = self.local.cloud if need_local else None  # frame k's own fitted local model
-                inserted = self.gmap.add_frame(rgb, depth, pose.float(), local)
+                inserted = self.gmap.add_frame(rgb, torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0))
+                                               .float(), pose.float(), local)
         self.timestamps.append(frame.timestamp)
         self.poses.append(pose)
         self.deltas.append(delta)
@@ -287,6 +309,44 @@ class Tracker:
                    ms=(time.perf_counter() - t0) * 1000)
         self.rows.append(row)
         return row
+
+    def _geometric_depth(self, rgb: np.ndarray, pose: Tensor, lookahead, row: dict) -> np.ndarray:
+        """Monocular reference depth (:mod:`rrto_slam.depth.geometric`): frame 0 from the initial pair, later
+        frames from the global model at the committed pose, completed by triangulation against an earlier frame."""
+        g = self.cfg.geometric
+        with self._timed("depth"):
+            if not self.poses:
+                pair = initial_depth(rgb, lookahead(g.init_max_frames) if lookahead else [], self.cam, g,
+                                     self.cfg.seed)
+                self.init_pair = {"partner_position": pair.partner, "median_parallax_deg": pair.median_parallax_deg,
+                                  "valid_fraction": pair.valid_fraction}
+                row.update(depth_model=0.0, depth_tri=pair.valid_fraction)
+                return pair.depth
+            rendered = alpha = None
+            if self.gmap is not None and self.gmap.cloud is not None:
+                rendered, alpha = self.gmap.render_depth(pose.float())
+            earlier = self._triangulation_partner(pose, rendered, alpha)
+            if earlier is None:  # no baseline (a turn on the spot, a pause): the model's depth alone
+                out, fractions = complete_depth(rendered, alpha, rgb, None, None, self.cam, g)
+            else:
+                out, fractions = complete_depth(rendered, alpha, rgb, self.frames[earlier][0].numpy(),
+                                                (self.poses[earlier - len(self.frames)] @ invert(pose)).numpy(),
+                                                self.cam, g)
+            row.update(depth_model=fractions["rendered"], depth_tri=fractions["triangulated"])
+            if not valid_mask(out).any():  # nothing reliable at all: the previous frame's median depth, flat
+                out = np.full_like(out, self.local.median_depth if self.local is not None else 1.0)
+            return out
+
+    def _triangulation_partner(self, pose: Tensor, rendered, alpha) -> int | None:
+        """Index into ``self.frames`` of the kept frame farthest from ``pose`` (camera centres), if that baseline
+        reaches ``geometric.min_baseline`` times the scene's median depth; None otherwise."""
+        g = self.cfg.geometric
+        centre = invert(pose)[:3, 3]
+        n = min(g.baseline_frames, len(self.frames))
+        dists = [float((invert(self.poses[-j])[:3, 3] - centre).norm()) for j in range(1, n + 1)]
+        j = int(np.argmax(dists)) + 1
+        scene = self.local.median_depth if self.local is not None else 1.0
+        return len(self.frames) - j if dists[j - 1] >= g.min_baseline * scene else None
 
     def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor):
         """Forward tracking with failure handling (NaN / Inf, a rising loss, an implausible jump).

@@ -144,27 +144,35 @@ def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
     return pose
 
 
+MOTIONS = ("smooth", "jerky", "pauses")
+
+
 def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     """(N, 4, 4) camera-to-world poses: about ``STEP_M`` of travel and 1 degree of turn per frame.
 
     ``smooth``: a slow Lissajous drift with a gently swinging gaze. ``jerky``: the same speed, but every 4-8 frames
     the camera jolts (for one frame it stops and its gaze jumps by 4-8 degrees, as a hand-held camera shakes) and
-    then travels on in a new direction with a new swing: what a gated motion prior must survive.
+    then travels on in a new direction with a new swing: what a gated motion prior must survive. ``pauses``: the
+    smooth path, but the camera stands still for 5 frames from a third of the way, and from half way turns on the
+    spot (1 degree per frame, no travel) for 6 frames: the stretches without parallax that monocular depth must
+    survive without rescaling the scene.
     """
-    if motion not in ("smooth", "jerky"):
-        raise ValueError(f"motion must be 'smooth' or 'jerky', got {motion!r}")
+    if motion not in MOTIONS:
+        raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
     rng = np.random.default_rng(seed + 1)
     pos = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.1), rng.uniform(-1.2, -0.6)])
     yaw = rng.uniform(-0.4, 0.4)
     poses = []
-    if motion == "smooth":
+    if motion in ("smooth", "pauses"):
         phase = rng.uniform(0, 2 * np.pi, size=4)
+        travel, turn = _pause_schedule(n_frames) if motion == "pauses" else (np.arange(n_frames) * STEP_M,
+                                                                             np.zeros(n_frames))
         for k in range(n_frames):
-            s = k * STEP_M
+            s = travel[k]
             p = pos + np.array([0.9 * np.sin(s / 0.9 + phase[0]) - 0.9 * np.sin(phase[0]),
                                 0.15 * np.sin(s / 0.5 + phase[1]) - 0.15 * np.sin(phase[1]),
                                 0.6 * np.sin(s / 1.3 + phase[2]) - 0.6 * np.sin(phase[2])])
-            a = yaw + 0.5 * np.sin(s / 1.7 + phase[3])
+            a = yaw + 0.5 * np.sin(s / 1.7 + phase[3]) + turn[k]
             pitch = 0.12 * np.sin(s / 1.1)
             poses.append(look_at(p, p + np.array([np.sin(a), pitch, np.cos(a)])))
     else:
@@ -191,6 +199,18 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
             p, a = new_p, a + yaw_rate
             poses.append(look_at(p, p + np.array([np.sin(a), pitch, np.cos(a)])))
     return np.stack(poses)
+
+
+def _pause_schedule(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Path parameter (metres travelled) and extra yaw (radians) per frame for the ``pauses`` motion."""
+    still = range(n_frames // 3, n_frames // 3 + 5)
+    spin = range(n_frames // 2, n_frames // 2 + 6)
+    travel, turn = np.zeros(n_frames), np.zeros(n_frames)
+    for k in range(1, n_frames):
+        moving = k not in still and k not in spin
+        travel[k] = travel[k - 1] + (STEP_M if moving else 0.0)
+        turn[k] = turn[k - 1] + (np.radians(1.0) if k in spin else 0.0)
+    return travel, turn
 
 
 def default_intrinsics(width: int, height: int) -> Intrinsics:

@@ -179,6 +179,12 @@ class GlobalMap:
             self.opt.state[p] = carried
         self.strategy.reset(len(self.cloud))
 
+    def render_depth(self, world_to_camera: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """The model's expected depth and alpha (H, W) at a pose, as arrays."""
+        with torch.no_grad():
+            out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
+        return out.expected_depth().numpy(), out.alpha.numpy()
+
     # -- training -------------------------------------------------------------------------------------------------
     def _sample_frame(self) -> int:
         """CF-3DGS's replay: ``recent_fraction`` of draws from the newer half of the frames, the rest older."""
