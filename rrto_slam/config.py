@@ -139,12 +139,22 @@ class GeometricDepthConfig:
 
 
 @dataclass
+class NetworkDepthConfig:
+    """``--depth network:NAME`` (:mod:`rrto_slam.depth.network`); disparity-to-depth constants as CF-3DGS."""
+
+    input_size: int = 518  # short side of the network input (a multiple of 14)
+    disparity_scale: float = 0.0305
+    disparity_shift: float = 0.15
+
+
+@dataclass
 class Config:
     variant: str = "rrto-graph"
     seed: int = 0
     device: str = "cpu"
     backend: str = "auto"
-    depth: str = "auto"  # "auto" (sensor when the input has depth, else geometric), "sensor", "geometric"
+    depth: str = "auto"  # "auto" (sensor when the input has depth, else geometric), "sensor", "geometric",
+    # "network:NAME" (a transformers depth model from the local cache or a folder)
     stride: int = 1
     max_frames: int | None = None
     resolution: str | None = None  # "WxH"; None keeps the source's size
@@ -157,6 +167,7 @@ class Config:
     window: WindowConfig = field(default_factory=WindowConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
+    network: NetworkDepthConfig = field(default_factory=NetworkDepthConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -30,8 +30,15 @@ from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior
 from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
-from rrto_slam.checkpoint import (CHECKPOINT_NAME, LoopState, checkpoint_path, load_checkpoint,
-                                  open_checkpoint_source, restore_random_state, save_checkpoint)
+from rrto_slam.checkpoint import (
+    CHECKPOINT_NAME,
+    LoopState,
+    checkpoint_path,
+    load_checkpoint,
+    open_checkpoint_source,
+    restore_random_state,
+    save_checkpoint,
+)
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
@@ -51,10 +58,12 @@ log = logging.getLogger("rrto_slam")
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
                  "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters",
-                 "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
+                 "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted",
+                 "ms"]
 
 DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic generator's exact depth), 'geometric' "
-              "(flow and triangulation, the default for input without depth)")
+              "(flow and triangulation, the default for input without depth), 'network:NAME' (a transformers depth "
+              "model from the local cache or a folder)")
 
 
 @dataclass
@@ -85,6 +94,8 @@ def depth_mode(source: FrameSource, cfg: Config) -> str:
     mode = cfg.depth
     if mode == "auto":
         return "sensor" if source.has_depth else "geometric"
+    if mode.startswith("network:") and len(mode) > len("network:"):
+        return mode
     if mode not in ("sensor", "geometric"):
         raise InputError(f"unknown depth source {mode!r}; {DEPTH_HELP}")
     if mode == "sensor" and not source.has_depth:
@@ -230,8 +241,15 @@ class Tracker:
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor"):
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
-        self.depth = depth  # "sensor" or "geometric" (monocular: reference depth from the model and triangulation)
+        self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
         self.init_pair: dict | None = None
+        self.net, self._net_ratio = None, 1.0
+        if depth.startswith("network:"):
+            from rrto_slam.depth.network import NetworkDepth
+
+            n = cfg.network
+            self.net = NetworkDepth(depth.split(":", 1)[1], n.input_size, n.disparity_scale, n.disparity_shift,
+                                    cfg.device)
         self.backend = cfg.backend
         self.n_frames = n_frames
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
@@ -277,7 +295,12 @@ class Tracker:
             row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
                        failed=failed)
         prev_frame = self.frames[-1] if self.frames else None
-        lift_depth = frame.depth if self.depth == "sensor" else self._geometric_depth(frame.rgb, pose, lookahead, row)
+        if self.depth == "sensor":
+            lift_depth = frame.depth
+        elif self.net is not None:
+            lift_depth = self._network_depth(frame.rgb, pose, row)
+        else:
+            lift_depth = self._geometric_depth(frame.rgb, pose, lookahead, row)
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             with self._timed("local_model"):
@@ -336,6 +359,28 @@ class Tracker:
             if not valid_mask(out).any():  # nothing reliable at all: the previous frame's median depth, flat
                 out = np.full_like(out, self.local.median_depth if self.local is not None else 1.0)
             return out
+
+    def _network_depth(self, rgb: np.ndarray, pose: Tensor, row: dict) -> np.ndarray:
+        """The network's depth, at the global scale: median 1 on the first frame, later frames matched to the
+        model's rendered depth where it covers them (:func:`rrto_slam.depth.network.to_model_scale`)."""
+        from rrto_slam.depth.network import to_model_scale
+
+        with self._timed("depth"):
+            pred = self.net(rgb)
+            if not self.poses:
+                self._net_ratio = 1.0 / float(np.median(pred))
+                return pred * self._net_ratio
+            rendered = alpha = None
+            if self.gmap is not None and self.gmap.cloud is not None:
+                rendered, alpha = self.gmap.render_depth(pose.float())
+            g = self.cfg.geometric
+            scaled, ratio = to_model_scale(pred, rendered, alpha, g.coverage_alpha, g.min_overlap)
+            if ratio is None:  # the model does not see this frame: keep the last scale
+                scaled = pred * self._net_ratio
+            else:
+                self._net_ratio = ratio
+            row.update(depth_model=float((alpha >= g.coverage_alpha).mean()) if alpha is not None else 0.0)
+            return scaled
 
     def _triangulation_partner(self, pose: Tensor, rendered, alpha) -> int | None:
         """Index into ``self.frames`` of the kept frame farthest from ``pose`` (camera centres), if that baseline

@@ -120,9 +120,9 @@ def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, 
 def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
     """Resuming restores the process-wide torch / NumPy generators along with the tracker."""
     from rrto_slam.checkpoint import LoopState, restore_random_state, save_checkpoint
+    from rrto_slam.config import load_config
     from rrto_slam.data import open_source
     from rrto_slam.pipeline import Tracker
-    from rrto_slam.config import load_config
 
     src = open_source(small_sequence)
     cfg = load_config("default", ["mapping.replay_iters=2", "local.max_iters=5"])

@@ -154,3 +154,4 @@ def test_monocular_video_with_a_still_stretch_and_a_turn_keeps_its_scale(tmp_pat
     # 8.9 % of this short path (0.26 m, 11 of 24 frames without travel): at 80x60, tracking reads part of the
     # turn on the spot as sideways travel (the rotation / translation ambiguity of a narrow view)
     assert ate_rmse(est, ref, "sim3") < 0.10 * path_length(ref)
+

@@ -51,7 +51,8 @@ def main(argv=None) -> int:
         first_spf = first_spf or spf
         keys = ("frames_tracked", "ate_rmse_sim3_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "seconds_per_frame",
                 "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
-        print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **{k: meta.get(k) for k in keys},
+        figures = {k: meta.get(k) for k in keys}
+        print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **figures,
                           "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
     return 0
 
