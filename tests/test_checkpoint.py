@@ -69,7 +69,7 @@ def small_sequence(tmp_path_factory):
     from rrto_slam.synthetic import write_sequence
 
     out = tmp_path_factory.mktemp("ckpt_seq")
-    write_sequence(out, frames=7, width=64, height=48, seed=5, motion="smooth", video=False)
+    write_sequence(out, frames=7, width=64, height=48, seed=5, motion="smooth")
     return out
 
 
@@ -86,15 +86,17 @@ def _wait_for_checkpoint(run, proc, at_least: int, timeout: float = 300.0) -> No
     raise AssertionError("no checkpoint appeared in time")
 
 
-def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, tmp_path):
+@pytest.mark.parametrize("kind", ["rgbd", "video"])  # sensor depth; monocular geometric depth
+def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, tmp_path, kind):
     ref, run = tmp_path / "ref", tmp_path / "run"
+    source = small_sequence / "video.mp4" if kind == "video" else small_sequence
     common = ["--no-progress", "--seed", "7", "--checkpoint-every", "1"]
-    done = subprocess.run(CLI + ["track", str(small_sequence), "--out", str(ref)] + common, capture_output=True,
+    done = subprocess.run(CLI + ["track", str(source), "--out", str(ref)] + common, capture_output=True,
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert not checkpoint_path(ref).exists()  # a complete run leaves no checkpoint behind
 
-    proc = subprocess.Popen(CLI + ["track", str(small_sequence), "--out", str(run)] + common,
+    proc = subprocess.Popen(CLI + ["track", str(source), "--out", str(run)] + common,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait_for_checkpoint(run, proc, at_least=3)

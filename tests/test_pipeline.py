@@ -98,11 +98,17 @@ def test_export_of_a_non_run_folder(tmp_path):
         export_run(tmp_path, "tum", tmp_path / "x.txt")
 
 
-def test_track_on_a_plain_video_names_the_depth_sources(synth_smooth, tmp_path):
+@pytest.mark.parametrize("depth, message", [("sensor", "--depth sensor, but the input has no depth"),
+                                            ("lidar", "unknown depth source 'lidar'")])
+def test_a_depth_source_a_plain_video_cannot_have_names_the_sources(synth_smooth, tmp_path, depth, message):
+    """A plain video tracks with geometric depth by default (tests/test_geometric_depth.py); asking for sensor
+    depth, or for a source that does not exist, is one line naming the ones there are."""
     res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(synth_smooth / "video.mp4"),
-                          "--out", str(tmp_path / "run"), "--no-progress"], capture_output=True, text=True)
+                          "--out", str(tmp_path / "run"), "--no-progress", "--depth", depth],
+                         capture_output=True, text=True)
     assert res.returncode == 2
-    assert "has no depth" in res.stderr and "sensor" in res.stderr and "Traceback" not in res.stderr
+    assert message in res.stderr and "'geometric'" in res.stderr and "network:NAME" in res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "run").exists()
 
 
 def test_track_cli_prints_outputs_and_ate(synth_smooth, tmp_path, capsys):
