@@ -42,7 +42,7 @@ from rrto_slam.checkpoint import (
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
-from rrto_slam.depth.geometric import complete_depth, initial_depth
+from rrto_slam.depth.monocular import make_reference
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
@@ -215,8 +215,8 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
         "transitions": tracker.counts(), "held_out": len(held), "depth": tracker.depth,
     }
-    if tracker.init_pair is not None:
-        result.summary["initial_pair"] = tracker.init_pair
+    if getattr(tracker.reference, "init_pair", None) is not None:
+        result.summary["initial_pair"] = tracker.reference.init_pair
     if views is not None:
         result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
@@ -242,14 +242,7 @@ class Tracker:
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor"):
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
         self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
-        self.init_pair: dict | None = None
-        self.net, self._net_ratio = None, 1.0
-        if depth.startswith("network:"):
-            from rrto_slam.depth.network import NetworkDepth
-
-            n = cfg.network
-            self.net = NetworkDepth(depth.split(":", 1)[1], n.input_size, n.disparity_scale, n.disparity_shift,
-                                    cfg.device)
+        self.reference = make_reference(depth, camera, cfg)  # monocular reference depth; None with a sensor
         self.backend = cfg.backend
         self.n_frames = n_frames
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
@@ -295,12 +288,7 @@ class Tracker:
             row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
                        failed=failed)
         prev_frame = self.frames[-1] if self.frames else None
-        if self.depth == "sensor":
-            lift_depth = frame.depth
-        elif self.net is not None:
-            lift_depth = self._network_depth(frame.rgb, pose, row)
-        else:
-            lift_depth = self._geometric_depth(frame.rgb, pose, lookahead, row)
+        lift_depth = frame.depth if self.reference is None else self._reference_depth(frame.rgb, pose, lookahead, row)
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             with self._timed("local_model"):
@@ -333,65 +321,17 @@ class Tracker:
         self.rows.append(row)
         return row
 
-    def _geometric_depth(self, rgb: np.ndarray, pose: Tensor, lookahead, row: dict) -> np.ndarray:
-        """Monocular reference depth (:mod:`rrto_slam.depth.geometric`): frame 0 from the initial pair, later
-        frames from the global model at the committed pose, completed by triangulation against an earlier frame."""
-        g = self.cfg.geometric
-        with self._timed("depth"):
-            if not self.poses:
-                pair = initial_depth(rgb, lookahead(g.init_max_frames) if lookahead else [], self.cam, g,
-                                     self.cfg.seed)
-                self.init_pair = {"partner_position": pair.partner, "median_parallax_deg": pair.median_parallax_deg,
-                                  "valid_fraction": pair.valid_fraction}
-                row.update(depth_model=0.0, depth_tri=pair.valid_fraction)
-                return pair.depth
-            rendered = alpha = None
-            if self.gmap is not None and self.gmap.cloud is not None:
-                rendered, alpha = self.gmap.render_depth(pose.float())
-            earlier = self._triangulation_partner(pose, rendered, alpha)
-            if earlier is None:  # no baseline (a turn on the spot, a pause): the model's depth alone
-                out, fractions = complete_depth(rendered, alpha, rgb, None, None, self.cam, g)
-            else:
-                out, fractions = complete_depth(rendered, alpha, rgb, self.frames[earlier][0].numpy(),
-                                                (self.poses[earlier - len(self.frames)] @ invert(pose)).numpy(),
-                                                self.cam, g)
-            row.update(depth_model=fractions["rendered"], depth_tri=fractions["triangulated"])
-            if not valid_mask(out).any():  # nothing reliable at all: the previous frame's median depth, flat
-                out = np.full_like(out, self.local.median_depth if self.local is not None else 1.0)
-            return out
-
-    def _network_depth(self, rgb: np.ndarray, pose: Tensor, row: dict) -> np.ndarray:
-        """The network's depth, at the global scale: median 1 on the first frame, later frames matched to the
-        model's rendered depth where it covers them (:func:`rrto_slam.depth.network.to_model_scale`)."""
-        from rrto_slam.depth.network import to_model_scale
-
-        with self._timed("depth"):
-            pred = self.net(rgb)
-            if not self.poses:
-                self._net_ratio = 1.0 / float(np.median(pred))
-                return pred * self._net_ratio
-            rendered = alpha = None
-            if self.gmap is not None and self.gmap.cloud is not None:
-                rendered, alpha = self.gmap.render_depth(pose.float())
-            g = self.cfg.geometric
-            scaled, ratio = to_model_scale(pred, rendered, alpha, g.coverage_alpha, g.min_overlap)
-            if ratio is None:  # the model does not see this frame: keep the last scale
-                scaled = pred * self._net_ratio
-            else:
-                self._net_ratio = ratio
-            row.update(depth_model=float((alpha >= g.coverage_alpha).mean()) if alpha is not None else 0.0)
-            return scaled
-
-    def _triangulation_partner(self, pose: Tensor, rendered, alpha) -> int | None:
-        """Index into ``self.frames`` of the kept frame farthest from ``pose`` (camera centres), if that baseline
-        reaches ``geometric.min_baseline`` times the scene's median depth; None otherwise."""
-        g = self.cfg.geometric
-        centre = invert(pose)[:3, 3]
-        n = min(g.baseline_frames, len(self.frames))
-        dists = [float((invert(self.poses[-j])[:3, 3] - centre).norm()) for j in range(1, n + 1)]
-        j = int(np.argmax(dists)) + 1
+    def _reference_depth(self, rgb: np.ndarray, pose: Tensor, lookahead, row: dict) -> np.ndarray:
+        """Monocular input: the depth frame k's local model and map insertion use (:mod:`rrto_slam.depth.monocular`)."""
+        render = None
+        if self.gmap is not None and self.gmap.cloud is not None:
+            render = lambda p: self.gmap.render_depth(p.float())  # noqa: E731
+        history = list(zip([f[0] for f in self.frames], self.poses[len(self.poses) - len(self.frames):]))
         scene = self.local.median_depth if self.local is not None else 1.0
-        return len(self.frames) - j if dists[j - 1] >= g.min_baseline * scene else None
+        with self._timed("depth"):
+            out, info = self.reference(rgb, pose, history, render, scene, lookahead)
+        row.update(info)
+        return out
 
     def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor):
         """Forward tracking with failure handling (NaN / Inf, a rising loss, an implausible jump).
