@@ -33,7 +33,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     first = src[0]
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),
-        "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth, "poses": src.has_poses,
+        "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth,
+        "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
     }))
     return 0

@@ -11,6 +11,7 @@ def test_synth_and_info(tmp_path, capsys):
     assert main(["info", str(tmp_path / "s"), "--stride", "2"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["source"] == "TUM RGB-D" and info["frames"] == 2 and info["depth"] and info["poses"]
+    assert info["depth_source"] == "sensor"  # what track would use by default
 
 
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path):
