@@ -38,6 +38,7 @@ from rrto_slam.checkpoint import (
     open_checkpoint_source,
     restore_random_state,
     save_checkpoint,
+    source_spec,
 )
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
@@ -90,7 +91,8 @@ def check_input(source: FrameSource, cfg: Config) -> None:
 
 
 def depth_mode(source: FrameSource, cfg: Config) -> str:
-    """The depth source a run uses: ``sensor`` or ``geometric`` (``auto``: sensor when the input has depth)."""
+    """The depth source a run uses: ``sensor``, ``geometric`` or ``network:NAME`` (``auto``: sensor when the
+    input has depth, else geometric)."""
     mode = cfg.depth
     if mode == "auto":
         return "sensor" if source.has_depth else "geometric"
@@ -498,9 +500,7 @@ def _write_running(out_dir: Path, source: FrameSource, cfg: Config) -> None:
 
 
 def _source_doc(source: FrameSource) -> dict:
-    return {"kind": source.kind, "path": str(source.path.resolve()), "stride": source.stride,
-            "max_frames": source.max_frames, "resolution": list(source.resolution),
-            "intrinsics": [source.intrinsics.fx, source.intrinsics.fy, source.intrinsics.cx, source.intrinsics.cy]}
+    return {"kind": source.kind, **source_spec(source)}
 
 
 def write_run(out_dir: Path, source: FrameSource, cfg: Config, result: RunResult, gmap: GlobalMap | None) -> None:

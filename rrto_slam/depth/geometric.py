@@ -185,7 +185,7 @@ def complete_depth(rendered: np.ndarray | None, alpha: np.ndarray | None, rgb: n
     out = np.zeros((h, w), np.float32)
     covered = np.zeros((h, w), bool)
     if rendered is not None:
-        covered = (alpha >= cfg.coverage_alpha) & np.isfinite(rendered) & (rendered > 0)
+        covered = model_coverage(rendered, alpha, cfg.coverage_alpha)
         out[covered] = rendered[covered]
     tri_frac, agreement = 0.0, None
     if earlier_rgb is not None and not covered.all():
@@ -194,11 +194,21 @@ def complete_depth(rendered: np.ndarray | None, alpha: np.ndarray | None, rgb: n
         geo = triangulate_flow(fw, mask, cam, delta_to_earlier, cfg.min_parallax_deg)
         # Where the model covers the pixel too, the two depths must agree: a wrong tracked baseline (the small
         # translation reported for a turn on the spot) triangulates at the wrong scale and is refused whole.
-        both = covered & geo.valid
-        if both.sum() >= cfg.min_overlap:
-            agreement = float(np.median(rendered[both] / geo.depth[both]))
+        agreement = median_ratio(rendered, geo.depth, covered & geo.valid, cfg.min_overlap)
         if agreement is None or abs(agreement - 1.0) <= cfg.max_scale_disagreement:
             use = geo.valid & ~covered
             out[use] = geo.depth[use]
             tri_frac = float(use.mean())
     return out, {"rendered": float(covered.mean()), "triangulated": tri_frac, "agreement": agreement}
+
+
+def model_coverage(rendered: np.ndarray, alpha: np.ndarray, coverage_alpha: float) -> np.ndarray:
+    """Pixels whose rendered depth the model vouches for: alpha at least ``coverage_alpha``, finite, positive."""
+    return (alpha >= coverage_alpha) & np.isfinite(rendered) & (rendered > 0)
+
+
+def median_ratio(rendered: np.ndarray, depth: np.ndarray, both: np.ndarray, min_overlap: int) -> float | None:
+    """Median of rendered / depth over the pixels ``both``; None when fewer than ``min_overlap`` of them."""
+    if both.sum() < min_overlap:
+        return None
+    return float(np.median(rendered[both] / depth[both]))

@@ -78,10 +78,11 @@ def to_model_scale(depth: np.ndarray, rendered: np.ndarray | None, alpha: np.nda
                    coverage_alpha: float, min_overlap: int) -> tuple[np.ndarray, float | None]:
     """``depth`` times the median of rendered / predicted where the model covers the frame; unchanged (and None
     for the ratio) when it covers fewer than ``min_overlap`` pixels."""
+    from rrto_slam.depth.geometric import median_ratio, model_coverage
+
     if rendered is None:
         return depth, None
-    both = (alpha >= coverage_alpha) & (rendered > 0) & np.isfinite(rendered) & (depth > 0)
-    if both.sum() < min_overlap:
+    ratio = median_ratio(rendered, depth, model_coverage(rendered, alpha, coverage_alpha) & (depth > 0), min_overlap)
+    if ratio is None:
         return depth, None
-    ratio = float(np.median(rendered[both] / depth[both]))
     return (depth * ratio).astype(np.float32), ratio
