@@ -199,6 +199,11 @@ def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
             value = yaml.safe_load(value)
         except yaml.YAMLError:
             raise InputError(f"{where}: cannot parse a value for {key!r}: {value!r}") from None
+    if isinstance(value, str) and isinstance(current, float):
+        try:  # YAML 1.1 reads 1e9 and 1e-3 (no dot in the mantissa) as strings; they are floats here
+            value = float(value)
+        except ValueError:
+            pass
     if current is None or value is None:
         return value
     if isinstance(current, bool):

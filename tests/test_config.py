@@ -54,3 +54,12 @@ def test_bad_overrides(item, message):
 def test_unknown_preset_lists_the_known_ones():
     with pytest.raises(InputError, match="presets: .*default"):
         load_config("nonexistent")
+
+
+def test_exponent_floats_without_a_dot(tmp_path):
+    """YAML 1.1 reads 1e9 and 1e-3 as strings; a float setting takes them, from --set and from a preset file."""
+    cfg = load_config("default", ["geometric.max_scale_disagreement=1e9", "tracking.lr=1e-3"])
+    assert cfg.geometric.max_scale_disagreement == 1e9 and cfg.tracking.lr == 1e-3
+    preset = tmp_path / "p.yaml"
+    preset.write_text("tracking:\n  lr: 2e-4\n")
+    assert load_config(preset).tracking.lr == 2e-4

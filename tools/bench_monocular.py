@@ -1,0 +1,117 @@
+#!/usr/bin/env python3
+"""Monocular-depth diagnostics behind the README's figures; one JSON line per result.
+
+``pair``: frame 0 and frame K of a synthetic sequence with exact depth and poses, for each optical-flow setting and
+essential-matrix estimator: the relative pose's translation-direction and rotation errors and frame 0's depth error
+(median / 90th percentile of |d - d_ref| / d_ref after one median scale), with the exact pose as a baseline.
+
+    python tools/bench_monocular.py pair --frames 8 --partner 5 --seed 0
+
+``steps``: the ratio of estimated to reference camera-step length over consecutive segments of a run (one scale for
+the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
+
+    python tools/bench_monocular.py steps RUN --gt ../shared/data/7scenes-redkitchen-dev --segment 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _depth_error(depth: np.ndarray, ref: np.ndarray) -> dict:
+    v = (depth > 0) & (ref > 0)
+    s = np.median(ref[v] / depth[v])
+    rel = np.abs(depth[v] * s - ref[v]) / ref[v]
+    return {"valid": round(float(v.mean()), 3), "depth_err_median": round(float(np.median(rel)), 4),
+            "depth_err_p90": round(float(np.percentile(rel, 90)), 4)}
+
+
+def cmd_pair(args) -> int:
+    from rrto_slam.data import open_source
+    from rrto_slam.depth import geometric as G
+    from rrto_slam.geometry import rotation_angle
+    from rrto_slam.synthetic import write_sequence
+
+    with tempfile.TemporaryDirectory() as tmp:
+        write_sequence(tmp, frames=args.frames, width=args.width, height=args.height, seed=args.seed, video=False)
+        src = open_source(tmp)
+        a, b = src[0], src[args.partner]
+    cam = src.intrinsics
+    true = np.linalg.inv(b.pose_c2w) @ a.pose_c2w  # X_b = true X_a
+    t_dir = true[:3, 3] / np.linalg.norm(true[:3, 3])
+    dis_medium = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+
+    flows = {"dis-full": G.dense_flow,
+             "dis-medium": lambda x, y: dis_medium.calc(G._gray(x), G._gray(y), None)}
+    estimators = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+    for fname, flow in flows.items():
+        fw, bw = flow(a.rgb, b.rgb), flow(b.rgb, a.rgb)
+        mask = G.forward_backward_mask(fw, bw, 1.0)
+        exact = G.triangulate_flow(fw, mask, cam, true, 0.5)
+        print(json.dumps({"flow": fname, "pose": "exact", **_depth_error(exact.depth, a.depth)}))
+        ys, xs = np.nonzero(mask)
+        pick = np.random.default_rng(args.seed).choice(len(xs), min(len(xs), 4000), replace=False)
+        pa = np.stack([xs[pick], ys[pick]], -1).astype(np.float64)
+        pb = pa + fw[ys[pick], xs[pick]]
+        for ename, method in estimators.items():
+            for thr in args.thresholds:
+                e, inl = cv2.findEssentialMat(pa, pb, cam.K, method=method, prob=0.999, threshold=thr)
+                _, rot, t, _ = cv2.recoverPose(e[:3], pa, pb, cam.K, mask=inl)
+                delta = np.eye(4)
+                delta[:3, :3], delta[:3, 3] = rot, t.ravel() / np.linalg.norm(t)
+                geo = G.triangulate_flow(fw, mask, cam, delta, 0.5)
+                print(json.dumps({
+                    "flow": fname, "pose": ename, "threshold_px": thr,
+                    "t_dir_err_deg": round(float(np.degrees(np.arccos(np.clip(t_dir @ delta[:3, 3], -1, 1)))), 2),
+                    "rot_err_deg": round(float(np.degrees(rotation_angle(rot.T @ true[:3, :3]))), 3),
+                    **_depth_error(geo.depth, a.depth)}))
+    return 0
+
+
+def cmd_steps(args) -> int:
+    from rrto_slam.evaluation import associate_trajectories
+    from rrto_slam.file_interface import read_tum_trajectory
+    from rrto_slam.report import load_reference
+
+    ts, est = read_tum_trajectory(Path(args.run) / "trajectory.txt")
+    ref_ts, ref = load_reference(Path(args.gt))
+    est, ref = associate_trajectories(ts, est, ref_ts, ref, args.max_diff)
+    step_est = np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)
+    step_ref = np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1)
+    for a in range(0, len(step_est), args.segment):
+        b = min(a + args.segment, len(step_est))
+        print(json.dumps({"frames": [a, b], "step_ratio": round(float(step_est[a:b].sum() / step_ref[a:b].sum()), 3),
+                          "reference_step_m": round(float(step_ref[a:b].mean()), 4)}))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("pair")
+    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--partner", type=int, default=5)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--height", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--thresholds", type=float, nargs="+", default=[1.0, 0.5, 0.25])
+    p.set_defaults(func=cmd_pair)
+    p = sub.add_parser("steps")
+    p.add_argument("run")
+    p.add_argument("--gt", required=True)
+    p.add_argument("--segment", type=int, default=6)
+    p.add_argument("--max-diff", type=float, default=0.01)
+    p.set_defaults(func=cmd_steps)
+    args = ap.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
