@@ -26,3 +26,31 @@ def test_frames_to_video_writes_the_colour_frames_only(tmp_path, synth_smooth):
     frames = open_source(synth_smooth)
     diff = np.abs(video[0].rgb - frames[2].rgb).mean()  # frame 2 of the folder is the video's first (mp4v loss)
     assert diff < 0.03 and diff < np.abs(video[0].rgb - frames[6].rgb).mean()
+
+
+def _tool(*argv):
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_monocular.py"), *map(str, argv)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
+
+
+def test_bench_monocular_steps_reads_the_scale_of_each_segment(tmp_path, synth_smooth):
+    from rrto_slam.file_interface import read_tum_trajectory, write_tum_trajectory
+
+    ts, poses = read_tum_trajectory(synth_smooth / "groundtruth.txt")
+    half = poses.copy()
+    half[:, :3, 3] *= 0.5
+    (tmp_path / "run").mkdir()
+    write_tum_trajectory(tmp_path / "run" / "trajectory.txt", ts, half)
+    rows = _tool("steps", tmp_path / "run", "--gt", synth_smooth / "groundtruth.txt", "--segment", "4")
+    assert [r["frames"] for r in rows] == [[0, 4], [4, 8], [8, 11]]
+    assert all(abs(r["step_ratio"] - 0.5) < 1e-3 for r in rows)
+
+
+def test_bench_monocular_pair_prefers_magsac():
+    """The README's setting (160x120, pair (0, 5)); at 96x72 that pair is too narrow for either estimator."""
+    rows = _tool("pair", "--thresholds", "1.0")
+    best = {(r["flow"], r["pose"]): r for r in rows}
+    assert best[("dis-full", "magsac")]["t_dir_err_deg"] < 2.0 < best[("dis-full", "ransac")]["t_dir_err_deg"]
+    assert np.isfinite(best[("dis-full", "exact")]["depth_err_median"])

@@ -52,8 +52,9 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
 
 def dense_flow(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     """(H, W, 2) optical flow from a to b in pixels: OpenCV's DIS down to full resolution (8 px patches every 3 px,
-    25 descent and 10 variational iterations). On the synthetic frames this halves to quarters the depth error
-    of the medium preset (median 1.0 % against 4.9 % at 1.6 degrees of parallax), at 18 ms for 160x120."""
+    25 descent and 10 variational iterations). Triangulated with the exact pose, the synthetic pair (0, 5) at
+    160x120 gets 0.9 % median depth error from it against 4.3 % from the medium preset, at 18 ms per flow
+    (``python tools/bench_monocular.py pair``)."""
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     dis.setFinestScale(0)
     dis.setPatchSize(8)
@@ -105,9 +106,9 @@ def essential_pose(flow: np.ndarray, mask: np.ndarray, cam: Intrinsics, ransac_p
                    rng: np.random.Generator, max_points: int = 4000) -> np.ndarray | None:
     """Relative pose a->b (unit translation) from flow correspondences: essential matrix by robust estimation
     (OpenCV's MAGSAC++; plain RANSAC flips between the near-degenerate solutions a small baseline allows: on the
-    synthetic pair (0, 5) its translation direction was off by 4 to 85 degrees depending on the threshold and the
-    sample, MAGSAC++'s by 0.6), then ``recoverPose``'s cheirality check. None when too few correspondences
-    survive."""
+    synthetic pair (0, 5) its translation direction was off by 4.3 to 85 degrees depending on the threshold,
+    MAGSAC++'s by 0.6 at every threshold; ``python tools/bench_monocular.py pair``), then ``recoverPose``'s
+    cheirality check. None when too few correspondences survive."""
     ys, xs = np.nonzero(mask)
     if len(xs) < 50:
         return None
