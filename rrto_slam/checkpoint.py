@@ -44,7 +44,8 @@ def source_spec(source) -> dict:
     """What :func:`rrto_slam.data.open_source` needs to reopen ``source`` with the same frames."""
     i = source.intrinsics
     return {"path": str(Path(source.path).resolve()), "stride": source.stride, "max_frames": source.max_frames,
-            "resolution": list(source.resolution), "intrinsics": [i.fx, i.fy, i.cx, i.cy], "frames": len(source)}
+            "resolution": list(source.resolution), "intrinsics": [i.fx, i.fy, i.cx, i.cy], "frames": len(source),
+            "options": source.options()}
 
 
 def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
@@ -94,7 +95,7 @@ def open_checkpoint_source(state: dict):
     w, h = spec["resolution"]
     fx, fy, cx, cy = spec["intrinsics"]
     src = open_source(spec["path"], stride=spec["stride"], max_frames=spec["max_frames"], resolution=(w, h),
-                      intrinsics=Intrinsics(fx, fy, cx, cy, w, h))
+                      intrinsics=Intrinsics(fx, fy, cx, cy, w, h), **spec.get("options", {}))
     if len(src) != spec["frames"]:
         raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the checkpoint was tracking "
                          f"{spec['frames']}; it changed since, so the run cannot be resumed")

@@ -18,6 +18,9 @@ from rrto_slam.variants import VARIANTS
 
 log = logging.getLogger("rrto_slam")
 
+RAW_DEPTH_HELP = ("7-Scenes: depth as recorded, not registered to the colour camera (then the intrinsics and "
+                  "reference poses are the depth camera's)")
+
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from rrto_slam.synthetic import write_sequence
@@ -34,6 +37,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),
         "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth,
+        "depth_registered": getattr(src, "registration", None) is not None,
         "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
     }))
@@ -46,6 +50,7 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
     from rrto_slam.data import open_source, parse_resolution
 
     res = parse_resolution(resolution) if resolution else None
+    extra = {"raw_depth": True} if getattr(args, "raw_depth", False) else {}
     intr_text = getattr(args, "intrinsics", None)
     intr_file = getattr(args, "intrinsics_file", None)
     if intr_text and intr_file:
@@ -53,14 +58,14 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
 
         raise InputError("give either --intrinsics or --intrinsics-file, not both")
     if not (intr_text or intr_file):
-        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res)
+        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, **extra)
     if intr_text and res is not None:  # given at the tracking resolution, which is known: open once
         intr = Intrinsics.parse(intr_text, *res)
-        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
+        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
     with _no_guess_warning():  # the size is needed first; the field-of-view guess this open makes is discarded
-        w, h = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res).resolution
+        w, h = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, **extra).resolution
     intr = Intrinsics.parse(intr_text, w, h) if intr_text else Intrinsics.from_file(intr_file, w, h)
-    return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr)
+    return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
 
 
 class _no_guess_warning:
@@ -135,7 +140,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.gt is not None:
         from rrto_slam.report import load_reference
 
-        reference = load_reference(args.gt)
+        reference = load_reference(args.gt, raw_depth=args.raw_depth)
     compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress,
             reference=reference)
     print((args.out / "compare.md").read_text())
@@ -153,7 +158,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from rrto_slam.report import evaluate, format_table
 
-    metrics = evaluate(args.estimate, args.gt, args.align, args.delta, args.max_diff)
+    metrics = evaluate(args.estimate, args.gt, args.align, args.delta, args.max_diff, raw_depth=args.raw_depth)
     print(json.dumps(metrics) if args.json else format_table(metrics))
     return 0
 
@@ -181,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resolution", default=None, help="WxH tracking resolution")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
+    p.add_argument("--raw-depth", action="store_true", help=RAW_DEPTH_HELP)
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser("track", help="track a sequence into a trajectory and a Gaussian scene")
@@ -213,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta", type=int, default=1, help="RPE frame distance")
     p.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+    p.add_argument("--raw-depth", action="store_true", help="with --gt a 7-Scenes folder: score against the depth "
+                   "camera's poses (for a run tracked with --raw-depth; a run folder's own source knows)")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("export", help="export a run as tum, colmap, nerfstudio or ply")
@@ -234,6 +242,7 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
     p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size)")
     p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
+    p.add_argument("--raw-depth", action="store_true", help=RAW_DEPTH_HELP)
     p.add_argument("--device", default=None, help="cpu or cuda")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--eval-views", action="store_true", help="hold out every 8th frame (4, 12, ...) and score "

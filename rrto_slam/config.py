@@ -84,6 +84,9 @@ class MappingConfig:
     densify_grad: float = 2e-4  # mean screen-space gradient above which a Gaussian is cloned or split
     prune_opacity: float = 0.005
     max_gaussians: int = 400_000
+    # after a window refinement the refined frames' replay poses, and the Gaussians each inserted, follow the
+    # refined poses (rigidly, in that camera's frame), so the map stays consistent with the trajectory
+    follow_refined: bool = True
 
 
 @dataclass
@@ -105,6 +108,9 @@ class WindowConfig:
     lr: float = 1e-3  # adam step on each pose's se(3) update
     pyramid: list[int] = field(default_factory=lambda: [2, 1])  # gn solver: downsampling of each level
     gn_iters: list[int] = field(default_factory=lambda: [3, 2])  # gn solver: iteration cap per level
+    # align the window to the Gaussians inserted up to its anchor only: a frame's own insertion (placed at its
+    # committed pose, and what replay fitted to it there) would pull it back to where it was committed
+    older_geometry: bool = True
 
 
 @dataclass

@@ -48,7 +48,7 @@ def _write_images(meta: dict, out_images: Path, n: int) -> bool:
     try:
         w, h = src_meta["resolution"]
         src = open_source(src_meta["path"], stride=src_meta["stride"], max_frames=src_meta["max_frames"],
-                          resolution=(w, h))
+                          resolution=(w, h), **src_meta.get("options", {}))
     except InputError as exc:
         log.warning("images not exported: the run's source is not readable here (%s)", exc)
         return False

@@ -413,9 +413,10 @@ class Tracker:
             weights = [float(c) for c in self.confidences[s + 1:]]
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1
         iters = 0
+        cloud = self.gmap.geometry_before(s) if self.cfg.window.older_geometry else self.gmap.cloud
         for _ in range(rounds):
             with self._timed("window"):
-                res = refine_window(self.gmap.cloud, self.cam, [f[0] for f in frames], [f[1] for f in frames],
+                res = refine_window(cloud, self.cam, [f[0] for f in frames], [f[1] for f in frames],
                                     self.poses[s:], self.deltas[s + 1:], weights, self.cfg.window,
                                     self.cfg.tracking, self.backend, self.local.median_depth,
                                     self.cfg.reliability.eps)
@@ -428,6 +429,9 @@ class Tracker:
                     for i, p in self.smoother.solve().items():
                         if s <= i <= k:
                             self.poses[i] = torch.from_numpy(p)
+        if self.cfg.mapping.follow_refined:
+            for i in range(s + 1, k + 1):
+                self.gmap.move_frame(i, self.poses[i].float())
         self._counts["window_refinements"] += 1
         row.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
 

@@ -33,34 +33,37 @@ def load_estimate(path: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
     return ts, poses, None
 
 
-def load_reference(path: Path, stride: int = 1, max_frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(timestamps, camera-to-world poses)`` of a TUM file or of a dataset folder that carries poses."""
+def load_reference(path: Path, stride: int = 1, max_frames: int | None = None,
+                   **options) -> tuple[np.ndarray, np.ndarray]:
+    """``(timestamps, camera-to-world poses)`` of a TUM file or of a dataset folder that carries poses (``options``:
+    source options such as ``raw_depth``, which decides whose poses a 7-Scenes folder gives)."""
     from rrto_slam.data import open_source
 
     path = Path(path)
     if path.is_file() and path.suffix not in (".mp4", ".avi", ".mov", ".mkv"):
         return read_tum_trajectory(path)
-    src = open_source(path, stride=stride, max_frames=max_frames)
+    src = open_source(path, stride=stride, max_frames=max_frames, **options)
     if not src.has_poses:
         raise InputError(f"{path}: this {src.kind} input carries no reference poses")
     return src.reference_poses()
 
 
 def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta: int = 1,
-             max_diff: float = 0.01) -> dict:
+             max_diff: float = 0.01, raw_depth: bool = False) -> dict:
     """The JSON object ``rrto-slam eval --json`` prints."""
     ts, est, meta = load_estimate(estimate)
     if gt is None:
         if meta is None:
             raise InputError(f"{estimate}: give --gt (only a run folder knows its own source)")
         src = meta["source"]
-        ref_ts, ref = load_reference(Path(src["path"]), src.get("stride", 1), src.get("max_frames"))
+        ref_ts, ref = load_reference(Path(src["path"]), src.get("stride", 1), src.get("max_frames"),
+                                     **src.get("options", {}))
         if len(ref_ts) == len(ts):  # one run over the same frames: pair by frame index
             est_m, ref_m = est, ref
         else:
             est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
     else:
-        ref_ts, ref = load_reference(gt)
+        ref_ts, ref = load_reference(gt, raw_depth=raw_depth)
         est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
     if len(est_m) < 3:
         raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "

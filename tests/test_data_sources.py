@@ -32,7 +32,7 @@ def test_seven_scenes_dev_stride_and_resolution(seven_scenes):
     src = open_source(seven_scenes, stride=5, resolution=(160, 120))
     assert isinstance(src, SevenScenesSource)
     assert len(src) == 60 and src.has_depth and src.has_poses
-    assert src.intrinsics.fx == pytest.approx(146.25) and src.intrinsics.width == 160
+    assert src.intrinsics.fx == pytest.approx(132.5) and src.intrinsics.width == 160  # the colour camera
     f = src[3]
     assert f.index == 15 and f.timestamp == pytest.approx(15 / 30)
     assert f.rgb.shape == (120, 160, 3) and f.rgb.dtype == np.float32 and 0 <= f.rgb.min() and f.rgb.max() <= 1
@@ -41,7 +41,8 @@ def test_seven_scenes_dev_stride_and_resolution(seven_scenes):
     rot = torch.from_numpy(f.pose_c2w[:3, :3])
     assert float(geometry.orthonormality_error(rot)) < 1e-12  # re-orthonormalised
     raw = np.loadtxt(seven_scenes / "frame-000015.pose.txt")
-    assert np.abs(f.pose_c2w - raw).max() < 1e-3
+    as_recorded = open_source(seven_scenes, stride=5, resolution=(160, 120), raw_depth=True)[3].pose_c2w
+    assert np.abs(as_recorded - raw).max() < 1e-3
 
 
 def test_seven_scenes_max_frames_and_native_size(seven_scenes):
@@ -220,3 +221,49 @@ def test_malformed_colmap_images_file(tmp_path, synth_smooth, line, message):
     images.write_text("\n".join([line, ""] + rows[2:]) + "\n")
     with pytest.raises(InputError, match=message):
         open_source(tmp_path / "scene")
+
+
+def _two_planes_depth(cam: Intrinsics, centre: np.ndarray) -> np.ndarray:
+    """Ray-cast z-depth (in the depth camera's axes) from a camera at ``centre`` (depth-camera coordinates, no
+    rotation): a 0.4 m square at z = 1 in front of a wall at z = 3."""
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    dx, dy = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
+    z_wall, z_near = 3.0 - centre[2], 1.0 - centre[2]
+    x, y = centre[0] + dx * z_near, centre[1] + dy * z_near
+    near = (np.abs(x) < 0.2) & (np.abs(y) < 0.2)
+    return np.where(near, z_near, z_wall)
+
+
+def test_depth_registration_reprojects_into_the_colour_camera():
+    from rrto_slam.data.registration import DepthRegistration
+
+    depth_cam = Intrinsics(150.0, 150.0, 80.0, 60.0, 160, 120)
+    colour_cam = Intrinsics(135.0, 135.0, 79.0, 61.0, 160, 120)
+    t = np.array([-0.05, 0.01, 0.0])
+    reg = DepthRegistration(depth_cam, colour_cam, tuple(t))
+    recorded = _two_planes_depth(depth_cam, np.zeros(3)).astype(np.float32)
+    warped = reg.warp(recorded)
+    truth = _two_planes_depth(colour_cam, -t)  # the colour camera sits at -t in depth-camera coordinates
+    hit = warped > 0
+    assert hit.mean() > 0.6  # the colour camera sees wider than the depth camera: its border stays empty
+    # the near square occludes the wall behind it: where both land on a pixel the nearest wins
+    agree = np.abs(warped - truth) < 1e-6
+    assert agree[hit].mean() > 0.97  # the rest: one-pixel rounding at the square's outline
+    assert not hit[:, :5].any() and not hit[:, -5:].any()  # outside the depth camera's view
+    pose = np.eye(4)
+    assert np.allclose(reg.colour_pose(pose)[:3, 3], -t)
+
+
+def test_seven_scenes_depth_registered_to_colour_by_default(seven_scenes):
+    reg = open_source(seven_scenes, stride=100, resolution=(160, 120))
+    raw = open_source(seven_scenes, stride=100, resolution=(160, 120), raw_depth=True)
+    assert reg.registration is not None and raw.registration is None
+    assert reg.intrinsics.fx == pytest.approx(530 / 4) and raw.intrinsics.fx == pytest.approx(585 / 4)
+    f_reg, f_raw = reg[1], raw[1]
+    assert np.array_equal(f_reg.rgb, f_raw.rgb)
+    # reference poses move from the depth camera to the colour camera, 2.5 cm along the camera's x axis
+    offset = f_raw.pose_c2w[:3, :3].T @ (f_reg.pose_c2w[:3, 3] - f_raw.pose_c2w[:3, 3])
+    assert np.allclose(offset, [0.025, 0, 0], atol=1e-9)
+    assert np.allclose(f_reg.pose_c2w[:3, :3], f_raw.pose_c2w[:3, :3])
+    assert 0.6 < (f_reg.depth > 0).mean() < (f_raw.depth > 0).mean()
+

@@ -86,3 +86,39 @@ def test_local_gaussians_moved_to_the_world_render_the_same_image():
     a = render(cloud, cam, torch.eye(4))
     b = render(to_world(cloud, invert(w2c)), cam, w2c)
     assert torch.allclose(a.rgb, b.rgb, atol=1e-4) and torch.allclose(a.depth, b.depth, atol=1e-4)
+
+
+def test_each_gaussian_remembers_the_frame_that_inserted_it_through_densification(synth_smooth):
+    cam, frames = _frames(synth_smooth, 12)
+    cfg = MappingConfig(replay_iters=0, densify_every=3, densify_grad=0.0)
+    gmap = GlobalMap(cam, cfg)
+    n0 = gmap.add_frame(*frames[0])
+    n1 = gmap.add_frame(*frames[11])
+    assert gmap.born.tolist() == [0] * n0 + [1] * n1
+    older = gmap.geometry_before(0)
+    assert len(older) == n0 and torch.equal(older.means, gmap.cloud.means[:n0])
+    gmap.replay(3)  # clones / splits inherit their source's frame
+    assert len(gmap.born) == len(gmap) > n0 + n1
+    assert set(gmap.born.tolist()) == {0, 1}
+    assert len(gmap.geometry_before(1)) == len(gmap)
+
+
+def test_moving_a_frame_moves_its_replay_pose_and_its_own_gaussians_only(synth_smooth):
+    from rrto_slam.geometry import se3_exp
+
+    cam, frames = _frames(synth_smooth, 12)
+    gmap = GlobalMap(cam, MappingConfig(replay_iters=0, densify_every=0))
+    gmap.add_frame(*frames[0])
+    gmap.add_frame(*frames[11])
+    rgb, _, w2c = frames[11]
+    mine = gmap.born == 1
+    with torch.no_grad():
+        before = render(gmap.cloud.select(mine), cam, w2c).rgb
+    others = gmap.cloud.means[~mine].detach().clone()
+    moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
+    gmap.move_frame(1, moved)
+    assert torch.equal(gmap.frames[1][1], moved)
+    assert torch.equal(gmap.cloud.means[~mine], others)
+    with torch.no_grad():  # frame 1's Gaussians look the same from its new pose as they did from the old one
+        after = render(gmap.cloud.select(mine), cam, moved).rgb
+    assert float((after - before).abs().max()) < 1e-3

@@ -54,3 +54,13 @@ def test_bench_monocular_pair_prefers_magsac():
     best = {(r["flow"], r["pose"]): r for r in rows}
     assert best[("dis-full", "magsac")]["t_dir_err_deg"] < 2.0 < best[("dis-full", "ransac")]["t_dir_err_deg"]
     assert np.isfinite(best[("dis-full", "exact")]["depth_err_median"])
+
+
+def test_depth_registration_tool_prefers_registered_depth(seven_scenes):
+    tool = ROOT / "tools" / "depth_registration.py"
+    out = subprocess.run([sys.executable, str(tool), str(seven_scenes), "--frames", "2"], capture_output=True,
+                         text=True, check=True).stdout
+    lines = [json.loads(x) for x in out.splitlines()]
+    assert [x["stage"] for x in lines] == ["recorded", "coarse", "fine"]
+    assert lines[2]["score"] > lines[0]["score"] + 0.03
+    assert 500 < lines[2]["focal_at_640"] < 560

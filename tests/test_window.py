@@ -79,3 +79,21 @@ def test_photometric_only_ignores_the_measurements(window):
     b = refine_window(model, cam, images, depths, noisy, wrong, None, cfg.window, cfg.tracking)
     for p, q in zip(a.poses, b.poses):
         assert torch.equal(p, q)
+
+
+def test_gn_weighs_the_consistency_term_against_the_photometric_one_as_the_paper_does(window):
+    """lambda_cons is relative to the paper's L_photo in both solvers: with wrong measurements at c = 1 the GN
+    refinement is pulled off the photometric-only result, but the images still decide (lambda_cons = 0.1); at a
+    hundred times the weight the measurements decide instead."""
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    wrong = [se3_exp(torch.tensor([0.0, 0.0, 0.0, 0.03, 0.0, 0.0], dtype=torch.float64)) @ m for m in measured]
+    ones = [1.0, 1.0, 1.0]
+    photo = refine_window(model, cam, images, depths, noisy, wrong, None, cfg.window, cfg.tracking)
+    paper = refine_window(model, cam, images, depths, noisy, wrong, ones, cfg.window, cfg.tracking)
+    heavy_cfg = load_config("default", ["window.lambda_cons=10"]).window
+    heavy = refine_window(model, cam, images, depths, noisy, wrong, ones, heavy_cfg, cfg.tracking)
+    moved = [float((p - q).abs().max()) for p, q in zip(paper.poses[1:], photo.poses[1:])]
+    assert max(moved) > 1e-6
+    err_photo, err_paper, err_heavy = (sum(_pose_errors(r.poses[1:], gt[1:])) for r in (photo, paper, heavy))
+    assert err_paper < 1.5 * err_photo + 1e-3
+    assert err_heavy > 2 * err_paper

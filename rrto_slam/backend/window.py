@@ -12,7 +12,10 @@ where ``(R_pred, t_pred)`` is the relative pose ``P_i P_{i-1}^{-1}`` the window 
 ``(1 - l) L1 + l (1 - SSIM)`` and Adam runs ``N_joint`` steps; with ``gn`` it is the tracker's robust colour (+ depth)
 cost and Levenberg-Marquardt solves for all free poses jointly: the photometric blocks of the normal equations are
 per pose (their Jacobians come from the tracker's :class:`AlignmentLevel`), the consistency loss couples neighbours
-and enters through its exact gradient and Hessian (autograd, projected to positive semi-definite).
+and enters through its exact gradient and Hessian (autograd, projected to positive semi-definite). ``lambda_cons``
+keeps its meaning, a weight relative to the paper's ``L_photo``: the robust cost is hundreds of times smaller than
+``L1 + SSIM`` (+ depth L1), so in ``gn`` the consistency term is weighed by ``lambda_cons`` times the ratio of the
+two at the start of each pyramid level.
 """
 
 from __future__ import annotations
@@ -92,6 +95,20 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
 # -- adam (the paper's protocol) ------------------------------------------------------------------------------------
 
 
+def _paper_photo(cloud, camera, images, depths, poses: Tensor, tracking: TrackingConfig, backend) -> Tensor:
+    """The photometric part of ``L_window`` as the paper writes it (L1 / SSIM, + the depth L1 when enabled), the
+    mean over |W| frames; the anchor's term is constant and counted as zero."""
+    photo = 0.0
+    for i in range(1, len(poses)):
+        out = render(cloud, camera, poses[i].to(images[i].dtype), backend=backend)
+        term = photometric_loss(out.rgb, images[i], tracking.lambda_ssim)
+        if tracking.lambda_depth > 0 and depths[i] is not None:
+            valid = (depths[i] > 0) & (out.alpha > tracking.min_alpha)
+            term = term + tracking.lambda_depth * depth_l1(out.expected_depth(), depths[i], valid)
+        photo = photo + term
+    return photo / len(poses)
+
+
 def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps):
     n = len(poses) - 1
     base = torch.stack(poses)
@@ -100,16 +117,7 @@ def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: W
 
     def loss_at(xi_):
         cur = torch.cat([base[:1], se3_exp(xi_) @ base[1:]])
-        photo = 0.0
-        for i in range(1, n + 1):
-            out = render(cloud, camera, cur[i].to(images[i].dtype), backend=backend)
-            term = photometric_loss(out.rgb, images[i], tracking.lambda_ssim)
-            if tracking.lambda_depth > 0 and depths[i] is not None:
-                valid = (depths[i] > 0) & (out.alpha > tracking.min_alpha)
-                term = term + tracking.lambda_depth * depth_l1(out.expected_depth(), depths[i], valid)
-            photo = photo + term
-        # the anchor's photometric term is constant; it still counts in the mean over |W|
-        total = photo / (n + 1)
+        total = _paper_photo(cloud, camera, images, depths, cur, tracking, backend)
         if lam_cons > 0:
             total = total + lam_cons * consistency_loss(cur, meas, w, eps)
         return total
@@ -163,7 +171,10 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
                median_depth, eps):
     n = len(poses) - 1
     steps = fd_steps(tracking, median_depth)
-    cons = _Consistency(meas, w, lam_cons, eps)
+    paper = None
+    if lam_cons > 0:
+        with torch.no_grad():
+            paper = float(_paper_photo(cloud, camera, images, depths, torch.stack(poses), tracking, backend))
     iters = 0
     before = None
     total = 0.0
@@ -171,6 +182,11 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, tracking, backend)
                   for i in range(1, n + 1)]
         lin = _linearize(levels, poses, steps, n)
+        # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
+        # another magnitude (halved squared residuals: 0.1-0.3 % of L1 + SSIM + depth L1 on 7-Scenes), so the
+        # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
+        ratio = lin["photo"] / paper if paper else 1.0
+        cons = _Consistency(meas, w, lam_cons * ratio, eps)
         total = lin["photo"] + cons.value(poses)
         before = total if before is None else before
         lam = tracking.lm_lambda

@@ -19,6 +19,7 @@ import torch
 
 from rrto_slam import geometry
 from rrto_slam.camera import Intrinsics
+from rrto_slam.data.registration import SEVEN_SCENES_TRANSLATION, DepthRegistration, seven_scenes_colour
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
     associate,
@@ -180,6 +181,10 @@ class FrameSource:
                 ts.append(float(self._timestamps[i]))
                 poses.append(p)
         return np.asarray(ts, dtype=np.float64), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+    def options(self) -> dict:
+        """Keyword arguments, beyond stride / max_frames / resolution / intrinsics, that reopen this source as it is."""
+        return {}
 
     def describe(self) -> str:
         w, h = self.resolution
@@ -429,16 +434,21 @@ class TumRgbdSource(FrameSource):
 class SevenScenesSource(FrameSource):
     """7-Scenes layout: frame-XXXXXX.color.{jpg,png}, .depth.png (mm; 0 and 65535 invalid), .pose.txt.
 
-    Poses are camera-to-world; their rotations (orthonormal only to ~1e-4) are re-orthonormalised. Intrinsics
-    come from camera-intrinsics.txt, else the dataset's nominal 585/585/320/240 at 640x480. 30 Hz timestamps.
+    Poses are camera-to-world; their rotations (orthonormal only to ~1e-4) are re-orthonormalised. 30 Hz
+    timestamps. Colour and depth come from two cameras of the Kinect v1 that the dataset does not register: by
+    default the depth is registered to the colour camera (:mod:`rrto_slam.data.registration`), the intrinsics are
+    the colour camera's and the reference poses are moved from the depth camera (which KinectFusion tracked) to
+    the colour camera. ``raw_depth=True`` keeps depth, intrinsics and poses as recorded. The depth camera's
+    intrinsics come from camera-intrinsics.txt, else the dataset's nominal 585/585/320/240 at 640x480.
     """
 
     kind = "7-Scenes"
     NOMINAL = (585.0, 585.0, 320.0, 240.0)
     _COLOR = re.compile(r"frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
 
-    def __init__(self, path: str | Path, **kw) -> None:
+    def __init__(self, path: str | Path, *, raw_depth: bool = False, **kw) -> None:
         super().__init__(path, **kw)
+        self.raw_depth = raw_depth
         frames = sorted(
             ((int(m.group(1)), p) for p in self.path.iterdir() if (m := self._COLOR.match(p.name))),
             key=lambda x: x[0],
@@ -452,13 +462,18 @@ class SevenScenesSource(FrameSource):
         self.has_depth = self._depth[0].is_file()
         self.has_poses = self._pose_files[0].is_file()
         self._native_size = _image_size(self._color[0])
-        self._native_intrinsics = (
-            self._intrinsics_override
-            or _folder_intrinsics(self.path, self._native_size, ("camera-intrinsics.txt",))
-            or Intrinsics(*self.NOMINAL, 640, 480).scaled(*self._native_size)
-        )
+        depth_camera = (_folder_intrinsics(self.path, self._native_size, ("camera-intrinsics.txt",))
+                        or Intrinsics(*self.NOMINAL, 640, 480).scaled(*self._native_size))
+        register = self.has_depth and not raw_depth
+        self._native_intrinsics = (self._intrinsics_override
+                                   or (seven_scenes_colour(*self._native_size) if register else depth_camera))
         self._timestamps = np.array(self._ids, dtype=np.float64) / 30.0
         self._finish_init()
+        self.registration = (DepthRegistration(depth_camera, self.native_intrinsics, SEVEN_SCENES_TRANSLATION)
+                             if register else None)
+
+    def options(self) -> dict:
+        return {"raw_depth": True} if self.raw_depth else {}
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         rgb = _read_image(self._color[i])
@@ -467,6 +482,8 @@ class SevenScenesSource(FrameSource):
             if not self._depth[i].is_file():
                 raise InputError(f"{self._depth[i]}: depth image missing")
             depth = _read_depth_png(self._depth[i], 1000.0, invalid_raw=(0, 65535))
+            if self.registration is not None:
+                depth = self.registration.warp(depth)
         return rgb, depth
 
     def _pose(self, i: int) -> np.ndarray | None:
@@ -481,7 +498,8 @@ class SevenScenesSource(FrameSource):
             raise InputError(f"{f}: pose file holds non-numeric values") from None
         if vals.size != 16:
             raise InputError(f"{f}: expected a 4x4 matrix (16 numbers), found {vals.size}")
-        return check_pose(vals.reshape(4, 4), str(f))
+        pose = check_pose(vals.reshape(4, 4), str(f))
+        return pose if self.registration is None else self.registration.colour_pose(pose)
 
     def _frame_name(self, i: int) -> str:
         return str(self._color[i])
@@ -554,5 +572,11 @@ def detect_source(path: str | Path) -> type[FrameSource]:
 
 
 def open_source(path: str | Path, **options) -> FrameSource:
-    """Open ``path`` as the source it looks like. ``options``: stride, max_frames, resolution, intrinsics."""
-    return detect_source(path)(path, **options)
+    """Open ``path`` as the source it looks like. ``options``: stride, max_frames, resolution, intrinsics, and
+    ``raw_depth`` (7-Scenes: depth as recorded, not registered to the colour camera)."""
+    cls = detect_source(path)
+    if options.get("raw_depth") and cls is not SevenScenesSource:
+        raise InputError(f"{path}: --raw-depth applies to 7-Scenes input only (this is {cls.kind} input)")
+    if cls is not SevenScenesSource:
+        options.pop("raw_depth", None)
+    return cls(path, **options)

@@ -71,7 +71,8 @@ class DensifyStrategy:
             keep = torch.sigmoid(cloud.opacity_logits) >= self.prune_opacity
             keep[split_idx] = False
             new = GaussianCloud.cat([clones, *halves])
-        return keep, new
+            sources = torch.cat([clone_idx, split_idx, split_idx])  # the Gaussian each new one came from
+        return keep, new, sources
 
 
 def to_world(cloud: GaussianCloud, camera_to_world: Tensor) -> GaussianCloud:
@@ -98,6 +99,7 @@ class GlobalMap:
     def __init__(self, camera: Intrinsics, cfg: MappingConfig, backend: str = "auto", seed: int = 0):
         self.camera, self.cfg, self.backend = camera, cfg, backend
         self.cloud: GaussianCloud | None = None
+        self.born = torch.zeros(0, dtype=torch.long)  # per Gaussian: the committed frame that inserted it
         self.frames: list[tuple[Tensor, Tensor]] = []  # (rgb (H, W, 3), world_to_camera (4, 4)) per committed frame
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -146,12 +148,15 @@ class GlobalMap:
             new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
         else:
             new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
-        self._append(new)
+        self._append(new, born=torch.full((n,), len(self.frames) - 1, dtype=torch.long))
         return n
 
-    def _append(self, new: GaussianCloud, keep: Tensor | None = None) -> None:
-        """Add Gaussians (and optionally drop some), carrying Adam's moments for the ones that stay."""
+    def _append(self, new: GaussianCloud, keep: Tensor | None = None, born: Tensor | None = None) -> None:
+        """Add Gaussians (``born``: the frame each came from) and optionally drop some, carrying Adam's moments for
+        the ones that stay."""
         old = self.cloud
+        kept_born = self.born if keep is None else self.born[keep]
+        self.born = torch.cat([kept_born, born if born is not None else torch.zeros(len(new), dtype=torch.long)])
         state = {}
         if old is not None and self.opt is not None:
             for name, p in zip(_PARAMS, (getattr(old, k) for k in _PARAMS)):
@@ -185,6 +190,26 @@ class GlobalMap:
             out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
         return out.expected_depth().numpy(), out.alpha.numpy()
 
+    def geometry_before(self, frame: int) -> GaussianCloud:
+        """The Gaussians inserted by committed frames up to and including ``frame`` (detached): what the window
+        refinement aligns frames after ``frame`` to, so no frame is pulled towards its own insertion."""
+        return self.cloud.detach().select(self.born <= frame)
+
+    def move_frame(self, frame: int, world_to_camera: Tensor) -> None:
+        """Frame ``frame``'s pose changed (window refinement): its replay pose follows, and the Gaussians it inserted
+        move rigidly with it, so they keep their place in that camera's view."""
+        rgb, old = self.frames[frame]
+        new = world_to_camera.to(old.dtype)
+        self.frames[frame] = (rgb, new)
+        sel = self.born == frame
+        if not bool(sel.any()):
+            return
+        move = (invert(new.double()) @ old.double()).to(self.cloud.means.dtype)  # world -> world
+        with torch.no_grad():
+            moved = to_world(self.cloud.select(sel), move)
+            self.cloud.means[sel] = moved.means
+            self.cloud.quats[sel] = moved.quats
+
     # -- training -------------------------------------------------------------------------------------------------
     def _sample_frame(self) -> int:
         """CF-3DGS's replay: ``recent_fraction`` of draws from the newer half of the frames, the rest older."""
@@ -213,6 +238,6 @@ class GlobalMap:
                 self.strategy.accumulate(out.splats.index, out.splats.means2d.grad)
             self.steps += 1
             if self.cfg.densify_every > 0 and self.steps % self.cfg.densify_every == 0:
-                keep, new = self.strategy.step(self.cloud.detach(), self.gen)
-                self._append(new, keep)
+                keep, new, sources = self.strategy.step(self.cloud.detach(), self.gen)
+                self._append(new, keep, born=self.born[sources])
         return loss_value
