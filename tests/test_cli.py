@@ -90,3 +90,35 @@ def test_a_bad_reference_pose_late_in_the_sequence_stops_the_run_before_it_start
     assert "frame-000003.pose.txt: rotation is not a rotation" in res.stderr
     assert len([ln for ln in res.stderr.splitlines() if "error" in ln]) == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_raw_depth_switches_7_scenes_to_the_depth_camera(seven_scenes, tmp_path, capsys):
+    from rrto_slam.checkpoint import open_checkpoint_source, source_spec
+    from rrto_slam.data import open_source
+    from rrto_slam.file_interface import write_tum_trajectory
+
+    assert main(["info", str(seven_scenes), "--resolution", "160x120"]) == 0
+    reg = json.loads(capsys.readouterr().out)
+    assert main(["info", str(seven_scenes), "--resolution", "160x120", "--raw-depth"]) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert reg["depth_registered"] and not raw["depth_registered"]
+    assert reg["intrinsics"].startswith("132.5") and raw["intrinsics"].startswith("146.25")
+    # a run's source description carries the choice, so a resumed run or an export reopens the same source
+    spec = source_spec(open_source(seven_scenes, stride=50, raw_depth=True))
+    assert spec["options"] == {"raw_depth": True}
+    assert open_checkpoint_source({"source": spec}).registration is None
+    # eval --gt a 7-Scenes folder scores against the colour camera's poses unless told otherwise
+    ts, poses = open_source(seven_scenes, stride=10, raw_depth=True).reference_poses()
+    write_tum_trajectory(tmp_path / "depth_cam.txt", ts, poses)
+    assert main(["eval", str(tmp_path / "depth_cam.txt"), "--gt", str(seven_scenes), "--raw-depth", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ate_rmse"] < 1e-4
+    assert main(["eval", str(tmp_path / "depth_cam.txt"), "--gt", str(seven_scenes), "--json", "--align",
+                 "none"]) == 0
+    assert abs(json.loads(capsys.readouterr().out)["ate_rmse"] - 0.025) < 1e-6
+
+
+def test_raw_depth_on_other_input_is_refused(tmp_path, capsys):
+    main(["synth", "--out", str(tmp_path / "s"), "--frames", "2", "--width", "40", "--height", "30", "--no-video"])
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "s"), "--raw-depth"]) == 2
+    assert "--raw-depth applies to 7-Scenes input only" in capsys.readouterr().err
