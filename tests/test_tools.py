@@ -64,3 +64,29 @@ def test_depth_registration_tool_prefers_registered_depth(seven_scenes):
     assert [x["stage"] for x in lines] == ["recorded", "coarse", "fine"]
     assert lines[2]["score"] > lines[0]["score"] + 0.03
     assert 500 < lines[2]["focal_at_640"] < 560
+
+
+def _reference_tool(*argv) -> list[dict]:
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "reference_check.py"), *map(str, argv)],
+                         capture_output=True, text=True, check=True).stdout
+    return [json.loads(x) for x in out.splitlines()]
+
+
+def test_reference_check_smoothness_and_fit(seven_scenes):
+    (smooth,) = _reference_tool("smoothness", seven_scenes)
+    assert smooth["frames"] == 300 and 0 < smooth["second_difference_mm_median"] <= smooth["p90"] <= smooth["max"]
+    rows = _reference_tool("fit", seven_scenes, "--transitions", "2")
+    assert [r["frame"] for r in rows] == [5, 10]
+    for r in rows:
+        assert 0 < r["colour_tracked"] < 0.2 and 0 < r["depth_mm_reference"] < 100
+        assert r["colour_tracked"] <= r["colour_reference"]  # the tracker minimises what it measures
+
+
+def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
+    from rrto_slam.cli import main
+
+    assert main(["track", str(synth_smooth), "--out", str(tmp_path / "r"), "--variant", "rrto", "--max-frames", "4",
+                 "--no-progress"]) == 0
+    rows = _reference_tool("transitions", tmp_path / "r")
+    assert [r["frame"] for r in rows] == [1, 2, 3]
+    assert all(0 <= r["error_cm"] < 0.5 * r["step_cm"] + 0.5 and r["c"] is not None for r in rows)

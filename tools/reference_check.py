@@ -1,0 +1,119 @@
+"""How far to trust a dataset's reference poses, and where a run's transitions disagree with them.
+
+    python tools/reference_check.py smoothness ../shared/data/7scenes-redkitchen-dev
+    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --stride 5 --transitions 10
+    python tools/reference_check.py transitions runs/7s-compare/rrto-graph
+
+``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
+acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for the first N transitions at the
+given stride, frame k is tracked against frame k-1's local model (sensor depth, the default preset), and the colour
+and depth residuals (mean absolute, over the same pixels and splats) are compared at the tracked relative pose and
+at the reference's. ``transitions``: the translational error of every committed transition of a run against its
+source's reference poses, with c_k beside it. One JSON line each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rrto_slam.config import load_config
+from rrto_slam.data import open_source
+from rrto_slam.depth import fill_invalid, valid_mask
+from rrto_slam.tracking import build_local_model, track_pose
+from rrto_slam.tracking.pose import AlignmentLevel
+
+
+def smoothness(path: Path) -> dict:
+    _, poses = open_source(path).reference_poses()
+    acc = np.linalg.norm(poses[2:, :3, 3] - 2 * poses[1:-1, :3, 3] + poses[:-2, :3, 3], axis=1) * 1000
+    worst = np.argsort(acc)[::-1][:3] + 1
+    return {"check": "smoothness", "frames": len(poses), "second_difference_mm_median": round(float(np.median(acc)), 2),
+            "p90": round(float(np.percentile(acc, 90)), 2), "max": round(float(acc.max()), 2),
+            "worst_frames": [int(i) for i in worst]}
+
+
+def fit(path: Path, stride: int, resolution: tuple[int, int], transitions: int) -> list[dict]:
+    cfg = load_config("default")
+    src = open_source(path, stride=stride, resolution=resolution, max_frames=transitions + 1)
+    frames = [src[k] for k in range(len(src))]
+    rows = []
+    for k in range(1, len(frames)):
+        a, b = frames[k - 1], frames[k]
+        rgb_b, depth_b = torch.from_numpy(b.rgb), torch.from_numpy(b.depth)
+        local = build_local_model(torch.from_numpy(a.rgb), torch.from_numpy(fill_invalid(a.depth, valid_mask(a.depth))),
+                                  src.intrinsics, cfg.local, cfg.backend)
+        tracked = track_pose(local.cloud, src.intrinsics, rgb_b, depth_b, torch.eye(4, dtype=torch.float64),
+                             cfg.tracking, cfg.backend, local.median_depth).delta
+        reference = torch.from_numpy(np.linalg.inv(b.pose_c2w) @ a.pose_c2w)
+        level = AlignmentLevel(local.cloud, src.intrinsics, rgb_b, depth_b, 1, cfg.tracking, cfg.backend)
+        r_t, mask = level.residuals(tracked)
+        r_g, _ = level.residuals(reference, mask)
+        err = (tracked @ torch.linalg.inv(reference)).numpy()
+        (c_t, d_t), (c_g, d_g) = _mean_abs(r_t, mask), _mean_abs(r_g, mask)
+        rows.append({"check": "fit", "frame": b.index, "tracked_vs_reference_cm": round(100 * float(np.linalg.norm(
+            err[:3, 3])), 2), "colour_tracked": c_t, "colour_reference": c_g, "depth_mm_tracked": d_t,
+            "depth_mm_reference": d_g})
+    return rows
+
+
+def _mean_abs(r: torch.Tensor, mask) -> tuple[float, float]:
+    """Mean absolute colour residual and depth residual (mm) over the masked pixels / splats."""
+    n_col = mask[0].numel() * 3
+    colour = float(r[:n_col].abs().sum()) / max(3 * int(mask[0].sum()), 1)
+    depth = float(r[n_col:].abs().sum()) / max(int(mask[1].sum()), 1)
+    return round(colour, 5), round(depth * 1000, 3)
+
+
+def transitions(run: Path) -> list[dict]:
+    meta = json.loads((run / "run.json").read_text())
+    s = meta["source"]
+    _, ref = open_source(s["path"], stride=s["stride"], max_frames=s["max_frames"], **s.get("options", {})
+                         ).reference_poses()
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    _, est = read_tum_trajectory(run / "trajectory.txt")
+    rows = list(csv.DictReader(open(run / "frames.csv", newline="")))
+    out = []
+    for k in range(1, len(est)):
+        d_est, d_ref = np.linalg.inv(est[k - 1]) @ est[k], np.linalg.inv(ref[k - 1]) @ ref[k]
+        err = np.linalg.norm((np.linalg.inv(d_ref) @ d_est)[:3, 3])
+        c = rows[k].get("c", "")
+        out.append({"check": "transition", "frame": int(rows[k]["index"]), "error_cm": round(100 * float(err), 2),
+                    "step_cm": round(100 * float(np.linalg.norm(d_ref[:3, 3])), 2),
+                    "c": round(float(c), 3) if c not in ("", None) else None})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="check", required=True)
+    p = sub.add_parser("smoothness")
+    p.add_argument("input", type=Path)
+    p = sub.add_parser("fit")
+    p.add_argument("input", type=Path)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--resolution", default="160x120")
+    p.add_argument("--transitions", type=int, default=10)
+    p = sub.add_parser("transitions")
+    p.add_argument("run", type=Path)
+    args = ap.parse_args(argv)
+    if args.check == "smoothness":
+        rows = [smoothness(args.input)]
+    elif args.check == "fit":
+        w, h = (int(v) for v in args.resolution.lower().split("x"))
+        rows = fit(args.input, args.stride, (w, h), args.transitions)
+    else:
+        rows = transitions(args.run)
+    for row in rows:
+        print(json.dumps(row))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
