@@ -37,7 +37,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),
         "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth,
-        "depth_registered": getattr(src, "registration", None) is not None,
+        "depth_registered": src.registration is not None,
         "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
     }))

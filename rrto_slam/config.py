@@ -103,7 +103,7 @@ class WindowConfig:
     """DESIGN section 1 step 6: photometric refinement of the last ``size`` poses, anchor and Gaussians frozen."""
 
     size: int = 5  # |W|, stride 1: refined after every frame once at least two poses exist
-    lambda_cons: float = 0.1  # weight of the consistency loss relative to the paper's L_photo (gn rescales it to its cost)
+    lambda_cons: float = 0.1  # weight of L_cons relative to the paper's L_photo (gn rescales it to its own cost)
     adam_iters: int = 30  # N_joint for the adam solver (Tanks and Temples 30, CO3D 100)
     lr: float = 1e-3  # adam step on each pose's se(3) update
     pyramid: list[int] = field(default_factory=lambda: [2, 1])  # gn solver: downsampling of each level

@@ -267,3 +267,14 @@ def test_seven_scenes_depth_registered_to_colour_by_default(seven_scenes):
     assert np.allclose(f_reg.pose_c2w[:3, :3], f_raw.pose_c2w[:3, :3])
     assert 0.6 < (f_reg.depth > 0).mean() < (f_raw.depth > 0).mean()
 
+
+
+def test_seven_scenes_depth_of_another_size_is_named_before_registration(tmp_path):
+    d = tmp_path / "scene"
+    d.mkdir()
+    cv2.imwrite(str(d / "frame-000000.color.png"), np.zeros((48, 64, 3), np.uint8))
+    cv2.imwrite(str(d / "frame-000000.depth.png"), np.full((24, 32), 1000, np.uint16))
+    src = open_source(d)
+    assert src.registration is not None
+    with pytest.raises(InputError, match=r"frame-000000\.depth\.png: depth is 32x24 but colour is 64x48"):
+        src[0]

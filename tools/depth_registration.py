@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rrto_slam.camera import Intrinsics
 from rrto_slam.data import open_source
 from rrto_slam.data.registration import DepthRegistration
 
@@ -41,7 +42,7 @@ def edge_alignment(depth: np.ndarray, grey: np.ndarray) -> float:
 
 def score(frames, depth_camera, focal: float, tx: float) -> float:
     w, h = depth_camera.width, depth_camera.height
-    colour = type(depth_camera)(focal, focal, depth_camera.cx, depth_camera.cy, w, h)
+    colour = Intrinsics(focal, focal, depth_camera.cx, depth_camera.cy, w, h)
     reg = DepthRegistration(depth_camera, colour, (tx, 0.0, 0.0))
     return float(np.mean([edge_alignment(reg.warp(d), g) for d, g in frames]))
 

@@ -25,6 +25,7 @@ import torch
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
+from rrto_slam.file_interface import read_tum_trajectory
 from rrto_slam.tracking import build_local_model, track_pose
 from rrto_slam.tracking.pose import AlignmentLevel
 
@@ -75,8 +76,6 @@ def transitions(run: Path) -> list[dict]:
     s = meta["source"]
     _, ref = open_source(s["path"], stride=s["stride"], max_frames=s["max_frames"], **s.get("options", {})
                          ).reference_poses()
-    from rrto_slam.file_interface import read_tum_trajectory
-
     _, est = read_tum_trajectory(run / "trajectory.txt")
     rows = list(csv.DictReader(open(run / "frames.csv", newline="")))
     out = []

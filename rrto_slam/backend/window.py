@@ -183,7 +183,7 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
                   for i in range(1, n + 1)]
         lin = _linearize(levels, poses, steps, n)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
-        # another magnitude (halved squared residuals: 0.1-0.3 % of L1 + SSIM + depth L1 on 7-Scenes), so the
+        # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
         ratio = lin["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)

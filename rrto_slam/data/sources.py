@@ -110,6 +110,7 @@ class FrameSource:
     kind = "frames"
     has_depth = False
     has_poses = False
+    registration = None  # a DepthRegistration where the source registers its depth to the colour camera
 
     def __init__(
         self,
@@ -483,6 +484,9 @@ class SevenScenesSource(FrameSource):
                 raise InputError(f"{self._depth[i]}: depth image missing")
             depth = _read_depth_png(self._depth[i], 1000.0, invalid_raw=(0, 65535))
             if self.registration is not None:
+                if depth.shape != rgb.shape[:2]:
+                    raise InputError(f"{self._depth[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but colour is "
+                                     f"{rgb.shape[1]}x{rgb.shape[0]}")
                 depth = self.registration.warp(depth)
         return rgb, depth
 

@@ -148,15 +148,14 @@ class GlobalMap:
             new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
         else:
             new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
-        self._append(new, born=torch.full((n,), len(self.frames) - 1, dtype=torch.long))
+        self._append(new, torch.full((n,), len(self.frames) - 1, dtype=torch.long))
         return n
 
-    def _append(self, new: GaussianCloud, keep: Tensor | None = None, born: Tensor | None = None) -> None:
+    def _append(self, new: GaussianCloud, born: Tensor, keep: Tensor | None = None) -> None:
         """Add Gaussians (``born``: the frame each came from) and optionally drop some, carrying Adam's moments for
         the ones that stay."""
         old = self.cloud
-        kept_born = self.born if keep is None else self.born[keep]
-        self.born = torch.cat([kept_born, born if born is not None else torch.zeros(len(new), dtype=torch.long)])
+        self.born = torch.cat([self.born if keep is None else self.born[keep], born])
         state = {}
         if old is not None and self.opt is not None:
             for name, p in zip(_PARAMS, (getattr(old, k) for k in _PARAMS)):
@@ -239,5 +238,5 @@ class GlobalMap:
             self.steps += 1
             if self.cfg.densify_every > 0 and self.steps % self.cfg.densify_every == 0:
                 keep, new, sources = self.strategy.step(self.cloud.detach(), self.gen)
-                self._append(new, keep, born=self.born[sources])
+                self._append(new, self.born[sources], keep)
         return loss_value
