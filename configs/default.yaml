@@ -3,6 +3,7 @@
 tracking:
   solver: gn
   lambda_depth: 10.0
+  lambda_depth_fine: 100.0  # the full-resolution level: colour finds the basin, depth settles the pose
 local:
   max_iters: 100
   psnr_target: 40.0

@@ -40,6 +40,7 @@ class TrackingConfig:
     solver: str = "gn"  # "gn": coarse-to-fine Levenberg-Marquardt; "adam": the paper's protocol
     lambda_ssim: float = 0.2  # L_photo = (1 - lambda) L1 + lambda (1 - SSIM), for "adam"
     lambda_depth: float = 0.0  # weight of the depth term (L1 between rendered and sensor depth)
+    lambda_depth_fine: float | None = None  # gn: depth weight of the finest pyramid level (None: lambda_depth)
     # adam
     iters: int = 300
     lr: float = 1e-3
@@ -55,6 +56,9 @@ class TrackingConfig:
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm)
     min_alpha: float = 0.5  # pixels the model covers less than this are not compared
+    # gn depth term on the splats lifted from measured depth only (a hole-filled splat carries its neighbours'
+    # depth, not geometry)
+    measured_depth_only: bool = True
     # failure detection: a solve that moves further than these from its start, or ends with a loss this many
     # times the starting one, is retried from identity with a smaller step, then marked failed
     max_jump_trans: float = 0.5  # fraction of the median scene depth

@@ -294,8 +294,11 @@ class Tracker:
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             with self._timed("local_model"):
-                filled = torch.from_numpy(fill_invalid(lift_depth, valid_mask(lift_depth)))
-                self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend)
+                measured = valid_mask(lift_depth)
+                filled = torch.from_numpy(fill_invalid(lift_depth, measured))
+                self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
+                                               torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only
+                                               else None)
             row.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
         if k > 0 and row["failed"]:
             conf = 0.0  # unreliable: no between factor, no warm start from it, no weight in the window
@@ -342,15 +345,15 @@ class Tracker:
         a tenth of Adam's learning rate). If that fails too, the transition is kept as identity and marked failed;
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
-        model, depth_scale = self.local.cloud, self.local.median_depth
-        res = track_pose(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale)
+        model, depth_scale, splats = self.local.cloud, self.local.median_depth, self.local.measured
+        res = track_pose(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale, splats)
         if self._plausible(res, model, rgb, init, depth_scale):
             return res, False, False
         self._counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
-        res = track_pose(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale)
+        res = track_pose(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
         if self._plausible(res, model, rgb, eye, depth_scale):
             return res, True, False
         self._counts["failures"] += 1
@@ -384,7 +387,7 @@ class Tracker:
         prev_rgb, prev_depth = prev_frame
         with self._timed("backward_tracking"):
             back = track_pose(self.local.cloud, self.cam, prev_rgb, prev_depth, invert(init), self.cfg.tracking,
-                              self.backend, self.local.median_depth)
+                              self.backend, self.local.median_depth, self.local.measured)
         rel = self.cfg.reliability
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing

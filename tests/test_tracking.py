@@ -81,3 +81,63 @@ def test_left_perturbation_convention():
     # exp(xi) @ base rotates the translated pose about the origin of the target frame
     out = se3_exp(xi) @ base
     assert torch.allclose(out[:3, 3], torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+
+
+def test_depth_term_ignores_splats_lifted_from_filled_holes(synth_smooth):
+    """A hole filled with wrong depth must not pull the pose: the depth term compares measured splats only."""
+    cam, f0, f1, gt = _pair(synth_smooth)
+    cfg = load_config("default", ["tracking.lambda_depth=50"])
+    depth = torch.from_numpy(f0.depth).clone()
+    measured = torch.ones_like(depth, dtype=torch.bool)
+    h, w = depth.shape
+    measured[:, : w // 3] = False  # a third of the frame was a hole, filled 5 % too far (inside the Huber band)
+    depth[~measured] *= 1.05
+    lm = build_local_model(torch.from_numpy(f0.rgb), depth, cam, cfg.local, measured=measured)
+    assert lm.measured is not None and int(lm.measured.sum()) == int(measured.sum())
+    errs = {}
+    for name, splats in (("all", None), ("measured", lm.measured)):
+        res = track_pose(lm.cloud, cam, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), torch.eye(4),
+                         cfg.tracking, median_depth=lm.median_depth, depth_splats=splats)
+        errs[name] = _errors(res.delta, gt)
+    motion_t, _ = _errors(torch.eye(4, dtype=torch.float64), gt)
+    assert errs["measured"][0] < 0.1 * motion_t, errs
+    assert errs["measured"][0] < 0.5 * errs["all"][0], errs
+
+
+def test_finest_level_depth_weight_settles_a_colour_bias(synth_smooth):
+    """Colour shifted by a pixel against the depth (a colour-depth disagreement, as on 7-Scenes' fast pans): with
+    a strong depth weight at the finest level the rotation follows the geometry, and the translation error shrinks
+    (its component parallel to the walls, which depth cannot see, stays with colour)."""
+    cam, f0, f1, gt = _pair(synth_smooth)
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, Config().local)
+    shifted = torch.from_numpy(np.roll(f1.rgb, 1, axis=1).copy())
+    errs = {}
+    for fine in ("null", "1000"):
+        cfg = load_config("default", ["tracking.lambda_depth=1", f"tracking.lambda_depth_fine={fine}"])
+        res = track_pose(lm.cloud, cam, shifted, torch.from_numpy(f1.depth), torch.eye(4), cfg.tracking,
+                         median_depth=lm.median_depth)
+        errs[fine] = _errors(res.delta, gt)
+    assert errs["1000"][1] < 0.25 * errs["null"][1], errs
+    assert errs["1000"][0] < 0.75 * errs["null"][0], errs
+
+
+@pytest.mark.parametrize("measured_only", [True, False])
+def test_tracker_marks_the_splats_lifted_from_measured_depth(synth_smooth, measured_only):
+    import dataclasses
+
+    from rrto_slam.pipeline import Tracker
+
+    src = open_source(synth_smooth)
+    cfg = load_config("default", ["local.max_iters=2", "mapping.replay_iters=1",
+                                  f"tracking.measured_depth_only={str(measured_only).lower()}"])
+    frame = src[0]
+    depth = frame.depth.copy()
+    depth[:20, :30] = 0.0  # a hole the local model fills from its neighbours
+    tracker = Tracker(src.intrinsics, cfg, n_frames=len(src))
+    tracker.step(dataclasses.replace(frame, depth=depth))
+    if measured_only:
+        assert tracker.local.measured is not None
+        np.testing.assert_array_equal(tracker.local.measured.numpy(), (depth > 0).reshape(-1))
+    else:
+        assert tracker.local.measured is None
+    assert len(tracker.local.cloud.means) == depth.size  # the hole still gets splats (for colour)

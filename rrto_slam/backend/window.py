@@ -31,7 +31,7 @@ from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render
-from rrto_slam.tracking.pose import AlignmentLevel, fd_steps
+from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config
 
 Tensor = torch.Tensor
 
@@ -178,8 +178,9 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     iters = 0
     before = None
     total = 0.0
-    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
-        levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, tracking, backend)
+    for li, (factor, cap) in enumerate(zip(cfg.pyramid, cfg.gn_iters)):
+        level_cfg = level_config(tracking, li == len(cfg.pyramid) - 1)
+        levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
         lin = _linearize(levels, poses, steps, n)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of

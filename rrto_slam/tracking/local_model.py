@@ -23,14 +23,17 @@ class LocalModel:
     iters: int
     psnr: float
     median_depth: float
+    measured: Tensor | None = None  # (N,) bool: splats lifted from a measured depth, not a filled hole
 
 
 def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: LocalModelConfig,
-                      backend: str = "auto") -> LocalModel:
+                      backend: str = "auto", measured: Tensor | None = None) -> LocalModel:
     """Lift one Gaussian per pixel and fit colours, opacities and scales to the frame, positions frozen.
 
     Args:
         rgb: (H, W, 3) in [0, 1]; depth: (H, W) z-depth, every pixel > 0 (fill holes first).
+        measured: optional (H, W) bool, the pixels whose depth was measured rather than filled; kept per splat
+            so tracking can compare geometry on measured splats only.
     Stops when the render reaches ``cfg.psnr_target`` dB or after ``cfg.max_iters`` Adam steps.
     """
     cloud = lift_rgbd(rgb, depth, camera, opacity=cfg.opacity, scale_factor=cfg.scale_factor)
@@ -58,4 +61,5 @@ def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: Local
             if quality >= cfg.psnr_target:
                 break
         cloud = cloud.detach()
-    return LocalModel(cloud, iters, quality, float(depth.median()))
+    kept = measured.reshape(-1)[(depth > 0).reshape(-1)] if measured is not None else None
+    return LocalModel(cloud, iters, quality, float(depth.median()), kept)

@@ -9,11 +9,14 @@ Two solvers:
 - ``gn``: coarse-to-fine Levenberg-Marquardt on the same 6 DoF, robust (Huber) least squares on colour
   residuals and, with sensor depth, on the depth of the splat centres against the target depth map. The colour
   Jacobian comes from one forward-mode pass of the CPU compositor (central differences on other backends);
-  each pyramid level stops when the update falls below ``tol``.
+  each pyramid level stops when the update falls below ``tol``. The coarse levels, whose wide basin colour
+  provides, weigh depth by ``lambda_depth``; the finest level by ``lambda_depth_fine`` where set, so
+  geometry settles the last centimetre once colour has brought the pose into its basin.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,13 +50,16 @@ class TrackResult:
 
 
 def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
-               cfg: TrackingConfig, backend: str = "auto", median_depth: float = 1.0) -> TrackResult:
+               cfg: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
+               depth_splats: Tensor | None = None) -> TrackResult:
     """Estimate ``Delta_{ref->k}`` for target image ``rgb`` (H, W, 3) and optional sensor ``depth`` (H, W, 0 =
-    invalid), starting from ``init`` (4, 4). ``median_depth`` sets the translation scale of the GN steps."""
+    invalid), starting from ``init`` (4, 4). ``median_depth`` sets the translation scale of the GN steps.
+    ``depth_splats`` (N,) bool: the splats whose centres the GN depth term compares (all when omitted); the
+    tracker passes the ones lifted from measured depth, since a hole filled from its neighbours is not geometry."""
     if cfg.solver == "adam":
         return _track_adam(model, camera, rgb, depth, init, cfg, backend)
     if cfg.solver == "gn":
-        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth)
+        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth, depth_splats)
     raise ValueError(f"unknown tracking solver {cfg.solver!r} (choose 'gn' or 'adam')")
 
 
@@ -121,7 +127,7 @@ class AlignmentLevel:
     splats directly at low resolution would point-sample them and keep the basin of convergence narrow)."""
 
     def __init__(self, model, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, factor: int,
-                 cfg: TrackingConfig, backend: str):
+                 cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None):
         self.factor = factor
         self.camera, self.model, self.cfg, self.backend = camera, model, cfg, backend
         self.rgb = _pool(rgb, factor)
@@ -131,6 +137,8 @@ class AlignmentLevel:
             self.depth_img = depth.to(torch.float64)[None, None]
             self.valid_img = (depth > 0).to(torch.float64)[None, None]
             self.means = model.means.detach().to(torch.float64)
+            if depth_splats is not None:
+                self.means = self.means[depth_splats]
 
     def linearise_at(self, delta: Tensor) -> None:
         """Fix the compositing order at ``delta`` (camera depth of every splat) for the renders that follow."""
@@ -241,19 +249,28 @@ class AlignmentLevel:
         return float(c) / n_col, w
 
 
+def level_config(cfg: TrackingConfig, finest: bool) -> TrackingConfig:
+    """The settings of one pyramid level: the finest weighs depth by ``lambda_depth_fine`` where that is set."""
+    if finest and cfg.lambda_depth_fine is not None:
+        return dataclasses.replace(cfg, lambda_depth=cfg.lambda_depth_fine)
+    return cfg
+
+
 def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
     """Finite-difference steps [omega x3, v x3] of the Jacobians; translation relative to the scene depth."""
     return torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
                         dtype=torch.float64)
 
 
-def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth) -> TrackResult:
+def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
+              depth_splats=None) -> TrackResult:
     delta = init.double()
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
-    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
-        level = AlignmentLevel(model, camera, rgb, depth, factor, cfg, backend)
+    for i, (factor, cap) in enumerate(zip(cfg.pyramid, cfg.gn_iters)):
+        level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, i == len(cfg.pyramid) - 1),
+                               backend, depth_splats)
         r, mask, jac = level.linearize(delta, steps)
         cost, w = level.cost(r, mask)
         lam = cfg.lm_lambda
