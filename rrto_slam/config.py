@@ -110,8 +110,10 @@ class WindowConfig:
     lambda_cons: float = 0.1  # weight of L_cons relative to the paper's L_photo (gn rescales it to its own cost)
     adam_iters: int = 30  # N_joint for the adam solver (Tanks and Temples 30, CO3D 100)
     lr: float = 1e-3  # adam step on each pose's se(3) update
-    pyramid: list[int] = field(default_factory=lambda: [2, 1])  # gn solver: downsampling of each level
-    gn_iters: list[int] = field(default_factory=lambda: [3, 2])  # gn solver: iteration cap per level
+    # gn solver: downsampling and iteration cap of each level. Full resolution only: the poses come in converged
+    # by the tracker, and a coarse level, where colour outweighs depth, pulls them back along colour's bias
+    pyramid: list[int] = field(default_factory=lambda: [1])
+    gn_iters: list[int] = field(default_factory=lambda: [5])
     # align the window to the Gaussians inserted up to its anchor only: a frame's own insertion (placed at its
     # committed pose, and what replay fitted to it there) would pull it back to where it was committed
     older_geometry: bool = True

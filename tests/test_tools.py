@@ -87,6 +87,7 @@ def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
 
     assert main(["track", str(synth_smooth), "--out", str(tmp_path / "r"), "--variant", "rrto", "--max-frames", "4",
                  "--no-progress"]) == 0
-    rows = _reference_tool("transitions", tmp_path / "r")
+    *rows, summary = _reference_tool("transitions", tmp_path / "r")
     assert [r["frame"] for r in rows] == [1, 2, 3]
+    assert summary["check"] == "transitions_summary" and -1 <= summary["spearman_c_step"] <= 1
     assert all(0 <= r["error_cm"] < 0.5 * r["step_cm"] + 0.5 and r["c"] is not None for r in rows)

@@ -9,7 +9,8 @@ acceleration is smooth; jitter and jumps here are the reference's own). ``fit``:
 given stride, frame k is tracked against frame k-1's local model (sensor depth, the default preset), and the colour
 and depth residuals (mean absolute, over the same pixels and splats) are compared at the tracked relative pose and
 at the reference's. ``transitions``: the translational error of every committed transition of a run against its
-source's reference poses, with c_k beside it. One JSON line each.
+source's reference poses, with c_k beside it, then a summary (median error, Spearman of c_k with the error and
+with the reference step length). One JSON line each.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
+from rrto_slam.evaluation import spearman
 from rrto_slam.file_interface import read_tum_trajectory
 from rrto_slam.tracking import build_local_model, track_pose
 from rrto_slam.tracking.pose import AlignmentLevel
@@ -86,6 +88,11 @@ def transitions(run: Path) -> list[dict]:
         out.append({"check": "transition", "frame": int(rows[k]["index"]), "error_cm": round(100 * float(err), 2),
                     "step_cm": round(100 * float(np.linalg.norm(d_ref[:3, 3])), 2),
                     "c": round(float(c), 3) if c not in ("", None) else None})
+    if any(r["c"] is not None for r in out):
+        c = [np.nan if r["c"] is None else r["c"] for r in out]
+        err, step = [r["error_cm"] for r in out], [r["step_cm"] for r in out]
+        out.append({"check": "transitions_summary", "median_error_cm": round(float(np.median(err)), 2),
+                    "spearman_c_error": round(spearman(c, err), 3), "spearman_c_step": round(spearman(c, step), 3)})
     return out
 
 
