@@ -20,8 +20,8 @@ def _nan_on(monkeypatch, calls_to_break):
     real = pipeline.track_pose
     state = {"forward": 0}
 
-    def fake(model, cam, rgb, depth, init, cfg, backend, median_depth):
-        res = real(model, cam, rgb, depth, init, cfg, backend, median_depth)
+    def fake(model, cam, rgb, depth, init, cfg, backend, median_depth, depth_splats=None):
+        res = real(model, cam, rgb, depth, init, cfg, backend, median_depth, depth_splats)
         if fake.counting:
             state["forward"] += 1
             if state["forward"] in calls_to_break:

@@ -250,8 +250,9 @@ class AlignmentLevel:
 
 
 def level_config(cfg: TrackingConfig, finest: bool) -> TrackingConfig:
-    """The settings of one pyramid level: the finest weighs depth by ``lambda_depth_fine`` where that is set."""
-    if finest and cfg.lambda_depth_fine is not None:
+    """The settings of one pyramid level: the finest weighs depth by ``lambda_depth_fine`` where that is set and
+    the depth term is on (``lambda_depth: 0`` turns it off at every level)."""
+    if finest and cfg.lambda_depth_fine is not None and cfg.lambda_depth > 0:
         return dataclasses.replace(cfg, lambda_depth=cfg.lambda_depth_fine)
     return cfg
 
