@@ -40,7 +40,7 @@ class TrackingConfig:
     solver: str = "gn"  # "gn": coarse-to-fine Levenberg-Marquardt; "adam": the paper's protocol
     lambda_ssim: float = 0.2  # L_photo = (1 - lambda) L1 + lambda (1 - SSIM), for "adam"
     lambda_depth: float = 0.0  # weight of the depth term (L1 between rendered and sensor depth)
-    lambda_depth_fine: float | None = None  # gn: finest level's depth weight (None: lambda_depth; off at 0)
+    lambda_depth_fine: float | None = None  # gn: full-resolution level's depth weight (None: lambda_depth)
     # adam
     iters: int = 300
     lr: float = 1e-3

@@ -121,13 +121,13 @@ def test_finest_level_depth_weight_settles_a_colour_bias(synth_smooth):
     assert errs["1000"][0] < 0.75 * errs["null"][0], errs
 
 
-def test_no_depth_weight_at_any_level_when_the_depth_term_is_off():
+def test_full_resolution_depth_weight_only_where_the_depth_term_is_on():
     from rrto_slam.tracking.pose import level_config
 
     cfg = load_config("default", ["tracking.lambda_depth=0"]).tracking
-    assert cfg.lambda_depth_fine == 100 and level_config(cfg, finest=True).lambda_depth == 0
+    assert cfg.lambda_depth_fine == 100 and level_config(cfg, 1).lambda_depth == 0
     on = load_config("default").tracking
-    assert level_config(on, finest=True).lambda_depth == 100 and level_config(on, finest=False).lambda_depth == 10
+    assert level_config(on, 1).lambda_depth == 100 and level_config(on, 2).lambda_depth == 10
 
 
 @pytest.mark.parametrize("measured_only", [True, False])

@@ -178,8 +178,8 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     iters = 0
     before = None
     total = 0.0
-    for li, (factor, cap) in enumerate(zip(cfg.pyramid, cfg.gn_iters)):
-        level_cfg = level_config(tracking, li == len(cfg.pyramid) - 1)
+    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+        level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
         lin = _linearize(levels, poses, steps, n)

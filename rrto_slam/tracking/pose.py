@@ -10,7 +10,7 @@ Two solvers:
   residuals and, with sensor depth, on the depth of the splat centres against the target depth map. The colour
   Jacobian comes from one forward-mode pass of the CPU compositor (central differences on other backends);
   each pyramid level stops when the update falls below ``tol``. The coarse levels, whose wide basin colour
-  provides, weigh depth by ``lambda_depth``; the finest level by ``lambda_depth_fine`` where set, so
+  provides, weigh depth by ``lambda_depth``; the full-resolution level by ``lambda_depth_fine`` where set, so
   geometry settles the last centimetre once colour has brought the pose into its basin.
 """
 
@@ -249,10 +249,12 @@ class AlignmentLevel:
         return float(c) / n_col, w
 
 
-def level_config(cfg: TrackingConfig, finest: bool) -> TrackingConfig:
-    """The settings of one pyramid level: the finest weighs depth by ``lambda_depth_fine`` where that is set and
-    the depth term is on (``lambda_depth: 0`` turns it off at every level)."""
-    if finest and cfg.lambda_depth_fine is not None and cfg.lambda_depth > 0:
+def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
+    """The settings of the pyramid level that downsamples by ``factor``: the full-resolution one weighs depth by
+    ``lambda_depth_fine`` where that is set and the depth term is on (``lambda_depth: 0`` turns it off at every
+    level). A pyramid that stops above full resolution (the ``fast`` preset) keeps ``lambda_depth`` throughout:
+    at a few dozen pixels across, depth does not settle the pose better than colour."""
+    if factor == 1 and cfg.lambda_depth_fine is not None and cfg.lambda_depth > 0:
         return dataclasses.replace(cfg, lambda_depth=cfg.lambda_depth_fine)
     return cfg
 
@@ -269,9 +271,8 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
-    for i, (factor, cap) in enumerate(zip(cfg.pyramid, cfg.gn_iters)):
-        level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, i == len(cfg.pyramid) - 1),
-                               backend, depth_splats)
+    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+        level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats)
         r, mask, jac = level.linearize(delta, steps)
         cost, w = level.cost(r, mask)
         lam = cfg.lm_lambda
