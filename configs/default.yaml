@@ -4,6 +4,7 @@ tracking:
   solver: gn
   lambda_depth: 10.0
   lambda_depth_fine: 100.0  # the full-resolution level: colour finds the basin, depth settles the pose
+  start_search_deg: [4.0, 8.0]  # a shaken gaze: also try the start turned by these yaw / pitch angles
 local:
   max_iters: 100
   psnr_target: 40.0

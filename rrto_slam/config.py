@@ -59,6 +59,12 @@ class TrackingConfig:
     # gn depth term on the splats lifted from measured depth only (a hole-filled splat carries its neighbours'
     # depth, not geometry)
     measured_depth_only: bool = True
+    # gn: before the pyramid, the start is also tried turned about the camera centre by every combination of these
+    # yaw / pitch angles (degrees, both signs); a turned start replaces it when its colour fit at the coarsest
+    # level is better by ``start_search_margin``. A hand-held camera's shake turns the gaze by several degrees in
+    # one frame, beyond the basin of any motion prior and of the coarsest level. Empty: no search.
+    start_search_deg: list[float] = field(default_factory=list)
+    start_search_margin: float = 0.25
     # failure detection: a solve that moves further than these from its start, or ends with a loss this many
     # times the starting one, is retried from identity with a smaller step, then marked failed
     max_jump_trans: float = 0.5  # fraction of the median scene depth
@@ -93,6 +99,9 @@ class MappingConfig:
     follow_refined: bool = True
 
 
+BACKWARD_STARTS = ("identity", "inverse_init")
+
+
 @dataclass
 class ReliabilityConfig:
     """DESIGN section 1 steps 3 and 4: the cycle-consistency confidence and the gate of the warm start."""
@@ -100,6 +109,10 @@ class ReliabilityConfig:
     theta0_deg: float = 5.0
     eps: float = 1e-3
     tau_c: float = 0.85
+    # where the backward solve starts: "identity" (it knows nothing of the forward solve) or "inverse_init" (the
+    # inverse of the forward solve's warm start). A shared start lets both solves stay near it along directions
+    # the images do not constrain, so the cycle would close there whatever the error.
+    backward_init: str = "identity"
 
 
 @dataclass
@@ -266,6 +279,9 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
         _apply(cfg, k.strip(), v.strip(), "--set")
     if variant is not None:
         cfg.variant = variant
+    if cfg.reliability.backward_init not in BACKWARD_STARTS:
+        raise InputError(f"reliability.backward_init: {cfg.reliability.backward_init!r} is not one of "
+                         f"{', '.join(BACKWARD_STARTS)}")
     if cfg.variant not in VARIANTS:
         raise InputError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
     return cfg

@@ -382,13 +382,15 @@ class Tracker:
         return torch.from_numpy(init), "prior" if used else "fallback"
 
     def _confidence(self, delta: Tensor, init: Tensor, prev_frame, row: dict) -> float:
-        """DESIGN step 3: track frame k-1 against frame k's own local model, independently of the forward solve
-        (it starts from the inverse of the forward solve's start, not from the forward result)."""
+        """DESIGN step 3: track frame k-1 against frame k's own local model, independently of the forward solve:
+        from identity (``reliability.backward_init``; or the inverse of the forward solve's start), never from the
+        forward result."""
         prev_rgb, prev_depth = prev_frame
-        with self._timed("backward_tracking"):
-            back = track_pose(self.local.cloud, self.cam, prev_rgb, prev_depth, invert(init), self.cfg.tracking,
-                              self.backend, self.local.median_depth, self.local.measured)
         rel = self.cfg.reliability
+        start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
+        with self._timed("backward_tracking"):
+            back = track_pose(self.local.cloud, self.cam, prev_rgb, prev_depth, start, self.cfg.tracking,
+                              self.backend, self.local.median_depth, self.local.measured)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         row.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)

@@ -150,3 +150,45 @@ def test_tracker_marks_the_splats_lifted_from_measured_depth(synth_smooth, measu
     else:
         assert tracker.local.measured is None
     assert len(tracker.local.cloud.means) == depth.size  # the hole still gets splats (for colour)
+
+
+def test_turned_starts_keep_the_camera_centre():
+    from rrto_slam.geometry import invert, rotation_angle
+    from rrto_slam.tracking.pose import turned_starts
+
+    init = se3_exp(torch.tensor([0.01, -0.02, 0.03, 0.05, 0.0, -0.02], dtype=torch.float64))
+    starts = turned_starts(init, [4.0, 8.0])
+    assert len(starts) == 24  # {-8, -4, 0, 4, 8}^2 without (0, 0)
+    centre = invert(init)[:3, 3]
+    angles = set()
+    for s in starts:
+        assert torch.allclose(invert(s)[:3, 3], centre, atol=1e-12)
+        angles.add(round(float(np.degrees(rotation_angle((s[:3, :3] @ init[:3, :3].T).numpy()))), 3))
+    assert min(angles) == pytest.approx(4.0) and max(angles) == pytest.approx(np.hypot(8, 8), abs=0.1)
+
+
+def test_start_search_recovers_a_shaken_gaze(synth_smooth):
+    """The gaze jumps 7 degrees (yaw) and 3 (pitch) between two frames, the camera barely moves: beyond the
+    coarsest level's basin from identity; the start search puts it back in, and the solve lands on it."""
+    cam, f0, _, _ = _pair(synth_smooth)
+    cfg = load_config("default")
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
+    truth = se3_exp(torch.tensor([np.radians(3.0), np.radians(-7.0), 0.0, 0.004, 0.0, 0.0], dtype=torch.float64))
+    with torch.no_grad():
+        target = render(lm.cloud, cam, truth.float()).rgb
+    plain = track_pose(lm.cloud, cam, target, None, torch.eye(4), cfg.tracking, median_depth=lm.median_depth)
+    searched_cfg = load_config("default", ["tracking.start_search_deg=[4,8]"]).tracking
+    searched = track_pose(lm.cloud, cam, target, None, torch.eye(4), searched_cfg, median_depth=lm.median_depth)
+    assert _errors(plain.delta, truth)[1] > 2.0  # without the search the solve stays out of the basin
+    err_t, err_r = _errors(searched.delta, truth)
+    assert err_r < 0.05 and err_t < 1e-3, (err_t, err_r)
+
+
+def test_start_search_keeps_a_good_start(synth_smooth):
+    from rrto_slam.tracking.pose import search_start
+
+    cam, f0, f1, gt = _pair(synth_smooth)
+    cfg = load_config("default", ["tracking.start_search_deg=[4,8]"])
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
+    start = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
+    assert torch.equal(start, gt.double())

@@ -2,15 +2,17 @@
 
     python tools/reference_check.py smoothness ../shared/data/7scenes-redkitchen-dev
     python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --stride 5 --transitions 10
+    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 23 --transitions 3
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
-acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for the first N transitions at the
-given stride, frame k is tracked against frame k-1's local model (sensor depth, the default preset), and the colour
-and depth residuals (mean absolute, over the same pixels and splats) are compared at the tracked relative pose and
-at the reference's. ``transitions``: the translational error of every committed transition of a run against its
-source's reference poses, with c_k beside it, then a summary (median error, Spearman of c_k with the error and
-with the reference step length). One JSON line each.
+acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for N transitions at the given
+stride (from the ``--first``-th, 0-based, in strided frames), frame k is tracked against frame k-1's local model
+(sensor depth, the default preset), and the colour and depth residuals (mean absolute, over the same pixels and
+splats) are compared at the tracked relative pose and at the reference's: where the reference fits the images far
+worse, its transition is in doubt. ``transitions``: the translational error of every committed transition of a run
+against its source's reference poses, with c_k beside it, then a summary (median error, Spearman of c_k with the
+error and with the reference step length). One JSON line each.
 """
 
 from __future__ import annotations
@@ -41,18 +43,19 @@ def smoothness(path: Path) -> dict:
             "worst_frames": [int(i) for i in worst]}
 
 
-def fit(path: Path, stride: int, resolution: tuple[int, int], transitions: int) -> list[dict]:
+def fit(path: Path, stride: int, resolution: tuple[int, int], transitions: int, first: int = 0) -> list[dict]:
     cfg = load_config("default")
-    src = open_source(path, stride=stride, resolution=resolution, max_frames=transitions + 1)
-    frames = [src[k] for k in range(len(src))]
+    src = open_source(path, stride=stride, resolution=resolution, max_frames=first + transitions + 1)
+    frames = [src[k] for k in range(first, len(src))]
     rows = []
     for k in range(1, len(frames)):
         a, b = frames[k - 1], frames[k]
         rgb_b, depth_b = torch.from_numpy(b.rgb), torch.from_numpy(b.depth)
-        local = build_local_model(torch.from_numpy(a.rgb), torch.from_numpy(fill_invalid(a.depth, valid_mask(a.depth))),
-                                  src.intrinsics, cfg.local, cfg.backend)
+        measured = valid_mask(a.depth)
+        local = build_local_model(torch.from_numpy(a.rgb), torch.from_numpy(fill_invalid(a.depth, measured)),
+                                  src.intrinsics, cfg.local, cfg.backend, torch.from_numpy(measured))
         tracked = track_pose(local.cloud, src.intrinsics, rgb_b, depth_b, torch.eye(4, dtype=torch.float64),
-                             cfg.tracking, cfg.backend, local.median_depth).delta
+                             cfg.tracking, cfg.backend, local.median_depth, local.measured).delta
         reference = torch.from_numpy(np.linalg.inv(b.pose_c2w) @ a.pose_c2w)
         level = AlignmentLevel(local.cloud, src.intrinsics, rgb_b, depth_b, 1, cfg.tracking, cfg.backend)
         r_t, mask = level.residuals(tracked)
@@ -106,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--resolution", default="160x120")
     p.add_argument("--transitions", type=int, default=10)
+    p.add_argument("--first", type=int, default=0, help="first transition (0-based, in strided frames)")
     p = sub.add_parser("transitions")
     p.add_argument("run", type=Path)
     args = ap.parse_args(argv)
@@ -113,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [smoothness(args.input)]
     elif args.check == "fit":
         w, h = (int(v) for v in args.resolution.lower().split("x"))
-        rows = fit(args.input, args.stride, (w, h), args.transitions)
+        rows = fit(args.input, args.stride, (w, h), args.transitions, args.first)
     else:
         rows = transitions(args.run)
     for row in rows:

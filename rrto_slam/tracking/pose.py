@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig
-from rrto_slam.geometry import se3_exp
+from rrto_slam.geometry import se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render, render_pose_jacobian, resolve_backend
 
@@ -265,9 +265,52 @@ def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
                         dtype=torch.float64)
 
 
+def turned_starts(init: Tensor, angles_deg) -> list[Tensor]:
+    """``init`` turned about the camera centre by every (yaw, pitch) in {0, +-a for a in angles_deg}^2 but (0, 0):
+    ``R(yaw, pitch) @ init``, a change of gaze with the camera's position kept."""
+    values = sorted({0.0, *(float(s) * a for a in angles_deg for s in (1, -1))})
+    starts = []
+    for yaw in values:
+        for pitch in values:
+            if yaw == 0.0 and pitch == 0.0:
+                continue
+            turn = torch.eye(4, dtype=torch.float64)
+            turn[:3, :3] = so3_exp(torch.tensor([np.radians(pitch), np.radians(yaw), 0.0], dtype=torch.float64))
+            starts.append(turn @ init)
+    return starts
+
+
+def _coarse_fit(model, camera, rgb_coarse: Tensor, delta: Tensor, factor: int, backend, min_alpha: float) -> float:
+    """Mean absolute colour error over the covered pixels, render and target area-averaged by ``factor``."""
+    with torch.no_grad():
+        out = render(model, camera, delta.to(rgb_coarse.dtype), backend=backend)
+    covered = _pool((out.alpha > min_alpha).to(rgb_coarse.dtype), factor) > 0.999
+    n = int(covered.sum())
+    if n == 0:
+        return float("inf")
+    return float((_pool(out.rgb, factor) - rgb_coarse).abs()[covered].mean())
+
+
+def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend) -> Tensor:
+    """The start for the pyramid: ``init``, or the turned start (:func:`turned_starts`) whose colour fit at the
+    coarsest level beats it by ``cfg.start_search_margin`` and every other turned start."""
+    init = init.double()
+    if not cfg.start_search_deg:
+        return init
+    factor = max(cfg.pyramid)
+    target = _pool(rgb, factor)
+    best, best_fit = init, _coarse_fit(model, camera, target, init, factor, backend, cfg.min_alpha)
+    bar = (1 - cfg.start_search_margin) * best_fit
+    for cand in turned_starts(init, cfg.start_search_deg):
+        fit = _coarse_fit(model, camera, target, cand, factor, backend, cfg.min_alpha)
+        if fit < bar and fit < best_fit:
+            best, best_fit = cand, fit
+    return best
+
+
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
               depth_splats=None) -> TrackResult:
-    delta = init.double()
+    delta = search_start(model, camera, rgb, init, cfg, backend)
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
