@@ -58,9 +58,9 @@ Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
-                 "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds", "window_iters",
-                 "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted",
-                 "ms"]
+                 "turned_start_deg", "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds",
+                 "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
+                 "gaussians", "inserted", "ms"]
 
 DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic generator's exact depth), 'geometric' "
               "(flow and triangulation, the default for input without depth), 'network:NAME' (a transformers depth "
@@ -265,7 +265,7 @@ class Tracker:
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
             self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
         self._counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
-                        "window_refinements": 0, "retries": 0, "failures": 0}
+                        "window_refinements": 0, "retries": 0, "failures": 0, "turned_starts": 0}
 
     # -- one frame ------------------------------------------------------------------------------------------------
     def step(self, frame, lookahead=None) -> dict:
@@ -288,7 +288,8 @@ class Tracker:
             delta = res.delta
             pose = delta @ self.poses[-1]
             row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
-                       failed=failed)
+                       failed=failed, turned_start_deg=res.turned_deg)
+            self._counts["turned_starts"] += res.turned_deg > 0
         prev_frame = self.frames[-1] if self.frames else None
         lift_depth = frame.depth if self.reference is None else self._reference_depth(frame.rgb, pose, lookahead, row)
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)

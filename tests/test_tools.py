@@ -79,7 +79,7 @@ def test_reference_check_smoothness_and_fit(seven_scenes):
     assert [r["frame"] for r in rows] == [5, 10]
     for r in rows:
         assert 0 < r["colour_tracked"] < 0.2 and 0 < r["depth_mm_reference"] < 100
-        assert r["colour_tracked"] <= r["colour_reference"]  # the tracker minimises what it measures
+        assert r["cost_tracked"] <= r["cost_reference"]  # the tracker minimises this cost (colour and depth)
 
 
 def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):

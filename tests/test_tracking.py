@@ -176,12 +176,14 @@ def test_start_search_recovers_a_shaken_gaze(synth_smooth):
     truth = se3_exp(torch.tensor([np.radians(3.0), np.radians(-7.0), 0.0, 0.004, 0.0, 0.0], dtype=torch.float64))
     with torch.no_grad():
         target = render(lm.cloud, cam, truth.float()).rgb
-    plain = track_pose(lm.cloud, cam, target, None, torch.eye(4), cfg.tracking, median_depth=lm.median_depth)
+    plain_cfg = load_config("default", ["tracking.start_search_deg=[]"]).tracking
+    plain = track_pose(lm.cloud, cam, target, None, torch.eye(4), plain_cfg, median_depth=lm.median_depth)
     searched_cfg = load_config("default", ["tracking.start_search_deg=[4,8]"]).tracking
     searched = track_pose(lm.cloud, cam, target, None, torch.eye(4), searched_cfg, median_depth=lm.median_depth)
     assert _errors(plain.delta, truth)[1] > 2.0  # without the search the solve stays out of the basin
     err_t, err_r = _errors(searched.delta, truth)
     assert err_r < 0.05 and err_t < 1e-3, (err_t, err_r)
+    assert plain.turned_deg == 0.0 and 4.0 <= searched.turned_deg <= 8.0 * np.sqrt(2)
 
 
 def test_start_search_keeps_a_good_start(synth_smooth):
@@ -190,5 +192,5 @@ def test_start_search_keeps_a_good_start(synth_smooth):
     cam, f0, f1, gt = _pair(synth_smooth)
     cfg = load_config("default", ["tracking.start_search_deg=[4,8]"])
     lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
-    start = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
-    assert torch.equal(start, gt.double())
+    start, turned = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
+    assert torch.equal(start, gt.double()) and turned == 0.0

@@ -7,6 +7,7 @@ import pytest
 
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
+from rrto_slam.evaluation import transition_errors
 from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
 from rrto_slam.synthetic import write_sequence
 from rrto_slam.variants import VARIANTS
@@ -86,3 +87,24 @@ def test_ungated_prior_never_falls_back(synth_smooth):
     res = track_sequence(src, load_config("fast", variant="mp-ungated"), None, progress=False)
     assert [r["gate"] for r in res.rows[1:]] == ["identity", "prior", "prior", "prior"]
     assert res.summary["transitions"]["fell_back"] == 0
+
+
+def test_gaze_search_tracks_the_jolts_of_a_jerky_sequence(gated_runs):
+    """The jolts turn the gaze 4-8 degrees in one frame: with the default gaze search the jolt transitions are
+    tracked to the reference, without it (the same run, ``tracking.start_search_deg=[]``) they are not."""
+    src, searched = gated_runs["jerky"]
+    plain = track_sequence(src, load_config("fast", ["tracking.start_search_deg=[]"], variant="mp-gated"), None,
+                           progress=False)
+    ref = np.stack([src[i].pose_c2w for i in range(len(src))])
+    jolts = _jolts(src)
+    for res, bound in ((searched, 0.5), (plain, None)):
+        _, rot_err = transition_errors(res.deltas, ref)
+        errs = [rot_err[j - 1] for j in jolts]
+        if bound is None:
+            assert max(errs) > 2.0, errs  # the premise: without the search some jolt is lost
+        else:
+            assert max(errs) < bound, errs
+    assert searched.summary["ate_percent_of_path"] < 0.5 * plain.summary["ate_percent_of_path"]
+    turned = [j for j, r in enumerate(searched.rows) if r.get("turned_start_deg", 0) > 0]
+    assert set(turned) & set(jolts) and searched.summary["transitions"]["turned_starts"] == len(turned)
+    assert plain.summary["transitions"]["turned_starts"] == 0

@@ -8,11 +8,12 @@
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
 acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for N transitions at the given
 stride (from the ``--first``-th, 0-based, in strided frames), frame k is tracked against frame k-1's local model
-(sensor depth, the default preset), and the colour and depth residuals (mean absolute, over the same pixels and
-splats) are compared at the tracked relative pose and at the reference's: where the reference fits the images far
-worse, its transition is in doubt. ``transitions``: the translational error of every committed transition of a run
-against its source's reference poses, with c_k beside it, then a summary (median error, Spearman of c_k with the
-error and with the reference step length). One JSON line each.
+(sensor depth, the default preset); the colour and depth residuals (mean absolute, over the same pixels and
+splats) and the robust cost the tracker's full-resolution level minimises are compared at the tracked relative
+pose and at the reference's: where the reference fits the images far worse, its transition is in doubt.
+``transitions``: the translational error of every committed transition of a run against its source's reference
+poses, with c_k beside it, then a summary (median error, Spearman of c_k with the error and with the reference
+step length). One JSON line each.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.evaluation import spearman
 from rrto_slam.file_interface import read_tum_trajectory
 from rrto_slam.tracking import build_local_model, track_pose
-from rrto_slam.tracking.pose import AlignmentLevel
+from rrto_slam.tracking.pose import AlignmentLevel, level_config
 
 
 def smoothness(path: Path) -> dict:
@@ -57,14 +58,17 @@ def fit(path: Path, stride: int, resolution: tuple[int, int], transitions: int, 
         tracked = track_pose(local.cloud, src.intrinsics, rgb_b, depth_b, torch.eye(4, dtype=torch.float64),
                              cfg.tracking, cfg.backend, local.median_depth, local.measured).delta
         reference = torch.from_numpy(np.linalg.inv(b.pose_c2w) @ a.pose_c2w)
-        level = AlignmentLevel(local.cloud, src.intrinsics, rgb_b, depth_b, 1, cfg.tracking, cfg.backend)
+        # the full-resolution level's own cost (depth weight, measured splats): what the tracker minimised last
+        level = AlignmentLevel(local.cloud, src.intrinsics, rgb_b, depth_b, 1, level_config(cfg.tracking, 1),
+                               cfg.backend, local.measured)
         r_t, mask = level.residuals(tracked)
         r_g, _ = level.residuals(reference, mask)
         err = (tracked @ torch.linalg.inv(reference)).numpy()
         (c_t, d_t), (c_g, d_g) = _mean_abs(r_t, mask), _mean_abs(r_g, mask)
         rows.append({"check": "fit", "frame": b.index, "tracked_vs_reference_cm": round(100 * float(np.linalg.norm(
             err[:3, 3])), 2), "colour_tracked": c_t, "colour_reference": c_g, "depth_mm_tracked": d_t,
-            "depth_mm_reference": d_g})
+            "depth_mm_reference": d_g, "cost_tracked": round(level.cost(r_t, mask)[0], 6),
+            "cost_reference": round(level.cost(r_g, mask)[0], 6)})
     return rows
 
 

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig
-from rrto_slam.geometry import se3_exp, so3_exp
+from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render, render_pose_jacobian, resolve_backend
 
@@ -41,12 +41,14 @@ class TrackResult:
         loss: final photometric loss at full resolution (L1 over covered pixels), for reporting.
         iters: optimiser iterations run (summed over pyramid levels).
         converged: whether every level stopped on its tolerance rather than its cap (always True for adam).
+        turned_deg: the turn of the start the gaze search took (0: the given start was kept).
     """
 
     delta: Tensor
     loss: float
     iters: int
     converged: bool
+    turned_deg: float = 0.0
 
 
 def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
@@ -291,12 +293,13 @@ def _coarse_fit(model, camera, rgb_coarse: Tensor, delta: Tensor, factor: int, b
     return float((_pool(out.rgb, factor) - rgb_coarse).abs()[covered].mean())
 
 
-def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend) -> Tensor:
+def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend) -> tuple[Tensor, float]:
     """The start for the pyramid: ``init``, or the turned start (:func:`turned_starts`) whose colour fit at the
-    coarsest level beats it by ``cfg.start_search_margin`` and every other turned start."""
+    coarsest level beats it by ``cfg.start_search_margin`` and every other turned start. Returns the start and its
+    turn from ``init`` in degrees."""
     init = init.double()
     if not cfg.start_search_deg:
-        return init
+        return init, 0.0
     factor = max(cfg.pyramid)
     target = _pool(rgb, factor)
     best, best_fit = init, _coarse_fit(model, camera, target, init, factor, backend, cfg.min_alpha)
@@ -305,12 +308,12 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
         fit = _coarse_fit(model, camera, target, cand, factor, backend, cfg.min_alpha)
         if fit < bar and fit < best_fit:
             best, best_fit = cand, fit
-    return best
+    return best, float(np.degrees(rotation_angle((best[:3, :3] @ init[:3, :3].T).numpy())))
 
 
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
               depth_splats=None) -> TrackResult:
-    delta = search_start(model, camera, rgb, init, cfg, backend)
+    delta, turned = search_start(model, camera, rgb, init, cfg, backend)
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
@@ -348,4 +351,5 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
             r, mask, jac = level.linearize(delta, steps)  # masks and order follow the accepted pose
             cost, w = level.cost(r, mask)
         converged &= level_converged
-    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged)
+    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged,
+                       turned)
