@@ -2,7 +2,7 @@
 
     python tools/reference_check.py smoothness ../shared/data/7scenes-redkitchen-dev
     python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --stride 5 --transitions 10
-    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 23 --transitions 3
+    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 22 --transitions 5
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
@@ -47,6 +47,9 @@ def smoothness(path: Path) -> dict:
 def fit(path: Path, stride: int, resolution: tuple[int, int], transitions: int, first: int = 0) -> list[dict]:
     cfg = load_config("default")
     src = open_source(path, stride=stride, resolution=resolution, max_frames=first + transitions + 1)
+    if first < 0 or first + 1 >= len(src):
+        raise SystemExit(f"--first {first}: the sequence has {len(src)} frames at stride {stride}, so no transition "
+                         "starts there")
     frames = [src[k] for k in range(first, len(src))]
     rows = []
     for k in range(1, len(frames)):

@@ -72,10 +72,17 @@ def photometric_fit(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, delta
 
 
 def _final_loss(model, camera, rgb, delta, backend, min_alpha) -> float:
+    return _colour_fit(model, camera, rgb, delta, backend, min_alpha)[0]
+
+
+def _colour_fit(model, camera, target: Tensor, delta: Tensor, backend, min_alpha: float,
+                factor: int = 1) -> tuple[float, int]:
+    """Mean absolute colour error over the pixels the model covers, render and ``target`` (already pooled)
+    area-averaged by ``factor``; and how many pixels that is."""
     with torch.no_grad():
-        out = render(model, camera, delta.to(rgb.dtype), backend=backend)
-        mask = out.alpha > min_alpha
-        return float(photometric_loss(out.rgb, rgb, 0.0, mask))
+        out = render(model, camera, delta.to(target.dtype), backend=backend)
+    covered = _pool((out.alpha > min_alpha).to(target.dtype), factor) > 0.999
+    return float(photometric_loss(_pool(out.rgb, factor), target, 0.0, covered)), int(covered.sum())
 
 
 # -- adam (paper protocol) -----------------------------------------------------------------------------------------
@@ -282,17 +289,6 @@ def turned_starts(init: Tensor, angles_deg) -> list[Tensor]:
     return starts
 
 
-def _coarse_fit(model, camera, rgb_coarse: Tensor, delta: Tensor, factor: int, backend, min_alpha: float) -> float:
-    """Mean absolute colour error over the covered pixels, render and target area-averaged by ``factor``."""
-    with torch.no_grad():
-        out = render(model, camera, delta.to(rgb_coarse.dtype), backend=backend)
-    covered = _pool((out.alpha > min_alpha).to(rgb_coarse.dtype), factor) > 0.999
-    n = int(covered.sum())
-    if n == 0:
-        return float("inf")
-    return float((_pool(out.rgb, factor) - rgb_coarse).abs()[covered].mean())
-
-
 def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend) -> tuple[Tensor, float]:
     """The start for the pyramid: ``init``, or the turned start (:func:`turned_starts`) whose colour fit at the
     coarsest level beats it by ``cfg.start_search_margin`` and every other turned start. Returns the start and its
@@ -302,12 +298,19 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
         return init, 0.0
     factor = max(cfg.pyramid)
     target = _pool(rgb, factor)
-    best, best_fit = init, _coarse_fit(model, camera, target, init, factor, backend, cfg.min_alpha)
+
+    def fit(delta: Tensor) -> float:  # a start that covers no pixel fits nothing
+        loss, covered = _colour_fit(model, camera, target, delta, backend, cfg.min_alpha, factor)
+        return loss if covered else float("inf")
+
+    best, best_fit = init, fit(init)
     bar = (1 - cfg.start_search_margin) * best_fit
     for cand in turned_starts(init, cfg.start_search_deg):
-        fit = _coarse_fit(model, camera, target, cand, factor, backend, cfg.min_alpha)
-        if fit < bar and fit < best_fit:
-            best, best_fit = cand, fit
+        f = fit(cand)
+        if f < bar and f < best_fit:
+            best, best_fit = cand, f
+    if best is init:
+        return init, 0.0
     return best, float(np.degrees(rotation_angle((best[:3, :3] @ init[:3, :3].T).numpy())))
 
 
