@@ -54,7 +54,8 @@ class TrackingConfig:
     fd_step_rot: float = 2e-3  # finite-difference step for the Jacobian, radians
     fd_step_trans: float = 2e-3  # ... and as a fraction of the median scene depth
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
-    tol: float = 1e-5  # stop a level when the update is below this (tangent norm)
+    tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
+    tol_px: float = 0.0  # ... or moves the image by less than this many pixels of the level (0: tangent norm only)
     min_alpha: float = 0.5  # pixels the model covers less than this are not compared
     # gn depth term on the splats lifted from measured depth only (a hole-filled splat carries its neighbours'
     # depth, not geometry)
@@ -185,6 +186,10 @@ class Config:
     resolution: str | None = None  # "WxH"; None keeps the source's size
     checkpoint_every: int = 10  # tracked frames between checkpoints of a run with --out (0: none)
     eval_views: bool = False  # hold out every 8th frame (4, 12, 20, ...) and score novel views after the run
+    # renders without gradients (tracking, the Gauss-Newton window, candidate scores) project with a compiled kernel,
+    # and the depth term's look-ups run compiled; false runs the PyTorch reference code (same results to float
+    # rounding, slower), which configs/default-v1.yaml keeps to measure speed-ups against
+    compiled_kernels: bool = True
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)

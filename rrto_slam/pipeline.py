@@ -50,6 +50,7 @@ from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, writ
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
+from rrto_slam.render import set_compiled_kernels
 from rrto_slam.tracking import TrackResult, build_local_model, track_pose
 from rrto_slam.tracking.pose import photometric_fit
 from rrto_slam.variants import get_variant
@@ -162,6 +163,7 @@ def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
 def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: Path | None,
               progress: bool) -> RunResult:
     cfg = tracker.cfg
+    set_compiled_kernels(getattr(cfg, "compiled_kernels", True))
     t_start = time.perf_counter() - loop.elapsed
     status, error = "complete", None
     bar = _progress(len(source), progress, initial=loop.next_position)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -31,6 +30,7 @@ from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render
+from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config
 
 Tensor = torch.Tensor
@@ -178,46 +178,45 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     iters = 0
     before = None
     total = 0.0
+    focal = max(camera.fx, camera.fy)
     for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
-        lin = _linearize(levels, poses, steps, n)
+        first = _linearize(levels, poses, steps, n)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
         # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
-        ratio = lin["photo"] / paper if paper else 1.0
+        ratio = first["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
-        total = lin["photo"] + cons.value(poses)
-        before = total if before is None else before
-        lam = tracking.lm_lambda
-        for _ in range(cap):
-            iters += 1
-            g_c, h_c = cons.derivatives(poses)
-            hess = torch.block_diag(*lin["hess"]) + h_c
-            grad = torch.cat(lin["grad"]) + g_c
-            improved = False
-            for _attempt in range(4):
-                a = hess + lam * torch.diag(torch.diag(hess).clamp_min(1e-12))
-                try:
-                    step = -torch.linalg.solve(a, grad).reshape(n, 6)
-                except RuntimeError:
-                    lam *= 10
-                    continue
-                cand = [poses[0]] + [se3_exp(step[i - 1]) @ poses[i] for i in range(1, n + 1)]
-                photo_c = sum(lvl.cost(lvl.residuals(cand[i + 1], lin["mask"][i])[0], lin["mask"][i])[0]
-                              for i, lvl in enumerate(levels)) / (n + 1)
-                total_c = photo_c + cons.value(cand)
-                if np.isfinite(total_c) and total_c < total:
-                    poses, total = cand, total_c
-                    lam = max(lam / 3, 1e-7)
-                    improved = True
-                    break
-                lam *= 4
-            if not improved or float(step.norm()) < tracking.tol:
-                break
-            lin = _linearize(levels, poses, steps, n)
-            total = lin["photo"] + cons.value(poses)
+        pending = [first]
+
+        def linearize(ps, levels=levels, cons=cons, pending=pending):
+            lin = pending.pop() if pending else _linearize(levels, ps, steps, n)
+            g_c, h_c = cons.derivatives(ps)
+            return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
+                                 torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
+
+        def evaluate(cand, lin, levels=levels, cons=cons):
+            photo = sum(lvl.cost(lvl.residuals(cand[i + 1], lin.aux[i])[0], lin.aux[i])[0]
+                        for i, lvl in enumerate(levels)) / (n + 1)
+            return photo + cons.value(cand)
+
+        def retract(ps, step):
+            step = step.reshape(n, 6)
+            return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
+
+        def small(step, factor=factor):
+            if float(step.norm()) < tracking.tol:
+                return True
+            return bool(tracking.tol_px) and step_pixels(step, focal, median_depth) < tracking.tol_px * factor
+
+        if before is None:
+            before = first["photo"] + cons.value(poses)
+        res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
+                                  diag_floor=1e-12)
+        poses, total = res.x, res.cost
+        iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)
 
 

@@ -20,11 +20,26 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.render.composite import TileBins, bin_splats, composite_torch
 from rrto_slam.render.gaussians import SH_C0, GaussianCloud
 from rrto_slam.render.projection import EPS_2D, Splats, project
+from rrto_slam.render.projection_cpu import pose_tangents, project_cpu
 
 Tensor = torch.Tensor
 
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
 DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 16}
+
+# Whether renders without gradients on the ``cpu`` backend project with the compiled kernel
+# (:mod:`rrto_slam.render.projection_cpu`) and the tracker's depth look-ups run compiled. Off, both run the
+# PyTorch reference code: the same results to float rounding, slower (``compiled_kernels: false`` in a config;
+# ``configs/default-v1.yaml`` measures against it).
+_COMPILED = {"on": True}
+
+
+def set_compiled_kernels(on: bool) -> None:
+    _COMPILED["on"] = bool(on)
+
+
+def compiled_kernels() -> bool:
+    return _COMPILED["on"]
 
 
 @dataclass
@@ -97,7 +112,8 @@ def render(
             raise ValueError("the gsplat backend sorts by camera depth itself; sort_depths is not supported")
         out = _render_gsplat(cloud, camera, world_to_camera, near)
     else:
-        splats = project(cloud, camera, world_to_camera, near=near)
+        fast = name == "cpu" and _COMPILED["on"] and not _needs_grad(cloud, world_to_camera)
+        splats = (project_cpu if fast else project)(cloud, camera, world_to_camera, near=near)
         order = splats.depths if sort_depths is None else sort_depths[splats.index]
         bins = bin_splats(
             splats.means2d.detach().cpu().numpy(), splats.radii.cpu().numpy(), order.detach().cpu().numpy(),
@@ -109,10 +125,20 @@ def render(
             composite = composite_torch
         rgb, depth, alpha = composite(splats.means2d, splats.conics, splats.opacities, splats.colors,
                                       splats.depths, bins, camera.width, camera.height)
+        if fast:  # the compiled projection works in float64; the caller gets the cloud's dtype as always
+            dtype = cloud.means.dtype
+            rgb, depth, alpha = rgb.to(dtype), depth.to(dtype), alpha.to(dtype)
         out = RenderOutput(rgb, depth, alpha, splats)
     if background is not None:
         out.rgb = out.rgb + (1 - out.alpha)[..., None] * background.to(out.rgb)
     return out
+
+
+def _needs_grad(cloud: GaussianCloud, world_to_camera: Tensor) -> bool:
+    """Whether autograd would record this render: then the PyTorch projection supplies the gradients."""
+    if not torch.is_grad_enabled():
+        return False
+    return world_to_camera.requires_grad or any(t.requires_grad for t in cloud.tensors().values())
 
 
 def render_pose_jacobian(
@@ -129,25 +155,40 @@ def render_pose_jacobian(
     from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
 
     with torch.no_grad():
-        splats = project(cloud, camera, world_to_camera, near=near)
-        w2c = world_to_camera.to(torch.float64)
-        p = cloud.means[splats.index].to(torch.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-        x, y, z = p.unbind(-1)
-        # d p / d xi for p' = p + omega x p + v:  d p / d omega_i = e_i x p,  d p / d v_i = e_i
-        zero, one = torch.zeros_like(x), torch.ones_like(x)
-        dp = torch.stack([
-            torch.stack([zero, z, -y, one, zero, zero], -1),  # d x / d xi
-            torch.stack([-z, zero, x, zero, one, zero], -1),  # d y / d xi
-            torch.stack([y, -x, zero, zero, zero, one], -1),  # d z / d xi
-        ], 1)  # (M, 3, 6)
-        inv_z = 1.0 / z
-        du = camera.fx * (dp[:, 0] * inv_z[:, None] - (x * inv_z * inv_z)[:, None] * dp[:, 2])
-        dv = camera.fy * (dp[:, 1] * inv_z[:, None] - (y * inv_z * inv_z)[:, None] * dp[:, 2])
-        order = splats.depths if sort_depths is None else sort_depths[splats.index]
-        bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
+        if not _COMPILED["on"]:
+            return _render_pose_jacobian_reference(cloud, camera, world_to_camera, sort_depths, near, tile_size)
+        splats = project_cpu(cloud, camera, world_to_camera, near=near)
+        tangents = torch.from_numpy(pose_tangents(cloud, camera, world_to_camera, splats.index)).reshape(-1, 2, 6)
+        order = splats.depths if sort_depths is None else sort_depths[splats.index].to(torch.float64)
+        bins = bin_splats(splats.means2d.numpy(), splats.radii.numpy(), order.cpu().numpy(),
                           camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
         return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
-                                      splats.depths, torch.stack([du, dv], 1), bins, camera.width, camera.height)
+                                      splats.depths, tangents, bins, camera.width, camera.height)
+
+
+def _render_pose_jacobian_reference(cloud, camera, world_to_camera, sort_depths, near, tile_size):
+    """:func:`render_pose_jacobian` with the PyTorch projection and image-motion tangents (the reference)."""
+    from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
+
+    splats = project(cloud, camera, world_to_camera, near=near)
+    w2c = world_to_camera.to(torch.float64)
+    p = cloud.means[splats.index].to(torch.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    x, y, z = p.unbind(-1)
+    # d p / d xi for p' = p + omega x p + v:  d p / d omega_i = e_i x p,  d p / d v_i = e_i
+    zero, one = torch.zeros_like(x), torch.ones_like(x)
+    dp = torch.stack([
+        torch.stack([zero, z, -y, one, zero, zero], -1),  # d x / d xi
+        torch.stack([-z, zero, x, zero, one, zero], -1),  # d y / d xi
+        torch.stack([y, -x, zero, zero, zero, one], -1),  # d z / d xi
+    ], 1)  # (M, 3, 6)
+    inv_z = 1.0 / z
+    du = camera.fx * (dp[:, 0] * inv_z[:, None] - (x * inv_z * inv_z)[:, None] * dp[:, 2])
+    dv = camera.fy * (dp[:, 1] * inv_z[:, None] - (y * inv_z * inv_z)[:, None] * dp[:, 2])
+    order = splats.depths if sort_depths is None else sort_depths[splats.index]
+    bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
+                      camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
+    return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
+                                  splats.depths, torch.stack([du, dv], 1), bins, camera.width, camera.height)
 
 
 def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, near: float) -> RenderOutput:
@@ -171,6 +212,6 @@ def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Te
 
 
 __all__ = [
-    "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats", "gsplat_available",
-    "project", "render", "render_pose_jacobian", "resolve_backend",
+    "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats", "compiled_kernels",
+    "gsplat_available", "project", "render", "render_pose_jacobian", "resolve_backend", "set_compiled_kernels",
 ]

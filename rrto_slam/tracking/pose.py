@@ -27,7 +27,9 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
-from rrto_slam.render import GaussianCloud, render, render_pose_jacobian, resolve_backend
+from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
+from rrto_slam.tracking.kernels import depth_residuals
+from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
 Tensor = torch.Tensor
 
@@ -142,12 +144,13 @@ class AlignmentLevel:
         self.rgb = _pool(rgb, factor)
         self.use_depth = depth is not None and cfg.lambda_depth > 0
         if self.use_depth:
-            # target depth and validity as (1, 1, H, W) images for bilinear look-ups at the splat centres
-            self.depth_img = depth.to(torch.float64)[None, None]
-            self.valid_img = (depth > 0).to(torch.float64)[None, None]
-            self.means = model.means.detach().to(torch.float64)
+            # target depth and validity for bilinear look-ups at the splat centres
+            self.depth_np = np.ascontiguousarray(depth.to(torch.float64).numpy())
+            self.valid_np = (self.depth_np > 0).astype(np.float64)
+            means = model.means.detach().to(torch.float64)
             if depth_splats is not None:
-                self.means = self.means[depth_splats]
+                means = means[depth_splats]
+            self.means = np.ascontiguousarray(means.numpy())
 
     def linearise_at(self, delta: Tensor) -> None:
         """Fix the compositing order at ``delta`` (camera depth of every splat) for the renders that follow."""
@@ -206,14 +209,12 @@ class AlignmentLevel:
         parts_j = [(jac_c * covered[..., None, None]).reshape(-1, 6)]
         depth_ok = None
         if self.use_depth:
-            d_res, depth_ok = self._depth_residuals(delta)
-            jac_d = torch.empty(d_res.numel(), 6, dtype=torch.float64)
-            for i in range(6):
-                e = torch.zeros(6, dtype=torch.float64)
-                e[i] = steps[i]
-                d_plus, _ = self._depth_residuals(se3_exp(e) @ delta)
-                d_minus, _ = self._depth_residuals(se3_exp(-e) @ delta)
-                jac_d[:, i] = (d_plus - d_minus) / (2 * steps[i])
+            # the residual at delta and at the twelve central-difference poses, in one batched look-up
+            e = torch.diag(steps)
+            poses = torch.cat([delta.double()[None], se3_exp(torch.cat([e, -e])) @ delta.double()])
+            d_all, ok_all = self._depth_residuals(poses)
+            d_res, depth_ok = d_all[0], ok_all[0]
+            jac_d = ((d_all[1:7] - d_all[7:]) / (2 * steps[:, None])).T
             parts_r.append(d_res * depth_ok)
             parts_j.append(jac_d * depth_ok[:, None])
         return torch.cat(parts_r), (covered, depth_ok), torch.cat(parts_j)
@@ -223,21 +224,32 @@ class AlignmentLevel:
 
         Geometry is compared at the splat centres rather than through the composited depth, which alpha
         blending biases towards the nearest of the overlapping splats (by centimetres on slanted surfaces).
-        Returns residuals (N,) in metres and which splats have a valid look-up.
+        ``delta`` (4, 4) or a batch (B, 4, 4). Returns residuals (N,) or (B, N) in metres and which splats have a
+        valid look-up.
         """
-        cam = self.camera
-        p = self.means @ delta[:3, :3].T + delta[:3, 3]
-        z = p[:, 2]
-        zs = torch.where(z > 1e-3, z, torch.ones_like(z))
-        u = cam.fx * p[:, 0] / zs + cam.cx
-        v = cam.fy * p[:, 1] / zs + cam.cy
-        # grid_sample's align_corners=True maps -1 / +1 to the centres of the first / last pixel
-        grid = torch.stack([2 * u / max(cam.width - 1, 1) - 1, 2 * v / max(cam.height - 1, 1) - 1], -1)
-        grid = grid[None, :, None, :]
-        d = F.grid_sample(self.depth_img, grid, mode="bilinear", align_corners=True)[0, 0, :, 0]
-        ok = F.grid_sample(self.valid_img, grid, mode="bilinear", align_corners=True)[0, 0, :, 0] > 0.999
-        ok &= (z > 1e-3) & (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
-        return torch.where(ok, z - d, torch.zeros_like(z)), ok
+        poses = np.ascontiguousarray(delta.double().reshape(-1, 4, 4).numpy())
+        if compiled_kernels():
+            res, ok = depth_residuals(self.means, poses, self.depth_np, self.valid_np, self.camera)
+            res, ok = torch.from_numpy(res), torch.from_numpy(ok)
+        else:
+            res, ok = depth_residuals_reference(torch.from_numpy(self.means), torch.from_numpy(poses),
+                                                torch.from_numpy(self.depth_np), self.camera)
+        if delta.dim() == 2:
+            return res[0], ok[0]
+        return res, ok
+
+    def normal_equations(self, delta: Tensor, steps: Tensor) -> Linearization:
+        """The robust Gauss-Newton system at ``delta``: cost, ``J^T W r`` and ``J^T W J`` (unnormalised sums, as the
+        cost is a mean: the step is the same), with the masks and residual count for :meth:`trial_cost`."""
+        r, mask, jac = self.linearize(delta, steps)
+        cost, w = self.cost(r, mask)
+        jw = jac * w[:, None]
+        return Linearization(cost, jw.T @ r, jac.T @ jw, (mask, r, jac, w))
+
+    def trial_cost(self, delta: Tensor, lin: Linearization) -> float:
+        """The cost at a trial pose under ``lin``'s masks and compositing order."""
+        mask = lin.aux[0]
+        return self.cost(self.residuals(delta, mask)[0], mask)[0]
 
     def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
         """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
@@ -258,6 +270,23 @@ class AlignmentLevel:
         return float(c) / n_col, w
 
 
+def depth_residuals_reference(means: Tensor, poses: Tensor, depth: Tensor, camera: Intrinsics) -> tuple[Tensor, Tensor]:
+    """PyTorch reference of :func:`rrto_slam.tracking.kernels.depth_residuals`: ``means`` (N, 3), ``poses``
+    (B, 4, 4), ``depth`` (H, W), all float64; residuals and validity (B, N) through ``grid_sample``."""
+    p = means[None] @ poses[:, :3, :3].transpose(1, 2) + poses[:, None, :3, 3]
+    z = p[..., 2]
+    zs = torch.where(z > 1e-3, z, torch.ones_like(z))
+    u = camera.fx * p[..., 0] / zs + camera.cx
+    v = camera.fy * p[..., 1] / zs + camera.cy
+    # grid_sample's align_corners=True maps -1 / +1 to the centres of the first / last pixel
+    grid = torch.stack([2 * u / max(camera.width - 1, 1) - 1, 2 * v / max(camera.height - 1, 1) - 1], -1)
+    images = torch.stack([depth, (depth > 0).to(depth.dtype)])[None]
+    look = F.grid_sample(images, grid.reshape(1, -1, 1, 2), mode="bilinear", align_corners=True)[0, :, :, 0]
+    d, ok = look[0].reshape(z.shape), look[1].reshape(z.shape) > 0.999
+    ok &= (z > 1e-3) & (u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)
+    return torch.where(ok, z - d, torch.zeros_like(z)), ok
+
+
 def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
     """The settings of the pyramid level that downsamples by ``factor``: the full-resolution one weighs depth by
     ``lambda_depth_fine`` where that is set and the depth term is on (``lambda_depth: 0`` turns it off at every
@@ -266,6 +295,21 @@ def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
     if factor == 1 and cfg.lambda_depth_fine is not None and cfg.lambda_depth > 0:
         return dataclasses.replace(cfg, lambda_depth=cfg.lambda_depth_fine)
     return cfg
+
+
+def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float):
+    """When a pyramid level stops: the step's tangent norm is below ``tol``, or, with ``tol_px``, the image motion it
+    causes is below ``tol_px`` pixels of that level (``tol_px * factor`` at full resolution). A coarse level only has
+    to bring the pose into the next level's basin; refining it to a hundredth of a full-resolution pixel there is
+    work the next level repeats."""
+    focal = max(camera.fx, camera.fy)
+
+    def small(step: Tensor) -> bool:
+        if float(step.norm()) < cfg.tol:
+            return True
+        return bool(cfg.tol_px) and step_pixels(step, focal, median_depth) < cfg.tol_px * factor
+
+    return small
 
 
 def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
@@ -322,37 +366,11 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     converged = True
     for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
         level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats)
-        r, mask, jac = level.linearize(delta, steps)
-        cost, w = level.cost(r, mask)
-        lam = cfg.lm_lambda
-        level_converged = False
-        for _ in range(cap):
-            total_iters += 1
-            jw = jac * w[:, None]
-            hess = jac.T @ jw
-            grad = jw.T @ r
-            improved = False
-            for _attempt in range(4):
-                a = hess + lam * torch.diag(torch.diag(hess).clamp_min(1e-9))
-                try:
-                    step = -torch.linalg.solve(a, grad)
-                except RuntimeError:
-                    lam *= 10
-                    continue
-                cand = se3_exp(step) @ delta
-                r_c, _ = level.residuals(cand, mask)
-                cost_c, _ = level.cost(r_c, mask)
-                if np.isfinite(cost_c) and cost_c < cost:
-                    delta = cand
-                    lam = max(lam / 3, 1e-7)
-                    improved = True
-                    break
-                lam *= 4
-            if not improved or float(step.norm()) < cfg.tol:
-                level_converged = True
-                break
-            r, mask, jac = level.linearize(delta, steps)  # masks and order follow the accepted pose
-            cost, w = level.cost(r, mask)
-        converged &= level_converged
+        res = levenberg_marquardt(delta, lambda d, lvl=level: lvl.normal_equations(d, steps), level.trial_cost,
+                                  lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
+                                  cap, cfg.lm_lambda)
+        delta = res.x
+        total_iters += res.iters
+        converged &= res.converged
     return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged,
                        turned)

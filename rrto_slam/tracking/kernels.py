@@ -1,0 +1,67 @@
+"""Compiled per-splat kernels of the tracker (Numba).
+
+The depth term evaluates every splat centre at the linearisation point and at the twelve central-difference
+poses of each iteration; in PyTorch those 13 x N look-ups cost a third of a linearisation (9 ms for 19,200
+splats), here a fraction of a millisecond.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def depth_residual_kernel(means, poses, depth, valid, fx, fy, cx, cy, out_res, out_ok):
+    """For each pose b (B, 4, 4) and splat centre i (N, 3): camera z minus the bilinear look-up of ``depth``
+    (H, W) where the centre projects, as ``grid_sample(align_corners=True, padding_mode='zeros')`` samples it.
+
+    A look-up is valid (``out_ok``) when the centre is in front of the camera (z > 1e-3), projects inside the
+    pixel-centre rectangle [0, W-1] x [0, H-1], and the bilinear look-up of ``valid`` (1 where depth was
+    measured) exceeds 0.999; invalid residuals are 0.
+    """
+    n_pose = poses.shape[0]
+    height, width = depth.shape
+    for i in numba.prange(means.shape[0]):
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        for b in range(n_pose):
+            x = poses[b, 0, 0] * mx + poses[b, 0, 1] * my + poses[b, 0, 2] * mz + poses[b, 0, 3]
+            y = poses[b, 1, 0] * mx + poses[b, 1, 1] * my + poses[b, 1, 2] * mz + poses[b, 1, 3]
+            z = poses[b, 2, 0] * mx + poses[b, 2, 1] * my + poses[b, 2, 2] * mz + poses[b, 2, 3]
+            zs = z if z > 1e-3 else 1.0
+            u = fx * x / zs + cx
+            v = fy * y / zs + cy
+            ok = z > 1e-3 and u >= 0.0 and u <= width - 1 and v >= 0.0 and v <= height - 1
+            d = 0.0
+            if ok:
+                x0 = int(math.floor(u))
+                y0 = int(math.floor(v))
+                wx = u - x0
+                wy = v - y0
+                val = 0.0
+                for oy in range(2):
+                    yi = y0 + oy
+                    if yi >= height:
+                        continue
+                    wgt_y = wy if oy == 1 else 1.0 - wy
+                    for ox in range(2):
+                        xi = x0 + ox
+                        if xi >= width:
+                            continue
+                        wgt = wgt_y * (wx if ox == 1 else 1.0 - wx)
+                        d += wgt * depth[yi, xi]
+                        val += wgt * valid[yi, xi]
+                ok = val > 0.999
+            out_res[b, i] = z - d if ok else 0.0
+            out_ok[b, i] = ok
+
+
+def depth_residuals(means: np.ndarray, poses: np.ndarray, depth: np.ndarray, valid: np.ndarray, camera):
+    """Residuals (B, N) and validity (B, N) of :func:`depth_residual_kernel`; float64 inputs."""
+    out_res = np.empty((poses.shape[0], means.shape[0]))
+    out_ok = np.empty((poses.shape[0], means.shape[0]), np.bool_)
+    depth_residual_kernel(means, poses, depth, valid, float(camera.fx), float(camera.fy), float(camera.cx),
+                          float(camera.cy), out_res, out_ok)
+    return out_res, out_ok
