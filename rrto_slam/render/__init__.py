@@ -27,9 +27,9 @@ Tensor = torch.Tensor
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
 DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 16}
 
-# Whether renders without gradients on the ``cpu`` backend project with the compiled kernel
-# (:mod:`rrto_slam.render.projection_cpu`) and the tracker's depth look-ups run compiled. Off, both run the
-# PyTorch reference code: the same results to float rounding, slower (``compiled_kernels: false`` in a config;
+# Whether ``cpu`` renders project with the compiled kernels (:mod:`rrto_slam.render.projection_cpu`; every render
+# but those that need pose gradients) and the tracker's depth look-ups run compiled. Off, both run the PyTorch
+# reference code: the same results to float rounding, slower (``compiled_kernels: false`` in a config;
 # ``configs/default-v1.yaml`` measures against it).
 _COMPILED = {"on": True}
 
@@ -112,7 +112,7 @@ def render(
             raise ValueError("the gsplat backend sorts by camera depth itself; sort_depths is not supported")
         out = _render_gsplat(cloud, camera, world_to_camera, near)
     else:
-        fast = name == "cpu" and _COMPILED["on"] and not _needs_grad(cloud, world_to_camera)
+        fast = name == "cpu" and _COMPILED["on"] and not _needs_pytorch_projection(cloud, world_to_camera)
         splats = (project_cpu if fast else project)(cloud, camera, world_to_camera, near=near)
         order = splats.depths if sort_depths is None else sort_depths[splats.index]
         bins = bin_splats(
@@ -134,11 +134,12 @@ def render(
     return out
 
 
-def _needs_grad(cloud: GaussianCloud, world_to_camera: Tensor) -> bool:
-    """Whether autograd would record this render: then the PyTorch projection supplies the gradients."""
+def _needs_pytorch_projection(cloud: GaussianCloud, world_to_camera: Tensor) -> bool:
+    """Gradients the compiled projection does not give: to the pose, and to the means through the view directions
+    of spherical-harmonic colours."""
     if not torch.is_grad_enabled():
         return False
-    return world_to_camera.requires_grad or any(t.requires_grad for t in cloud.tensors().values())
+    return world_to_camera.requires_grad or (cloud.sh_rest is not None and cloud.means.requires_grad)
 
 
 def render_pose_jacobian(

@@ -1,10 +1,10 @@
-"""Compiled projection for renders that need no gradient (Numba), the same rules as :func:`projection.project`.
+"""Compiled projection (Numba), the same rules as :func:`projection.project`.
 
-Tracking, the Gauss-Newton window and every score of a candidate pose render a frozen model many times per
-frame; there PyTorch's per-operation overhead made the projection of 20,000 Gaussians cost more than compositing
-them (4 ms against 3 ms at 160x120). This kernel does the same arithmetic in one parallel pass, in float64.
-:func:`projection.project` stays the reference (and the path for every render that needs gradients); the tests
-compare the two.
+Every stage renders tens of thousands of Gaussians many times per frame; there PyTorch's per-operation overhead
+made the projection cost more than the compositing (4 ms against 3 ms for 20,000 Gaussians at 160x120, and 6 ms
+with its backward). These kernels do the same arithmetic in one parallel pass each, in float64, with a hand-written
+backward to the Gaussians' parameters. Pose gradients stay with :func:`projection.project`, the reference the tests
+compare against.
 """
 
 from __future__ import annotations
@@ -98,32 +98,171 @@ def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, c
         out[i, 8] = 1.0
 
 
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, lim_x, lim_y, index, g,
+                             g_means, g_quats, g_log_scales, g_logits):
+    """Chain rule of :func:`_project_kernel` for the kept Gaussians ``index``: ``g`` (M, 7) holds dL/d(u, v, conic
+    a, b, c, z, opacity); writes dL/d(means, quats, log_scales, opacity_logits) of those Gaussians (the pose is a
+    constant here). The footprint radius carries no gradient, as in the PyTorch projection."""
+    for k in numba.prange(index.shape[0]):
+        i = index[k]
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        x = w2c[0, 0] * mx + w2c[0, 1] * my + w2c[0, 2] * mz + w2c[0, 3]
+        y = w2c[1, 0] * mx + w2c[1, 1] * my + w2c[1, 2] * mz + w2c[1, 3]
+        z = w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3]
+        inv_z = 1.0 / z
+        rx = x * inv_z
+        ry = y * inv_z
+        clx = min(max(rx, -lim_x), lim_x)
+        cly = min(max(ry, -lim_y), lim_y)
+        j00 = fx * inv_z
+        j02 = -fx * clx * inv_z
+        j11 = fy * inv_z
+        j12 = -fy * cly * inv_z
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+        w_, x_, y_, z_ = qw / qn, qx / qn, qy / qn, qz / qn
+        rg = np.empty((3, 3))
+        rg[0, 0] = 1 - 2 * (y_ * y_ + z_ * z_)
+        rg[0, 1] = 2 * (x_ * y_ - z_ * w_)
+        rg[0, 2] = 2 * (x_ * z_ + y_ * w_)
+        rg[1, 0] = 2 * (x_ * y_ + z_ * w_)
+        rg[1, 1] = 1 - 2 * (x_ * x_ + z_ * z_)
+        rg[1, 2] = 2 * (y_ * z_ - x_ * w_)
+        rg[2, 0] = 2 * (x_ * z_ - y_ * w_)
+        rg[2, 1] = 2 * (y_ * z_ + x_ * w_)
+        rg[2, 2] = 1 - 2 * (x_ * x_ + y_ * y_)
+        sc = np.empty(3)
+        for b in range(3):
+            sc[b] = math.exp(log_scales[i, b])
+        a = np.empty((2, 3))
+        for c in range(3):
+            a[0, c] = j00 * w2c[0, c] + j02 * w2c[2, c]
+            a[1, c] = j11 * w2c[1, c] + j12 * w2c[2, c]
+        m = np.empty((3, 3))
+        for r in range(3):
+            for b in range(3):
+                m[r, b] = rg[r, b] * sc[b]
+        t = np.zeros((2, 3))
+        for r in range(2):
+            for b in range(3):
+                for c in range(3):
+                    t[r, b] += a[r, c] * m[c, b]
+        ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
+        cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
+        cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
+        det = ca * cc - cb * cb
+        d2 = det * det
+        # conic = (c, -b, a) / det
+        g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
+        g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
+        g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
+        g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
+        g_t = np.empty((2, 3))
+        for b in range(3):
+            g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
+            g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
+        # T = A M
+        g_a = np.zeros((2, 3))
+        g_m = np.zeros((3, 3))
+        for r in range(2):
+            for c in range(3):
+                for b in range(3):
+                    g_a[r, c] += g_t[r, b] * m[c, b]
+                    g_m[c, b] += a[r, c] * g_t[r, b]
+        # M = R_g diag(s)
+        g_r = np.empty((3, 3))
+        for b in range(3):
+            g_s = 0.0
+            for r in range(3):
+                g_s += g_m[r, b] * rg[r, b]
+                g_r[r, b] = g_m[r, b] * sc[b]
+            g_log_scales[i, b] = g_s * sc[b]
+        # rotation of the unit quaternion, then its normalisation
+        gw = 2 * (-z_ * g_r[0, 1] + y_ * g_r[0, 2] + z_ * g_r[1, 0] - x_ * g_r[1, 2] - y_ * g_r[2, 0]
+                  + x_ * g_r[2, 1])
+        gx = 2 * (y_ * g_r[0, 1] + z_ * g_r[0, 2] + y_ * g_r[1, 0] - 2 * x_ * g_r[1, 1] - w_ * g_r[1, 2]
+                  + z_ * g_r[2, 0] + w_ * g_r[2, 1] - 2 * x_ * g_r[2, 2])
+        gy = 2 * (-2 * y_ * g_r[0, 0] + x_ * g_r[0, 1] + w_ * g_r[0, 2] + x_ * g_r[1, 0] + z_ * g_r[1, 2]
+                  - w_ * g_r[2, 0] + z_ * g_r[2, 1] - 2 * y_ * g_r[2, 2])
+        gz = 2 * (-2 * z_ * g_r[0, 0] - w_ * g_r[0, 1] + x_ * g_r[0, 2] + w_ * g_r[1, 0] - 2 * z_ * g_r[1, 1]
+                  + y_ * g_r[1, 2] + x_ * g_r[2, 0] + y_ * g_r[2, 1])
+        dot = w_ * gw + x_ * gx + y_ * gy + z_ * gz
+        g_quats[i, 0] = (gw - w_ * dot) / qn
+        g_quats[i, 1] = (gx - x_ * dot) / qn
+        g_quats[i, 2] = (gy - y_ * dot) / qn
+        g_quats[i, 3] = (gz - z_ * dot) / qn
+        # A = J W: only J's four non-zero entries depend on the point
+        g_j00 = g_a[0, 0] * w2c[0, 0] + g_a[0, 1] * w2c[0, 1] + g_a[0, 2] * w2c[0, 2]
+        g_j02 = g_a[0, 0] * w2c[2, 0] + g_a[0, 1] * w2c[2, 1] + g_a[0, 2] * w2c[2, 2]
+        g_j11 = g_a[1, 0] * w2c[1, 0] + g_a[1, 1] * w2c[1, 1] + g_a[1, 2] * w2c[1, 2]
+        g_j12 = g_a[1, 0] * w2c[2, 0] + g_a[1, 1] * w2c[2, 1] + g_a[1, 2] * w2c[2, 2]
+        iz2 = inv_z * inv_z
+        g_x = g[k, 0] * fx * inv_z
+        g_y = g[k, 1] * fy * inv_z
+        g_z = (-g[k, 0] * fx * x - g[k, 1] * fy * y) * iz2 + g[k, 5]
+        g_z += (-g_j00 * fx - g_j11 * fy + g_j02 * fx * clx + g_j12 * fy * cly) * iz2
+        if -lim_x <= rx <= lim_x:  # the clamp passes the gradient inside its range only
+            g_cl = -g_j02 * fx * inv_z
+            g_x += g_cl * inv_z
+            g_z -= g_cl * x * iz2
+        if -lim_y <= ry <= lim_y:
+            g_cl = -g_j12 * fy * inv_z
+            g_y += g_cl * inv_z
+            g_z -= g_cl * y * iz2
+        for c in range(3):
+            g_means[i, c] = w2c[0, c] * g_x + w2c[1, c] * g_y + w2c[2, c] * g_z
+        op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
+        g_logits[i] = g[k, 6] * op * (1.0 - op)
+
+
 def _f64(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to(torch.float64).cpu().numpy())
 
 
+class _ProjectCPU(torch.autograd.Function):
+    """Compiled projection with a hand-written backward to the Gaussians (not to the pose)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, log_scales, opacity_logits, w2c, camera, near):
+        arrays = [_f64(means), _f64(quats), _f64(log_scales), _f64(opacity_logits)]
+        w2c_np = _f64(w2c)
+        lim_x = FRUSTUM_SLACK * (0.5 * camera.width / camera.fx)
+        lim_y = FRUSTUM_SLACK * (0.5 * camera.height / camera.fy)
+        out = np.empty((means.shape[0], 9))
+        _project_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+                        camera.width, camera.height, near, lim_x, lim_y, out)
+        index = np.flatnonzero(out[:, 8] > 0.5)
+        dtypes = [t.dtype for t in (means, quats, log_scales, opacity_logits)]
+        ctx.saved = (arrays, w2c_np, camera, lim_x, lim_y, index, dtypes)
+        index_t = torch.from_numpy(index)
+        ctx.mark_non_differentiable(index_t)
+        return index_t, torch.from_numpy(out[index])
+
+    @staticmethod
+    def backward(ctx, _g_index, g_sel):
+        arrays, w2c_np, camera, lim_x, lim_y, index, dtypes = ctx.saved
+        grads = [np.zeros_like(a) for a in arrays]
+        g = np.ascontiguousarray(g_sel.to(torch.float64).cpu().numpy()[:, [0, 1, 2, 3, 4, 5, 7]])
+        _project_backward_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), lim_x, lim_y, index, g, *grads)
+        return (*(torch.from_numpy(gr).to(dt) for gr, dt in zip(grads, dtypes)), None, None, None)
+
+
 def project_cpu(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, near: float = 0.01) -> Splats:
-    """:func:`~rrto_slam.render.projection.project` without autograd: float64 splats of the Gaussians that can
-    touch the image (same selection rules). Spherical-harmonic colours are evaluated for the kept ones only."""
-    n = len(cloud)
-    out = np.empty((n, 9))
-    lim_x = FRUSTUM_SLACK * (0.5 * camera.width / camera.fx)
-    lim_y = FRUSTUM_SLACK * (0.5 * camera.height / camera.fy)
-    w2c = _f64(world_to_camera)
-    _project_kernel(_f64(cloud.means), _f64(cloud.quats), _f64(cloud.log_scales), _f64(cloud.opacity_logits), w2c,
-                    float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy), camera.width,
-                    camera.height, near, lim_x, lim_y, out)
-    index = np.flatnonzero(out[:, 8] > 0.5)
-    sel = torch.from_numpy(out[index])
-    index_t = torch.from_numpy(index)
-    colors = cloud.colors.detach()[index_t].to(torch.float64)
+    """:func:`~rrto_slam.render.projection.project` compiled: float64 splats of the Gaussians that can touch the image
+    (same selection rules), differentiable w.r.t. the cloud but not the pose (pose gradients take the PyTorch
+    projection). Spherical-harmonic colours are evaluated for the kept Gaussians only, with view directions taken
+    as constants (a render that trains means with SH colours takes the PyTorch projection)."""
+    index, sel = _ProjectCPU.apply(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits,
+                                   world_to_camera.detach(), camera, near)
+    colors = cloud.colors[index].to(torch.float64)
     if cloud.sh_rest is not None:
-        rot, trans = torch.from_numpy(w2c[:3, :3]), torch.from_numpy(w2c[:3, 3])
-        dirs = cloud.means.detach()[index_t].to(torch.float64) + rot.T @ trans
+        w2c = world_to_camera.detach().to(torch.float64)
+        dirs = cloud.means.detach()[index].to(torch.float64) + w2c[:3, :3].T @ w2c[:3, 3]
         dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True).clamp_min(1e-12)
-        colors = sh_colors(colors, cloud.sh_rest.detach()[index_t].to(torch.float64), dirs)
-    return Splats(index=index_t, means2d=sel[:, 0:2], conics=sel[:, 2:5], depths=sel[:, 5],
-                  radii=sel[:, 6].to(torch.int64), opacities=sel[:, 7], colors=colors)
+        colors = sh_colors(colors, cloud.sh_rest[index].to(torch.float64), dirs)
+    return Splats(index=index, means2d=sel[:, 0:2], conics=sel[:, 2:5], depths=sel[:, 5],
+                  radii=sel[:, 6].detach().to(torch.int64), opacities=sel[:, 7], colors=colors)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)

@@ -1,0 +1,7 @@
+# The default preset as of rrto-slam 0.1.0, kept to measure speed-ups against (tools/bench_tracking.py
+# --presets default-v1,default): the same tracking settings as `default` but every level refined until its step
+# is below 1e-5 in tangent norm, and the PyTorch reference code for projection and depth look-ups.
+base: default
+compiled_kernels: false
+tracking:
+  tol_px: 0.0
