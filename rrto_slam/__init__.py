@@ -12,6 +12,9 @@ __version__ = "0.1.0"
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+TORCH_THREADS = int(_os.environ.get("RRTO_SLAM_TORCH_THREADS", "1"))
+
+
 def _limit_torch_threads() -> None:
     """One PyTorch intra-op thread unless ``RRTO_SLAM_TORCH_THREADS`` says otherwise.
 
@@ -21,7 +24,17 @@ def _limit_torch_threads() -> None:
     """
     import torch
 
-    torch.set_num_threads(int(_os.environ.get("RRTO_SLAM_TORCH_THREADS", "1")))
+    torch.set_num_threads(TORCH_THREADS)
+
+
+def restore_torch_threads() -> None:
+    """Called after every parallel Numba kernel. Numba's OpenMP threading layer and PyTorch share libgomp, and each
+    kernel launch sets the OpenMP thread count, which PyTorch reads as its own: without this, PyTorch ran two
+    intra-op threads beside Numba's after the first render, whatever :func:`_limit_torch_threads` had set."""
+    import torch
+
+    if torch.get_num_threads() != TORCH_THREADS:
+        torch.set_num_threads(TORCH_THREADS)
 
 
 _limit_torch_threads()

@@ -7,11 +7,18 @@ pixel lifted from a real 7-Scenes frame (../shared/data) when present, else from
 backend that cannot run here prints a line with "skipped" and the reason.
 
     python tools/bench_render.py [--width 160 --height 120 --runs 10 --backends torch,cpu,gsplat]
+    python tools/bench_render.py --backends cpu --background-load 1   # cores shared with a competing process
+
+``--background-load N`` starts N processes that render the same scene forward and backward in a loop (a second
+tracking run on the machine, as far as the cores are concerned) for the whole benchmark; each line then carries
+``background_load: N``. Compare with a line measured without it in the same session.
 """
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -20,6 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import rrto_slam  # noqa: E402,F401,I001  (first: sets the OpenMP wait policy before torch loads libgomp)
+import numba  # noqa: E402
 import torch  # noqa: E402
 
 from rrto_slam.data import open_source  # noqa: E402
@@ -72,13 +81,46 @@ def bench(backend, cloud, cam, target, runs):
     return compile_s, times
 
 
+def load_loop(width, height):
+    """The competing process of --background-load: cpu renders with backward, until killed."""
+    frame, cam, _ = load_frame(width, height)
+    rgb = torch.from_numpy(frame.rgb)
+    cloud = lift_rgbd(rgb, torch.from_numpy(fill_invalid(frame.depth)), cam)
+    cloud.requires_grad_(True)
+    pose = torch.eye(4)
+    while True:
+        out = render(cloud, cam, pose, backend="cpu")
+        (out.rgb - rgb).abs().mean().backward()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--backends", default="torch,cpu,gsplat")
+    ap.add_argument("--background-load", type=int, default=0, metavar="N",
+                    help="competing processes rendering in a loop while the benchmark runs")
+    ap.add_argument("--load-loop", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.load_loop:
+        load_loop(args.width, args.height)
+        return 0
+    loaders = [subprocess.Popen([sys.executable, __file__, "--load-loop", "--width", str(args.width), "--height",
+                                 str(args.height)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+               for _ in range(args.background_load)]
+    try:
+        if loaders:
+            time.sleep(5)  # let them start rendering
+        run(args)
+    finally:
+        for p in loaders:
+            p.kill()
+            p.wait()
+    return 0
+
+
+def run(args):
     frame, cam, scene = load_frame(args.width, args.height)
     for backend in args.backends.split(","):
         base = {"backend": backend, "width": args.width, "height": args.height, "scene": scene}
@@ -92,8 +134,9 @@ def main(argv=None):
         cloud.requires_grad_(True)
         compile_s, times = bench(backend, cloud, cam, rgb, args.runs)
         print(json.dumps({**base, "gaussians": len(cloud), **times, "compile_s": round(compile_s, 3),
-                          "threads": torch.get_num_threads()}), flush=True)
-    return 0
+                          "torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads(),
+                          "background_load": args.background_load,
+                          "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}), flush=True)
 
 
 if __name__ == "__main__":

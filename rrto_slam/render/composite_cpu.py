@@ -16,6 +16,7 @@ import numba
 import numpy as np
 import torch
 
+from rrto_slam import restore_torch_threads
 from rrto_slam.render.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, TileBins
 
 Tensor = torch.Tensor
@@ -240,17 +241,32 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
 
 def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,
           ids: np.ndarray) -> np.ndarray:
-    per_splat = torch.cat([means2d, conics, opacities[:, None], colors, depths[:, None]], dim=1).detach()
-    return _gather_records(np.ascontiguousarray(per_splat.to(torch.float64).cpu().numpy()), ids)
+    rec = _gather_records(_as_f64(means2d), _as_f64(conics), _as_f64(opacities), _as_f64(colors), _as_f64(depths),
+                          ids)
+    restore_torch_threads()
+    return rec
 
 
-@numba.njit(cache=True, nogil=True)
-def _gather_records(per_splat, ids):
+def _as_f64(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().to(torch.float64).cpu().numpy())
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _gather_records(means2d, conics, opacities, colors, depths, ids):
     rec = np.empty((ids.shape[0], _PMIN + 1))
-    for k in range(ids.shape[0]):
-        for j in range(_PMIN):
-            rec[k, j] = per_splat[ids[k], j]
-        op = rec[k, _OP]
+    for k in numba.prange(ids.shape[0]):
+        g = ids[k]
+        rec[k, _MX] = means2d[g, 0]
+        rec[k, _MY] = means2d[g, 1]
+        rec[k, _CA] = conics[g, 0]
+        rec[k, _CB] = conics[g, 1]
+        rec[k, _CC] = conics[g, 2]
+        op = opacities[g]
+        rec[k, _OP] = op
+        rec[k, _R] = colors[g, 0]
+        rec[k, _G] = colors[g, 1]
+        rec[k, _B] = colors[g, 2]
+        rec[k, _Z] = depths[g]
         rec[k, _PMIN] = math.log(ALPHA_MIN / op) - _PMIN_MARGIN if op > 0 else -np.inf
     return rec
 
@@ -265,6 +281,7 @@ class _CompositeCPU(torch.autograd.Function):
         last = np.empty((height, width), np.int64)
         _forward_kernel(rec, _NO_TANGENTS, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth,
                         trans, last, _NO_JAC)
+        restore_torch_threads()
         ctx.bins, ctx.size, ctx.n = bins, (width, height), means2d.shape[0]
         ctx.rec, ctx.trans, ctx.last = rec, trans, last
         dtype, dev = means2d.dtype, means2d.device
@@ -279,6 +296,7 @@ class _CompositeCPU(torch.autograd.Function):
         grad = np.zeros((len(bins.ids), _N_GRAD), np.float64)
         _backward_kernel(ctx.rec, bins.ranges, width, height, bins.tile_size, bins.tiles_x, ctx.trans, ctx.last,
                          as_np(g_rgb), as_np(g_depth), as_np(g_alpha), grad)
+        restore_torch_threads()
         dtype, dev = g_rgb.dtype, g_rgb.device
         per_splat = torch.zeros(ctx.n, _N_GRAD, dtype=torch.float64)
         per_splat.index_add_(0, torch.from_numpy(bins.ids), torch.from_numpy(grad))
@@ -326,4 +344,5 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
     last = np.empty((height, width), np.int64)
     jac = np.empty((height, width, 3, 6))
     _forward_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans, last, jac)
+    restore_torch_threads()
     return torch.from_numpy(rgb), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)

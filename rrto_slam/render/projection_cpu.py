@@ -15,6 +15,7 @@ import numba
 import numpy as np
 import torch
 
+from rrto_slam import restore_torch_threads
 from rrto_slam.camera import Intrinsics
 from rrto_slam.render.composite import ALPHA_MIN
 from rrto_slam.render.gaussians import GaussianCloud
@@ -232,6 +233,7 @@ class _ProjectCPU(torch.autograd.Function):
         out = np.empty((means.shape[0], 9))
         _project_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                         camera.width, camera.height, near, lim_x, lim_y, out)
+        restore_torch_threads()
         index = np.flatnonzero(out[:, 8] > 0.5)
         dtypes = [t.dtype for t in (means, quats, log_scales, opacity_logits)]
         ctx.saved = (arrays, w2c_np, camera, lim_x, lim_y, index, dtypes)
@@ -245,6 +247,7 @@ class _ProjectCPU(torch.autograd.Function):
         grads = [np.zeros_like(a) for a in arrays]
         g = np.ascontiguousarray(g_sel.to(torch.float64).cpu().numpy()[:, [0, 1, 2, 3, 4, 5, 7]])
         _project_backward_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), lim_x, lim_y, index, g, *grads)
+        restore_torch_threads()
         return (*(torch.from_numpy(gr).to(dt) for gr, dt in zip(grads, dtypes)), None, None, None)
 
 
@@ -298,4 +301,5 @@ def pose_tangents(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Ten
     out = np.empty((index.shape[0], 12))
     _pose_tangent_kernel(_f64(cloud.means), np.ascontiguousarray(index.cpu().numpy()), _f64(world_to_camera),
                          float(camera.fx), float(camera.fy), out)
+    restore_torch_threads()
     return out

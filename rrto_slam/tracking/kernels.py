@@ -12,6 +12,8 @@ import math
 import numba
 import numpy as np
 
+from rrto_slam import restore_torch_threads
+
 
 @numba.njit(parallel=True, cache=True, nogil=True)
 def depth_residual_kernel(means, poses, depth, valid, fx, fy, cx, cy, out_res, out_ok):
@@ -64,4 +66,5 @@ def depth_residuals(means: np.ndarray, poses: np.ndarray, depth: np.ndarray, val
     out_ok = np.empty((poses.shape[0], means.shape[0]), np.bool_)
     depth_residual_kernel(means, poses, depth, valid, float(camera.fx), float(camera.fy), float(camera.cx),
                           float(camera.cy), out_res, out_ok)
+    restore_torch_threads()
     return out_res, out_ok
