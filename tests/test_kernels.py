@@ -1,0 +1,171 @@
+"""The compiled kernels against their PyTorch references, and the solver settings that cut iterations."""
+
+import numpy as np
+import pytest
+import torch
+from test_render import CAM, random_cloud
+
+from rrto_slam.config import load_config
+from rrto_slam.data import open_source
+from rrto_slam.geometry import se3_exp
+from rrto_slam.render import compiled_kernels, project, render, set_compiled_kernels
+from rrto_slam.render.projection_cpu import project_cpu
+from rrto_slam.tracking import build_local_model, track_pose
+
+POSE = se3_exp(torch.tensor([0.02, -0.01, 0.03, 0.05, -0.02, 0.1]))
+
+
+@pytest.fixture
+def reference_kernels():
+    """Runs the body with the PyTorch reference code, then restores the compiled kernels."""
+    set_compiled_kernels(False)
+    yield
+    set_compiled_kernels(True)
+
+
+@pytest.mark.parametrize("seed, sh", [(0, False), (1, False), (2, True)])
+def test_compiled_projection_matches_the_pytorch_projection(seed, sh):
+    cloud = random_cloud(400, seed, sh=sh)
+    ref, out = project(cloud, CAM, POSE), project_cpu(cloud, CAM, POSE)
+    assert len(ref.index) > 300 and torch.equal(ref.index, out.index)
+    assert torch.equal(ref.radii, out.radii)
+    for name in ("means2d", "conics", "depths", "opacities", "colors"):
+        a, b = getattr(ref, name).double(), getattr(out, name)
+        assert (a - b).abs().max() <= 1e-5 * max(1.0, float(a.abs().max())), name
+
+
+@pytest.mark.parametrize("seed, sh", [(0, False), (1, False), (2, True)])
+def test_compiled_projection_gradients_match_autograd(seed, sh):
+    """Every Gaussian parameter's gradient through a full render (colour, depth and alpha terms), compiled against
+    the PyTorch projection; with SH colours the means train through the PyTorch path, so they are left out."""
+    gen = torch.Generator().manual_seed(seed + 100)
+    weights = (torch.rand(48, 64, 3, generator=gen), torch.rand(48, 64, generator=gen),
+               torch.rand(48, 64, generator=gen))
+    grads = {}
+    for compiled in (False, True):
+        set_compiled_kernels(compiled)
+        try:
+            cloud = random_cloud(400, seed, sh=sh)
+            names = tuple(k for k in cloud.tensors() if not (sh and k == "means"))
+            cloud.requires_grad_(True, names=names)
+            out = render(cloud, CAM, POSE, backend="cpu")
+            loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
+            loss.backward()
+            grads[compiled] = {k: getattr(cloud, k).grad for k in names}
+        finally:
+            set_compiled_kernels(True)
+    for name, g in grads[False].items():
+        rel = (g - grads[True][name]).norm() / g.norm()
+        assert g.norm() > 0 and rel <= 1e-5, (name, float(rel))
+
+
+def test_pose_gradients_take_the_pytorch_projection():
+    xi = torch.zeros(6, requires_grad=True)
+    cloud = random_cloud(200, 4)
+    out = render(cloud, CAM, se3_exp(xi) @ POSE, backend="cpu")
+    out.rgb.sum().backward()
+    assert xi.grad is not None and xi.grad.abs().sum() > 0
+
+
+def test_renders_keep_pytorch_single_threaded():
+    """Numba's OpenMP layer shares libgomp with PyTorch; a kernel launch must not leave PyTorch on its thread count."""
+    render(random_cloud(100, 0), CAM, POSE, backend="cpu")
+    assert torch.get_num_threads() == 1
+
+
+def _depth_level(synth, compiled: bool):
+    from rrto_slam.tracking.pose import AlignmentLevel, fd_steps
+
+    src = open_source(synth)
+    f0, f1 = src[0], src[1]
+    cfg = load_config("default").tracking
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics,
+                           load_config("default").local)
+    set_compiled_kernels(compiled)
+    try:
+        level = AlignmentLevel(lm.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), 1,
+                               cfg, "cpu")
+        delta = torch.from_numpy(np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w)
+        return level.linearize(delta, fd_steps(cfg, lm.median_depth)), level._depth_residuals(delta)
+    finally:
+        set_compiled_kernels(True)
+
+
+def test_compiled_depth_lookups_match_grid_sample(synth_smooth):
+    (r_c, mask_c, jac_c), (d_c, ok_c) = _depth_level(synth_smooth, True)
+    (r_t, mask_t, jac_t), (d_t, ok_t) = _depth_level(synth_smooth, False)
+    assert ok_c.sum() > 1000 and torch.equal(ok_c, ok_t) and torch.equal(mask_c[1], mask_t[1])
+    assert (d_c - d_t).abs().max() < 1e-9
+    n_col = mask_c[0].numel() * 3  # colour residuals first (the reference projects in float32), then depth
+    assert (r_c[n_col:] - r_t[n_col:]).abs().max() < 1e-9 and (r_c - r_t).abs().max() < 1e-5
+    assert (jac_c[n_col:] - jac_t[n_col:]).abs().max() <= 1e-6 * jac_t[n_col:].abs().max()
+
+
+def test_reference_kernels_switch(reference_kernels):
+    assert not compiled_kernels()
+    cloud = random_cloud(100, 1)
+    with torch.no_grad():
+        out = render(cloud, CAM, POSE, backend="cpu")
+    assert out.splats.means2d.dtype == torch.float32  # the PyTorch projection, in the cloud's dtype
+
+
+def test_levenberg_marquardt_core_solves_a_least_squares_problem():
+    from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
+
+    target = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+
+    def residual(x):  # a mildly non-linear least-squares problem with its minimum at target
+        return torch.cat([x - target, 0.1 * (x - target) ** 2])
+
+    def linearize(x):
+        r = residual(x)
+        jac = torch.autograd.functional.jacobian(residual, x)
+        return Linearization(0.5 * float(r @ r), jac.T @ r, jac.T @ jac)
+
+    res = levenberg_marquardt(torch.zeros(3, dtype=torch.float64), linearize,
+                              lambda x, lin: 0.5 * float(residual(x) @ residual(x)), lambda x, s: x + s,
+                              lambda s: float(s.norm()) < 1e-10, 50, 1e-3)
+    assert res.converged and res.iters < 20 and torch.allclose(res.x, target, atol=1e-8)
+
+
+def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):
+    """``tracking.tol_px`` stops a level once its steps move the image by a twentieth of a pixel: on three synthetic
+    pairs about half the iterations, and the same error against the exact poses."""
+    from test_tracking import _errors, _pair
+
+    iters = {0.0: 0, 0.05: 0}
+    errors = {0.0: np.zeros(2), 0.05: np.zeros(2)}
+    for k in (0, 2, 4):
+        cam, f0, f1, gt = _pair(synth_smooth, k)
+        lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam,
+                               load_config("default").local)
+        for tol_px in iters:
+            cfg = load_config("default", [f"tracking.tol_px={tol_px}"]).tracking
+            res = track_pose(lm.cloud, cam, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), torch.eye(4), cfg,
+                             median_depth=lm.median_depth, depth_splats=lm.measured)
+            iters[tol_px] += res.iters
+            errors[tol_px] += _errors(res.delta, gt)
+    assert iters[0.05] < 0.7 * iters[0.0], iters
+    (t_full, r_full), (t_px, r_px) = errors[0.0], errors[0.05]
+    assert t_px <= 1.15 * t_full and r_px <= 1.15 * r_full, errors
+
+
+def test_warped_turn_fits_match_rendered_ones(synth_smooth):
+    """The gaze search's pre-selection: the fit of a turned start from one warped render is the fit of its own render
+    to within a few percent, so the ranking the re-scoring starts from is the right one."""
+    from rrto_slam.tracking.pose import SEARCH_RESCORE, _colour_fit, _pool, turned_fits, turned_starts
+
+    src = open_source(synth_smooth)
+    f0, f1 = src[0], src[1]
+    cam = src.intrinsics
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, load_config("default").local)
+    init = torch.eye(4, dtype=torch.float64)
+    cands = turned_starts(init, [4.0, 8.0])
+    target = _pool(torch.from_numpy(f1.rgb), 4)
+    exact = torch.tensor([_colour_fit(lm.cloud, cam, target, c, "cpu", 0.5, 4)[0] for c in cands])
+    warped = turned_fits(lm.cloud, cam, target, init, torch.stack([c[:3, :3] for c in cands]), 4, "cpu", 0.5)
+    # at 80x60 an 8-degree turn brings a tenth of the view in from outside the render: fits agree to ~10 % there,
+    # and the best turned start is among the warped pre-selection that gets rendered
+    assert ((warped - exact).abs() / exact).max() < 0.15
+    assert int(torch.argmin(exact)) in torch.argsort(warped)[:SEARCH_RESCORE].tolist()
+
