@@ -298,11 +298,20 @@ class _CompositeCPU(torch.autograd.Function):
                          as_np(g_rgb), as_np(g_depth), as_np(g_alpha), grad)
         restore_torch_threads()
         dtype, dev = g_rgb.dtype, g_rgb.device
-        per_splat = torch.zeros(ctx.n, _N_GRAD, dtype=torch.float64)
-        per_splat.index_add_(0, torch.from_numpy(bins.ids), torch.from_numpy(grad))
-        per_splat = per_splat.to(dtype=dtype, device=dev)
+        per_splat = torch.from_numpy(_sum_per_splat(grad, bins.ids, ctx.n)).to(dtype=dtype, device=dev)
         return (per_splat[:, 0:2], per_splat[:, 2:5], per_splat[:, 5], per_splat[:, 6:9], per_splat[:, 9],
                 None, None, None)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sum_per_splat(grad, ids, n):
+    """Sum the (tile, splat) entries' gradients per splat, in entry order (deterministic)."""
+    out = np.zeros((n, grad.shape[1]))
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        for j in range(grad.shape[1]):
+            out[g, j] += grad[k, j]
+    return out
 
 
 def composite_cpu(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,
