@@ -340,8 +340,8 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
 
     The turned starts are first scored from the one render at ``init`` (:func:`turned_fits`: a turn about the
     camera centre moves the image by a homography); the ``SEARCH_RESCORE`` best of them are then scored from
-    renders of their own, which decide. Warped and rendered fits agree to about 1 % on 7-Scenes, so the decision
-    is the one 24 renders would take, at the cost of four."""
+    renders of their own, which decide: the decision 24 renders would take whenever that start ranks in the
+    warped top three (a warped fit misses only what turns into view from outside the render), at the cost of four."""
     init = init.double()
     if not cfg.start_search_deg:
         return init, 0.0

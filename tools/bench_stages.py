@@ -1,0 +1,112 @@
+#!/usr/bin/env python3
+"""The parts of a render and of a tracker linearisation, compiled against the PyTorch reference code.
+
+One JSON line per part: part, kernels (compiled / reference), ms (median of --runs after warm-up), plus the scene.
+The scene is the one of tools/bench_render.py (one Gaussian per pixel of 7-Scenes frame 0, or a synthetic frame),
+lifted at half the pixel footprint as the local model is; the linearisation is taken a small step off its pose.
+
+    python tools/bench_stages.py [--width 160 --height 120 --runs 20]
+"""
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+import rrto_slam  # noqa: E402,F401,I001  (first: sets the OpenMP wait policy before torch loads libgomp)
+import torch  # noqa: E402
+
+from bench_render import load_frame  # noqa: E402
+from rrto_slam.backend.window import consistency_loss  # noqa: E402
+from rrto_slam.config import load_config  # noqa: E402
+from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
+from rrto_slam.geometry import se3_exp  # noqa: E402
+from rrto_slam.render import bin_splats, project, render, set_compiled_kernels  # noqa: E402
+from rrto_slam.render.composite_cpu import _pack  # noqa: E402
+from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
+from rrto_slam.render.projection_cpu import project_cpu  # noqa: E402
+from rrto_slam.tracking.pose import AlignmentLevel, fd_steps  # noqa: E402
+
+
+def timed(fn, runs):
+    fn()
+    samples = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t) * 1000)
+    return round(statistics.median(samples), 3)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--width", type=int, default=160)
+    ap.add_argument("--height", type=int, default=120)
+    ap.add_argument("--runs", type=int, default=20)
+    args = ap.parse_args(argv)
+    frame, cam, scene = load_frame(args.width, args.height)
+    rgb = torch.from_numpy(frame.rgb)
+    depth = frame.depth
+    cloud = lift_rgbd(rgb, torch.from_numpy(fill_invalid(depth, valid_mask(depth))), cam, scale_factor=0.5)
+    pose = torch.eye(4)
+    cfg = load_config("default").tracking
+    base = {"scene": scene, "width": args.width, "height": args.height, "gaussians": len(cloud)}
+
+    def emit(part, kernels, ms):
+        print(json.dumps({"part": part, "kernels": kernels, "ms": ms, **base}), flush=True)
+
+    with torch.no_grad():
+        emit("project", "reference", timed(lambda: project(cloud, cam, pose), args.runs))
+        emit("project", "compiled", timed(lambda: project_cpu(cloud, cam, pose), args.runs))
+        s = project_cpu(cloud, cam, pose)
+        m2, radii, z = s.means2d.numpy(), s.radii.numpy(), s.depths.numpy()
+        emit("bin", "compiled", timed(lambda: bin_splats(m2, radii, z, cam.width, cam.height, 16), args.runs))
+        bins = bin_splats(m2, radii, z, cam.width, cam.height, 16)
+        emit("pack", "compiled", timed(lambda: _pack(s.means2d, s.conics, s.opacities, s.colors, s.depths, bins.ids),
+                                       args.runs))
+    grad_cloud = cloud.clone().requires_grad_(True, names=("colors", "opacity_logits", "log_scales"))
+
+    def fit_step():
+        out = render(grad_cloud, cam, pose, backend="cpu")
+        (out.rgb - rgb).abs().mean().backward()
+
+    # linearised a small step away from the frame's own pose, against the frame itself
+    level = AlignmentLevel(cloud, cam, rgb, torch.from_numpy(depth), 1, cfg, "cpu")
+    steps = fd_steps(cfg, float(torch.from_numpy(depth)[torch.from_numpy(depth) > 0].median()))
+    delta = se3_exp(torch.tensor([0.005, -0.003, 0.002, 0.01, 0.0, -0.01], dtype=torch.float64))
+    for kernels in ("reference", "compiled"):
+        set_compiled_kernels(kernels == "compiled")
+        with torch.no_grad():
+            emit("render", kernels, timed(lambda: render(cloud, cam, pose, backend="cpu"), args.runs))
+        emit("render + backward (local fit step)", kernels, timed(fit_step, args.runs))
+        with torch.no_grad():
+            emit("linearise (colour JVP + depth differences)", kernels,
+                 timed(lambda: level.linearize(delta, steps), args.runs))
+            emit("depth residuals at 13 poses", kernels,
+                 timed(lambda: level._depth_residuals(torch.stack([delta] * 13)), args.runs))
+    set_compiled_kernels(True)
+    n = 4
+    poses = se3_exp(0.05 * torch.randn(n + 1, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))
+    meas = poses[1:] @ torch.linalg.inv(poses[:-1])
+    w = torch.ones(n, dtype=torch.float64)
+
+    def f(x):
+        cur = torch.cat([poses[:1], se3_exp(x.reshape(n, 6)) @ poses[1:]])
+        return consistency_loss(cur, meas, w)
+
+    x0 = torch.zeros(6 * n, dtype=torch.float64)
+    for vec in (False, True):
+        emit("window consistency gradient + Hessian", "vectorized" if vec else "per coordinate",
+             timed(lambda v=vec: (torch.autograd.functional.jacobian(f, x0, vectorize=v),
+                                  torch.autograd.functional.hessian(f, x0, vectorize=v)), args.runs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
