@@ -91,3 +91,36 @@ def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
     assert [r["frame"] for r in rows] == [1, 2, 3]
     assert summary["check"] == "transitions_summary" and -1 <= summary["spearman_c_step"] <= 1
     assert all(0 <= r["error_cm"] < 0.5 * r["step_cm"] + 0.5 and r["c"] is not None for r in rows)
+
+
+def _json_lines(script, *argv, timeout=300):
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / script), *map(str, argv)], capture_output=True,
+                         text=True, timeout=timeout)
+    assert res.returncode == 0, res.stderr
+    return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
+
+
+def test_bench_stages_times_each_part_compiled_and_reference():
+    lines = _json_lines("bench_stages.py", "--width", 48, "--height", 36, "--runs", 2)
+    parts = {(d["part"], d["kernels"]) for d in lines}
+    for part in ("render", "linearise (colour JVP + depth differences)", "depth residuals at 13 poses"):
+        assert {(part, "reference"), (part, "compiled")} <= parts
+    assert all(d["ms"] > 0 for d in lines)
+
+
+def test_bench_render_background_load_runs_beside_a_competing_process():
+    lines = _json_lines("bench_render.py", "--backends", "cpu", "--width", 48, "--height", 36, "--runs", 2,
+                        "--background-load", 1)
+    assert len(lines) == 1 and lines[0]["background_load"] == 1 and lines[0]["torch_threads"] == 1
+    assert not [pid for pid in _pids_with("--load-loop")]  # the competing process ends with the benchmark
+
+
+def _pids_with(arg: str) -> list[int]:
+    pids = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if arg.encode() in cmdline.read_bytes().split(b"\0"):
+                pids.append(int(cmdline.parent.name))
+        except OSError:  # the process ended while we looked
+            pass
+    return pids
