@@ -30,8 +30,8 @@ from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render
-from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
-from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config
+from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
+from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config, level_tolerance
 
 Tensor = torch.Tensor
 
@@ -179,7 +179,6 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     iters = 0
     before = None
     total = 0.0
-    focal = max(camera.fx, camera.fy)
     for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
@@ -207,13 +206,9 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
             step = step.reshape(n, 6)
             return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
 
-        def small(step, factor=factor):
-            if float(step.norm()) < tracking.tol:
-                return True
-            return bool(tracking.tol_px) and step_pixels(step, focal, median_depth) < tracking.tol_px * factor
-
         if before is None:
             before = first["photo"] + cons.value(poses)
+        small = level_tolerance(tracking, camera, factor, median_depth)  # on the stacked step: its largest pose
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
                                   diag_floor=1e-12)
         poses, total = res.x, res.cost

@@ -24,6 +24,15 @@ from rrto_slam.render.projection import EPS_2D, FRUSTUM_SLACK, Splats, sh_colors
 Tensor = torch.Tensor
 
 
+@numba.njit(cache=True, inline="always")
+def _to_camera(w2c, means, i):
+    """Camera coordinates of Gaussian i's centre under the world-to-camera pose ``w2c`` (4, 4)."""
+    mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+    return (w2c[0, 0] * mx + w2c[0, 1] * my + w2c[0, 2] * mz + w2c[0, 3],
+            w2c[1, 0] * mx + w2c[1, 1] * my + w2c[1, 2] * mz + w2c[1, 3],
+            w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3])
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, cy, width, height, near,
                     lim_x, lim_y, out):
@@ -31,12 +40,9 @@ def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, c
     n = means.shape[0]
     for i in numba.prange(n):
         out[i, 8] = 0.0
-        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
-        z = w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3]
+        x, y, z = _to_camera(w2c, means, i)
         if not z > near:
             continue
-        x = w2c[0, 0] * mx + w2c[0, 1] * my + w2c[0, 2] * mz + w2c[0, 3]
-        y = w2c[1, 0] * mx + w2c[1, 1] * my + w2c[1, 2] * mz + w2c[1, 3]
         inv_z = 1.0 / z
         u = fx * x * inv_z + cx
         v = fy * y * inv_z + cy
@@ -107,10 +113,7 @@ def _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, fx, 
     constant here). The footprint radius carries no gradient, as in the PyTorch projection."""
     for k in numba.prange(index.shape[0]):
         i = index[k]
-        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
-        x = w2c[0, 0] * mx + w2c[0, 1] * my + w2c[0, 2] * mz + w2c[0, 3]
-        y = w2c[1, 0] * mx + w2c[1, 1] * my + w2c[1, 2] * mz + w2c[1, 3]
-        z = w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3]
+        x, y, z = _to_camera(w2c, means, i)
         inv_z = 1.0 / z
         rx = x * inv_z
         ry = y * inv_z
@@ -274,10 +277,7 @@ def _pose_tangent_kernel(means, index, w2c, fx, fy, out):
     at the centres of the Gaussians ``index``: d p / d omega_i = e_i x p, d p / d v_i = e_i."""
     for k in numba.prange(index.shape[0]):
         i = index[k]
-        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
-        x = w2c[0, 0] * mx + w2c[0, 1] * my + w2c[0, 2] * mz + w2c[0, 3]
-        y = w2c[1, 0] * mx + w2c[1, 1] * my + w2c[1, 2] * mz + w2c[1, 3]
-        z = w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3]
+        x, y, z = _to_camera(w2c, means, i)
         iz = 1.0 / z
         xz = x * iz * iz
         yz = y * iz * iz
