@@ -163,9 +163,22 @@ def test_warped_turn_fits_match_rendered_ones(synth_smooth):
     cands = turned_starts(init, [4.0, 8.0])
     target = _pool(torch.from_numpy(f1.rgb), 4)
     exact = torch.tensor([_colour_fit(lm.cloud, cam, target, c, "cpu", 0.5, 4)[0] for c in cands])
-    warped = turned_fits(lm.cloud, cam, target, init, torch.stack([c[:3, :3] for c in cands]), 4, "cpu", 0.5)
+    with torch.no_grad():
+        at_init = render(lm.cloud, cam, init.float(), backend="cpu")
+    warped = turned_fits(at_init, cam, target, torch.stack([c[:3, :3] for c in cands]), 4, 0.5)
     # at 80x60 an 8-degree turn brings a tenth of the view in from outside the render: fits agree to ~10 % there,
     # and the best turned start is among the warped pre-selection that gets rendered
     assert ((warped - exact).abs() / exact).max() < 0.15
     assert int(torch.argmin(exact)) in torch.argsort(warped)[:SEARCH_RESCORE].tolist()
 
+
+
+def test_compiled_pose_tangents_match_the_pytorch_ones():
+    from rrto_slam.render import _pose_tangents_reference
+    from rrto_slam.render.projection_cpu import pose_tangents
+
+    cloud = random_cloud(300, 6)
+    index = project_cpu(cloud, CAM, POSE).index
+    ref = _pose_tangents_reference(cloud, CAM, POSE, index)
+    out = torch.from_numpy(pose_tangents(cloud, CAM, POSE, index)).reshape(-1, 2, 6)
+    assert len(index) > 200 and (ref - out).abs().max() <= 1e-4 * ref.abs().max()

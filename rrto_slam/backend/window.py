@@ -189,10 +189,9 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
         ratio = first["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
-        pending = [first]
 
-        def linearize(ps, levels=levels, cons=cons, pending=pending):
-            lin = pending.pop() if pending else _linearize(levels, ps, steps, n)
+        def linearize(ps, levels=levels, cons=cons, lin=None):
+            lin = _linearize(levels, ps, steps, n) if lin is None else lin
             g_c, h_c = cons.derivatives(ps)
             return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
                                  torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
@@ -206,11 +205,11 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
             step = step.reshape(n, 6)
             return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
 
-        if before is None:
-            before = first["photo"] + cons.value(poses)
+        start = linearize(poses, lin=first)
+        before = start.cost if before is None else before
         small = level_tolerance(tracking, camera, factor, median_depth)  # on the stacked step: its largest pose
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
-                                  diag_floor=1e-12)
+                                  diag_floor=1e-12, first=start)
         poses, total = res.x, res.cost
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)

@@ -156,24 +156,25 @@ def render_pose_jacobian(
     from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
 
     with torch.no_grad():
-        if not _COMPILED["on"]:
-            return _render_pose_jacobian_reference(cloud, camera, world_to_camera, sort_depths, near, tile_size)
-        splats = project_cpu(cloud, camera, world_to_camera, near=near)
-        tangents = torch.from_numpy(pose_tangents(cloud, camera, world_to_camera, splats.index)).reshape(-1, 2, 6)
-        order = splats.depths if sort_depths is None else sort_depths[splats.index].to(torch.float64)
-        bins = bin_splats(splats.means2d.numpy(), splats.radii.numpy(), order.cpu().numpy(),
+        if _COMPILED["on"]:
+            splats = project_cpu(cloud, camera, world_to_camera, near=near)
+            tangents = torch.from_numpy(pose_tangents(cloud, camera, world_to_camera, splats.index))
+        else:
+            splats = project(cloud, camera, world_to_camera, near=near)
+            tangents = _pose_tangents_reference(cloud, camera, world_to_camera, splats.index)
+        order = splats.depths if sort_depths is None else sort_depths[splats.index]
+        bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
                           camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
         return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
-                                      splats.depths, tangents, bins, camera.width, camera.height)
+                                      splats.depths, tangents.reshape(-1, 2, 6), bins, camera.width, camera.height)
 
 
-def _render_pose_jacobian_reference(cloud, camera, world_to_camera, sort_depths, near, tile_size):
-    """:func:`render_pose_jacobian` with the PyTorch projection and image-motion tangents (the reference)."""
-    from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
-
-    splats = project(cloud, camera, world_to_camera, near=near)
+def _pose_tangents_reference(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor,
+                             index: Tensor) -> Tensor:
+    """PyTorch reference of :func:`~rrto_slam.render.projection_cpu.pose_tangents`: (M, 2, 6) image motion
+    d (u, v) / d xi of the centres of Gaussians ``index``."""
     w2c = world_to_camera.to(torch.float64)
-    p = cloud.means[splats.index].to(torch.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    p = cloud.means[index].to(torch.float64) @ w2c[:3, :3].T + w2c[:3, 3]
     x, y, z = p.unbind(-1)
     # d p / d xi for p' = p + omega x p + v:  d p / d omega_i = e_i x p,  d p / d v_i = e_i
     zero, one = torch.zeros_like(x), torch.ones_like(x)
@@ -185,11 +186,7 @@ def _render_pose_jacobian_reference(cloud, camera, world_to_camera, sort_depths,
     inv_z = 1.0 / z
     du = camera.fx * (dp[:, 0] * inv_z[:, None] - (x * inv_z * inv_z)[:, None] * dp[:, 2])
     dv = camera.fy * (dp[:, 1] * inv_z[:, None] - (y * inv_z * inv_z)[:, None] * dp[:, 2])
-    order = splats.depths if sort_depths is None else sort_depths[splats.index]
-    bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
-                      camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
-    return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
-                                  splats.depths, torch.stack([du, dv], 1), bins, camera.width, camera.height)
+    return torch.stack([du, dv], 1)
 
 
 def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, near: float) -> RenderOutput:

@@ -38,10 +38,12 @@ class LMResult:
 
 def levenberg_marquardt(x, linearize: Callable[[Any], Linearization], evaluate: Callable[[Any, Linearization], float],
                         retract: Callable[[Any, Tensor], Any], small: Callable[[Tensor], bool], max_iters: int,
-                        lam: float, diag_floor: float = 1e-9, attempts: int = 4) -> LMResult:
+                        lam: float, diag_floor: float = 1e-9, attempts: int = 4,
+                        first: Linearization | None = None) -> LMResult:
     """Minimise from ``x`` for at most ``max_iters`` iterations; stop once an accepted step is ``small`` or no
-    damping lowers the cost. ``lam``: the initial damping (divided by 3 after a success, times 4 after a failure)."""
-    lin = linearize(x)
+    damping lowers the cost. ``lam``: the initial damping (divided by 3 after a success, times 4 after a failure).
+    ``first``: the linearisation at ``x`` where the caller already has it."""
+    lin = first if first is not None else linearize(x)
     iters = 0
     for _ in range(max_iters):
         iters += 1

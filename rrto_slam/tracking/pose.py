@@ -83,6 +83,11 @@ def _colour_fit(model, camera, target: Tensor, delta: Tensor, backend, min_alpha
     area-averaged by ``factor``; and how many pixels that is."""
     with torch.no_grad():
         out = render(model, camera, delta.to(target.dtype), backend=backend)
+    return _render_fit(out, target, min_alpha, factor)
+
+
+def _render_fit(out, target: Tensor, min_alpha: float, factor: int) -> tuple[float, int]:
+    """:func:`_colour_fit` of a render already made."""
     covered = _pool((out.alpha > min_alpha).to(target.dtype), factor) > 0.999
     return float(photometric_loss(_pool(out.rgb, factor), target, 0.0, covered)), int(covered.sum())
 
@@ -240,16 +245,15 @@ class AlignmentLevel:
 
     def normal_equations(self, delta: Tensor, steps: Tensor) -> Linearization:
         """The robust Gauss-Newton system at ``delta``: cost, ``J^T W r`` and ``J^T W J`` (unnormalised sums, as the
-        cost is a mean: the step is the same), with the masks and residual count for :meth:`trial_cost`."""
+        cost is a mean: the step is the same), with the masks for :meth:`trial_cost`."""
         r, mask, jac = self.linearize(delta, steps)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
-        return Linearization(cost, jw.T @ r, jac.T @ jw, (mask, r, jac, w))
+        return Linearization(cost, jw.T @ r, jac.T @ jw, mask)
 
     def trial_cost(self, delta: Tensor, lin: Linearization) -> float:
         """The cost at a trial pose under ``lin``'s masks and compositing order."""
-        mask = lin.aux[0]
-        return self.cost(self.residuals(delta, mask)[0], mask)[0]
+        return self.cost(self.residuals(delta, lin.aux)[0], lin.aux)[0]
 
     def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
         """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
@@ -348,17 +352,18 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
     factor = max(cfg.pyramid)
     target = _pool(rgb, factor)
 
-    def fit(delta: Tensor) -> float:  # a start that covers no pixel fits nothing
-        loss, covered = _colour_fit(model, camera, target, delta, backend, cfg.min_alpha, factor)
-        return loss if covered else float("inf")
+    def fit(loss_covered: tuple[float, int]) -> float:  # a start that covers no pixel fits nothing
+        return loss_covered[0] if loss_covered[1] else float("inf")
 
     cands = turned_starts(init, cfg.start_search_deg)
     turns = torch.stack([c[:3, :3] @ init[:3, :3].T for c in cands])
-    warped = turned_fits(model, camera, target, init, turns, factor, backend, cfg.min_alpha)
-    best, best_fit = init, fit(init)
+    with torch.no_grad():
+        at_init = render(model, camera, init.to(target.dtype), backend=backend)
+    warped = turned_fits(at_init, camera, target, turns, factor, cfg.min_alpha)
+    best, best_fit = init, fit(_render_fit(at_init, target, cfg.min_alpha, factor))
     bar = (1 - cfg.start_search_margin) * best_fit
     for i in torch.argsort(warped, stable=True)[:SEARCH_RESCORE].tolist():
-        f = fit(cands[i])
+        f = fit(_colour_fit(model, camera, target, cands[i], backend, cfg.min_alpha, factor))
         if f < bar and f < best_fit:
             best, best_fit = cands[i], f
     if best is init:
@@ -369,14 +374,12 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
 SEARCH_RESCORE = 3  # turned starts re-scored from their own renders after the warped pre-selection
 
 
-def turned_fits(model, camera: Intrinsics, target: Tensor, pose: Tensor, turns: Tensor, factor: int, backend,
-                min_alpha: float) -> Tensor:
+def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: int, min_alpha: float) -> Tensor:
     """Colour fit (as :func:`_colour_fit`: mean absolute error over the covered pixels; inf where none is) of the
     model seen from ``turns[i] @ pose`` for each rotation ``turns`` (B, 3, 3) about the camera centre, against
-    ``target`` (pooled by ``factor``), from one render at ``pose`` resampled by the homography ``K R^T K^-1``. Splat
-    shapes change with a turn only to second order, so for a few degrees this is the render at the turned pose."""
-    with torch.no_grad():
-        out = render(model, camera, pose.to(target.dtype), backend=backend)
+    ``target`` (pooled by ``factor``), from its render ``out`` at ``pose`` resampled by the homography
+    ``K R^T K^-1``. Splat shapes change with a turn only to second order, so for a few degrees this is the render at
+    the turned pose."""
     h, w = camera.height, camera.width
     k = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=torch.float64)
     ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
@@ -392,10 +395,10 @@ def turned_fits(model, camera: Intrinsics, target: Tensor, pose: Tensor, turns: 
     image = torch.cat([out.rgb, out.alpha[..., None]], -1).permute(2, 0, 1)[None].to(grid.dtype)
     warped = F.grid_sample(image.expand(len(turns), -1, -1, -1), grid, mode="bilinear", align_corners=True)
     rgb_w = warped[:, :3]
-    covered = (warped[:, 3:] > min_alpha).to(grid.dtype)  # a pooled pixel counts when all its pixels are covered
+    covered = (warped[:, 3:] > min_alpha).to(grid.dtype)
     if factor > 1:
         rgb_w, covered = F.avg_pool2d(rgb_w, factor), F.avg_pool2d(covered, factor)
-    covered = covered[:, 0] > 0.999
+    covered = covered[:, 0] > 0.999  # a pooled pixel counts when all its pixels are covered
     err = ((rgb_w.permute(0, 2, 3, 1) - target.to(grid.dtype)).abs().mean(-1) * covered).sum((1, 2))
     n = covered.sum((1, 2))
     return torch.where(n > 0, err / n.clamp_min(1), torch.full_like(err, float("inf")))
