@@ -13,7 +13,6 @@ A checkpoint is a pickle: load only checkpoints you wrote yourself.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,8 +21,10 @@ import torch
 
 from rrto_slam import __version__
 from rrto_slam.errors import InputError
+from rrto_slam.file_interface import atomic_write
+from rrto_slam.run_folder import CHECKPOINT, source_spec
 
-CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_NAME = CHECKPOINT
 FORMAT = 1
 
 
@@ -40,25 +41,13 @@ def checkpoint_path(run_dir: Path) -> Path:
     return Path(run_dir) / CHECKPOINT_NAME
 
 
-def source_spec(source) -> dict:
-    """What :func:`rrto_slam.data.open_source` needs to reopen ``source`` with the same frames."""
-    i = source.intrinsics
-    return {"path": str(Path(source.path).resolve()), "stride": source.stride, "max_frames": source.max_frames,
-            "resolution": list(source.resolution), "intrinsics": [i.fx, i.fy, i.cx, i.cy], "frames": len(source),
-            "options": source.options()}
-
-
 def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
     """Write the checkpoint atomically (temporary file, fsync, rename). Returns its path."""
     path = checkpoint_path(run_dir)
     state = {"format": FORMAT, "version": __version__, "source": source_spec(source), "loop": loop,
              "tracker": tracker, "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(path, "wb") as f:
         torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
     return path
 
 
@@ -84,22 +73,6 @@ def load_checkpoint(run_dir: Path) -> dict:
 def restore_random_state(state: dict) -> None:
     torch.set_rng_state(state["torch_rng"])
     np.random.set_state(state["numpy_rng"])
-
-
-def open_checkpoint_source(state: dict):
-    """Reopen the source a checkpoint was tracking, with the same stride, frame cap, resolution and intrinsics."""
-    from rrto_slam.camera import Intrinsics
-    from rrto_slam.data import open_source
-
-    spec = state["source"]
-    w, h = spec["resolution"]
-    fx, fy, cx, cy = spec["intrinsics"]
-    src = open_source(spec["path"], stride=spec["stride"], max_frames=spec["max_frames"], resolution=(w, h),
-                      intrinsics=Intrinsics(fx, fy, cx, cy, w, h), **spec.get("options", {}))
-    if len(src) != spec["frames"]:
-        raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the checkpoint was tracking "
-                         f"{spec['frames']}; it changed since, so the run cannot be resumed")
-    return src
 
 
 def _run_status(run_dir: Path) -> str | None:

@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from rrto_slam import __version__
@@ -104,7 +106,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from rrto_slam.pipeline import resume_run, track_sequence
 
     if args.resume is not None:
-        if args.input is not None or args.out is not None:
+        if args.input is not None or args.out is not None or args.overwrite:
             raise InputError("--resume RUN continues RUN with its own input and settings; give it alone")
         result, out = resume_run(args.resume, progress=not args.no_progress), args.resume
     else:
@@ -113,7 +115,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         cfg = _track_config(args, args.variant)
         src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
         log.info("input: %s", src.describe())
-        result, out = track_sequence(src, cfg, args.out, progress=not args.no_progress), args.out
+        result = track_sequence(src, cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite)
+        out = args.out
     s = result.summary
     print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
           f"({s['seconds_per_frame']:.2f} s/frame, variant {s['variant']}); outputs in {out}/ "
@@ -142,7 +145,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
         reference = load_reference(args.gt, raw_depth=args.raw_depth)
     compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress,
-            reference=reference)
+            reference=reference, overwrite=args.overwrite)
     print((args.out / "compare.md").read_text())
     return 0
 
@@ -248,10 +251,22 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-views", action="store_true", help="hold out every 8th frame (4, 12, ...) and score "
                    "novel views (PSNR, SSIM, LPIPS) after tracking")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in the output folder (kept "
+                   "until the new run has tracked frames)")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: the run stops, keeps its checkpoint and says ``interrupted``."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO,
                         format="rrto-slam: %(levelname)s: %(message)s")
     try:
@@ -261,9 +276,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"rrto-slam: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("rrto-slam: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"rrto-slam: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from rrto_slam.errors import InputError
 from rrto_slam.evaluation import align_trajectory, evaluate_trajectory, transition_errors
 from rrto_slam.file_interface import write_text_atomic, write_tum_trajectory
 from rrto_slam.pipeline import RunResult, track_sequence
+from rrto_slam.run_folder import RunFolder
 
 COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "SSIM", "{:.3f}"),
            ("lpips", "LPIPS", "{:.3f}"), ("ate_rmse", "ATE (m)", "{:.4f}"), ("rpe_trans_rmse", "RPE_t (m)", "{:.4f}"),
@@ -28,14 +29,16 @@ COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "S
 
 def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_open3d: bool = False,
             progress: bool = True, reference: tuple[np.ndarray, np.ndarray] | None = None,
-            max_diff: float = 0.01) -> list[dict]:
+            max_diff: float = 0.01, overwrite: bool = False) -> list[dict]:
     """Run each ``configs[name]`` on ``source`` into ``out/name``; write compare.md, compare.json and figures.
 
     ``reference``: (timestamps, camera-to-world poses) to score against, for a source without its own poses (a
     video of a dataset sequence); each tracked frame takes the nearest reference pose within ``max_diff`` s.
+    Every run folder is checked before the first run starts; runs already there are replaced only with
+    ``overwrite``.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_out(out, configs, overwrite)
     if reference is not None:
         ref = _reference_for(source, *reference, max_diff)
     elif not source.has_poses:
@@ -44,9 +47,10 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         ref_ts, ref = source.reference_poses()
         if len(ref_ts) != len(source):
             raise InputError(f"{source.path}: {len(source) - len(ref_ts)} frames have no reference pose")
+    out.mkdir(parents=True, exist_ok=True)
     rows, results = [], {}
     for name, cfg in configs.items():
-        res = track_sequence(source, cfg, out / name, progress=progress)
+        res = track_sequence(source, cfg, out / name, progress=progress, overwrite=overwrite)
         results[name] = res
         rows.append(_row(name, res.poses_c2w, ref, res.summary))
     if with_open3d:
@@ -63,6 +67,19 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     if with_c:
         plot_confidence(out / "confidence.png", with_c, ref)
     return rows
+
+
+def _check_out(out: Path, configs: dict[str, Config], overwrite: bool) -> None:
+    """A compare folder is new, empty, or one compare wrote (compare.json or run folders only)."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out must be a folder, this is a file")
+    if out.is_dir() and not (out / "compare.json").is_file():
+        foreign = [q for q in out.iterdir() if q.name != "open3d" and not RunFolder(q).is_run()]
+        if foreign:
+            raise InputError(f"{out}: the folder holds files that are not a comparison's ({foreign[0].name}); "
+                             "give --out a new or empty folder")
+    for name in configs:
+        RunFolder(out / name).check_new(overwrite)
 
 
 def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:

@@ -13,8 +13,11 @@ Malformed files raise :class:`~rrto_slam.errors.InputError` naming the file and 
 
 from __future__ import annotations
 
+import errno
+import os
 import re
 import struct
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +26,7 @@ import torch
 
 from rrto_slam import geometry
 from rrto_slam.camera import Intrinsics
-from rrto_slam.errors import InputError
+from rrto_slam.errors import DiskFullError, InputError
 
 # -- TUM trajectories ---------------------------------------------------------------------------------------
 
@@ -93,11 +96,29 @@ def write_tum_trajectory(path: str | Path, timestamps: np.ndarray, poses_c2w: np
     write_text_atomic(path, format_tum_trajectory(timestamps, poses_c2w))
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
+@contextmanager
+def atomic_write(path: str | Path, mode: str = "w"):
+    """``with atomic_write(path) as f: ...``: the file appears under ``path`` only once it is complete (a
+    temporary file beside it, flushed, fsynced and renamed). On any failure the temporary file is removed and
+    ``path`` keeps what it held; a full disk raises :class:`~rrto_slam.errors.DiskFullError` naming the file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    try:
+        with open(tmp, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(path) from None
+        raise
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    with atomic_write(path) as f:
+        f.write(text)
 
 
 # -- plain timestamped file lists (TUM RGB-D rgb.txt / depth.txt) --------------------------------------------
@@ -387,12 +408,9 @@ def write_gaussian_ply(path: str | Path, cloud) -> None:
     data = np.concatenate([np.asarray(a, np.float32).reshape(n, -1) for a in cols], axis=1)
     header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
     header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(path, "wb") as f:
         f.write(header.encode("ascii"))
         f.write(np.ascontiguousarray(data, dtype="<f4").tobytes())
-    tmp.replace(path)
 
 
 def read_gaussian_ply(path: str | Path):

@@ -35,22 +35,21 @@ from rrto_slam.checkpoint import (
     LoopState,
     checkpoint_path,
     load_checkpoint,
-    open_checkpoint_source,
     restore_random_state,
     save_checkpoint,
-    source_spec,
 )
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_reference
-from rrto_slam.errors import InputError, RrtoError
+from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.render import set_compiled_kernels
+from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
 from rrto_slam.tracking import TrackResult, build_local_model, track_pose
 from rrto_slam.tracking.pose import photometric_fit
 from rrto_slam.variants import get_variant
@@ -126,22 +125,25 @@ def _package_versions() -> dict:
     return versions
 
 
-def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None, progress: bool = True) -> RunResult:
-    """Run the pipeline over ``source`` and, with ``out_dir``, write the run folder.
+def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None, progress: bool = True,
+                   overwrite: bool = False) -> RunResult:
+    """Run the pipeline over ``source`` and, with ``out_dir``, write the run folder (:mod:`rrto_slam.run_folder`).
 
     The run folder holds trajectory.txt (TUM, camera-to-world), gaussians.ply (3DGS layout), run.json and
     frames.csv, each written atomically once the run ends; while it runs, run.json says ``running`` and
     checkpoint.pt is renewed every ``cfg.checkpoint_every`` tracked frames (see :func:`resume_run`). A run that
-    fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so.
+    fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so. Every
+    check of the input and the settings, and loading a depth network, come before the folder is touched; a folder
+    holding a run is replaced only with ``overwrite``.
     """
+    if out_dir is not None:
+        RunFolder(out_dir).check_new(overwrite)  # read-only: a refused folder is said before the slower checks
     check_input(source, cfg)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    if out_dir is not None:
-        _prepare_out(out_dir)
-        _write_running(out_dir, source, cfg)
     tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg))
-    return _run_loop(source, tracker, LoopState(), out_dir, progress)
+    folder = RunFolder(out_dir).claim_new(overwrite) if out_dir is not None else None
+    return _run_loop(source, tracker, LoopState(), folder, progress)
 
 
 def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
@@ -150,26 +152,61 @@ def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
     The source is reopened as the checkpoint describes it; the tracker, its optimisers, the smoother and every
     random generator continue where the checkpoint left them, so the run ends as an uninterrupted one would.
     """
-    state = load_checkpoint(run_dir)
-    source = open_checkpoint_source(state)
+    folder = RunFolder(run_dir).claim_existing()
+    try:
+        state = load_checkpoint(run_dir)
+        source = reopen_source(state["source"])
+    except BaseException:
+        folder.release()
+        raise
     tracker: Tracker = state["tracker"]
     restore_random_state(state)
-    _prepare_out(run_dir)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
              source.describe())
-    return _run_loop(source, tracker, state["loop"], run_dir, progress)
+    return _run_loop(source, tracker, state["loop"], folder, progress)
 
 
-def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: Path | None,
+def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
               progress: bool) -> RunResult:
-    cfg = tracker.cfg
-    set_compiled_kernels(getattr(cfg, "compiled_kernels", True))
+    """Track from ``loop.next_position`` to the end of ``source``, then write the outputs; ``folder`` (locked) is
+    released at the end, however the run ends."""
+    set_compiled_kernels(getattr(tracker.cfg, "compiled_kernels", True))
     t_start = time.perf_counter() - loop.elapsed
-    status, error = "complete", None
+    complete = False
+    try:
+        if folder is not None:
+            _write_running(folder, source, tracker.cfg)
+        status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start)
+        result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder)
+        if folder is not None:
+            stop = _write_outputs(folder, source, tracker, result) or stop
+            result.summary["status"] = status = "failed" if isinstance(stop, DiskFullError) else status
+        complete = status == "complete"
+    finally:
+        if folder is not None:
+            folder.finish(len(tracker.poses), complete)
+    n = len(result.timestamps)
+    if isinstance(stop, DiskFullError):
+        kept = "; its last checkpoint is kept: free space, then `rrto-slam track --resume RUN`" \
+            if folder.file(CHECKPOINT_NAME).is_file() else ""
+        raise DiskFullError(stop.path, f"tracking stopped after {n} of {len(source)} frames{kept}")
+    if status == "failed":
+        error = result.summary["error"]
+        raise RrtoError(f"tracking stopped after {n} of {len(source)} frames ({error}); "
+                        f"the frames tracked so far are in {folder.path}" if folder is not None else error)
+    if status == "interrupted":
+        raise stop
+    return result
+
+
+def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
+                  progress: bool, t_start: float) -> tuple[str, BaseException | None, str | None]:
+    """The loop over the source's frames: ``("complete", None, None)``, or the status, the exception that ended it
+    and what run.json says of it."""
+    cfg = tracker.cfg
     bar = _progress(len(source), progress, initial=loop.next_position)
     current = None
-    held = loop.held
-    every = cfg.checkpoint_every if out_dir is not None else 0
+    every = cfg.checkpoint_every if folder is not None else 0
     ahead: dict[int, object] = {}  # frames read ahead (the monocular initialisation), used once in order
 
     def lookahead(position: int, n: int) -> list:
@@ -181,7 +218,7 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
     try:
         for position in range(loop.next_position, len(source)):
             if cfg.eval_views and is_held_out(position):
-                held.append(position)
+                loop.held.append(position)
                 bar.update(1)
                 continue
             current = source.source_index(position)  # set before loading: a frame that fails to load is named
@@ -194,23 +231,28 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
                 postfix["c"] = f"{row['c']:.2f}"
             bar.set_postfix(**postfix)
             if every and len(tracker.poses) % every == 0 and position + 1 < len(source):
-                state = LoopState(position + 1, list(held), time.perf_counter() - t_start)
-                save_checkpoint(out_dir, tracker, state, source)
+                state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
+                save_checkpoint(folder.path, tracker, state, source)
     except (RrtoError, ValueError, RuntimeError) as exc:
         where = f"at source frame {current}: " if current is not None else ""
-        status, error = "failed", f"{where}{type(exc).__name__}: {exc}"
-    except KeyboardInterrupt:
-        status, error = "interrupted", "KeyboardInterrupt"
+        return "failed", exc, f"{where}{type(exc).__name__}: {exc}"
+    except KeyboardInterrupt as exc:
+        return "interrupted", exc, type(exc).__name__
     finally:
         bar.close()
-    elapsed = time.perf_counter() - t_start
+    return "complete", None, None
+
+
+def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: str, error: str | None,
+               elapsed: float, folder: RunFolder | None) -> RunResult:
+    cfg, held = tracker.cfg, loop.held
     result = tracker.result()
     n = len(result.timestamps)
     views = None
     if held and status == "complete" and tracker.gmap is not None:
         tracked = dict(zip(tracker.positions, tracker.poses))
         views = evaluate_views(tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in held],
-                               tracked, cfg, out_dir, tracker.gmap.extent)
+                               tracked, cfg, folder.path if folder is not None else None, tracker.gmap.extent)
     result.summary = {
         "status": status, "error": error, "variant": cfg.variant, "frames_total": len(source),
         "frames_tracked": n, "frames_failed": len(source) - len(held) - n,
@@ -224,15 +266,6 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, out_dir: P
     if views is not None:
         result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
-    if out_dir is not None:
-        write_run(out_dir, source, cfg, result, tracker.gmap)
-        if status == "complete":
-            checkpoint_path(out_dir).unlink(missing_ok=True)
-    if status == "failed":
-        raise RrtoError(f"tracking stopped after {n} of {len(source)} frames ({error}); "
-                        f"the frames tracked so far are in {out_dir}" if out_dir else error)
-    if status == "interrupted":
-        raise KeyboardInterrupt
     return result
 
 
@@ -490,45 +523,46 @@ def _finite_or_none(x: float) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def _prepare_out(out_dir: Path) -> None:
+def _write_running(folder: RunFolder, source: FrameSource, cfg: Config) -> None:
+    """Mark the folder as a run in progress."""
+    doc = {"status": "running", "variant": cfg.variant, "source": source_spec(source), "config": cfg.to_dict()}
+    write_text_atomic(folder.file(RUN_JSON), json.dumps(doc, indent=2) + "\n")
+
+
+def _write_outputs(folder: RunFolder, source: FrameSource, tracker: Tracker,
+                   result: RunResult) -> DiskFullError | None:
+    """Write the run's files. A full disk stops the outputs but not run.json (status ``failed``, if it still fits);
+    the checkpoint goes only once everything is written. Returns the disk-full error, if one happened."""
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise InputError(f"{out_dir}: cannot write the run folder ({exc.strerror})") from None
+        write_run(folder, source, tracker.cfg, result, tracker.gmap)
+    except DiskFullError as exc:
+        result.summary.update(status="failed", error=str(exc))
+        try:
+            write_text_atomic(folder.file(RUN_JSON), json.dumps(_run_doc(source, tracker.cfg, result), indent=2)
+                              + "\n")
+        except DiskFullError:
+            pass
+        return exc
+    if result.summary["status"] == "complete":
+        checkpoint_path(folder.path).unlink(missing_ok=True)
+    return None
 
 
-RUN_OUTPUTS = ("trajectory.txt", "gaussians.ply", "frames.csv")
-
-
-def _write_running(out_dir: Path, source: FrameSource, cfg: Config) -> None:
-    """Mark the folder as a run in progress, and drop a previous run's outputs so none of them looks current."""
-    for name in RUN_OUTPUTS + (CHECKPOINT_NAME,):
-        (out_dir / name).unlink(missing_ok=True)
-    doc = {"status": "running", "variant": cfg.variant, "source": _source_doc(source), "config": cfg.to_dict()}
-    write_text_atomic(out_dir / "run.json", json.dumps(doc, indent=2) + "\n")
-
-
-def _source_doc(source: FrameSource) -> dict:
-    return {"kind": source.kind, **source_spec(source)}
-
-
-def write_run(out_dir: Path, source: FrameSource, cfg: Config, result: RunResult, gmap: GlobalMap | None) -> None:
+def write_run(folder: RunFolder, source: FrameSource, cfg: Config, result: RunResult, gmap: GlobalMap | None) -> None:
     if len(result.poses_c2w):
-        write_tum_trajectory(out_dir / "trajectory.txt", result.timestamps, result.poses_c2w)
+        write_tum_trajectory(folder.file(TRAJECTORY), result.timestamps, result.poses_c2w)
     if gmap is not None and gmap.cloud is not None:
-        write_gaussian_ply(out_dir / "gaussians.ply", gmap.cloud)
+        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud)
     lines = [",".join(FRAME_COLUMNS)]
     for row in result.rows:
         lines.append(",".join(_fmt(row.get(c, "")) for c in FRAME_COLUMNS))
-    write_text_atomic(out_dir / "frames.csv", "\n".join(lines) + "\n")
-    doc = {
-        **result.summary,
-        "source": _source_doc(source), "config": cfg.to_dict(), "versions": _package_versions(),
-    }
-    write_text_atomic(out_dir / "run.json", json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(folder.file(FRAMES_CSV), "\n".join(lines) + "\n")
+    write_text_atomic(folder.file(RUN_JSON), json.dumps(_run_doc(source, cfg, result), indent=2) + "\n")
+
+
+def _run_doc(source: FrameSource, cfg: Config, result: RunResult) -> dict:
+    return {**result.summary, "source": source_spec(source), "config": cfg.to_dict(),
+            "versions": _package_versions()}
 
 
 def _fmt(v) -> str:

@@ -6,7 +6,6 @@ a COLMAP model, the synthetic generator's output). A run folder's own source is 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,18 +13,16 @@ import numpy as np
 from rrto_slam.errors import InputError
 from rrto_slam.evaluation import associate_trajectories, evaluate_trajectory
 from rrto_slam.file_interface import read_tum_trajectory
+from rrto_slam.run_folder import RunFolder
 
 
 def load_estimate(path: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
     """``(timestamps, camera-to-world poses, run.json or None)`` of a run folder or a TUM trajectory file."""
     path = Path(path)
     if path.is_dir():
-        traj = path / "trajectory.txt"
-        if not traj.is_file():
-            raise InputError(f"{path}: not a run folder (no trajectory.txt)")
-        meta_path = path / "run.json"
-        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
-        ts, poses = read_tum_trajectory(traj)
+        folder = RunFolder(path)
+        meta = folder.meta()
+        ts, poses = folder.trajectory()
         return ts, poses, meta
     if not path.is_file():
         raise InputError(f"{path}: no such file or folder")
@@ -55,9 +52,10 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
     if gt is None:
         if meta is None:
             raise InputError(f"{estimate}: give --gt (only a run folder knows its own source)")
-        src = meta["source"]
-        ref_ts, ref = load_reference(Path(src["path"]), src.get("stride", 1), src.get("max_frames"),
-                                     **src.get("options", {}))
+        src = RunFolder(estimate).reopen_source()
+        if not src.has_poses:
+            raise InputError(f"{estimate}: the run's input ({src.path}) carries no reference poses; give --gt")
+        ref_ts, ref = src.reference_poses()
         if len(ref_ts) == len(ts):  # one run over the same frames: pair by frame index
             est_m, ref_m = est, ref
         else:

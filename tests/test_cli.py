@@ -93,7 +93,7 @@ def test_a_bad_reference_pose_late_in_the_sequence_stops_the_run_before_it_start
 
 
 def test_raw_depth_switches_7_scenes_to_the_depth_camera(seven_scenes, tmp_path, capsys):
-    from rrto_slam.checkpoint import open_checkpoint_source, source_spec
+    from rrto_slam.run_folder import reopen_source, source_spec
     from rrto_slam.data import open_source
     from rrto_slam.file_interface import write_tum_trajectory
 
@@ -106,7 +106,7 @@ def test_raw_depth_switches_7_scenes_to_the_depth_camera(seven_scenes, tmp_path,
     # a run's source description carries the choice, so a resumed run or an export reopens the same source
     spec = source_spec(open_source(seven_scenes, stride=50, raw_depth=True))
     assert spec["options"] == {"raw_depth": True}
-    assert open_checkpoint_source({"source": spec}).registration is None
+    assert reopen_source(spec).registration is None
     # eval --gt a 7-Scenes folder scores against the colour camera's poses unless told otherwise
     ts, poses = open_source(seven_scenes, stride=10, raw_depth=True).reference_poses()
     write_tum_trajectory(tmp_path / "depth_cam.txt", ts, poses)

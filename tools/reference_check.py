@@ -30,7 +30,7 @@ from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.evaluation import spearman
-from rrto_slam.file_interface import read_tum_trajectory
+from rrto_slam.run_folder import RunFolder
 from rrto_slam.tracking import build_local_model, track_pose
 from rrto_slam.tracking.pose import AlignmentLevel, level_config
 
@@ -84,11 +84,9 @@ def _mean_abs(r: torch.Tensor, mask) -> tuple[float, float]:
 
 
 def transitions(run: Path) -> list[dict]:
-    meta = json.loads((run / "run.json").read_text())
-    s = meta["source"]
-    _, ref = open_source(s["path"], stride=s["stride"], max_frames=s["max_frames"], **s.get("options", {})
-                         ).reference_poses()
-    _, est = read_tum_trajectory(run / "trajectory.txt")
+    folder = RunFolder(run)
+    _, ref = folder.reopen_source().reference_poses()
+    _, est = folder.trajectory()
     rows = list(csv.DictReader(open(run / "frames.csv", newline="")))
     out = []
     for k in range(1, len(est)):
