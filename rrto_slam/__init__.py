@@ -10,6 +10,43 @@ __version__ = "0.1.0"
 # Gaussians at 160x120 took 305 ms with spinning threads and 27 ms with passive ones. libgomp reads this when it
 # is loaded, so it is set before torch is imported.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenCV's and FFmpeg's own log lines ("[ WARN:0@...]", "moov atom not found") would stand beside the one-line
+# error rrto-slam prints for the same problem; OpenCV reads these when it is loaded.
+_os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+_os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+
+def _writable(folder: str) -> bool:
+    """Whether a file can be created in ``folder`` (created if missing)."""
+    import tempfile
+
+    try:
+        _os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def numba_cache_dir(package_dir: str, home: str, writable=_writable) -> str | None:
+    """Where Numba should cache the compiled kernels when neither of its own places works, else None.
+
+    Numba caches beside the sources (``__pycache__``) or under ``~/.cache/numba``; where neither is writable (an
+    installed package run by another user without a writable HOME) it refuses to import the kernels at all. Then
+    the cache goes to a per-user folder of the temporary directory.
+    """
+    import tempfile
+
+    if writable(_os.path.join(package_dir, "__pycache__")) or writable(_os.path.join(home, ".cache", "numba")):
+        return None
+    uid = _os.getuid() if hasattr(_os, "getuid") else "user"
+    return _os.path.join(tempfile.gettempdir(), f"rrto-slam-numba-{uid}")
+
+
+if "NUMBA_CACHE_DIR" not in _os.environ:
+    _fallback = numba_cache_dir(_os.path.join(_os.path.dirname(__file__), "render"), _os.path.expanduser("~"))
+    if _fallback is not None:
+        _os.environ["NUMBA_CACHE_DIR"] = _fallback
 
 
 TORCH_THREADS = int(_os.environ.get("RRTO_SLAM_TORCH_THREADS", "1"))

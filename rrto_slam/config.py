@@ -6,6 +6,7 @@ A preset is data: it names values to change from the defaults below, and may ``b
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -284,12 +285,97 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
         _apply(cfg, k.strip(), v.strip(), "--set")
     if variant is not None:
         cfg.variant = variant
-    if cfg.reliability.backward_init not in BACKWARD_STARTS:
-        raise InputError(f"reliability.backward_init: {cfg.reliability.backward_init!r} is not one of "
-                         f"{', '.join(BACKWARD_STARTS)}")
+    validate(cfg)
+    return cfg
+
+
+SOLVERS = ("gn", "adam")
+RENDER_BACKENDS = ("auto", "torch", "cpu", "gsplat")
+DEPTH_MODES = ("auto", "sensor", "geometric", "network:NAME")
+
+# key: the values it may take. A tuple lists them; a string names a range (checked by _in_range).
+RULES: dict[str, tuple | str] = {
+    "backend": RENDER_BACKENDS, "tracking.solver": SOLVERS,
+    "reliability.backward_init": BACKWARD_STARTS,
+    "seed": ">= 0", "stride": ">= 1", "max_frames": ">= 1 or null", "checkpoint_every": ">= 0",
+    "local.max_iters": ">= 0", "local.opacity": "(0, 1)", "local.scale_factor": "> 0",
+    "tracking.lambda_ssim": "[0, 1]", "tracking.lambda_depth": ">= 0", "tracking.lambda_depth_fine": ">= 0 or null",
+    "tracking.iters": ">= 0", "tracking.lr": "> 0", "tracking.pyramid": "list of >= 1",
+    "tracking.gn_iters": "list of >= 0", "tracking.huber_photo": "> 0", "tracking.cutoff_photo": "> 0",
+    "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0", "tracking.fd_step_rot": "> 0",
+    "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0", "tracking.tol_px": ">= 0",
+    "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
+    "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
+    "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
+    "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
+    "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.tau_c": "[0, 1]",
+    "window.size": ">= 2", "window.lambda_cons": ">= 0", "window.adam_iters": ">= 0", "window.lr": "> 0",
+    "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0",
+    "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",
+    "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
+    "network.input_size": ">= 14",
+}
+
+
+def validate(cfg: Config) -> None:
+    """Every enumerated and range-bound setting, checked once when the configuration is loaded (before any input is
+    read), with the key and its allowed values in the message."""
     if cfg.variant not in VARIANTS:
         raise InputError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
+    for key, rule in RULES.items():
+        value = _get(cfg, key)
+        if isinstance(rule, tuple):
+            if value not in rule:
+                raise InputError(f"{key}: {value!r} is not one of {', '.join(rule)}")
+        elif not _in_range(value, rule):
+            raise InputError(f"{key}: {value!r} is out of range (allowed: {rule})")
+    for section in ("tracking", "window"):
+        levels = _get(cfg, f"{section}.pyramid")
+        if len(_get(cfg, f"{section}.gn_iters")) < len(levels) or not levels:  # caps pair with levels in order
+            raise InputError(f"{section}.gn_iters: an iteration cap for each level of {section}.pyramid "
+                             f"({len(levels)} levels), got {_get(cfg, f'{section}.gn_iters')}")
+    if cfg.resolution is not None:
+        from rrto_slam.data.sources import parse_resolution
+
+        parse_resolution(str(cfg.resolution))
+    parse_depth(cfg.depth)
+    if not (cfg.device in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", cfg.device)):
+        raise InputError(f"device: {cfg.device!r} is not one of cpu, cuda, cuda:N")
+
+
+def parse_depth(text: str) -> tuple[str, str | None]:
+    """``--depth``: ``(mode, network name or None)``; mode is one of auto, sensor, geometric, network."""
+    if text.startswith("network:"):
+        name = text[len("network:"):].strip()
+        if not name:
+            raise InputError("depth: 'network:' needs a model name or folder, e.g. network:depth-anything/"
+                             "Depth-Anything-V2-Small-hf")
+        return "network", name
+    if text not in DEPTH_MODES:
+        raise InputError(f"depth: {text!r} is not one of {', '.join(DEPTH_MODES)}")
+    return text, None
+
+
+def _get(cfg: Config, key: str) -> Any:
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
     return cfg
+
+
+def _in_range(value: Any, rule: str) -> bool:
+    if rule.endswith(" or null"):
+        return value is None or _in_range(value, rule[: -len(" or null")])
+    if rule.startswith("list of ") or rule.startswith("6 of "):
+        count, _, inner = rule.partition(" of ")
+        return (isinstance(value, list) and (count == "list" or len(value) == int(count))
+                and all(_in_range(v, inner) for v in value))
+    if isinstance(value, bool) or not isinstance(value, int | float) or value != value:
+        return False
+    if rule.startswith(("[", "(")):
+        lo, hi = (float(x) for x in rule[1:-1].split(","))
+        return (lo <= value if rule[0] == "[" else lo < value) and (value <= hi if rule[-1] == "]" else value < hi)
+    op, bound = rule.split()
+    return {">=": value >= float(bound), ">": value > float(bound)}[op]
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:

@@ -67,17 +67,42 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     rows = _numeric_rows(path, 8)
     if not rows:
         raise InputError(f"{path}: no poses in trajectory file")
-    data = np.stack([_floats(path, n, p[:8]) for n, p in rows])
-    quat = data[:, 4:8]
-    norms = np.linalg.norm(quat, axis=1)
-    bad = np.flatnonzero(np.abs(norms - 1) > 1e-2)
-    if bad.size:
-        raise InputError(f"{path}:{rows[bad[0]][0]}: quaternion norm {norms[bad[0]]:.4f} is far from 1")
+    for lineno, parts in rows:
+        if len(parts) != 8:
+            raise InputError(f"{path}:{lineno}: expected 8 columns (timestamp tx ty tz qx qy qz qw), found "
+                             f"{len(parts)}")
+    data = np.stack([_floats(path, n, p) for n, p in rows])
+    _check_duplicate_stamps(path, data, [n for n, _ in rows])
+    quat = np.stack([check_quaternion(q, f"{path}:{n}") for q, (n, _) in zip(data[:, 4:8], rows)])
     rot = geometry.quat_to_rotmat(torch.from_numpy(quat)).numpy()
     poses = np.tile(np.eye(4), (len(data), 1, 1))
     poses[:, :3, :3] = rot
     poses[:, :3, 3] = data[:, 1:4]
     return data[:, 0], poses
+
+
+def _check_duplicate_stamps(path: Path, data: np.ndarray, linenos: list[int]) -> None:
+    """One timestamp with two different poses makes association depend on line order: refused."""
+    order = np.argsort(data[:, 0], kind="stable")
+    same = np.flatnonzero(np.diff(data[order, 0]) == 0)
+    for j in same:
+        a, b = order[j], order[j + 1]
+        if not np.array_equal(data[a, 1:], data[b, 1:]):
+            first, second = sorted((linenos[a], linenos[b]))
+            raise InputError(f"{path}:{first} and line {second}: timestamp {data[a, 0]:.6f} appears twice with "
+                             "different poses")
+
+
+QUATERNION_TOLERANCE = 1e-2  # |norm - 1| accepted (and normalised) in every format that stores quaternions
+
+
+def check_quaternion(q: np.ndarray, where: str) -> np.ndarray:
+    """A unit quaternion from a file: refused when its norm is further than 1e-2 from 1, else normalised."""
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1) > QUATERNION_TOLERANCE:
+        raise InputError(f"{where}: quaternion norm {norm:.4f} is not 1 (allowed: within "
+                         f"{QUATERNION_TOLERANCE:g})")
+    return np.asarray(q, dtype=np.float64) / norm
 
 
 def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
@@ -204,8 +229,8 @@ class ColmapModel:
     points_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
 
 
-def _pose_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    q = np.asarray(qvec_wxyz, dtype=np.float64)
+def _pose_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray, where: str) -> np.ndarray:
+    q = check_quaternion(np.asarray(qvec_wxyz, dtype=np.float64), where)
     pose = np.eye(4)
     pose[:3, :3] = geometry.quat_to_rotmat(torch.from_numpy(np.r_[q[1:4], q[0]])).numpy()
     pose[:3, 3] = tvec
@@ -266,7 +291,7 @@ def _read_images_txt(path: Path) -> list[ColmapImage]:
         if len(parts) < 10:
             raise InputError(f"{path}:{lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
         vals = _floats(path, lineno, parts[:9])
-        pose = _pose_from_colmap(vals[1:5], vals[5:8])
+        pose = _pose_from_colmap(vals[1:5], vals[5:8], f"{path}:{lineno}")
         images.append(ColmapImage(int(vals[0]), " ".join(parts[9:]), int(vals[8]), pose))
         i += 2
     return images
@@ -331,7 +356,8 @@ def _read_images_bin(path: Path) -> list[ColmapImage]:
         name = r.read_cstring()
         n_pts = r.read("Q")[0]
         r.pos += n_pts * struct.calcsize("<ddq")
-        images.append(ColmapImage(vals[0], name, vals[8], _pose_from_colmap(np.array(vals[1:5]), np.array(vals[5:8]))))
+        pose = _pose_from_colmap(np.array(vals[1:5]), np.array(vals[5:8]), f"{path} image {name!r}")
+        images.append(ColmapImage(vals[0], name, vals[8], pose))
     return images
 
 

@@ -38,7 +38,7 @@ from rrto_slam.checkpoint import (
     restore_random_state,
     save_checkpoint,
 )
-from rrto_slam.config import Config
+from rrto_slam.config import Config, parse_depth
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_reference
@@ -86,6 +86,7 @@ def check_input(source: FrameSource, cfg: Config) -> None:
         raise InputError(f"{source.path}: {len(source)} frame(s) to track (after --stride / --max-frames); "
                          "tracking needs at least 2")
     depth_mode(source, cfg)
+    source.check_frames()  # every frame's files from their headers, not when the frame is reached
     if source.has_poses:
         source.reference_poses()  # reads and validates every reference pose now, not when its frame comes
 
@@ -93,16 +94,12 @@ def check_input(source: FrameSource, cfg: Config) -> None:
 def depth_mode(source: FrameSource, cfg: Config) -> str:
     """The depth source a run uses: ``sensor``, ``geometric`` or ``network:NAME`` (``auto``: sensor when the
     input has depth, else geometric)."""
-    mode = cfg.depth
+    mode, _ = parse_depth(cfg.depth)
     if mode == "auto":
         return "sensor" if source.has_depth else "geometric"
-    if mode.startswith("network:") and len(mode) > len("network:"):
-        return mode
-    if mode not in ("sensor", "geometric"):
-        raise InputError(f"unknown depth source {mode!r}; {DEPTH_HELP}")
     if mode == "sensor" and not source.has_depth:
         raise InputError(f"{source.path}: --depth sensor, but the input has no depth; {DEPTH_HELP}")
-    return mode
+    return cfg.depth
 
 
 def _peak_rss_mb() -> float:
@@ -309,7 +306,12 @@ class Tracker:
         t0 = time.perf_counter()
         k = len(self.poses)
         rgb = torch.from_numpy(frame.rgb)
-        depth = torch.from_numpy(frame.depth) if self.depth == "sensor" and frame.depth is not None else None
+        sensor = frame.depth if self.depth == "sensor" else None
+        if sensor is not None and not valid_mask(sensor).any():
+            log.warning("%s: the depth frame has no valid pixel; frame %d is tracked on colour alone",
+                        frame.depth_name or frame.name, frame.index)
+            sensor = None
+        depth = torch.from_numpy(sensor) if sensor is not None else None
         row: dict = {"index": frame.index, "timestamp": frame.timestamp}
         delta = conf = None
         if k == 0:
@@ -326,7 +328,10 @@ class Tracker:
                        failed=failed, turned_start_deg=res.turned_deg)
             self._counts["turned_starts"] += res.turned_deg > 0
         prev_frame = self.frames[-1] if self.frames else None
-        lift_depth = frame.depth if self.reference is None else self._reference_depth(frame.rgb, pose, lookahead, row)
+        if self.reference is not None:
+            lift_depth = self._reference_depth(frame.rgb, pose, lookahead, row)
+        else:
+            lift_depth = sensor if sensor is not None else self._map_depth(pose, frame)
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             with self._timed("local_model"):
@@ -361,6 +366,19 @@ class Tracker:
                    ms=(time.perf_counter() - t0) * 1000)
         self.rows.append(row)
         return row
+
+    def _map_depth(self, pose: Tensor, frame) -> np.ndarray:
+        """Depth for the local model of a frame whose sensor depth is empty: the global model's, rendered at the
+        frame's committed pose where it covers the image."""
+        where = frame.depth_name or frame.name
+        if self.gmap is None or self.gmap.cloud is None:
+            raise InputError(f"{where}: the depth frame has no valid pixel, and there is no map yet to take depth "
+                             "from (the first frame needs depth)")
+        rendered, alpha = self.gmap.render_depth(pose.float())
+        depth = np.where(alpha > self.cfg.mapping.insert_alpha, rendered, 0).astype(np.float32)
+        if not valid_mask(depth).any():
+            raise InputError(f"{where}: the depth frame has no valid pixel, and the map does not cover the frame")
+        return depth
 
     def _reference_depth(self, rgb: np.ndarray, pose: Tensor, lookahead, row: dict) -> np.ndarray:
         """Monocular input: the depth frame k's local model and map insertion use (:mod:`rrto_slam.depth.monocular`)."""

@@ -48,6 +48,10 @@ def load_reference(path: Path, stride: int = 1, max_frames: int | None = None,
 def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta: int = 1,
              max_diff: float = 0.01, raw_depth: bool = False) -> dict:
     """The JSON object ``rrto-slam eval --json`` prints."""
+    if delta < 1:
+        raise InputError(f"--delta {delta}: the RPE frame distance must be at least 1")
+    if not max_diff >= 0:
+        raise InputError(f"--max-diff {max_diff}: the association tolerance must be 0 or more seconds")
     ts, est, meta = load_estimate(estimate)
     if gt is None:
         if meta is None:
@@ -66,6 +70,9 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
     if len(est_m) < 3:
         raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "
                          "(at least 3 are needed)")
+    if delta >= len(est_m):
+        raise InputError(f"--delta {delta}: the trajectory has {len(est_m)} matched poses, so the RPE frame "
+                         f"distance can be at most {len(est_m) - 1}")
     out = evaluate_trajectory(est_m, ref_m, align=align, delta=delta).to_dict()
     if meta is not None and "novel_views" in meta:
         out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})

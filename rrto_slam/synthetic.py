@@ -223,13 +223,21 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
 
     Returns the metadata written to scene.json (intrinsics, path length, frames, seed, motion).
     """
+    from rrto_slam.errors import InputError
     from rrto_slam.file_interface import format_tum_trajectory, write_intrinsics, write_text_atomic
 
     if frames < 2:
-        raise ValueError("a sequence needs at least 2 frames")
+        raise InputError(f"--frames {frames}: a sequence needs at least 2 frames")
+    if width < 16 or height < 16:
+        raise InputError(f"--width {width} --height {height}: the images must be at least 16x16")
     out = Path(out)
-    (out / "rgb").mkdir(parents=True, exist_ok=True)
-    (out / "depth").mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out must be a folder, this is a file")
+    try:
+        (out / "rgb").mkdir(parents=True, exist_ok=True)
+        (out / "depth").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write the sequence ({exc.strerror})") from None
     scene = make_scene(seed)
     cam = default_intrinsics(width, height)
     poses = camera_path(frames, seed, motion)

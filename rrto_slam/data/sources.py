@@ -60,6 +60,8 @@ class Frame:
         rgb: (H, W, 3) float32 in [0, 1].
         depth: (H, W) float32 z-depth in metres, ``INVALID_DEPTH`` (0) where unmeasured; None without depth.
         pose_c2w: (4, 4) float64 reference camera-to-world pose, or None.
+        name: the frame's file (its colour image, or the video and frame number), for messages.
+        depth_name: the depth image's file, where the frame has one.
     """
 
     index: int
@@ -67,6 +69,8 @@ class Frame:
     rgb: np.ndarray
     depth: np.ndarray | None = None
     pose_c2w: np.ndarray | None = None
+    name: str = ""
+    depth_name: str | None = None
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -84,9 +88,16 @@ def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
         raise InputError(f"{where}: a pose must be 4x4, got shape {pose.shape}")
     if not np.all(np.isfinite(pose)):
         raise InputError(f"{where}: pose holds NaN or infinite values")
+    if np.abs(pose[3] - (0, 0, 0, 1)).max() > 1e-6:
+        row = " ".join(f"{v:g}" for v in pose[3])
+        raise InputError(f"{where}: the last row of a pose must be 0 0 0 1, found {row}")
     rot = torch.from_numpy(pose[:3, :3].copy())
     err = float(geometry.orthonormality_error(rot))
-    if err > MAX_ORTHONORMALITY_ERROR or np.linalg.det(pose[:3, :3]) <= 0:
+    det = float(np.linalg.det(pose[:3, :3]))
+    if det < 0 and err <= MAX_ORTHONORMALITY_ERROR:
+        raise InputError(f"{where}: the rotation is a reflection (det R = {det:.3g}), not a rotation; the pose is "
+                         "mirrored (a left-handed frame)")
+    if err > MAX_ORTHONORMALITY_ERROR or det <= 0:
         raise InputError(f"{where}: rotation is not a rotation (|R^T R - I| = {err:.3g})")
     if err > REPAIR_WARN_ERROR:
         group = str(Path(where.split(":")[0]).parent)
@@ -162,7 +173,9 @@ class FrameSource:
         i = self._indices[k]
         rgb, depth = self._load(i)
         rgb, depth = self._resize(rgb, depth, i)
-        return Frame(i, float(self._timestamps[i]), rgb, depth, self._pose(i))
+        depth_file = self._depth_file(i) if depth is not None else None
+        return Frame(i, float(self._timestamps[i]), rgb, depth, self._pose(i), self._frame_name(i),
+                     str(depth_file) if depth_file is not None else None)
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -186,6 +199,29 @@ class FrameSource:
     def options(self) -> dict:
         """Keyword arguments, beyond stride / max_frames / resolution / intrinsics, that reopen this source as it is."""
         return {}
+
+    def check_frames(self) -> None:
+        """Every selected frame's files, checked from their headers and last bytes before a run starts: colour
+        present, readable, complete and of the sequence's size; depth (where the source has it) present, 16-bit,
+        one channel and of the colour's size. Raises :class:`InputError` naming the file."""
+        for i in self._indices:
+            colour = self._colour_file(i)
+            if colour is not None:
+                size, _ = _image_header(colour)
+                if size != self._native_size:
+                    w0, h0 = self._native_size
+                    raise InputError(f"{colour}: image is {size[0]}x{size[1]}, the sequence's first is {w0}x{h0}")
+            depth = self._depth_file(i)
+            if depth is not None:
+                _check_depth_header(depth, self._native_size)
+
+    def _colour_file(self, i: int) -> Path | None:
+        """The colour image file of native frame ``i`` (None: the source is not one file per frame)."""
+        return None
+
+    def _depth_file(self, i: int) -> Path | None:
+        """The depth image file of native frame ``i``, where it has one."""
+        return None
 
     def describe(self) -> str:
         w, h = self.resolution
@@ -235,6 +271,42 @@ def _read_depth_png(path: Path, scale: float, invalid_raw: tuple[int, ...] = (0,
     for v in invalid_raw:
         depth[raw == v] = INVALID_DEPTH
     return depth
+
+
+_TRAILERS = {".png": (b"IEND\xaeB`\x82",), ".jpg": (b"\xff\xd9",), ".jpeg": (b"\xff\xd9",)}
+_SIXTEEN_BIT = ("I;16", "I;16B", "I;16L", "I;16N")
+
+
+def _image_header(path: Path) -> tuple[tuple[int, int], str]:
+    """``((width, height), Pillow mode)`` of an image file read from its header, after checking that the file is
+    there and ends as a complete PNG / JPEG does (a truncated file decodes with a warning and grey rows)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise InputError(f"{path}: image file missing")
+    try:
+        with Image.open(path) as im:
+            size, mode = im.size, im.mode
+    except (OSError, UnidentifiedImageError, ValueError):
+        raise InputError(f"{path}: not a readable image") from None
+    trailers = _TRAILERS.get(path.suffix.lower())
+    if trailers:
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - 64))
+            tail = f.read().rstrip(b"\0\r\n ")
+        if not tail.endswith(trailers):
+            raise InputError(f"{path}: the image is truncated (the file ends before its last "
+                             f"{'chunk' if path.suffix.lower() == '.png' else 'marker'})")
+    return size, mode
+
+
+def _check_depth_header(path: Path, colour_size: tuple[int, int]) -> None:
+    size, mode = _image_header(path)
+    if mode not in _SIXTEEN_BIT:
+        raise InputError(f"{path}: depth must be a 16-bit single-channel PNG, this image is {mode} "
+                         f"({'8-bit' if mode in ('L', 'P', 'RGB', 'RGBA') else 'another format'})")
+    if size != colour_size:
+        raise InputError(f"{path}: depth is {size[0]}x{size[1]} but colour is {colour_size[0]}x{colour_size[1]}")
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -306,6 +378,19 @@ class VideoSource(FrameSource):
         self._next = 0
         self._finish_init()
 
+    def check_frames(self) -> None:
+        """Decode the first and the last selected frame: a video whose header is intact may not decode to the end."""
+        for i in (self._indices[0], self._indices[-1]):
+            try:
+                self._load(i)
+            except InputError:
+                n = self._count_frames()
+                raise InputError(f"{self.path}: frame {i} does not decode (the header says {len(self._timestamps)} "
+                                 f"frames, {n} decode); pass --max-frames {len(range(0, n, self.stride))} or "
+                                 "repair the file") from None
+        self._cap.release()
+        self._cap = None
+
     def _count_frames(self) -> int:
         cap = cv2.VideoCapture(str(self.path))
         n = 0
@@ -364,6 +449,9 @@ class ImageFolderSource(FrameSource):
 
     def _load(self, i: int) -> tuple[np.ndarray, None]:
         return _read_image(self._files[i]), None
+
+    def _colour_file(self, i: int) -> Path:
+        return self._files[i]
 
     def _frame_name(self, i: int) -> str:
         return str(self._files[i])
@@ -427,6 +515,12 @@ class TumRgbdSource(FrameSource):
 
     def _pose(self, i: int) -> np.ndarray | None:
         return self._gt[i]
+
+    def _colour_file(self, i: int) -> Path:
+        return self._rgb_files[i]
+
+    def _depth_file(self, i: int) -> Path | None:
+        return self._depth_files[i]
 
     def _frame_name(self, i: int) -> str:
         return str(self._rgb_files[i])
@@ -505,6 +599,14 @@ class SevenScenesSource(FrameSource):
         pose = check_pose(vals.reshape(4, 4), str(f))
         return pose if self.registration is None else self.registration.colour_pose(pose)
 
+    def _colour_file(self, i: int) -> Path:
+        return self._color[i]
+
+    def _depth_file(self, i: int) -> Path | None:
+        if self.has_depth and not self._depth[i].is_file():
+            raise InputError(f"{self._depth[i]}: depth image missing")
+        return self._depth[i] if self.has_depth else None
+
     def _frame_name(self, i: int) -> str:
         return str(self._color[i])
 
@@ -547,6 +649,9 @@ class ColmapSource(FrameSource):
 
     def _load(self, i: int) -> tuple[np.ndarray, None]:
         return _read_image(self._files[i]), None
+
+    def _colour_file(self, i: int) -> Path:
+        return self._files[i]
 
     def _pose(self, i: int) -> np.ndarray:
         return self._gt[i]

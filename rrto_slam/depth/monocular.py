@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from rrto_slam.camera import Intrinsics
-from rrto_slam.config import Config
+from rrto_slam.config import Config, parse_depth
 from rrto_slam.depth import valid_mask
 from rrto_slam.depth.geometric import complete_depth, initial_depth
 from rrto_slam.geometry import invert
@@ -28,10 +28,11 @@ from rrto_slam.geometry import invert
 
 def make_reference(depth: str, cam: Intrinsics, cfg: Config):
     """The reference-depth source for a depth mode, or None for ``sensor`` (the input's own depth)."""
-    if depth == "sensor":
+    mode, name = parse_depth(depth)
+    if mode == "sensor":
         return None
-    if depth.startswith("network:"):
-        return NetworkReference(depth.split(":", 1)[1], cfg)
+    if mode == "network":
+        return NetworkReference(name, cfg)
     return GeometricReference(cam, cfg)
 
 

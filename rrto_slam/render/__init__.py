@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from rrto_slam.camera import Intrinsics
+from rrto_slam.config import RENDER_BACKENDS
 from rrto_slam.render.composite import TileBins, bin_splats, composite_torch
 from rrto_slam.render.gaussians import SH_C0, GaussianCloud
 from rrto_slam.render.projection import EPS_2D, Splats, project
@@ -24,7 +25,7 @@ from rrto_slam.render.projection_cpu import pose_tangents, project_cpu
 
 Tensor = torch.Tensor
 
-BACKENDS = ("auto", "torch", "cpu", "gsplat")
+BACKENDS = RENDER_BACKENDS
 DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 16}
 
 # Whether ``cpu`` renders project with the compiled kernels (:mod:`rrto_slam.render.projection_cpu`; every render
