@@ -161,7 +161,7 @@ class RunFolder:
         if meta is None:
             raise InputError(f"{p}: the folder holds files but is not an rrto-slam run folder (no {RUN_JSON}); "
                              "give --out a new or empty folder")
-        pid = self.holder()
+        pid = self.holder() if self._lock_fd is None else None  # under our own lock, nobody else holds it
         if pid is not None:
             raise InputError(f"{p} is in use by process {pid or 'unknown'}")
         if not overwrite:
