@@ -292,6 +292,9 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
 SOLVERS = ("gn", "adam")
 RENDER_BACKENDS = ("auto", "torch", "cpu", "gsplat")
 DEPTH_MODES = ("auto", "sensor", "geometric", "network:NAME")
+DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic generator's exact depth), 'geometric' "
+              "(flow and triangulation, the default for input without depth), 'network:NAME' (a transformers depth "
+              "model from the local cache or a folder); 'auto' picks sensor where the input has depth")
 
 # key: the values it may take. A tuple lists them; a string names a range (checked by _in_range).
 RULES: dict[str, tuple | str] = {
@@ -352,7 +355,7 @@ def parse_depth(text: str) -> tuple[str, str | None]:
                              "Depth-Anything-V2-Small-hf")
         return "network", name
     if text not in DEPTH_MODES:
-        raise InputError(f"depth: {text!r} is not one of {', '.join(DEPTH_MODES)}")
+        raise InputError(f"depth: {text!r} is not a depth source; {DEPTH_HELP}")
     return text, None
 
 

@@ -41,15 +41,20 @@ class TrajectoryMetrics:
 def associate_trajectories(ts_est, est_c2w, ts_ref, ref_c2w, max_diff: float = 0.01):
     """Matched ``(est (M, 4, 4), ref (M, 4, 4))`` by nearest timestamp within ``max_diff`` (evo's rule: each pose of
     the shorter trajectory takes its nearest partner in the longer one)."""
+    i_est, i_ref = association(ts_est, ts_ref, max_diff)
+    return np.asarray(est_c2w, np.float64)[i_est], np.asarray(ref_c2w, np.float64)[i_ref]
+
+
+def association(ts_est, ts_ref, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(into est, into ref)`` of the pairs :func:`associate_trajectories` forms."""
     ts_est, ts_ref = np.asarray(ts_est, np.float64), np.asarray(ts_ref, np.float64)
-    est_c2w, ref_c2w = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
     if len(ts_ref) > len(ts_est):
         idx = associate(ts_est, ts_ref, max_diff)
         keep = idx >= 0
-        return est_c2w[keep], ref_c2w[idx[keep]]
+        return np.flatnonzero(keep), idx[keep]
     idx = associate(ts_ref, ts_est, max_diff)
     keep = idx >= 0
-    return est_c2w[idx[keep]], ref_c2w[keep]
+    return idx[keep], np.flatnonzero(keep)
 
 
 def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3") -> np.ndarray:

@@ -72,7 +72,6 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(f"{path}:{lineno}: expected 8 columns (timestamp tx ty tz qx qy qz qw), found "
                              f"{len(parts)}")
     data = np.stack([_floats(path, n, p) for n, p in rows])
-    _check_duplicate_stamps(path, data, [n for n, _ in rows])
     quat = np.stack([check_quaternion(q, f"{path}:{n}") for q, (n, _) in zip(data[:, 4:8], rows)])
     rot = geometry.quat_to_rotmat(torch.from_numpy(quat)).numpy()
     poses = np.tile(np.eye(4), (len(data), 1, 1))
@@ -81,16 +80,19 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return data[:, 0], poses
 
 
-def _check_duplicate_stamps(path: Path, data: np.ndarray, linenos: list[int]) -> None:
-    """One timestamp with two different poses makes association depend on line order: refused."""
-    order = np.argsort(data[:, 0], kind="stable")
-    same = np.flatnonzero(np.diff(data[order, 0]) == 0)
-    for j in same:
-        a, b = order[j], order[j + 1]
-        if not np.array_equal(data[a, 1:], data[b, 1:]):
-            first, second = sorted((linenos[a], linenos[b]))
-            raise InputError(f"{path}:{first} and line {second}: timestamp {data[a, 0]:.6f} appears twice with "
-                             "different poses")
+def ambiguous_stamps(path: str | Path) -> dict[float, tuple[int, int]]:
+    """Timestamps a TUM file gives two different poses, with the two line numbers. Such files exist (the TUM
+    benchmark's fr2/desk ground truth holds one); pairing a pose with such a timestamp depends on line order."""
+    path = Path(path)
+    rows = _numeric_rows(path, 8)
+    seen: dict[float, tuple[int, list[str]]] = {}
+    out = {}
+    for lineno, parts in rows:
+        t = float(parts[0])
+        if t in seen and seen[t][1] != parts[1:] and t not in out:
+            out[t] = (seen[t][0], lineno)
+        seen.setdefault(t, (lineno, parts[1:]))
+    return out
 
 
 QUATERNION_TOLERANCE = 1e-2  # |norm - 1| accepted (and normalised) in every format that stores quaternions

@@ -38,7 +38,7 @@ from rrto_slam.checkpoint import (
     restore_random_state,
     save_checkpoint,
 )
-from rrto_slam.config import Config, parse_depth
+from rrto_slam.config import DEPTH_HELP, Config, parse_depth
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_reference
@@ -61,10 +61,6 @@ FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged
                  "turned_start_deg", "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds",
                  "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
                  "gaussians", "inserted", "ms"]
-
-DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic generator's exact depth), 'geometric' "
-              "(flow and triangulation, the default for input without depth), 'network:NAME' (a transformers depth "
-              "model from the local cache or a folder)")
 
 
 @dataclass

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from rrto_slam.errors import InputError
-from rrto_slam.evaluation import associate_trajectories, evaluate_trajectory
-from rrto_slam.file_interface import read_tum_trajectory
+from rrto_slam.evaluation import associate_trajectories, association, evaluate_trajectory
+from rrto_slam.file_interface import ambiguous_stamps, read_tum_trajectory
 from rrto_slam.run_folder import RunFolder
 
 
@@ -66,7 +66,10 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
             est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
     else:
         ref_ts, ref = load_reference(gt, raw_depth=raw_depth)
-        est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
+        i_est, i_ref = association(ts, ref_ts, max_diff)
+        _refuse_ambiguous(estimate, ts[i_est])
+        _refuse_ambiguous(gt, ref_ts[i_ref])
+        est_m, ref_m = est[i_est], ref[i_ref]
     if len(est_m) < 3:
         raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "
                          "(at least 3 are needed)")
@@ -77,6 +80,21 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
     if meta is not None and "novel_views" in meta:
         out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})
     return out
+
+
+def _refuse_ambiguous(path: Path, matched: np.ndarray) -> None:
+    """A matched timestamp that a TUM file gives two different poses makes the result depend on line order."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "trajectory.txt"
+    if not path.is_file() or path.suffix in (".mp4", ".avi", ".mov", ".mkv"):
+        return
+    ambiguous = ambiguous_stamps(path)
+    for t in matched:
+        if float(t) in ambiguous:
+            a, b = ambiguous[float(t)]
+            raise InputError(f"{path}:{a} and line {b}: timestamp {t:.6f} appears twice with different poses, and "
+                             "a pose of the other trajectory is matched to it; keep one of the two lines")
 
 
 def format_table(metrics: dict) -> str:

@@ -71,7 +71,7 @@ def _copy_seq(seq: Path, dest: Path) -> Path:
 
 @pytest.mark.parametrize("bad, names", [
     (["--depth", "network:nosuchmodel"], "nosuchmodel"),
-    (["--depth", "lidar"], "depth: 'lidar'"),
+    (["--depth", "lidar"], "depth: 'lidar' is not a depth source"),
     (["--set", "tracking.solver=sgd"], "tracking.solver"),
     (["--set", "tracking.pyramid=[4, 0]"], "tracking.pyramid"),
     (["--set", "reliability.backward_init=forward"], "reliability.backward_init"),
@@ -452,3 +452,16 @@ def test_export_after_eval_views_writes_each_frame_under_its_own_pose(tmp_path):
         got = cv2.imread(str(images / f"frame_{exported:06d}.png"))
         want = cv2.imread(str(seq / "rgb" / f"{source:06d}.png"))
         assert np.array_equal(got, want), (exported, source)
+
+
+def test_compare_checks_every_run_folder_before_the_first_run(seq, done, tmp_path, capsys):
+    out = tmp_path / "cmp"
+    out.mkdir()
+    shutil.copytree(done, out / "rrto")  # the second variant's folder holds a finished run
+    before = _snapshot(out)
+    assert main(["compare", str(seq), "--variants", "photometric,rrto", "--out", str(out), *FAST]) == 2
+    assert f"{out / 'rrto'}: holds a complete run" in _error_line(capsys)
+    assert _snapshot(out) == before and not (out / "photometric").exists()
+    (out / "notes.txt").write_text("mine\n")
+    assert main(["compare", str(seq), "--variants", "photometric", "--out", str(out), *FAST, "--overwrite"]) == 2
+    assert "not a comparison's (notes.txt)" in _error_line(capsys)

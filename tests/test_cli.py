@@ -93,9 +93,9 @@ def test_a_bad_reference_pose_late_in_the_sequence_stops_the_run_before_it_start
 
 
 def test_raw_depth_switches_7_scenes_to_the_depth_camera(seven_scenes, tmp_path, capsys):
-    from rrto_slam.run_folder import reopen_source, source_spec
     from rrto_slam.data import open_source
     from rrto_slam.file_interface import write_tum_trajectory
+    from rrto_slam.run_folder import reopen_source, source_spec
 
     assert main(["info", str(seven_scenes), "--resolution", "160x120"]) == 0
     reg = json.loads(capsys.readouterr().out)

@@ -100,7 +100,8 @@ def test_colour_only_tracking_flags_the_noise_frame(faulty_sequence):
     assert res.rows[2]["c"] > res.rows[3]["c"] or res.rows[3]["failed"]
 
 
-def test_depth_of_another_size_names_the_file_and_frame(tmp_path):
+def test_depth_of_another_size_names_the_file_and_frame(tmp_path, capsys):
+    """Found from the file headers before the run starts (nothing is written), naming the depth file."""
     data = tmp_path / "seq"
     write_sequence(data, frames=3, width=80, height=60, seed=1, video=False)
     bad = sorted((data / "depth").iterdir())[1]
@@ -110,7 +111,6 @@ def test_depth_of_another_size_names_the_file_and_frame(tmp_path):
 
     out = tmp_path / "run"
     code = main(["track", str(data), "--out", str(out), "--config", "fast", "--no-progress"])
-    assert code == 1
-    meta = json.loads((out / "run.json").read_text())
-    assert meta["status"] == "failed" and meta["frames_tracked"] == 1
-    assert "at source frame 1" in meta["error"] and "depth is 40x30 but colour is 80x60" in meta["error"]
+    assert code == 2
+    assert f"{bad}: depth is 40x30 but colour is 80x60" in capsys.readouterr().err
+    assert not out.exists()

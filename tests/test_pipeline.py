@@ -99,7 +99,7 @@ def test_export_of_a_non_run_folder(tmp_path):
 
 
 @pytest.mark.parametrize("depth, message", [("sensor", "--depth sensor, but the input has no depth"),
-                                            ("lidar", "unknown depth source 'lidar'")])
+                                            ("lidar", "depth: 'lidar' is not a depth source")])
 def test_a_depth_source_a_plain_video_cannot_have_names_the_sources(synth_smooth, tmp_path, depth, message):
     """A plain video tracks with geometric depth by default (tests/test_geometric_depth.py); asking for sensor
     depth, or for a source that does not exist, is one line naming the ones there are."""
@@ -126,15 +126,16 @@ def test_unwritable_out_is_a_clear_error(synth_smooth, tmp_path):
 
 
 def test_a_frame_that_cannot_be_processed_keeps_what_was_tracked(tmp_path):
-    import cv2
 
     from rrto_slam.errors import RrtoError
     from rrto_slam.synthetic import write_sequence
 
     seq = tmp_path / "seq"
     write_sequence(seq, frames=4, width=40, height=30, seed=1, video=False)
-    cv2.imwrite(str(seq / "depth" / "000002.png"), np.zeros((30, 40), np.uint16))  # no valid depth at all
-    with pytest.raises(RrtoError, match="after 2 of 4 frames .*source frame 2"):
+    png = bytearray((seq / "rgb" / "000002.png").read_bytes())  # header and last chunk intact, pixels corrupt
+    png[60:-20] = bytes(len(png) - 80)
+    (seq / "rgb" / "000002.png").write_bytes(bytes(png))
+    with pytest.raises(RrtoError, match="after 2 of 4 frames .*source frame 2.*000002.png: not a readable image"):
         track_sequence(open_source(seq), load_config("fast"), tmp_path / "run", progress=False)
     meta = json.loads((tmp_path / "run" / "run.json").read_text())
     assert meta["status"] == "failed" and meta["frames_tracked"] == 2

@@ -238,9 +238,8 @@ class FrameSource:
                 f"{self._frame_name(i)}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence's first is {w0}x{h0}"
             )
         if depth is not None and depth.shape != rgb.shape[:2]:
-            raise InputError(
-                f"{self._frame_name(i)}: depth is {depth.shape[1]}x{depth.shape[0]} but colour is {w0}x{h0}"
-            )
+            where = self._depth_file(i) or self._frame_name(i)
+            raise InputError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]} but colour is {w0}x{h0}")
         w, h = self.resolution
         if (w, h) != (w0, h0):
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
