@@ -1,12 +1,14 @@
 """Checkpoints of a running track, and resuming from them.
 
-A checkpoint (``RUN/checkpoint.pt``) holds the whole tracker: committed poses, tracked transitions and their
-confidences, the recent frames of the window, the latest local model, the global model with its Adam state and
-random generators, the smoother (as the calls that built it, replayed on load) and the process-wide torch / NumPy
-random states, plus where in the source the loop stands and how to reopen the source. It is written to a temporary
-file and renamed over the previous one, so a run killed at any moment (SIGKILL included) leaves either the old or
-the new checkpoint, never a torn one. Tracking is deterministic on the CPU, so a resumed run ends with the same
-trajectory as an uninterrupted one.
+A checkpoint (``RUN/checkpoint.pt``) holds the tracker's state (:meth:`rrto_slam.pipeline.Tracker.state`): one
+record per committed frame (poses, transitions and confidences, images, the recent frames' depth), the latest local
+model, the global model with its Adam state and random generators, the smoother (as the calls that built it,
+replayed on load), the monocular depth source, the config, and the process-wide torch / NumPy random states, plus
+where in the source the loop stands and how to reopen the source. Its format number is checked on load: a
+checkpoint of another layout is refused with one line, never half-read. It is written to a temporary file and
+renamed over the previous one, so a run killed at any moment (SIGKILL included) leaves either the old or the new
+checkpoint, never a torn one. Tracking is deterministic on the CPU, so a resumed run ends with the same trajectory
+as an uninterrupted one.
 
 A checkpoint is a pickle: load only checkpoints you wrote yourself.
 """
@@ -25,7 +27,7 @@ from rrto_slam.file_interface import atomic_write
 from rrto_slam.run_folder import CHECKPOINT, source_spec
 
 CHECKPOINT_NAME = CHECKPOINT
-FORMAT = 1
+FORMAT = 2  # 2: frame records and the models (1: a pickled Tracker)
 
 
 @dataclass
@@ -45,7 +47,8 @@ def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
     """Write the checkpoint atomically (temporary file, fsync, rename). Returns its path."""
     path = checkpoint_path(run_dir)
     state = {"format": FORMAT, "version": __version__, "source": source_spec(source), "loop": loop,
-             "tracker": tracker, "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
+             "config": tracker.cfg, "depth": tracker.depth, "tracker": tracker.state(),
+             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
     with atomic_write(path, "wb") as f:
         torch.save(state, f)
     return path
@@ -62,8 +65,11 @@ def load_checkpoint(run_dir: Path) -> dict:
         state = torch.load(path, weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is the same problem for the user
         raise InputError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise InputError(f"{path}: not an rrto-slam checkpoint of format {FORMAT}")
+    if not isinstance(state, dict) or "format" not in state:
+        raise InputError(f"{path}: not an rrto-slam checkpoint")
+    if state["format"] != FORMAT:
+        raise InputError(f"{path}: a checkpoint of format {state['format']} (an earlier rrto-slam); this version "
+                         f"resumes format {FORMAT} only: track the input again")
     if state.get("version") != __version__:
         raise InputError(f"{path}: written by rrto-slam {state.get('version')}, this is {__version__}; "
                          "resume with that version or track again")

@@ -17,7 +17,6 @@ import logging
 import platform
 import resource
 import time
-from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +47,7 @@ from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, writ
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
+from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
 from rrto_slam.tracking import TrackResult, build_local_model, track_pose
@@ -56,11 +56,6 @@ from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
-
-FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
-                 "turned_start_deg", "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds",
-                 "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
-                 "gaussians", "inserted", "ms"]
 
 
 @dataclass
@@ -152,7 +147,7 @@ def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
     except BaseException:
         folder.release()
         raise
-    tracker: Tracker = state["tracker"]
+    tracker = Tracker.restore(source.intrinsics, state["config"], len(source), state["depth"], state["tracker"])
     restore_random_state(state)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
              source.describe())
@@ -177,7 +172,7 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
         complete = status == "complete"
     finally:
         if folder is not None:
-            folder.finish(len(tracker.poses), complete)
+            folder.finish(len(tracker.records), complete)
     n = len(result.timestamps)
     if isinstance(stop, DiskFullError):
         kept = "; its last checkpoint is kept: free space, then `rrto-slam track --resume RUN`" \
@@ -216,14 +211,13 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 continue
             current = source.source_index(position)  # set before loading: a frame that fails to load is named
             frame = ahead.pop(position) if position in ahead else source[position]
-            tracker.positions.append(position)
-            row = tracker.step(frame, lambda n, p=position: lookahead(p, n))
+            rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
             bar.update(1)
-            postfix = {"frame": frame.index, "ms": f"{row['ms']:.0f}", "loss": f"{row['tracking_loss']:.4f}"}
-            if row.get("c") not in (None, ""):
-                postfix["c"] = f"{row['c']:.2f}"
+            postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
+            if rec.c is not None:
+                postfix["c"] = f"{rec.c:.2f}"
             bar.set_postfix(**postfix)
-            if every and len(tracker.poses) % every == 0 and position + 1 < len(source):
+            if every and len(tracker.records) % every == 0 and position + 1 < len(source):
                 state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
                 save_checkpoint(folder.path, tracker, state, source)
     except (RrtoError, ValueError, RuntimeError) as exc:
@@ -243,7 +237,7 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
     n = len(result.timestamps)
     views = None
     if held and status == "complete" and tracker.gmap is not None:
-        tracked = dict(zip(tracker.positions, tracker.poses))
+        tracked = {r.position: r.pose for r in tracker.records}
         views = evaluate_views(tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in held],
                                tracked, cfg, folder.path if folder is not None else None, tracker.gmap.extent)
     result.summary = {
@@ -252,7 +246,7 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
         "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
         "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
-        "transitions": tracker.counts(), "held_out": len(held), "depth": tracker.depth,
+        "transitions": tracker.transition_counts(), "held_out": len(held), "depth": tracker.depth,
     }
     if getattr(tracker.reference, "init_pair", None) is not None:
         result.summary["initial_pair"] = tracker.reference.init_pair
@@ -265,103 +259,133 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
 class Tracker:
     """The per-frame state machine of DESIGN section 1; :meth:`step` processes one frame.
 
-    State: committed world-to-camera poses, the tracked transitions ``Delta_hat_{k-1->k}`` and their confidences,
-    the last |W| frames (for the window), the local model of the latest frame, the global model and the smoother.
+    State: one :class:`~rrto_slam.records.FrameRecord` per tracked frame (poses, transitions, confidences, images,
+    what happened to the frame), the local model of the latest frame, the global model and the smoother. The
+    tracker is the only writer of poses; the map reads them from the records.
     """
 
-    def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor"):
+    STATE_KEYS = ("records", "gmap", "local", "smoother", "reference", "timings", "counts")
+
+    def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
+                 solver=None):
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
         self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
-        self.reference = make_reference(depth, camera, cfg)  # monocular reference depth; None with a sensor
-        self.backend = cfg.backend
         self.n_frames = n_frames
+        self.backend = cfg.backend
+        self.solve = solver or track_pose  # the relative pose solver: the seam tests inject failures through
+        self.reference = make_reference(depth, camera, cfg)  # monocular reference depth; None with a sensor
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
-        self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
-                        "window": 0.0, "graph": 0.0}
-        self.positions: list[int] = []  # position of each tracked frame in the source (held-out views skipped)
-        self.timestamps: list[float] = []
-        self.poses: list[Tensor] = []  # world-to-camera, float64, as committed and refined
-        self.deltas: list[Tensor | None] = []  # tracked Delta_hat_{k-1->k}
-        self.confidences: list[float | None] = []
-        self.gt: list[np.ndarray | None] = []
-        self.rows: list[dict] = []
-        self.frames: deque = deque(maxlen=max(cfg.window.size, 2))  # (rgb, depth) of the latest frames
+        self.records: list[FrameRecord] = []
         self.local = None
         self.smoother = None
         if self.variant.graph:
             g = cfg.graph
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
             self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
-        self._counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
-                        "window_refinements": 0, "retries": 0, "failures": 0, "turned_starts": 0}
+        self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
+                        "window": 0.0, "graph": 0.0}
+        self.counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
+                       "window_refinements": 0, "retries": 0, "failures": 0, "turned_starts": 0}
+
+    # -- checkpoints ----------------------------------------------------------------------------------------------
+    def state(self) -> dict:
+        """What a checkpoint stores: the records, the models, the smoother and the bookkeeping."""
+        return {key: getattr(self, key) for key in self.STATE_KEYS}
+
+    @classmethod
+    def restore(cls, camera: Intrinsics, cfg: Config, n_frames: int | None, depth: str, state: dict) -> Tracker:
+        tracker = cls.__new__(cls)
+        tracker.cam, tracker.cfg, tracker.variant = camera, cfg, get_variant(cfg.variant)
+        tracker.depth, tracker.n_frames, tracker.backend, tracker.solve = depth, n_frames, cfg.backend, track_pose
+        for key in cls.STATE_KEYS:
+            setattr(tracker, key, state[key])
+        return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
-    def step(self, frame, lookahead=None) -> dict:
-        """Track, commit and map one frame. ``lookahead(n)``: the next n (position, rgb) pairs of the sequence,
-        which the monocular initialisation pairs frame 0 with."""
+    @property
+    def poses(self) -> list[Tensor]:
+        return [r.pose for r in self.records]
+
+    def step(self, frame, position: int | None = None, lookahead=None) -> FrameRecord:
+        """Track, commit and map one frame (``position``: its place in the source). ``lookahead(n)``: the next n
+        (position, rgb) pairs of the sequence, which the monocular initialisation pairs frame 0 with."""
         t0 = time.perf_counter()
-        k = len(self.poses)
+        k = len(self.records)
         rgb = torch.from_numpy(frame.rgb)
+        depth = self._sensor_depth(frame)
+        rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
+                          torch.eye(4, dtype=torch.float64), torch.eye(4), rgb, depth, gt_c2w=frame.pose_c2w)
+        init = None
+        if k == 0:
+            rec.update(tracking_loss=0.0, iterations=0, converged=True)
+        else:
+            init, rec.gate = self._warm_start()
+            with self._timed("tracking"):
+                res, retried, failed = self._track_checked(rgb, depth, init)
+            rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
+                       iterations=res.iters, converged=res.converged, retried=retried, failed=failed,
+                       turned_start_deg=res.turned_deg)
+            self.counts["turned_starts"] += res.turned_deg > 0
+        prev = self.records[-1] if self.records else None
+        lift_depth = self._lift_depth(frame, rec, lookahead)
+        need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
+        if need_local:  # the last frame's local model is only needed for its backward tracking
+            self._build_local(rgb, lift_depth, rec)
+        if k > 0 and rec.failed:
+            rec.update(confidence=0.0, c=0.0)  # unreliable: no between factor, no warm start, no window weight
+        elif k > 0 and self.variant.needs_confidence:
+            rec.confidence = self._confidence(rec.delta, init, prev, rec)
+        rec.map_pose = rec.pose.float()
+        self._commit(rec, lift_depth, need_local)
+        if self.smoother is not None:
+            self._add_to_graph(rec)
+        if k > 0 and self.variant.window and self.gmap is not None:
+            self._refine(rec)
+        rec.update(gaussians=len(self.gmap) if self.gmap is not None else 0, ms=(time.perf_counter() - t0) * 1000)
+        return rec
+
+    def _sensor_depth(self, frame) -> Tensor | None:
+        """The frame's sensor depth for tracking; None on monocular input, and for a depth frame without a single
+        valid pixel (then tracked on colour alone)."""
         sensor = frame.depth if self.depth == "sensor" else None
         if sensor is not None and not valid_mask(sensor).any():
             log.warning("%s: the depth frame has no valid pixel; frame %d is tracked on colour alone",
                         frame.depth_name or frame.name, frame.index)
             sensor = None
-        depth = torch.from_numpy(sensor) if sensor is not None else None
-        row: dict = {"index": frame.index, "timestamp": frame.timestamp}
-        delta = conf = None
-        if k == 0:
-            pose = torch.eye(4, dtype=torch.float64)
-            row.update(tracking_loss=0.0, iterations=0, converged=True)
-        else:
-            init, gate = self._warm_start()
-            row["gate"] = gate
-            with self._timed("tracking"):
-                res, retried, failed = self._track_checked(rgb, depth, init)
-            delta = res.delta
-            pose = delta @ self.poses[-1]
-            row.update(tracking_loss=res.loss, iterations=res.iters, converged=res.converged, retried=retried,
-                       failed=failed, turned_start_deg=res.turned_deg)
-            self._counts["turned_starts"] += res.turned_deg > 0
-        prev_frame = self.frames[-1] if self.frames else None
+        return torch.from_numpy(sensor) if sensor is not None else None
+
+    def _lift_depth(self, frame, rec: FrameRecord, lookahead) -> np.ndarray:
+        """The depth frame k's local model and map insertion lift from."""
         if self.reference is not None:
-            lift_depth = self._reference_depth(frame.rgb, pose, lookahead, row)
-        else:
-            lift_depth = sensor if sensor is not None else self._map_depth(pose, frame)
-        need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
-        if need_local:  # the last frame's local model is only needed for its backward tracking
-            with self._timed("local_model"):
-                measured = valid_mask(lift_depth)
-                filled = torch.from_numpy(fill_invalid(lift_depth, measured))
-                self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
-                                               torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only
-                                               else None)
-            row.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
-        if k > 0 and row["failed"]:
-            conf = 0.0  # unreliable: no between factor, no warm start from it, no weight in the window
-            row["c"] = 0.0
-        elif k > 0 and self.variant.needs_confidence:
-            conf = self._confidence(delta, init, prev_frame, row)
+            return self._reference_depth(frame.rgb, rec, lookahead)
+        return rec.depth.numpy() if rec.depth is not None else self._map_depth(rec.pose, frame)
+
+    def _build_local(self, rgb: Tensor, lift_depth: np.ndarray, rec: FrameRecord) -> None:
+        with self._timed("local_model"):
+            measured = valid_mask(lift_depth)
+            filled = torch.from_numpy(fill_invalid(lift_depth, measured))
+            self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
+                                           torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only
+                                           else None)
+        rec.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
+
+    def _commit(self, rec: FrameRecord, lift_depth: np.ndarray, need_local: bool) -> None:
+        """DESIGN step 5: append the record (older frames' depth is dropped: the window no longer reaches them) and
+        grow the global model from the frame."""
+        self.records.append(rec)
+        keep = max(self.cfg.window.size, 2)
+        if len(self.records) > keep:
+            self.records[-keep - 1].depth = None
         with self._timed("mapping"):
-            inserted = 0
+            rec.inserted = 0
             if self.gmap is not None:
                 local = self.local.cloud if need_local else None  # frame k's own fitted local model
-                inserted = self.gmap.add_frame(rgb, torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0))
-                                               .float(), pose.float(), local)
-        self.timestamps.append(frame.timestamp)
-        self.poses.append(pose)
-        self.deltas.append(delta)
-        self.confidences.append(conf)
-        self.gt.append(frame.pose_c2w)
-        self.frames.append((rgb, depth))
-        if self.smoother is not None:
-            self._add_to_graph(k, delta, conf, pose, row)
-        if k > 0 and self.variant.window and self.gmap is not None:
-            self._refine(row)
-        row.update(gaussians=len(self.gmap) if self.gmap is not None else 0, inserted=inserted,
-                   ms=(time.perf_counter() - t0) * 1000)
-        self.rows.append(row)
-        return row
+                depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float()
+                rec.inserted = self.gmap.add_frame(self._map_frames(), depth, local)
+
+    def _map_frames(self) -> list[tuple[Tensor, Tensor]]:
+        """What the global map replays: each committed frame's image at the pose the map holds it at."""
+        return [(r.rgb, r.map_pose) for r in self.records]
 
     def _map_depth(self, pose: Tensor, frame) -> np.ndarray:
         """Depth for the local model of a frame whose sensor depth is empty: the global model's, rendered at the
@@ -376,16 +400,16 @@ class Tracker:
             raise InputError(f"{where}: the depth frame has no valid pixel, and the map does not cover the frame")
         return depth
 
-    def _reference_depth(self, rgb: np.ndarray, pose: Tensor, lookahead, row: dict) -> np.ndarray:
+    def _reference_depth(self, rgb: np.ndarray, rec: FrameRecord, lookahead) -> np.ndarray:
         """Monocular input: the depth frame k's local model and map insertion use (:mod:`rrto_slam.depth.monocular`)."""
         render = None
         if self.gmap is not None and self.gmap.cloud is not None:
             render = lambda p: self.gmap.render_depth(p.float())  # noqa: E731
-        history = list(zip([f[0] for f in self.frames], self.poses[len(self.poses) - len(self.frames):]))
+        history = [(r.rgb, r.pose) for r in self.records[-max(self.cfg.window.size, 2):]]
         scene = self.local.median_depth if self.local is not None else 1.0
         with self._timed("depth"):
-            out, info = self.reference(rgb, pose, history, render, scene, lookahead)
-        row.update(info)
+            out, info = self.reference(rgb, rec.pose, history, render, scene, lookahead)
+        rec.update(**info)
         return out
 
     def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor):
@@ -396,17 +420,17 @@ class Tracker:
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
         model, depth_scale, splats = self.local.cloud, self.local.median_depth, self.local.measured
-        res = track_pose(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale, splats)
+        res = self.solve(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale, splats)
         if self._plausible(res, model, rgb, init, depth_scale):
             return res, False, False
-        self._counts["retries"] += 1
+        self.counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
-        res = track_pose(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
+        res = self.solve(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
         if self._plausible(res, model, rgb, eye, depth_scale):
             return res, True, False
-        self._counts["failures"] += 1
+        self.counts["failures"] += 1
         return TrackResult(eye, float("nan"), res.iters, False), True, True
 
     def _plausible(self, res, model, rgb: Tensor, init: Tensor, depth_scale: float) -> bool:
@@ -423,72 +447,78 @@ class Tracker:
 
     def _warm_start(self) -> tuple[Tensor, str]:
         """DESIGN step 4: the previous transition when the variant uses a prior (and, gated, it was reliable)."""
-        prev = self.deltas[-1] if self.deltas else None
-        if not self.variant.motion_prior or prev is None:
+        prev = self.records[-1] if self.records else None
+        if not self.variant.motion_prior or prev is None or prev.delta is None:
             return torch.eye(4, dtype=torch.float64), "identity"
-        init, used = motion_prior(prev.numpy(), self.confidences[-1], self.cfg.reliability.tau_c,
+        init, used = motion_prior(prev.delta.numpy(), prev.confidence, self.cfg.reliability.tau_c,
                                   gated=self.variant.gate)
-        self._counts["warm_started" if used else "fell_back"] += 1
+        self.counts["warm_started" if used else "fell_back"] += 1
         return torch.from_numpy(init), "prior" if used else "fallback"
 
-    def _confidence(self, delta: Tensor, init: Tensor, prev_frame, row: dict) -> float:
+    def _confidence(self, delta: Tensor, init: Tensor, prev: FrameRecord, rec: FrameRecord) -> float:
         """DESIGN step 3: track frame k-1 against frame k's own local model, independently of the forward solve:
         from identity (``reliability.backward_init``; or the inverse of the forward solve's start), never from the
         forward result."""
-        prev_rgb, prev_depth = prev_frame
         rel = self.cfg.reliability
         start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
         with self._timed("backward_tracking"):
-            back = track_pose(self.local.cloud, self.cam, prev_rgb, prev_depth, start, self.cfg.tracking,
+            back = self.solve(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
                               self.backend, self.local.median_depth, self.local.measured)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
-        row.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
+        rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
         return c
 
-    def _add_to_graph(self, k: int, delta, conf, pose: Tensor, row: dict) -> None:
+    def _add_to_graph(self, rec: FrameRecord) -> None:
+        k = len(self.records) - 1
         with self._timed("graph"):
             if k == 0:
-                self.smoother.add_first(0, pose.numpy())
+                self.smoother.add_first(0, rec.pose.numpy())
                 return
-            confident = self.smoother.add_transition(k - 1, k, delta.numpy(), conf, pose.numpy())
-            row["factor"] = "between" if confident else "weak"
-            self._counts["between_factors" if confident else "weak_factors"] += 1
+            confident = self.smoother.add_transition(k - 1, k, rec.delta.numpy(), rec.confidence, rec.pose.numpy())
+            rec.factor = "between" if confident else "weak"
+            self.counts["between_factors" if confident else "weak_factors"] += 1
 
-    def _refine(self, row: dict) -> None:
+    def _window_weights(self, window: list[FrameRecord]) -> list[float] | None:
+        """Each transition's weight in L_cons: c_k, 1 (uniform; 0 where tracking failed), or None (no L_cons)."""
+        if self.variant.consistency == "uniform":
+            return [0.0 if r.failed else 1.0 for r in window[1:]]
+        if self.variant.consistency == "confidence":
+            return [float(r.confidence) for r in window[1:]]
+        return None
+
+    def _refine(self, rec: FrameRecord) -> None:
         """DESIGN step 6 over the last |W| poses: photometric refinement, alternating with the factor solve."""
-        k = len(self.poses) - 1
+        k = len(self.records) - 1
         s = max(0, k - self.cfg.window.size + 1)
-        frames = list(self.frames)[-(k - s + 1):]
-        weights = None
-        if self.variant.consistency == "uniform":  # c = 1, except for transitions whose tracking failed
-            weights = [0.0 if r.get("failed") else 1.0 for r in self.rows[s + 1:]] + [0.0 if row.get("failed")
-                                                                                      else 1.0]
-        elif self.variant.consistency == "confidence":
-            weights = [float(c) for c in self.confidences[s + 1:]]
+        window = self.records[s:]
+        weights = self._window_weights(window)
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1
         iters = 0
         cloud = self.gmap.geometry_before(s) if self.cfg.window.older_geometry else self.gmap.cloud
         for _ in range(rounds):
             with self._timed("window"):
-                res = refine_window(cloud, self.cam, [f[0] for f in frames], [f[1] for f in frames],
-                                    self.poses[s:], self.deltas[s + 1:], weights, self.cfg.window,
-                                    self.cfg.tracking, self.backend, self.local.median_depth,
+                res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],
+                                    [r.pose for r in window], [r.delta for r in window[1:]], weights,
+                                    self.cfg.window, self.cfg.tracking, self.backend, self.local.median_depth,
                                     self.cfg.reliability.eps)
             iters += res.iters
-            self.poses[s + 1:] = res.poses[1:]
+            for r, p in zip(window[1:], res.poses[1:]):
+                r.pose = p
             if self.smoother is not None:
                 with self._timed("graph"):
                     self.smoother.set_window(s, {s + j: p.numpy() for j, p in enumerate(res.poses)},
                                              self.cfg.graph.refine_sigmas)
                     for i, p in self.smoother.solve().items():
                         if s <= i <= k:
-                            self.poses[i] = torch.from_numpy(p)
+                            self.records[i].pose = torch.from_numpy(p)
         if self.cfg.mapping.follow_refined:
-            for i in range(s + 1, k + 1):
-                self.gmap.move_frame(i, self.poses[i].float())
-        self._counts["window_refinements"] += 1
-        row.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
+            for i, r in enumerate(window[1:], start=s + 1):
+                moved = r.pose.float()
+                self.gmap.move_frame(i, r.map_pose, moved)
+                r.map_pose = moved
+        self.counts["window_refinements"] += 1
+        rec.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
 
     # -- bookkeeping ----------------------------------------------------------------------------------------------
     @contextmanager
@@ -499,18 +529,20 @@ class Tracker:
         finally:
             self.timings[stage] += time.perf_counter() - t
 
-    def counts(self) -> dict:
-        out = dict(self._counts)
+    def transition_counts(self) -> dict:
+        out = dict(self.counts)
         if self.smoother is not None:
             out["weak_factors"] = self.smoother.weak_factors
             out["between_factors"] = self.smoother.between_factors
         return out
 
     def result(self) -> RunResult:
-        poses_c2w = np.stack([invert(p).numpy() for p in self.poses]) if self.poses else np.zeros((0, 4, 4))
-        deltas = [d.numpy() if d is not None else None for d in self.deltas]
-        return RunResult(np.array(self.timestamps), poses_c2w, list(self.gt), list(self.rows), deltas=deltas,
-                         confidences=list(self.confidences))
+        recs = self.records
+        poses_c2w = np.stack([invert(r.pose).numpy() for r in recs]) if recs else np.zeros((0, 4, 4))
+        return RunResult(np.array([r.timestamp for r in recs]), poses_c2w, [r.gt_c2w for r in recs],
+                         [r.to_row() for r in recs], deltas=[r.delta.numpy() if r.delta is not None else None
+                                                             for r in recs],
+                         confidences=[r.confidence for r in recs])
 
 
 def evaluate_against_reference(result: RunResult) -> dict:

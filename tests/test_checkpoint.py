@@ -138,8 +138,10 @@ def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
     restore_random_state(state)
     np.testing.assert_array_equal(torch.rand(3).numpy(), expect_t.numpy())
     np.testing.assert_array_equal(np.random.rand(3), expect_n)
-    clone = state["tracker"]
-    assert len(clone.poses) == 1 and len(clone.gmap) == len(tracker.gmap)
+    assert state["format"] == 2 and set(state["tracker"]) == set(Tracker.STATE_KEYS)  # records and models only
+    clone = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
+    assert len(clone.records) == 1 and len(clone.gmap) == len(tracker.gmap)
+    assert torch.equal(clone.records[0].pose, tracker.records[0].pose)
     for name in ("means", "quats", "log_scales", "opacity_logits", "colors"):
         assert torch.equal(getattr(clone.gmap.cloud, name), getattr(tracker.gmap.cloud, name))
     # the optimiser still drives the restored parameters (not copies of them) and kept its moments
@@ -155,6 +157,10 @@ def test_resume_errors_are_one_line(small_sequence, tmp_path):
     res = subprocess.run(CLI + ["track", str(small_sequence), "--resume", str(tmp_path)], capture_output=True,
                          text=True)
     assert res.returncode == 2 and "give it alone" in res.stderr
+    torch.save({"format": 1, "tracker": None}, tmp_path / "checkpoint.pt")  # the layout before frame records
+    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
+    assert res.returncode == 2 and "a checkpoint of format 1 (an earlier rrto-slam)" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
     assert res.returncode == 2 and "cannot read the checkpoint" in res.stderr

@@ -17,12 +17,24 @@ def _frames(synth, n):
     return src.intrinsics, out
 
 
+class _Committed:
+    """The caller's side of the map: the committed frames' (rgb, world_to_camera), as the tracker's records are."""
+
+    def __init__(self, gmap):
+        self.gmap, self.frames = gmap, []
+
+    def add(self, rgb, depth, w2c):
+        self.frames.append((rgb, w2c))
+        return self.gmap.add_frame(self.frames, depth)
+
+
 def test_first_frame_lifts_every_valid_pixel_and_later_frames_only_new_ones(synth_smooth):
     cam, frames = _frames(synth_smooth, 12)
     gmap = GlobalMap(cam, MappingConfig(replay_iters=0))
-    n0 = gmap.add_frame(*frames[0])
+    committed = _Committed(gmap)
+    n0 = committed.add(*frames[0])
     assert n0 == cam.width * cam.height and len(gmap) == n0
-    n1 = gmap.add_frame(*frames[11])  # some 30 cm on: new surfaces at the borders
+    n1 = committed.add(*frames[11])  # some 30 cm on: new surfaces at the borders
     assert 0 < n1 < 0.5 * n0  # most of it is already explained by frame 0's Gaussians
     assert len(gmap) == n0 + n1
 
@@ -30,23 +42,24 @@ def test_first_frame_lifts_every_valid_pixel_and_later_frames_only_new_ones(synt
 def test_replay_training_improves_the_map_with_poses_frozen(synth_smooth):
     cam, frames = _frames(synth_smooth, 3)
     gmap = GlobalMap(cam, MappingConfig(replay_iters=0, densify_every=0))
+    committed = _Committed(gmap)
     for fr in frames:
-        gmap.add_frame(*fr)
+        committed.add(*fr)
+    poses = [w2c.clone() for _, w2c in committed.frames]
     rgb, _, w2c = frames[1]
     with torch.no_grad():
         before = psnr(render(gmap.cloud, cam, w2c).rgb, rgb)
-    gmap.replay(40)
+    gmap.replay(40, committed.frames)
     with torch.no_grad():
         after = psnr(render(gmap.cloud, cam, w2c).rgb, rgb)
     assert after > before + 1.0
-    assert all(torch.equal(f[2], g[1]) for f, g in zip(frames, gmap.frames))  # poses untouched
+    assert all(torch.equal(p, f[1]) for p, f in zip(poses, committed.frames))  # poses untouched (copies taken)
 
 
 def test_replay_sampling_prefers_recent_frames(synth_smooth):
     cam, frames = _frames(synth_smooth, 1)
     gmap = GlobalMap(cam, MappingConfig(), seed=0)
-    gmap.frames = [frames[0][:1] * 2] * 10
-    draws = np.array([gmap._sample_frame() for _ in range(2000)])
+    draws = np.array([gmap._sample_frame(10) for _ in range(2000)])
     assert abs((draws >= 5).mean() - 0.7) < 0.05
 
 
@@ -54,20 +67,20 @@ def test_densify_and_prune_keep_the_optimiser_consistent(synth_smooth):
     cam, frames = _frames(synth_smooth, 2)
     cfg = MappingConfig(replay_iters=0, densify_every=5, densify_grad=0.0, prune_opacity=0.5)
     gmap = GlobalMap(cam, cfg)
+    committed = _Committed(gmap)
     for fr in frames:
-        gmap.add_frame(*fr)
+        committed.add(*fr)
     with torch.no_grad():
         gmap.cloud.opacity_logits[:100] = -5.0  # faint: pruned
     n_before = len(gmap)
-    gmap.replay(5)
+    gmap.replay(5, committed.frames)
     assert len(gmap) != n_before
     for group in gmap.opt.param_groups:
         p = group["params"][0]
         assert p.shape[0] == len(gmap)
-        st = gmap.opt.state.get(p)
-        if st:
-            assert st["exp_avg"].shape == p.shape
-    gmap.replay(2)  # still trains after the change of size
+        st = gmap.opt.state[p]  # every parameter has been stepped: its moments must follow the new size
+        assert st["exp_avg"].shape == p.shape and st["exp_avg_sq"].shape == p.shape
+    gmap.replay(2, committed.frames)  # still trains after the change of size
 
 
 def test_local_gaussians_moved_to_the_world_render_the_same_image():
@@ -92,32 +105,33 @@ def test_each_gaussian_remembers_the_frame_that_inserted_it_through_densificatio
     cam, frames = _frames(synth_smooth, 12)
     cfg = MappingConfig(replay_iters=0, densify_every=3, densify_grad=0.0)
     gmap = GlobalMap(cam, cfg)
-    n0 = gmap.add_frame(*frames[0])
-    n1 = gmap.add_frame(*frames[11])
+    committed = _Committed(gmap)
+    n0 = committed.add(*frames[0])
+    n1 = committed.add(*frames[11])
     assert gmap.born.tolist() == [0] * n0 + [1] * n1
     older = gmap.geometry_before(0)
     assert len(older) == n0 and torch.equal(older.means, gmap.cloud.means[:n0])
-    gmap.replay(3)  # clones / splits inherit their source's frame
+    gmap.replay(3, committed.frames)  # clones / splits inherit their source's frame
     assert len(gmap.born) == len(gmap) > n0 + n1
     assert set(gmap.born.tolist()) == {0, 1}
     assert len(gmap.geometry_before(1)) == len(gmap)
 
 
-def test_moving_a_frame_moves_its_replay_pose_and_its_own_gaussians_only(synth_smooth):
+def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
     from rrto_slam.geometry import se3_exp
 
     cam, frames = _frames(synth_smooth, 12)
     gmap = GlobalMap(cam, MappingConfig(replay_iters=0, densify_every=0))
-    gmap.add_frame(*frames[0])
-    gmap.add_frame(*frames[11])
+    committed = _Committed(gmap)
+    committed.add(*frames[0])
+    committed.add(*frames[11])
     rgb, _, w2c = frames[11]
     mine = gmap.born == 1
     with torch.no_grad():
         before = render(gmap.cloud.select(mine), cam, w2c).rgb
     others = gmap.cloud.means[~mine].detach().clone()
     moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
-    gmap.move_frame(1, moved)
-    assert torch.equal(gmap.frames[1][1], moved)
+    gmap.move_frame(1, w2c, moved)
     assert torch.equal(gmap.cloud.means[~mine], others)
     with torch.no_grad():  # frame 1's Gaussians look the same from its new pose as they did from the old one
         after = render(gmap.cloud.select(mine), cam, moved).rgb

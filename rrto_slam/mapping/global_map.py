@@ -7,6 +7,7 @@ faint ones are pruned.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -100,7 +101,6 @@ class GlobalMap:
         self.camera, self.cfg, self.backend = camera, cfg, backend
         self.cloud: GaussianCloud | None = None
         self.born = torch.zeros(0, dtype=torch.long)  # per Gaussian: the committed frame that inserted it
-        self.frames: list[tuple[Tensor, Tensor]] = []  # (rgb (H, W, 3), world_to_camera (4, 4)) per committed frame
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.opt: torch.optim.Adam | None = None
@@ -112,24 +112,25 @@ class GlobalMap:
         return 0 if self.cloud is None else len(self.cloud)
 
     # -- growth ------------------------------------------------------------------------------------------------
-    def add_frame(self, rgb: Tensor, depth: Tensor | None, world_to_camera: Tensor,
+    def add_frame(self, frames: Sequence[tuple[Tensor, Tensor]], depth: Tensor | None,
                   local: GaussianCloud | None = None) -> int:
-        """Commit a frame: insert Gaussians for what the map does not explain, then replay-train.
+        """Commit the last of ``frames``: insert Gaussians for what the map does not explain, then replay-train.
 
-        Args: ``rgb`` (H, W, 3), ``depth`` (H, W) metres with 0 = invalid (None: nothing is inserted),
-        ``world_to_camera`` (4, 4). ``local``: the frame's fitted local model (one Gaussian per pixel, in camera
-        coordinates); its Gaussians are inserted, moved to the world, instead of fresh unfitted lifts, so the map
-        renders the new frame as sharply as the local model does from the start. Returns the number inserted.
+        Args: ``frames``: ``(rgb (H, W, 3), world_to_camera (4, 4))`` of every committed frame, the new one last (the
+        map keeps no poses of its own: the caller owns them). ``depth`` (H, W) metres with 0 = invalid (None: nothing
+        is inserted). ``local``: the frame's fitted local model (one Gaussian per pixel, in camera coordinates); its
+        Gaussians are inserted, moved to the world, instead of fresh unfitted lifts, so the map renders the new frame
+        as sharply as the local model does from the start. Returns the number inserted.
         """
-        self.frames.append((rgb, world_to_camera.to(rgb.dtype)))
+        rgb, world_to_camera = frames[-1]
         inserted = 0
         if depth is not None:
-            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype), local)
+            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype), local, len(frames) - 1)
         if self.cloud is not None and self.cfg.replay_iters > 0:
-            self.replay(self.cfg.replay_iters)
+            self.replay(self.cfg.replay_iters, frames)
         return inserted
 
-    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor, local: GaussianCloud | None) -> int:
+    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor, local: GaussianCloud | None, frame: int) -> int:
         valid = depth > 0
         if self.cloud is None:
             new_mask = valid
@@ -148,7 +149,7 @@ class GlobalMap:
             new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
         else:
             new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
-        self._append(new, torch.full((n,), len(self.frames) - 1, dtype=torch.long))
+        self._append(new, torch.full((n,), frame, dtype=torch.long))
         return n
 
     def _append(self, new: GaussianCloud, born: Tensor, keep: Tensor | None = None) -> None:
@@ -194,12 +195,9 @@ class GlobalMap:
         refinement aligns frames after ``frame`` to, so no frame is pulled towards its own insertion."""
         return self.cloud.detach().select(self.born <= frame)
 
-    def move_frame(self, frame: int, world_to_camera: Tensor) -> None:
-        """Frame ``frame``'s pose changed (window refinement): its replay pose follows, and the Gaussians it inserted
-        move rigidly with it, so they keep their place in that camera's view."""
-        rgb, old = self.frames[frame]
-        new = world_to_camera.to(old.dtype)
-        self.frames[frame] = (rgb, new)
+    def move_frame(self, frame: int, old: Tensor, new: Tensor) -> None:
+        """Frame ``frame``'s pose changed from world-to-camera ``old`` to ``new`` (window refinement): the Gaussians
+        it inserted move rigidly with it, so they keep their place in that camera's view."""
         sel = self.born == frame
         if not bool(sel.any()):
             return
@@ -210,9 +208,8 @@ class GlobalMap:
             self.cloud.quats[sel] = moved.quats
 
     # -- training -------------------------------------------------------------------------------------------------
-    def _sample_frame(self) -> int:
-        """CF-3DGS's replay: ``recent_fraction`` of draws from the newer half of the frames, the rest older."""
-        n = len(self.frames)
+    def _sample_frame(self, n: int) -> int:
+        """CF-3DGS's replay: ``recent_fraction`` of draws from the newer half of ``n`` frames, the rest older."""
         if n == 1:
             return 0
         half = n // 2
@@ -220,11 +217,12 @@ class GlobalMap:
             return int(self.rng.integers(half, n))
         return int(self.rng.integers(0, half))
 
-    def replay(self, iters: int) -> float:
-        """``iters`` Adam steps on the Gaussians over sampled committed frames (poses frozen). Returns the last loss."""
+    def replay(self, iters: int, frames: Sequence[tuple[Tensor, Tensor]]) -> float:
+        """``iters`` Adam steps on the Gaussians over frames sampled from ``frames`` (``(rgb, world_to_camera)`` of
+        every committed frame; poses frozen). Returns the last loss."""
         loss_value = float("nan")
         for _ in range(iters):
-            rgb, w2c = self.frames[self._sample_frame()]
+            rgb, w2c = frames[self._sample_frame(len(frames))]
             self.opt.zero_grad(set_to_none=True)
             out = render(self.cloud, self.camera, w2c, backend=self.backend)
             if out.splats is not None:

@@ -1,0 +1,85 @@
+"""One record per tracked frame: what the tracker knows of it, and the frames.csv row it becomes.
+
+The tracker (:class:`rrto_slam.pipeline.Tracker`) holds one list of :class:`FrameRecord` and is the only writer of
+poses. The global map reads each frame's image and the pose it holds the frame at (``map_pose``) from the records
+and only moves Gaussians; the fixed-lag smoother keeps its own estimates, which the tracker copies back into
+``pose`` after each solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+Tensor = torch.Tensor
+
+FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
+                 "turned_start_deg", "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds",
+                 "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
+                 "gaussians", "inserted", "ms"]
+"""frames.csv, in column order; a value the frame does not have (frame 0's confidence, ...) is left empty."""
+
+
+@dataclass
+class FrameRecord:
+    """A tracked frame.
+
+    Poses are world-to-camera (4, 4) float64. ``pose`` is the current estimate (committed, then refined by the
+    window and the smoother); ``map_pose`` is where the global map holds the frame: the committed pose, then the
+    refined one each time the map follows a refinement (``mapping.follow_refined``). ``delta`` is the tracked
+    ``Delta_hat_{k-1->k}`` and ``confidence`` its c_k (None where the variant computes none). ``rgb`` (H, W, 3) is
+    kept for the map's replay; ``depth`` (H, W) only while the frame can be in the window.
+    """
+
+    index: int  # the source's own frame number
+    position: int  # position in the source after stride (held-out views count)
+    timestamp: float
+    pose: Tensor
+    map_pose: Tensor
+    rgb: Tensor
+    depth: Tensor | None = None
+    delta: Tensor | None = None
+    confidence: float | None = None
+    gt_c2w: np.ndarray | None = None
+    # forward tracking: loss, iterations, whether it converged, the gate's decision, retry and failure, gaze turn
+    tracking_loss: float | None = None
+    iterations: int | None = None
+    converged: bool | None = None
+    gate: str | None = None  # "identity", "prior", "fallback"
+    retried: bool | None = None
+    failed: bool | None = None
+    turned_start_deg: float | None = None
+    # the backward solve and the cycle behind c_k
+    backward_iters: int | None = None
+    c: float | None = None
+    e_t: float | None = None
+    e_t_norm: float | None = None
+    e_r_deg: float | None = None
+    factor: str | None = None  # "between" or "weak"
+    # window refinement
+    window_rounds: int | None = None
+    window_iters: int | None = None
+    window_loss: float | None = None
+    # the frame's depth (monocular: share from the rendered model / triangulated) and local model
+    depth_model: float | None = None
+    depth_tri: float | None = None
+    local_fit_iters: int | None = None
+    local_psnr: float | None = None
+    gaussians: int | None = None
+    inserted: int | None = None
+    ms: float | None = None
+
+    def to_row(self) -> dict:
+        """The frames.csv columns the frame has values for."""
+        return {c: getattr(self, c) for c in FRAME_COLUMNS if getattr(self, c) is not None}
+
+    def update(self, **values) -> None:
+        for key, value in values.items():
+            if key not in _FIELDS:
+                raise AttributeError(f"FrameRecord has no field {key!r}")
+            setattr(self, key, value)
+
+
+_FIELDS = {f.name for f in fields(FrameRecord)}
