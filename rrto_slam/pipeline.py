@@ -114,7 +114,7 @@ def _package_versions() -> dict:
 
 
 def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None, progress: bool = True,
-                   overwrite: bool = False) -> RunResult:
+                   overwrite: bool = False, **tracker_options) -> RunResult:
     """Run the pipeline over ``source`` and, with ``out_dir``, write the run folder (:mod:`rrto_slam.run_folder`).
 
     The run folder holds trajectory.txt (TUM, camera-to-world), gaussians.ply (3DGS layout), run.json and
@@ -122,14 +122,14 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     checkpoint.pt is renewed every ``cfg.checkpoint_every`` tracked frames (see :func:`resume_run`). A run that
     fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so. Every
     check of the input and the settings, and loading a depth network, come before the folder is touched; a folder
-    holding a run is replaced only with ``overwrite``.
+    holding a run is replaced only with ``overwrite``. ``tracker_options`` go to :class:`Tracker` (its solvers).
     """
     if out_dir is not None:
         RunFolder(out_dir).check_new(overwrite)  # read-only: a refused folder is said before the slower checks
     check_input(source, cfg)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg))
+    tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg), **tracker_options)
     folder = RunFolder(out_dir).claim_new(overwrite) if out_dir is not None else None
     return _run_loop(source, tracker, LoopState(), folder, progress)
 
@@ -267,12 +267,14 @@ class Tracker:
     STATE_KEYS = ("records", "gmap", "local", "smoother", "reference", "timings", "counts")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
-                 solver=None):
+                 forward_solver=None, backward_solver=None):
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
         self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
         self.n_frames = n_frames
         self.backend = cfg.backend
-        self.solve = solver or track_pose  # the relative pose solver: the seam tests inject failures through
+        # the relative pose solvers (:func:`rrto_slam.tracking.track_pose`'s signature) of step 2 and step 3
+        self.forward_solver = forward_solver or track_pose
+        self.backward_solver = backward_solver or track_pose
         self.reference = make_reference(depth, camera, cfg)  # monocular reference depth; None with a sensor
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
         self.records: list[FrameRecord] = []
@@ -296,7 +298,8 @@ class Tracker:
     def restore(cls, camera: Intrinsics, cfg: Config, n_frames: int | None, depth: str, state: dict) -> Tracker:
         tracker = cls.__new__(cls)
         tracker.cam, tracker.cfg, tracker.variant = camera, cfg, get_variant(cfg.variant)
-        tracker.depth, tracker.n_frames, tracker.backend, tracker.solve = depth, n_frames, cfg.backend, track_pose
+        tracker.depth, tracker.n_frames, tracker.backend = depth, n_frames, cfg.backend
+        tracker.forward_solver = tracker.backward_solver = track_pose
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state[key])
         return tracker
@@ -420,14 +423,15 @@ class Tracker:
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
         model, depth_scale, splats = self.local.cloud, self.local.median_depth, self.local.measured
-        res = self.solve(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale, splats)
+        res = self.forward_solver(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale,
+                                  splats)
         if self._plausible(res, model, rgb, init, depth_scale):
             return res, False, False
         self.counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
-        res = self.solve(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
+        res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
         if self._plausible(res, model, rgb, eye, depth_scale):
             return res, True, False
         self.counts["failures"] += 1
@@ -462,8 +466,8 @@ class Tracker:
         rel = self.cfg.reliability
         start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
         with self._timed("backward_tracking"):
-            back = self.solve(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
-                              self.backend, self.local.median_depth, self.local.measured)
+            back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
+                                        self.backend, self.local.median_depth, self.local.measured)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)

@@ -105,7 +105,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, 
         proc.wait()
     assert json.loads((run / "run.json").read_text())["status"] == "running"
     assert not (run / "trajectory.txt").exists()  # nothing that looks like a finished run
-    assert not any(p.name.endswith(".tmp") for p in run.iterdir()) or checkpoint_path(run).exists()
+    assert load_checkpoint(run)["loop"].next_position >= 3  # a whole checkpoint (a .tmp beside it may be torn)
 
     res = subprocess.run(CLI + ["track", "--resume", str(run), "--no-progress"], capture_output=True, text=True,
                          timeout=600)

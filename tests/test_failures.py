@@ -7,45 +7,32 @@ import numpy as np
 import pytest
 import torch
 
-import rrto_slam.pipeline as pipeline
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.pipeline import read_frames_csv, track_sequence
 from rrto_slam.synthetic import write_sequence
-from rrto_slam.tracking import TrackResult
+from rrto_slam.tracking import TrackResult, track_pose
 
 
-def _nan_on(monkeypatch, calls_to_break):
-    """Forward solves number 1, 2, ... (backward solves are not counted); those listed return NaN."""
-    real = pipeline.track_pose
+def _nan_on(calls_to_break) -> dict:
+    """A forward solver (Tracker's seam) whose solves number 1, 2, ... listed return NaN; the backward solves keep
+    the real one. Returns the tracker options for :func:`track_sequence`."""
     state = {"forward": 0}
 
-    def fake(model, cam, rgb, depth, init, cfg, backend, median_depth, depth_splats=None):
-        res = real(model, cam, rgb, depth, init, cfg, backend, median_depth, depth_splats)
-        if fake.counting:
-            state["forward"] += 1
-            if state["forward"] in calls_to_break:
-                return TrackResult(torch.full((4, 4), float("nan"), dtype=torch.float64), float("nan"), res.iters,
-                                   False)
+    def forward(*args):
+        res = track_pose(*args)
+        state["forward"] += 1
+        if state["forward"] in calls_to_break:
+            return TrackResult(torch.full((4, 4), float("nan"), dtype=torch.float64), float("nan"), res.iters, False)
         return res
 
-    fake.counting = True
-    monkeypatch.setattr(pipeline, "track_pose", fake)
-    orig = pipeline.Tracker._confidence
-
-    def no_count(self, *a, **kw):  # backward tracking goes through the same function: do not count it
-        fake.counting = False
-        try:
-            return orig(self, *a, **kw)
-        finally:
-            fake.counting = True
-
-    monkeypatch.setattr(pipeline.Tracker, "_confidence", no_count)
+    return {"forward_solver": forward}
 
 
-def test_a_nan_solve_is_retried(synth_smooth, monkeypatch):
-    _nan_on(monkeypatch, {2})  # frame 2's first solve breaks, its retry (solve 3) does not
-    res = track_sequence(open_source(synth_smooth, max_frames=5), load_config("fast"), None, progress=False)
+def test_a_nan_solve_is_retried(synth_smooth):
+    failing = _nan_on({2})  # frame 2's first solve breaks, its retry (solve 3) does not
+    res = track_sequence(open_source(synth_smooth, max_frames=5), load_config("fast"), None, progress=False,
+                         **failing)
     assert res.summary["status"] == "complete"
     assert [r.get("retried") for r in res.rows[1:]] == [False, True, False, False]
     assert not any(r.get("failed") for r in res.rows[1:])
@@ -53,9 +40,10 @@ def test_a_nan_solve_is_retried(synth_smooth, monkeypatch):
     assert res.summary["ate_percent_of_path"] < 5
 
 
-def test_a_transition_that_keeps_failing_is_marked_unreliable(synth_smooth, monkeypatch, tmp_path):
-    _nan_on(monkeypatch, {2, 3})  # frame 2: the solve and its retry break
-    res = track_sequence(open_source(synth_smooth, max_frames=5), load_config("fast"), tmp_path, progress=False)
+def test_a_transition_that_keeps_failing_is_marked_unreliable(synth_smooth, tmp_path):
+    failing = _nan_on({2, 3})  # frame 2: the solve and its retry break
+    res = track_sequence(open_source(synth_smooth, max_frames=5), load_config("fast"), tmp_path, progress=False,
+                         **failing)
     assert res.summary["status"] == "complete" and res.summary["frames_tracked"] == 5
     row = res.rows[2]
     assert row["failed"] and row["c"] == 0.0 and row["factor"] == "weak"

@@ -78,10 +78,10 @@ def test_initial_pair_without_parallax_is_flat_with_a_warning(scene, caplog):
         turned.append((j, render_view(sc, cam, pose)[0]))
     with caplog.at_level(logging.WARNING):
         pair = initial_depth(rgb0, turned, cam, GeometricDepthConfig(init_max_frames=4))
-    assert pair.median_parallax_deg < 1.5
-    if pair.median_parallax_deg == 0.0:
-        assert (pair.depth == 1.0).all()
-    assert any("parallax" in r.message for r in caplog.records)
+    # a turn on the spot triangulates nothing: no partner is taken, and frame 0 starts flat at depth 1
+    assert pair.partner == 0 and pair.median_parallax_deg == 0.0
+    assert (pair.depth == 1.0).all()
+    assert any("no parallax" in r.message for r in caplog.records)
 
 
 def test_complete_depth_prefers_the_model_and_masks_the_rest(scene):

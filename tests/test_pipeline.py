@@ -20,6 +20,7 @@ from rrto_slam.file_interface import (
     read_tum_trajectory,
     write_gaussian_ply,
 )
+from rrto_slam.novel_views import lpips_scorer
 from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
 from rrto_slam.render import GaussianCloud
 
@@ -167,9 +168,14 @@ def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):
     nv = s["novel_views"]
     assert [v["index"] for v in nv["views"]] == [src[4].index]
     assert nv["psnr"] > 25 and 0.8 < nv["ssim"] <= 1.0
-    assert nv["lpips"] is None and nv["lpips_reason"]  # no weights here, and none are downloaded
+    lp, reason = lpips_scorer()  # LPIPS where its weights are cached locally; never downloaded
+    if lp is None:
+        assert nv["lpips"] is None and nv["lpips_reason"] == reason
+    else:
+        assert 0 <= nv["lpips"] < 0.5
     for name in ("render", "gt"):
         assert (tmp_path / "novel_views" / f"{src[4].index:06d}.{name}.png").is_file()
     assert main(["eval", str(tmp_path), "--json"]) == 0
     metrics = json.loads(capsys.readouterr().out)
-    assert metrics["pairs"] == 5 and metrics["psnr"] == pytest.approx(nv["psnr"]) and metrics["lpips"] is None
+    assert metrics["pairs"] == 5 and metrics["psnr"] == pytest.approx(nv["psnr"]) and metrics["lpips"] == nv["lpips"]
+

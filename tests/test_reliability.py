@@ -60,27 +60,31 @@ def test_gated_warm_start():
 
 
 @pytest.mark.parametrize("start", ["identity", "inverse_init"])
-def test_backward_solve_start(synth_smooth, monkeypatch, start):
+def test_backward_solve_start(synth_smooth, start):
     """The backward solve starts from identity or from the inverse of the forward solve's warm start, never from the
     forward result. Smooth motion: some forward solves are warm-started, so the two starts differ there."""
     import rrto_slam.pipeline as pipeline
     from rrto_slam.config import load_config
     from rrto_slam.data import open_source
     from rrto_slam.geometry import invert
+    from rrto_slam.tracking import track_pose
 
-    real, calls = pipeline.track_pose, []
+    calls = {"forward": [], "backward": []}
 
-    def recording(model, cam, rgb, depth, init, *args):
-        res = real(model, cam, rgb, depth, init, *args)
-        calls.append((init.clone(), res.delta.clone()))
-        return res
+    def recording(direction):
+        def solve(model, cam, rgb, depth, init, *args):
+            res = track_pose(model, cam, rgb, depth, init, *args)
+            calls[direction].append((init.clone(), res.delta.clone()))
+            return res
+        return solve
 
-    monkeypatch.setattr(pipeline, "track_pose", recording)
     cfg = load_config("fast", [f"reliability.backward_init={start}"], variant="rrto")
-    res = pipeline.track_sequence(open_source(synth_smooth, max_frames=6), cfg, None, progress=False)
+    res = pipeline.track_sequence(open_source(synth_smooth, max_frames=6), cfg, None, progress=False,
+                                  forward_solver=recording("forward"), backward_solver=recording("backward"))
     assert "prior" in [r["gate"] for r in res.rows[1:]]
-    assert not any(r["retried"] for r in res.rows[1:]) and len(calls) == 10  # forward, backward per transition
-    for (f_init, f_delta), (b_init, _) in zip(calls[::2], calls[1::2]):
+    assert not any(r["retried"] for r in res.rows[1:])
+    assert len(calls["forward"]) == len(calls["backward"]) == 5  # one of each per transition
+    for (f_init, f_delta), (b_init, _) in zip(calls["forward"], calls["backward"]):
         want = torch.eye(4, dtype=torch.float64) if start == "identity" else invert(f_init)
         assert torch.equal(b_init, want)
         assert not torch.allclose(b_init, invert(f_delta), atol=1e-6)
