@@ -92,9 +92,8 @@ def paper_metrics(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> tuple[float, floa
         if norm > 0:
             poses[:, :3, 3] /= norm
     est = align_trajectory(est, ref, "sim3")
-    ate = float(np.sqrt(((est[:, :3, 3] - ref[:, :3, 3]) ** 2).sum(1).mean()))
     t_err, r_err = relative_errors(est, ref, 1)
-    return ate, 100.0 * float(t_err.mean()), float(r_err.mean())
+    return _position_rmse(est, ref), 100.0 * float(t_err.mean()), float(r_err.mean())
 
 
 def evaluate_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3",
@@ -106,7 +105,7 @@ def evaluate_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "
     if len(est) < 3:
         raise ValueError(f"trajectory metrics need at least 3 matched poses, got {len(est)}")
     aligned = align_trajectory(est, ref, align)
-    ate = float(np.sqrt(((aligned[:, :3, 3] - ref[:, :3, 3]) ** 2).sum(1).mean()))
+    ate = _position_rmse(aligned, ref)
     t_err, r_err = relative_errors(aligned, ref, delta)
     paper = paper_metrics(est, ref)
     return TrajectoryMetrics(ate, float(np.sqrt((t_err**2).mean())), float(np.sqrt((r_err**2).mean())), *paper,
@@ -117,8 +116,13 @@ def ate_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3") -> f
     """Absolute trajectory error (RMSE of camera-centre distances) after alignment; poses (N, 4, 4) matched."""
     if len(est_c2w) < 3:
         raise ValueError("ATE needs at least 3 matched poses")
-    aligned = align_trajectory(est_c2w, ref_c2w, align)
-    return float(np.sqrt(((aligned[:, :3, 3] - np.asarray(ref_c2w)[:, :3, 3]) ** 2).sum(1).mean()))
+    return _position_rmse(align_trajectory(est_c2w, ref_c2w, align), ref_c2w)
+
+
+def _position_rmse(aligned_c2w: np.ndarray, ref_c2w: np.ndarray) -> float:
+    """The ATE formula: RMSE of the distances between aligned and reference camera centres."""
+    d = np.asarray(aligned_c2w)[:, :3, 3] - np.asarray(ref_c2w)[:, :3, 3]
+    return float(np.sqrt((d**2).sum(1).mean()))
 
 
 def path_length(c2w: np.ndarray) -> float:
