@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from rrto_slam.config import GraphConfig
+
 
 def key(k: int) -> int:
     return gtsam.symbol("x", k)
@@ -25,10 +27,11 @@ def key(k: int) -> int:
 class NoiseConfig:
     """Standard deviations, [rotation (rad) x3, translation (scene units) x3]."""
 
-    base_sigmas: list[float] = field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])
+    # defaults: the configuration's (stated once, in GraphConfig)
+    base_sigmas: list[float] = field(default_factory=lambda: list(GraphConfig().base_sigmas))
     prior_sigmas: list[float] = field(default_factory=lambda: [1e-6] * 6)
-    weak_scale: float = 100.0  # a deliberately weak factor: base sigmas times this
-    huber: float | None = None  # Huber threshold (in sigmas) on between factors; None = Gaussian
+    weak_scale: float = GraphConfig.weak_scale  # a deliberately weak factor: base sigmas times this
+    huber: float | None = GraphConfig.huber  # Huber threshold (in sigmas) on between factors; None = Gaussian
 
     def between(self, confidence: float) -> gtsam.noiseModel.Base:
         """Information proportional to the confidence: sigmas = base_sigmas / sqrt(c)."""

@@ -10,11 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rrto_slam.config import ReliabilityConfig
 from rrto_slam.geometry import rotation_angle
 
-THETA0_DEG = 5.0
-EPS = 1e-3
-TAU_C = 0.85
+# the defaults are the configuration's (stated once, in ReliabilityConfig)
+THETA0_DEG = ReliabilityConfig.theta0_deg
+EPS = ReliabilityConfig.eps
+TAU_C = ReliabilityConfig.tau_c
 
 
 @dataclass(frozen=True)
