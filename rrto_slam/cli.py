@@ -121,9 +121,9 @@ def _cmd_track(args: argparse.Namespace) -> int:
     print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
           f"({s['seconds_per_frame']:.2f} s/frame, variant {s['variant']}); outputs in {out}/ "
           "(trajectory.txt, gaussians.ply, run.json, frames.csv)")
-    if "ate_rmse_sim3_m" in s:
-        print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse_sim3_m']:.4f} m "
-              f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length_m']:.2f} m reference path")
+    if "ate_rmse" in s:
+        print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse']:.4f} m "
+              f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length']:.2f} m reference path")
     return 0
 
 

@@ -83,7 +83,7 @@ def _check_out(out: Path, configs: dict[str, Config], overwrite: bool) -> None:
 
 
 def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
-    from rrto_slam.file_interface import associate
+    from rrto_slam.trajectory import associate
 
     idx = associate(source.timestamps, ref_ts, max_diff)
     if (idx < 0).any():

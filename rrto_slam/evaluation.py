@@ -14,15 +14,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rrto_slam.file_interface import associate
 from rrto_slam.geometry import rotation_angle, umeyama
+from rrto_slam.trajectory import Trajectory
 
 ALIGNMENTS = ("se3", "sim3", "none")
 
 
 @dataclass
 class TrajectoryMetrics:
-    """What ``rrto-slam eval`` reports (metres and degrees; ``paper_*`` in the paper's normalised units)."""
+    """Every figure of one estimate against its reference, under the key names that ``rrto-slam eval --json``,
+    run.json and compare.json all use (metres and degrees; ``paper_*`` in the paper's normalised units)."""
 
     ate_rmse: float
     rpe_trans_rmse: float
@@ -33,28 +34,18 @@ class TrajectoryMetrics:
     pairs: int
     align: str
     delta: int
+    reference_path_length: float
+    ate_percent_of_path: float | None
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def associate_trajectories(ts_est, est_c2w, ts_ref, ref_c2w, max_diff: float = 0.01):
-    """Matched ``(est (M, 4, 4), ref (M, 4, 4))`` by nearest timestamp within ``max_diff`` (evo's rule: each pose of
-    the shorter trajectory takes its nearest partner in the longer one)."""
-    i_est, i_ref = association(ts_est, ts_ref, max_diff)
-    return np.asarray(est_c2w, np.float64)[i_est], np.asarray(ref_c2w, np.float64)[i_ref]
-
-
-def association(ts_est, ts_ref, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """Indices ``(into est, into ref)`` of the pairs :func:`associate_trajectories` forms."""
-    ts_est, ts_ref = np.asarray(ts_est, np.float64), np.asarray(ts_ref, np.float64)
-    if len(ts_ref) > len(ts_est):
-        idx = associate(ts_est, ts_ref, max_diff)
-        keep = idx >= 0
-        return np.flatnonzero(keep), idx[keep]
-    idx = associate(ts_ref, ts_est, max_diff)
-    keep = idx >= 0
-    return idx[keep], np.flatnonzero(keep)
+    """Matched ``(est (M, 4, 4), ref (M, 4, 4))`` by nearest timestamp within ``max_diff`` (evo's rule; see
+    :meth:`rrto_slam.trajectory.Trajectory.associate`)."""
+    est, ref = Trajectory(ts_est, est_c2w).associate(Trajectory(ts_ref, ref_c2w), max_diff)
+    return est.poses, ref.poses
 
 
 def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3") -> np.ndarray:
@@ -96,20 +87,23 @@ def paper_metrics(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> tuple[float, floa
     return _position_rmse(est, ref), 100.0 * float(t_err.mean()), float(r_err.mean())
 
 
-def evaluate_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3",
+def evaluate_trajectory(est: Trajectory | np.ndarray, ref: Trajectory | np.ndarray, align: str = "sim3",
                         delta: int = 1) -> TrajectoryMetrics:
-    """All trajectory metrics for matched camera-to-world poses (N, 4, 4)."""
-    est, ref = np.asarray(est_c2w, np.float64), np.asarray(ref_c2w, np.float64)
-    if len(est) != len(ref):
-        raise ValueError(f"{len(est)} estimated and {len(ref)} reference poses: associate them first")
+    """The one metrics function: matched camera-to-world poses (trajectories, or (N, 4, 4) arrays) pose for pose."""
+    est = np.asarray(est.poses if isinstance(est, Trajectory) else est, np.float64)
+    ref_poses = np.asarray(ref.poses if isinstance(ref, Trajectory) else ref, np.float64)
+    if len(est) != len(ref_poses):
+        raise ValueError(f"{len(est)} estimated and {len(ref_poses)} reference poses: associate them first")
     if len(est) < 3:
         raise ValueError(f"trajectory metrics need at least 3 matched poses, got {len(est)}")
-    aligned = align_trajectory(est, ref, align)
-    ate = _position_rmse(aligned, ref)
-    t_err, r_err = relative_errors(aligned, ref, delta)
-    paper = paper_metrics(est, ref)
+    aligned = align_trajectory(est, ref_poses, align)
+    ate = _position_rmse(aligned, ref_poses)
+    t_err, r_err = relative_errors(aligned, ref_poses, delta)
+    paper = paper_metrics(est, ref_poses)
+    length = path_length(ref_poses)
     return TrajectoryMetrics(ate, float(np.sqrt((t_err**2).mean())), float(np.sqrt((r_err**2).mean())), *paper,
-                             pairs=len(est), align=align, delta=delta)
+                             pairs=len(est), align=align, delta=delta, reference_path_length=length,
+                             ate_percent_of_path=100 * ate / length if length > 0 else None)
 
 
 def ate_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, align: str = "sim3") -> float:
@@ -126,7 +120,7 @@ def _position_rmse(aligned_c2w: np.ndarray, ref_c2w: np.ndarray) -> float:
 
 
 def path_length(c2w: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(np.asarray(c2w)[:, :3, 3], axis=0), axis=1).sum())
+    return Trajectory(np.zeros(len(c2w)), c2w).path_length()
 
 
 def rpe_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[float, float]:

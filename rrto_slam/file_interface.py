@@ -160,21 +160,6 @@ def read_file_list(path: str | Path) -> list[tuple[float, str]]:
     return out
 
 
-def associate(query: np.ndarray, reference: np.ndarray, max_difference: float) -> np.ndarray:
-    """For each query timestamp the index of the nearest reference timestamp, or -1 beyond ``max_difference``."""
-    reference = np.asarray(reference, dtype=np.float64)
-    query = np.asarray(query, dtype=np.float64)
-    if reference.size == 0:
-        return np.full(len(query), -1)
-    order = np.argsort(reference)
-    ref_sorted = reference[order]
-    pos = np.clip(np.searchsorted(ref_sorted, query), 0, len(ref_sorted) - 1)
-    left = np.clip(pos - 1, 0, len(ref_sorted) - 1)
-    pick = np.where(np.abs(ref_sorted[left] - query) <= np.abs(ref_sorted[pos] - query), left, pos)
-    idx = order[pick]
-    return np.where(np.abs(reference[idx] - query) <= max_difference, idx, -1)
-
-
 # -- intrinsics ------------------------------------------------------------------------------------------------
 
 

@@ -42,7 +42,7 @@ from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_reference
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
-from rrto_slam.evaluation import ate_rmse, path_length, rpe_rmse, spearman, transition_errors
+from rrto_slam.evaluation import evaluate_trajectory, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
@@ -550,17 +550,14 @@ class Tracker:
 
 
 def evaluate_against_reference(result: RunResult) -> dict:
-    """ATE (Sim(3)-aligned, metres), RPE and path length when the source carries reference poses; where the
-    variant computes c_k, the Spearman correlation of c_k with the error of its tracked transition."""
+    """The metrics of :func:`rrto_slam.evaluation.evaluate_trajectory` (Sim(3)-aligned, eval's key names) when the
+    source carries reference poses; where the variant computes c_k, the Spearman correlation of c_k with the error
+    of its tracked transition."""
     pairs = [(e, g) for e, g in zip(result.poses_c2w, result.gt_c2w) if g is not None]
     if len(pairs) < 3:
         return {}
     est, ref = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-    ate = ate_rmse(est, ref, "sim3")
-    length = path_length(ref)
-    rpe_t, rpe_r = rpe_rmse(est, ref, 1)
-    out = {"ate_rmse_sim3_m": ate, "rpe_trans_rmse_m": rpe_t, "rpe_rot_rmse_deg": rpe_r,
-           "reference_path_length_m": length, "ate_percent_of_path": 100 * ate / length if length > 0 else None}
+    out = evaluate_trajectory(est, ref, "sim3", 1).to_dict()
     if len(pairs) == len(result.poses_c2w) and any(c is not None for c in result.confidences):
         t_err, r_err = transition_errors(result.deltas, ref)
         conf = np.array([np.nan if c is None else c for c in result.confidences[1:]])

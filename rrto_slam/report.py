@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from rrto_slam.errors import InputError
-from rrto_slam.evaluation import associate_trajectories, association, evaluate_trajectory
+from rrto_slam.evaluation import evaluate_trajectory
 from rrto_slam.file_interface import ambiguous_stamps, read_tum_trajectory
 from rrto_slam.run_folder import RunFolder
+from rrto_slam.trajectory import Trajectory
 
 
 def load_estimate(path: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
@@ -61,15 +62,13 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
             raise InputError(f"{estimate}: the run's input ({src.path}) carries no reference poses; give --gt")
         ref_ts, ref = src.reference_poses()
         if len(ref_ts) == len(ts):  # one run over the same frames: pair by frame index
-            est_m, ref_m = est, ref
+            est_m, ref_m = Trajectory(ts, est), Trajectory(ref_ts, ref)
         else:
-            est_m, ref_m = associate_trajectories(ts, est, ref_ts, ref, max_diff)
+            est_m, ref_m = Trajectory(ts, est).associate(Trajectory(ref_ts, ref), max_diff)
     else:
-        ref_ts, ref = load_reference(gt, raw_depth=raw_depth)
-        i_est, i_ref = association(ts, ref_ts, max_diff)
-        _refuse_ambiguous(estimate, ts[i_est])
-        _refuse_ambiguous(gt, ref_ts[i_ref])
-        est_m, ref_m = est[i_est], ref[i_ref]
+        est_m, ref_m = Trajectory(ts, est).associate(Trajectory(*load_reference(gt, raw_depth=raw_depth)), max_diff)
+        _refuse_ambiguous(estimate, est_m.timestamps)
+        _refuse_ambiguous(gt, ref_m.timestamps)
     if len(est_m) < 3:
         raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "
                          "(at least 3 are needed)")

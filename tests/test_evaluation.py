@@ -106,3 +106,18 @@ def test_spearman_matches_scipy():
     b = np.round(a + rng.normal(size=40), 1)  # with ties
     assert spearman(a, b) == pytest.approx(scipy_stats.spearmanr(a, b).statistic, abs=1e-12)
     assert spearman([1, 2, 3, np.nan], [3, 2, 1, 0]) == pytest.approx(-1.0)
+
+
+def test_trajectory_associates_as_evo_and_feeds_the_metrics():
+    from rrto_slam.evaluation import evaluate_trajectory
+    from rrto_slam.trajectory import Trajectory
+
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = np.arange(5) * 0.1
+    ref = Trajectory(np.arange(5) * 0.1, poses)
+    est = Trajectory(np.array([0.003, 0.1, 0.25, 0.302]), poses[[0, 1, 2, 3]])
+    a, b = est.associate(ref, max_diff=0.01)  # 0.25 has no partner within 10 ms
+    assert a.timestamps.tolist() == [0.003, 0.1, 0.302] and np.allclose(b.timestamps, [0.0, 0.1, 0.3])
+    assert ref.path_length() == pytest.approx(0.4)
+    m = evaluate_trajectory(ref, ref, "se3")
+    assert m.ate_rmse < 1e-12 and m.reference_path_length == pytest.approx(0.4) and m.ate_percent_of_path == 0.0

@@ -10,13 +10,13 @@ from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
     ColmapImage,
     ColmapModel,
-    associate,
     colmap_camera_from_intrinsics,
     read_colmap_model,
     read_tum_trajectory,
     write_colmap_text,
     write_tum_trajectory,
 )
+from rrto_slam.trajectory import associate
 
 
 def _random_poses(n, seed=0):

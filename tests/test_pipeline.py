@@ -56,7 +56,7 @@ def test_tiny_run_tracks_the_synthetic_path(tiny_run):
     _, result, _ = tiny_run
     s = result.summary
     # 6 frames, ~15 cm of travel: the trajectory is within a few percent of the exact path
-    assert s["reference_path_length_m"] > 0.1
+    assert s["reference_path_length"] > 0.1
     assert s["ate_percent_of_path"] < 5.0, s
 
 
@@ -148,7 +148,10 @@ def test_eval_a_run_folder_uses_its_own_source(tiny_run, capsys):
     assert main(["eval", str(out), "--json"]) == 0
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["pairs"] == 6
-    assert metrics["ate_rmse"] == pytest.approx(result.summary["ate_rmse_sim3_m"], rel=1e-6)
+    assert metrics["ate_rmse"] == pytest.approx(result.summary["ate_rmse"], rel=1e-6)
+    run_json = json.loads((out / "run.json").read_text())
+    for key, value in metrics.items():  # one set of key names: every eval figure is in run.json under its name
+        assert run_json[key] == (pytest.approx(value, rel=1e-6) if isinstance(value, float) else value), key
 
 
 def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Tracking benchmark: runs `rrto-slam track` once per preset (and variant) on one input, one JSON line each.
 
-Keys: preset, variant, frames, ate_rmse (Sim(3)-aligned, metres; also as ate_rmse_sim3_m), rpe_trans_rmse_m,
-rpe_rot_rmse_deg, seconds_per_frame, peak_rss_mb, stage_seconds (per stage), plus `speedup_vs_first` (first
+Keys: preset, variant, frames_tracked, ate_rmse (Sim(3)-aligned, metres), rpe_trans_rmse, rpe_rot_rmse_deg (run.json's
+names, which are eval's), seconds_per_frame, peak_rss_mb, stage_seconds (per stage), plus `speedup_vs_first` (first
 preset's seconds per frame / this one's). Runs are sequential, so the ratios come from one machine in one session.
 The previous default is kept as a preset (configs/default-v1.yaml), so the speed-up of the current one is measured
 against it on the same frames in one invocation:
@@ -53,10 +53,9 @@ def main(argv=None) -> int:
         meta = json.loads((run / "run.json").read_text())
         spf = meta["seconds_per_frame"]
         first_spf = first_spf or spf
-        keys = ("frames_tracked", "ate_rmse_sim3_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "seconds_per_frame",
+        keys = ("frames_tracked", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "seconds_per_frame",
                 "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
         figures = {k: meta.get(k) for k in keys}
-        figures["ate_rmse"] = figures["ate_rmse_sim3_m"]
         print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **figures,
                           "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
     return 0

@@ -22,13 +22,13 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.data.registration import SEVEN_SCENES_TRANSLATION, DepthRegistration, seven_scenes_colour
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
-    associate,
     find_colmap_model,
     natural_key,
     read_colmap_model,
     read_file_list,
     read_tum_trajectory,
 )
+from rrto_slam.trajectory import associate
 
 log = logging.getLogger(__name__)
 
