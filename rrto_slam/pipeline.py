@@ -50,8 +50,7 @@ from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
-from rrto_slam.tracking import TrackResult, build_local_model, track_pose
-from rrto_slam.tracking.pose import photometric_fit
+from rrto_slam.tracking import TrackResult, build_local_model, photometric_fit, track_pose
 from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor

@@ -44,3 +44,20 @@ def synth_smooth(tmp_path_factory) -> Path:
 def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
+
+
+def chain(n: int, seed: int = 0) -> list[np.ndarray]:
+    """n world-to-camera poses of a random walk: ``P_k = Delta_k P_{k-1}`` with small seeded steps."""
+    from rrto_slam.geometry import se3_exp
+
+    rng = np.random.default_rng(seed)
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        step = se3_exp(torch.from_numpy(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.05, 3)])).numpy()
+        poses.append(step @ poses[-1])
+    return poses
+
+
+def relative(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """The transition ``Delta`` with ``pb = Delta pa`` (world-to-camera poses)."""
+    return pb @ np.linalg.inv(pa)

@@ -14,27 +14,14 @@ import time
 import numpy as np
 import pytest
 import torch
+from conftest import chain, relative
 
 from rrto_slam.backend.factor_graph import PoseSmoother
 from rrto_slam.checkpoint import checkpoint_path, load_checkpoint
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
-from rrto_slam.geometry import se3_exp
 
 CLI = [sys.executable, "-m", "rrto_slam.cli"]
-
-
-def chain(n, seed):
-    rng = np.random.default_rng(seed)
-    poses = [np.eye(4)]
-    for _ in range(n - 1):
-        step = se3_exp(torch.from_numpy(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.05, 3)])).numpy()
-        poses.append(step @ poses[-1])  # P_k = Delta P_{k-1}
-    return poses
-
-
-def relative(pa, pb):
-    return pb @ np.linalg.inv(pa)
 
 
 def _feed(sm: PoseSmoother, poses, ks, rng) -> list[dict]:

@@ -1,24 +1,11 @@
 import numpy as np
 import torch
+from conftest import chain, relative
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rrto_slam.backend.factor_graph import PoseSmoother
 from rrto_slam.geometry import se3_exp, se3_log
-
-
-def chain(n, seed=0):
-    rng = np.random.default_rng(seed)
-    steps = [se3_exp(torch.from_numpy(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.05, 3)])).numpy()
-             for _ in range(n - 1)]
-    poses = [np.eye(4)]
-    for d in steps:
-        poses.append(d @ poses[-1])  # P_k = Delta P_{k-1}
-    return poses
-
-
-def relative(pa, pb):
-    return pb @ np.linalg.inv(pa)
 
 
 def transition_error(est, poses, k):

@@ -31,8 +31,7 @@ from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.evaluation import spearman
 from rrto_slam.run_folder import RunFolder
-from rrto_slam.tracking import build_local_model, track_pose
-from rrto_slam.tracking.pose import AlignmentLevel, level_config
+from rrto_slam.tracking import AlignmentLevel, build_local_model, level_config, track_pose
 
 
 def smoothness(path: Path) -> dict:

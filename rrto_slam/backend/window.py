@@ -30,8 +30,14 @@ from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render
-from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
-from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config, level_tolerance
+from rrto_slam.tracking import (
+    AlignmentLevel,
+    Linearization,
+    fd_steps,
+    level_config,
+    level_tolerance,
+    levenberg_marquardt,
+)
 
 Tensor = torch.Tensor
 
