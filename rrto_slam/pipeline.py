@@ -40,7 +40,7 @@ from rrto_slam.checkpoint import (
 from rrto_slam.config import DEPTH_HELP, Config, parse_depth
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
-from rrto_slam.depth.monocular import make_reference
+from rrto_slam.depth.monocular import make_depth_source
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import evaluate_trajectory, spearman, transition_errors
 from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
@@ -247,8 +247,8 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
         "transitions": tracker.transition_counts(), "held_out": len(held), "depth": tracker.depth,
     }
-    if getattr(tracker.reference, "init_pair", None) is not None:
-        result.summary["initial_pair"] = tracker.reference.init_pair
+    if getattr(tracker.depth_source, "init_pair", None) is not None:
+        result.summary["initial_pair"] = tracker.depth_source.init_pair
     if views is not None:
         result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
@@ -263,7 +263,7 @@ class Tracker:
     tracker is the only writer of poses; the map reads them from the records.
     """
 
-    STATE_KEYS = ("records", "gmap", "local", "smoother", "reference", "timings", "counts")
+    STATE_KEYS = ("records", "gmap", "local", "smoother", "depth_source", "timings", "counts")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
@@ -274,7 +274,7 @@ class Tracker:
         # the relative pose solvers (:func:`rrto_slam.tracking.track_pose`'s signature) of step 2 and step 3
         self.forward_solver = forward_solver or track_pose
         self.backward_solver = backward_solver or track_pose
-        self.reference = make_reference(depth, camera, cfg)  # monocular reference depth; None with a sensor
+        self.depth_source = make_depth_source(depth, camera, cfg)  # monocular input's depth; None with a sensor
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
         self.records: list[FrameRecord] = []
         self.local = None
@@ -358,8 +358,8 @@ class Tracker:
 
     def _lift_depth(self, frame, rec: FrameRecord, lookahead) -> np.ndarray:
         """The depth frame k's local model and map insertion lift from."""
-        if self.reference is not None:
-            return self._reference_depth(frame.rgb, rec, lookahead)
+        if self.depth_source is not None:
+            return self._monocular_depth(frame.rgb, rec, lookahead)
         return rec.depth.numpy() if rec.depth is not None else self._map_depth(rec.pose, frame)
 
     def _build_local(self, rgb: Tensor, lift_depth: np.ndarray, rec: FrameRecord) -> None:
@@ -402,15 +402,15 @@ class Tracker:
             raise InputError(f"{where}: the depth frame has no valid pixel, and the map does not cover the frame")
         return depth
 
-    def _reference_depth(self, rgb: np.ndarray, rec: FrameRecord, lookahead) -> np.ndarray:
+    def _monocular_depth(self, rgb: np.ndarray, rec: FrameRecord, lookahead) -> np.ndarray:
         """Monocular input: the depth frame k's local model and map insertion use (:mod:`rrto_slam.depth.monocular`)."""
         render = None
         if self.gmap is not None and self.gmap.cloud is not None:
             render = lambda p: self.gmap.render_depth(p.float())  # noqa: E731
         history = [(r.rgb, r.pose) for r in self.records[-max(self.cfg.window.size, 2):]]
-        scene = self.local.median_depth if self.local is not None else 1.0
+        median_depth = self.local.median_depth if self.local is not None else 1.0
         with self._timed("depth"):
-            out, info = self.reference(rgb, rec.pose, history, render, scene, lookahead)
+            out, info = self.depth_source(rgb, rec.pose, history, render, median_depth, lookahead)
         rec.update(**info)
         return out
 
@@ -421,29 +421,29 @@ class Tracker:
         a tenth of Adam's learning rate). If that fails too, the transition is kept as identity and marked failed;
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
-        model, depth_scale, splats = self.local.cloud, self.local.median_depth, self.local.measured
-        res = self.forward_solver(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, depth_scale,
+        model, median_depth, splats = self.local.cloud, self.local.median_depth, self.local.measured
+        res = self.forward_solver(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, median_depth,
                                   splats)
-        if self._plausible(res, model, rgb, init, depth_scale):
+        if self._plausible(res, model, rgb, init, median_depth):
             return res, False, False
         self.counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
-        res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, depth_scale, splats)
-        if self._plausible(res, model, rgb, eye, depth_scale):
+        res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, median_depth, splats)
+        if self._plausible(res, model, rgb, eye, median_depth):
             return res, True, False
         self.counts["failures"] += 1
         return TrackResult(eye, float("nan"), res.iters, False), True, True
 
-    def _plausible(self, res, model, rgb: Tensor, init: Tensor, depth_scale: float) -> bool:
+    def _plausible(self, res, model, rgb: Tensor, init: Tensor, median_depth: float) -> bool:
         """Finite, no larger a step than ``tracking.max_jump_*``, and no worse a fit than the starting pose."""
         tc = self.cfg.tracking
         if not (np.isfinite(res.loss) and bool(torch.isfinite(res.delta).all())):
             return False
         step = res.delta @ invert(init)
         angle = float(np.degrees(rotation_angle(step[:3, :3].numpy())))
-        if float(step[:3, 3].norm()) > tc.max_jump_trans * depth_scale or angle > tc.max_jump_rot_deg:
+        if float(step[:3, 3].norm()) > tc.max_jump_trans * median_depth or angle > tc.max_jump_rot_deg:
             return False
         start = photometric_fit(model, self.cam, rgb, init, self.backend, tc.min_alpha)
         return not (np.isfinite(start) and res.loss > tc.max_loss_rise * start + 1e-6)

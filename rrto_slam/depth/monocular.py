@@ -1,15 +1,15 @@
-"""Reference depth for monocular input: what the tracker lifts each committed frame's local model with.
+"""Depth sources for monocular input: what the tracker lifts each committed frame's local model with.
 
-Two sources share one call, ``reference(rgb, pose, history, render, scene_depth, lookahead) -> (depth, info)``:
+Two sources share one call, ``depth_source(rgb, pose, history, render, median_depth, lookahead) -> (depth, info)``:
 
-* :class:`GeometricReference` (``--depth geometric``, the default without a sensor): frame 0 from the initial pair
+* :class:`GeometricDepthSource` (``--depth geometric``, the default without a sensor): frame 0 from the initial pair
   (:func:`rrto_slam.depth.geometric.initial_depth`), later frames from the global model at the committed pose,
   completed by triangulation against the farthest of the recent frames (:func:`complete_depth`);
-* :class:`NetworkReference` (``--depth network:NAME``): the network's depth, scaled to median 1 on frame 0 and
+* :class:`NetworkDepthSource` (``--depth network:NAME``): the network's depth, scaled to median 1 on frame 0 and
   to the global model's rendered depth afterwards.
 
 ``history`` holds ``(rgb, world-to-camera pose)`` of the recent committed frames, oldest first; ``render(pose)``
-returns the global model's ``(depth, alpha)`` at a pose (None before the model exists); ``scene_depth`` is the
+returns the global model's ``(depth, alpha)`` at a pose (None before the model exists); ``median_depth`` is the
 latest local model's median depth; ``lookahead(n)`` gives the next n ``(position, rgb)`` pairs (frame 0 only).
 Depth is 0 where nothing reliable is known; ``info`` is what frames.csv records about it.
 """
@@ -26,22 +26,22 @@ from rrto_slam.depth.geometric import complete_depth, initial_depth
 from rrto_slam.geometry import invert
 
 
-def make_reference(depth: str, cam: Intrinsics, cfg: Config):
+def make_depth_source(depth: str, cam: Intrinsics, cfg: Config):
     """The reference-depth source for a depth mode, or None for ``sensor`` (the input's own depth)."""
     mode, name = parse_depth(depth)
     if mode == "sensor":
         return None
     if mode == "network":
-        return NetworkReference(name, cfg)
-    return GeometricReference(cam, cfg)
+        return NetworkDepthSource(name, cfg)
+    return GeometricDepthSource(cam, cfg)
 
 
-class GeometricReference:
+class GeometricDepthSource:
     def __init__(self, cam: Intrinsics, cfg: Config):
         self.cam, self.cfg, self.seed = cam, cfg.geometric, cfg.seed
         self.init_pair: dict | None = None
 
-    def __call__(self, rgb: np.ndarray, pose: torch.Tensor, history: list, render, scene_depth: float,
+    def __call__(self, rgb: np.ndarray, pose: torch.Tensor, history: list, render, median_depth: float,
                  lookahead) -> tuple[np.ndarray, dict]:
         g = self.cfg
         if not history:
@@ -50,7 +50,7 @@ class GeometricReference:
                               "valid_fraction": pair.valid_fraction}
             return pair.depth, {"depth_model": 0.0, "depth_tri": pair.valid_fraction}
         rendered, alpha = render(pose) if render is not None else (None, None)
-        earlier = self._partner(pose, history, scene_depth)
+        earlier = self._partner(pose, history, median_depth)
         if earlier is None:  # no baseline (a turn on the spot, a pause): the model's depth alone
             out, info = complete_depth(rendered, alpha, rgb, None, None, self.cam, g)
         else:
@@ -58,20 +58,20 @@ class GeometricReference:
             out, info = complete_depth(rendered, alpha, rgb, earlier_rgb.numpy(),
                                        (earlier_pose @ invert(pose)).numpy(), self.cam, g)
         if not valid_mask(out).any():  # nothing reliable at all: flat, at the scene's depth
-            out = np.full_like(out, scene_depth)
+            out = np.full_like(out, median_depth)
         return out, {"depth_model": info["rendered"], "depth_tri": info["triangulated"]}
 
-    def _partner(self, pose: torch.Tensor, history: list, scene_depth: float) -> int | None:
+    def _partner(self, pose: torch.Tensor, history: list, median_depth: float) -> int | None:
         """Index into ``history`` of the frame farthest from ``pose`` (camera centres) among the last
         ``baseline_frames``, if that baseline reaches ``min_baseline`` times the scene depth; None otherwise."""
         centre = invert(pose)[:3, 3]
         recent = range(max(0, len(history) - self.cfg.baseline_frames), len(history))
         dists = {i: float((invert(history[i][1])[:3, 3] - centre).norm()) for i in recent}
         far = max(sorted(dists, reverse=True), key=dists.get)  # ties: the most recent
-        return far if dists[far] >= self.cfg.min_baseline * scene_depth else None
+        return far if dists[far] >= self.cfg.min_baseline * median_depth else None
 
 
-class NetworkReference:
+class NetworkDepthSource:
     def __init__(self, name: str, cfg: Config):
         from rrto_slam.depth.network import NetworkDepth
 
@@ -81,7 +81,7 @@ class NetworkReference:
         self.ratio = 1.0  # the last scale that brought a prediction to the global model's
         self.init_pair = None
 
-    def __call__(self, rgb: np.ndarray, pose: torch.Tensor, history: list, render, scene_depth: float,
+    def __call__(self, rgb: np.ndarray, pose: torch.Tensor, history: list, render, median_depth: float,
                  lookahead) -> tuple[np.ndarray, dict]:
         from rrto_slam.depth.network import to_model_scale
 

@@ -70,7 +70,7 @@ def levenberg_marquardt(x, linearize: Callable[[Any], Linearization], evaluate: 
     return LMResult(x, lin.cost, iters, False)
 
 
-def step_pixels(step: Tensor, focal: float, depth_scale: float) -> float:
+def step_pixels(step: Tensor, focal: float, median_depth: float) -> float:
     """Largest image motion (pixels) of a pose step [omega, v] (or a (n, 6) stack): focal x (|omega| + |v| / depth)."""
     s = step.reshape(-1, 6)
-    return float((focal * (s[:, :3].norm(dim=1) + s[:, 3:].norm(dim=1) / max(depth_scale, 1e-6))).max())
+    return float((focal * (s[:, :3].norm(dim=1) + s[:, 3:].norm(dim=1) / max(median_depth, 1e-6))).max())

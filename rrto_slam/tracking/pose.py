@@ -157,7 +157,7 @@ class AlignmentLevel:
                 means = means[depth_splats]
             self.means = np.ascontiguousarray(means.numpy())
 
-    def linearise_at(self, delta: Tensor) -> None:
+    def fix_order_at(self, delta: Tensor) -> None:
         """Fix the compositing order at ``delta`` (camera depth of every splat) for the renders that follow."""
         d = delta.to(self.model.means.dtype)
         self.order = (self.model.means.detach() @ d[2, :3] + d[2, 3]).detach()
@@ -170,7 +170,7 @@ class AlignmentLevel:
         residual is a smooth function of the pose around the linearisation point.
         """
         if mask is None:
-            self.linearise_at(delta)
+            self.fix_order_at(delta)
         with torch.no_grad():
             out = render(self.model, self.camera, delta.to(self.rgb.dtype), backend=self.backend,
                          sort_depths=self.order)
@@ -204,7 +204,7 @@ class AlignmentLevel:
                 r_minus, _ = self.residuals(se3_exp(-e) @ delta, mask)
                 jac[:, i] = (r_plus - r_minus) / (2 * steps[i])
             return r, mask, jac
-        self.linearise_at(delta)
+        self.fix_order_at(delta)
         rgb, alpha, jac_rgb = render_pose_jacobian(self.model, self.camera, delta.to(self.rgb.dtype),
                                                    sort_depths=self.order)
         covered = _pool((alpha > self.cfg.min_alpha).to(torch.float64), self.factor) > 0.999
