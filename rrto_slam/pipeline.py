@@ -25,9 +25,6 @@ import numpy as np
 import torch
 
 from rrto_slam import __version__
-from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
-from rrto_slam.backend.reliability import cycle_confidence, motion_prior
-from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
 from rrto_slam.checkpoint import (
     CHECKPOINT_NAME,
@@ -47,6 +44,9 @@ from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, writ
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
+from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
+from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
+from rrto_slam.optimization.window import refine_window
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec

@@ -6,8 +6,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rrto_slam.backend.reliability import cycle_confidence, motion_prior
 from rrto_slam.geometry import se3_exp
+from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
 
 
 def pose(omega=(0, 0, 0), v=(0, 0, 0)):

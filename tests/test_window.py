@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from rrto_slam.backend.window import consistency_loss, refine_window
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.geometry import se3_exp, se3_log
+from rrto_slam.optimization.window import consistency_loss, refine_window
 from rrto_slam.tracking import build_local_model
 
 

@@ -23,7 +23,7 @@ import rrto_slam  # noqa: E402,F401,I001  (first: sets the OpenMP wait policy be
 import torch  # noqa: E402
 
 from bench_render import load_frame  # noqa: E402
-from rrto_slam.backend.window import consistency_loss  # noqa: E402
+from rrto_slam.optimization.window import consistency_loss  # noqa: E402
 from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402

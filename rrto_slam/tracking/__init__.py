@@ -1,7 +1,7 @@
 """Front end: local models of reference frames and relative pose tracking against them.
 
 What other packages may use is exported here: the solvers (``track_pose``, ``photometric_fit``), the local model,
-and the pieces the window refinement (:mod:`rrto_slam.backend.window`) solves with: the per-level alignment
+and the pieces the window refinement (:mod:`rrto_slam.optimization.window`) solves with: the per-level alignment
 (``AlignmentLevel``, ``level_config``, ``level_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
 """
 

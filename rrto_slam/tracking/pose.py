@@ -70,10 +70,6 @@ def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Ten
 def photometric_fit(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, delta: Tensor, backend: str = "auto",
                     min_alpha: float = 0.5) -> float:
     """L1 between the model rendered at ``delta`` and ``rgb`` over the pixels it covers (the reported loss)."""
-    return _final_loss(model, camera, rgb, delta, backend, min_alpha)
-
-
-def _final_loss(model, camera, rgb, delta, backend, min_alpha) -> float:
     return _colour_fit(model, camera, rgb, delta, backend, min_alpha)[0]
 
 
@@ -109,7 +105,7 @@ def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -
         loss.backward()
         opt.step()
     delta = (se3_exp(xi.detach().double()) @ init.double())
-    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), cfg.iters, True)
+    return TrackResult(delta, photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha), cfg.iters, True)
 
 
 # -- coarse-to-fine Levenberg-Marquardt ---------------------------------------------------------------------------
@@ -418,5 +414,5 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
         delta = res.x
         total_iters += res.iters
         converged &= res.converged
-    return TrackResult(delta, _final_loss(model, camera, rgb, delta, backend, cfg.min_alpha), total_iters, converged,
-                       turned)
+    loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
+    return TrackResult(delta, loss, total_iters, converged, turned)
