@@ -245,7 +245,8 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
         "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
         "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
-        "transitions": tracker.transition_counts(), "held_out": len(held), "depth": tracker.depth,
+        "transitions": tracker.transition_counts(), "held_out": len(held), "held_out_positions": list(held),
+        "depth": tracker.depth,
     }
     if getattr(tracker.depth_source, "init_pair", None) is not None:
         result.summary["initial_pair"] = tracker.depth_source.init_pair

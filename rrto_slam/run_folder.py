@@ -149,6 +149,10 @@ class RunFolder:
         with open(self.file(FRAMES_CSV), newline="") as f:
             return [int(row["index"]) for row in csv.DictReader(f)]
 
+    def held_out_positions(self) -> list[int]:
+        """Source positions (after stride) held out for novel-view scoring, not tracked."""
+        return list(self.meta(finished=False).get("held_out_positions", []))
+
     # -- writing ----------------------------------------------------------------------------------------------
     def check_new(self, overwrite: bool = False) -> None:
         """Raise :class:`InputError` where a new run may not start here; touches nothing."""

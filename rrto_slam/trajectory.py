@@ -70,6 +70,15 @@ class Trajectory:
         mine, theirs = self.association(other, max_diff)
         return self[mine], other[theirs]
 
+    def aligned_to(self, other: Trajectory, mode: str = "sim3") -> Trajectory:
+        """This trajectory moved (``se3``) or moved and scaled (``sim3``) onto ``other``, matched pose for pose, by
+        Umeyama on the camera centres; ``none`` leaves it as it is."""
+        from rrto_slam.evaluation import align_trajectory
+
+        if len(other) != len(self):
+            raise ValueError(f"align {len(self)} poses to {len(other)}: associate them first")
+        return Trajectory(self.timestamps, align_trajectory(self.poses, other.poses, mode))
+
     @classmethod
     def read_tum(cls, path: str | Path) -> Trajectory:
         from rrto_slam.file_interface import read_tum_trajectory

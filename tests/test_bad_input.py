@@ -448,6 +448,7 @@ def test_export_after_eval_views_writes_each_frame_under_its_own_pose(tmp_path):
     assert main(["export", str(run), "--format", "colmap", "--out", str(tmp_path / "colmap")]) == 0
     images = tmp_path / "colmap" / "images"
     assert len(list(images.iterdir())) == 6  # frame 4 was held out
+    assert RunFolder(run).held_out_positions() == [4] and RunFolder(run).tracked_indices() == [0, 1, 2, 3, 5, 6]
     for exported, source in ((3, 3), (4, 5), (5, 6)):  # from the held-out frame on, one source frame further
         got = cv2.imread(str(images / f"frame_{exported:06d}.png"))
         want = cv2.imread(str(seq / "rgb" / f"{source:06d}.png"))

@@ -119,5 +119,9 @@ def test_trajectory_associates_as_evo_and_feeds_the_metrics():
     a, b = est.associate(ref, max_diff=0.01)  # 0.25 has no partner within 10 ms
     assert a.timestamps.tolist() == [0.003, 0.1, 0.302] and np.allclose(b.timestamps, [0.0, 0.1, 0.3])
     assert ref.path_length() == pytest.approx(0.4)
+    moved = Trajectory(ref.timestamps, ref.poses.copy())
+    moved.poses[:, :3, 3] = 2.0 * moved.poses[:, :3, 3] + np.array([1.0, -2.0, 0.5])  # scaled and shifted
+    assert np.allclose(moved.aligned_to(ref, "sim3").positions, ref.positions, atol=1e-9)
+    assert not np.allclose(moved.aligned_to(ref, "se3").positions, ref.positions, atol=1e-3)
     m = evaluate_trajectory(ref, ref, "se3")
     assert m.ate_rmse < 1e-12 and m.reference_path_length == pytest.approx(0.4) and m.ate_percent_of_path == 0.0
