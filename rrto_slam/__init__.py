@@ -5,10 +5,9 @@ import os as _os
 
 __version__ = "0.1.0"
 
-# OpenMP threads (Numba's kernels and PyTorch both use libgomp) sleep rather than spin between parallel regions.
-# Spinning threads of two processes on shared cores starve each other: under load, one render of 20,000
-# Gaussians at 160x120 took 305 ms with spinning threads and 27 ms with passive ones. libgomp reads this when it
-# is loaded, so it is set before torch is imported.
+# OpenMP threads (Numba's kernels and PyTorch both use libgomp) sleep rather than spin between parallel regions:
+# spinning threads of two processes on shared cores starve each other (docs/measurements.md, "Threads", has the
+# figures). libgomp reads this when it is loaded, so it is set before torch is imported.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # OpenCV's and FFmpeg's own log lines ("[ WARN:0@...]", "moov atom not found") would stand beside the one-line
 # error rrto-slam prints for the same problem; OpenCV reads these when it is loaded.
@@ -56,8 +55,8 @@ def _limit_torch_threads() -> None:
     """One PyTorch intra-op thread unless ``RRTO_SLAM_TORCH_THREADS`` says otherwise.
 
     The tensors here are small (tens of thousands of Gaussians), and the per-pixel work runs in the Numba
-    kernels' own threads. With two intra-op threads on two busy cores, projecting 20,000 Gaussians took 248 ms
-    instead of 5.5 ms (tools/bench_render.py reports the thread count it ran with).
+    kernels' own threads: a second intra-op thread only competes with them for the cores (docs/measurements.md,
+    "Threads"; tools/bench_render.py reports the thread count it ran with).
     """
     import torch
 
