@@ -103,7 +103,7 @@ def test_a_failed_start_with_overwrite_leaves_the_previous_run(seq, finished, mo
 
     before = _snapshot(finished)
 
-    def broken(self, frame, lookahead=None):
+    def broken(self, *args, **kwargs):
         raise RuntimeError("the first frame failed")
 
     monkeypatch.setattr(Tracker, "step", broken)
