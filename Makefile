@@ -18,7 +18,7 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/rrto-slam synth --out $(DEMO_DIR)/sample --frames 30 --width 160 --height 120 --seed 0
-	$(VENV)/bin/rrto-slam track $(DEMO_DIR)/sample --out $(DEMO_DIR)/run
+	$(VENV)/bin/rrto-slam track $(DEMO_DIR)/sample --out $(DEMO_DIR)/run --overwrite
 
 test: $(STAMP)
 	$(PY) -m pytest -q
