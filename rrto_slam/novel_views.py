@@ -9,6 +9,7 @@ present locally (nothing is downloaded; otherwise ``null`` with the reason).
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -24,6 +25,7 @@ from rrto_slam.tracking import track_pose
 
 Tensor = torch.Tensor
 HOLDOUT_EVERY, HOLDOUT_OFFSET = 8, 4
+log = logging.getLogger(__name__)
 
 
 def is_held_out(position: int) -> bool:
@@ -94,7 +96,9 @@ def evaluate_views(cloud: GaussianCloud, camera: Intrinsics, held: list[tuple[in
         if folder is not None:
             for name, img in (("render", out), ("gt", rgb)):
                 bgr = cv2.cvtColor((img.numpy() * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
-                cv2.imwrite(str(folder / f"{frame.index:06d}.{name}.png"), bgr)
+                path = folder / f"{frame.index:06d}.{name}.png"
+                if not cv2.imwrite(str(path), bgr):  # OpenCV reports a failed write (a full disk) by returning False
+                    log.warning("%s: could not write the image; the view's scores are in run.json", path)
     summary = {"views": views, "psnr": _mean(v["psnr"] for v in views), "ssim": _mean(v["ssim"] for v in views),
                "lpips": _mean(v["lpips"] for v in views) if lp is not None else None}
     if lp is None:

@@ -466,3 +466,17 @@ def test_compare_checks_every_run_folder_before_the_first_run(seq, done, tmp_pat
     (out / "notes.txt").write_text("mine\n")
     assert main(["compare", str(seq), "--variants", "photometric", "--out", str(out), *FAST, "--overwrite"]) == 2
     assert "not a comparison's (notes.txt)" in _error_line(capsys)
+
+
+def test_novel_view_images_that_cannot_be_written_are_named_and_the_run_completes(seq, tmp_path, monkeypatch, caplog):
+    import rrto_slam.novel_views as novel_views
+    from rrto_slam.config import load_config
+    from rrto_slam.data import open_source
+    from rrto_slam.pipeline import track_sequence
+
+    monkeypatch.setattr(novel_views.cv2, "imwrite", lambda path, img: False)  # what OpenCV does on a full disk
+    cfg = load_config("fast", ["local.max_iters=3", "mapping.replay_iters=1", "eval_views=true"])
+    with caplog.at_level("WARNING"):
+        result = track_sequence(open_source(seq), cfg, tmp_path / "run", progress=False)
+    assert result.summary["status"] == "complete" and result.summary["novel_views"]["psnr"] > 0
+    assert any("000004.render.png: could not write the image" in r.getMessage() for r in caplog.records)
