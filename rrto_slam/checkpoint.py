@@ -24,7 +24,7 @@ import torch
 from rrto_slam import __version__
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import atomic_write
-from rrto_slam.run_folder import CHECKPOINT, source_spec
+from rrto_slam.run_folder import CHECKPOINT, RunFolder, source_spec
 
 CHECKPOINT_NAME = CHECKPOINT
 FORMAT = 2  # 2: frame records and the models (1: a pickled Tracker)
@@ -58,7 +58,8 @@ def load_checkpoint(run_dir: Path) -> dict:
     """Read ``RUN/checkpoint.pt``; raises :class:`InputError` when there is none or it is of another version."""
     path = checkpoint_path(run_dir)
     if not path.is_file():
-        status = _run_status(Path(run_dir))
+        meta = RunFolder(run_dir).read_meta()
+        status = meta["status"] if meta else None
         why = f" (run.json says the run is {status})" if status else ""
         raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{why}")
     try:
@@ -79,12 +80,3 @@ def load_checkpoint(run_dir: Path) -> dict:
 def restore_random_state(state: dict) -> None:
     torch.set_rng_state(state["torch_rng"])
     np.random.set_state(state["numpy_rng"])
-
-
-def _run_status(run_dir: Path) -> str | None:
-    import json
-
-    try:
-        return json.loads((run_dir / "run.json").read_text()).get("status")
-    except (OSError, ValueError):
-        return None

@@ -174,7 +174,7 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
             folder.finish(len(tracker.records), complete)
     n = len(result.timestamps)
     if isinstance(stop, DiskFullError):
-        kept = "; its last checkpoint is kept: free space, then `rrto-slam track --resume RUN`" \
+        kept = f"; its last checkpoint is kept: free space, then `rrto-slam track --resume {folder.path}`" \
             if folder.file(CHECKPOINT_NAME).is_file() else ""
         raise DiskFullError(stop.path, f"tracking stopped after {n} of {len(source)} frames{kept}")
     if status == "failed":
@@ -305,10 +305,6 @@ class Tracker:
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
-    @property
-    def poses(self) -> list[Tensor]:
-        return [r.pose for r in self.records]
-
     def step(self, frame, position: int | None = None, lookahead=None) -> FrameRecord:
         """Track, commit and map one frame (``position``: its place in the source). ``lookahead(n)``: the next n
         (position, rgb) pairs of the sequence, which the monocular initialisation pairs frame 0 with."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rrto_slam.data.sources import VIDEO_EXTENSIONS
 from rrto_slam.errors import InputError
 from rrto_slam.evaluation import evaluate_trajectory
 from rrto_slam.file_interface import ambiguous_stamps, read_tum_trajectory
@@ -38,7 +39,7 @@ def load_reference(path: Path, stride: int = 1, max_frames: int | None = None,
     from rrto_slam.data import open_source
 
     path = Path(path)
-    if path.is_file() and path.suffix not in (".mp4", ".avi", ".mov", ".mkv"):
+    if path.is_file() and path.suffix.lower() not in VIDEO_EXTENSIONS:
         return read_tum_trajectory(path)
     src = open_source(path, stride=stride, max_frames=max_frames, **options)
     if not src.has_poses:
@@ -86,7 +87,7 @@ def _refuse_ambiguous(path: Path, matched: np.ndarray) -> None:
     path = Path(path)
     if path.is_dir():
         path = path / "trajectory.txt"
-    if not path.is_file() or path.suffix in (".mp4", ".avi", ".mov", ".mkv"):
+    if not path.is_file() or path.suffix.lower() in VIDEO_EXTENSIONS:
         return
     ambiguous = ambiguous_stamps(path)
     for t in matched:

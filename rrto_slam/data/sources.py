@@ -315,14 +315,8 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 def _check_same_size(files: list[Path], size: tuple[int, int]) -> None:
     """Every image of a folder has the first one's size; read from the file headers only (Pillow), not decoded."""
-    from PIL import Image, UnidentifiedImageError
-
     for f in files[1:]:
-        try:
-            with Image.open(f) as im:
-                other = im.size
-        except (OSError, UnidentifiedImageError):
-            raise InputError(f"{f}: not a readable image") from None
+        other, _ = _image_header(f)
         if other != size:
             raise InputError(f"{f}: image is {other[0]}x{other[1]}, the folder's first ({files[0].name}) is "
                              f"{size[0]}x{size[1]}; a sequence needs one image size")
