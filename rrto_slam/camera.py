@@ -1,4 +1,4 @@
-"""Pinhole intrinsics.
+"""Pinhole intrinsics, and the undistortion of a camera with lens distortion onto a pinhole one.
 
 Pixel convention (OpenCV): the centre of pixel ``(row i, column j)`` is at image coordinates ``(u, v) = (j, i)``,
 so a W-pixel-wide image spans u in [-0.5, W - 0.5]. Resizing by ``s`` therefore maps ``c -> (c + 0.5) s - 0.5``
@@ -76,19 +76,8 @@ class Intrinsics:
 
     @classmethod
     def from_file(cls, path: str | Path, width: int, height: int) -> Intrinsics:
-        """From a file holding a 3x3 K (7-Scenes' camera-intrinsics.txt) or one line ``fx fy cx cy``."""
-        path = Path(path)
-        try:
-            vals = np.array(path.read_text().replace(",", " ").split(), dtype=np.float64)
-        except FileNotFoundError:
-            raise IntrinsicsError(f"{path}: intrinsics file not found") from None
-        except ValueError:
-            raise IntrinsicsError(f"{path}: intrinsics file holds non-numeric values") from None
-        if vals.size == 9:
-            return cls.from_matrix(vals.reshape(3, 3), width, height)
-        if vals.size == 4:
-            return cls(*map(float, vals), int(width), int(height))
-        raise IntrinsicsError(f"{path}: expected a 3x3 matrix or 'fx fy cx cy', found {vals.size} numbers")
+        """The pinhole part of :func:`read_calibration`."""
+        return read_calibration(path, width, height)[0]
 
     # -- derived --------------------------------------------------------------------------------------------
     @property
@@ -131,3 +120,83 @@ class Intrinsics:
     def backproject_depth(self, depth: torch.Tensor) -> torch.Tensor:
         """Depth map (H, W) -> camera-frame points (H, W, 3), one per pixel centre."""
         return self.unproject(self.pixel_grid(depth.dtype, depth.device), depth)
+
+
+DISTORTION_HELP = "k1,k2,p1,p2[,k3[,k4,k5,k6]] (OpenCV's order; the camera the intrinsics describe)"
+
+
+def check_distortion(coeffs, where: str = "--distortion") -> tuple[float, ...] | None:
+    """OpenCV distortion coefficients (4, 5 or 8 of them) as a tuple; ``None`` where all are zero (a pinhole)."""
+    vals = tuple(float(c) for c in coeffs)
+    if len(vals) not in (4, 5, 8):
+        raise IntrinsicsError(f"{where}: distortion takes 4, 5 or 8 numbers {DISTORTION_HELP}, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise IntrinsicsError(f"{where}: distortion coefficients must be finite, got {vals}")
+    return vals if any(vals) else None
+
+
+def parse_distortion(text: str) -> tuple[float, ...] | None:
+    """From a ``"k1,k2,p1,p2[,k3]"`` string (commas or spaces)."""
+    try:
+        vals = [float(p) for p in text.replace(",", " ").split()]
+    except ValueError:
+        raise IntrinsicsError(f"--distortion must be numbers {DISTORTION_HELP}, got {text!r}") from None
+    return check_distortion(vals)
+
+
+def read_calibration(path: str | Path, width: int, height: int) -> tuple[Intrinsics, tuple[float, ...] | None]:
+    """An intrinsics file: a 3x3 K (7-Scenes' camera-intrinsics.txt) or one line ``fx fy cx cy``, then optionally
+    one line of distortion coefficients ``k1 k2 p1 p2 [k3 [k4 k5 k6]]`` (OpenCV's order). Returns the camera and
+    its distortion (``None`` for none)."""
+    path = Path(path)
+    try:
+        rows = [line.replace(",", " ").split() for line in path.read_text().splitlines()]
+        rows = [[float(v) for v in r] for r in rows if r and not r[0].startswith("#")]
+    except FileNotFoundError:
+        raise IntrinsicsError(f"{path}: intrinsics file not found") from None
+    except ValueError:
+        raise IntrinsicsError(f"{path}: intrinsics file holds non-numeric values") from None
+    k_lines = 3 if rows and len(rows[0]) == 3 else 1  # a 3x3 K row by row, or K on one line
+    k_rows, rest = rows[:k_lines], rows[k_lines:]
+    if sum(len(r) for r in k_rows) not in (4, 9) or any(len(r) != 3 for r in k_rows[1:]) or len(rest) > 1:
+        raise IntrinsicsError(f"{path}: expected a 3x3 matrix or 'fx fy cx cy', then optionally one line of "
+                              f"distortion {DISTORTION_HELP}")
+    dist = check_distortion(rest[0], str(path)) if rest else None
+    vals = np.array([v for r in k_rows for v in r])
+    cam = (Intrinsics.from_matrix(vals.reshape(3, 3), width, height) if vals.size == 9
+           else Intrinsics(*map(float, vals), int(width), int(height)))
+    return cam, dist
+
+
+class Undistortion:
+    """Lens distortion (OpenCV's radial-tangential model) removed once per frame, onto a pinhole camera.
+
+    The pinhole camera (:attr:`camera`, same image size) is the one COLMAP's undistorter picks with no blank
+    pixels: every pixel of the undistorted image sees the scene (``cv2.getOptimalNewCameraMatrix`` with alpha 0).
+    Colour is resampled bilinearly; depth by nearest neighbour, so no depth is blended across an edge.
+    """
+
+    def __init__(self, camera: Intrinsics, coeffs: tuple[float, ...]):
+        import cv2
+
+        self.distorted = camera
+        self.coeffs = tuple(coeffs)
+        size = (camera.width, camera.height)
+        d = np.asarray(self.coeffs, np.float64)
+        new_k, _ = cv2.getOptimalNewCameraMatrix(camera.K, d, size, 0, size)
+        try:
+            self.camera = Intrinsics.from_matrix(new_k, *size)
+        except IntrinsicsError:
+            raise IntrinsicsError(f"distortion {self.coeffs} of the {size[0]}x{size[1]} camera maps the image to no "
+                                  "pinhole camera (check the coefficients and their order, k1,k2,p1,p2[,k3])") from None
+        self._maps = cv2.initUndistortRectifyMap(camera.K, d, None, new_k, size, cv2.CV_32FC1)
+
+    def apply(self, rgb: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Undistorted colour (H, W, 3) and depth (H, W) of a frame of the distorted camera's size."""
+        import cv2
+
+        mx, my = self._maps
+        rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if depth is not None:
+            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return rgb, depth

@@ -27,8 +27,11 @@ RAW_DEPTH_HELP = ("7-Scenes: depth as recorded, not registered to the colour cam
 def _cmd_synth(args: argparse.Namespace) -> int:
     from rrto_slam.synthetic import write_sequence
 
+    from rrto_slam.camera import parse_distortion
+
+    distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,
-                          video=not args.no_video)
+                          video=not args.no_video, distortion=distortion)
     print(json.dumps({"out": str(args.out), **meta}))
     return 0
 
@@ -38,7 +41,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     first = src[0]
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),
-        "intrinsics": src.intrinsics.to_string(), "depth": src.has_depth,
+        "intrinsics": src.intrinsics.to_string(), "distortion": list(src.distortion) if src.distortion else None,
+        "depth": src.has_depth,
         "depth_registered": src.registration is not None,
         "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
@@ -47,12 +51,15 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, resolution: str | None):
-    """Open INPUT with the command line's stride, frame cap, resolution and intrinsics."""
-    from rrto_slam.camera import Intrinsics
+    """Open INPUT with the command line's stride, frame cap, resolution, intrinsics and distortion."""
+    from rrto_slam.camera import Intrinsics, parse_distortion, read_calibration
     from rrto_slam.data import open_source, parse_resolution
 
     res = parse_resolution(resolution) if resolution else None
     extra = {"raw_depth": True} if getattr(args, "raw_depth", False) else {}
+    dist_text = getattr(args, "distortion", None)
+    if dist_text is not None:
+        extra["distortion"] = parse_distortion(dist_text) or ()
     intr_text = getattr(args, "intrinsics", None)
     intr_file = getattr(args, "intrinsics_file", None)
     if intr_text and intr_file:
@@ -66,7 +73,11 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
         return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
     with _no_guess_warning():  # the size is needed first; the field-of-view guess this open makes is discarded
         w, h = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, **extra).resolution
-    intr = Intrinsics.parse(intr_text, w, h) if intr_text else Intrinsics.from_file(intr_file, w, h)
+    if intr_text:
+        intr = Intrinsics.parse(intr_text, w, h)
+    else:
+        intr, file_dist = read_calibration(intr_file, w, h)
+        extra.setdefault("distortion", file_dist or ())
     return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
 
 
@@ -123,8 +134,16 @@ def _cmd_track(args: argparse.Namespace) -> int:
           "(trajectory.txt, gaussians.ply, run.json, frames.csv)")
     if "ate_rmse" in s:
         print(f"ATE RMSE (Sim(3)-aligned): {s['ate_rmse']:.4f} m "
-              f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length']:.2f} m reference path")
+              f"= {s['ate_percent_of_path']:.2f} % of the {s['reference_path_length']:.2f} m reference path, "
+              f"{evaluated_on(s)}")
+    elif "evaluated_frames" in s:
+        print(f"not evaluated: {s['evaluated_frames']} of {s['frames']} frames have a reference pose (3 are needed)")
     return 0
+
+
+def evaluated_on(metrics: dict) -> str:
+    """'evaluated on N of M frames' (the frames that have a reference pose)."""
+    return f"evaluated on {metrics['evaluated_frames']} of {metrics['frames']} frames"
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -181,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", choices=("smooth", "jerky", "pauses"), default="smooth",
                    help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--distortion", default=None, help="render through a lens with this distortion "
+                   "k1,k2,p1,p2[,k3] (OpenCV's order); the intrinsics files carry it")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("info", help="describe what an input path holds (source kind, frames, intrinsics)")
@@ -189,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resolution", default=None, help="WxH tracking resolution")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
+    p.add_argument("--distortion", default=None, help="lens distortion k1,k2,p1,p2[,k3] (OpenCV's order)")
     p.add_argument("--raw-depth", action="store_true", help=RAW_DEPTH_HELP)
     p.set_defaults(func=_cmd_info)
 
@@ -243,7 +265,10 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
-    p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size)")
+    p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size), "
+                   "optionally a last line of distortion coefficients k1 k2 p1 p2 [k3]")
+    p.add_argument("--distortion", default=None, help="lens distortion k1,k2,p1,p2[,k3] (OpenCV's order) of the "
+                   "camera: each frame is undistorted once; 0,0,0,0 turns a calibration's own off")
     p.add_argument("--depth", default=None, help="depth source: sensor (default for RGB-D inputs)")
     p.add_argument("--raw-depth", action="store_true", help=RAW_DEPTH_HELP)
     p.add_argument("--device", default=None, help="cpu or cuda")

@@ -15,7 +15,7 @@ import numpy as np
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.errors import InputError
-from rrto_slam.evaluation import align_trajectory, evaluate_trajectory, transition_errors
+from rrto_slam.evaluation import align_trajectory, evaluate_frames, transition_errors
 from rrto_slam.file_interface import write_text_atomic, write_tum_trajectory
 from rrto_slam.pipeline import RunResult, track_sequence
 from rrto_slam.run_folder import RunFolder
@@ -44,9 +44,11 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     elif not source.has_poses:
         raise InputError(f"{source.path}: compare needs reference poses to score the variants (give --gt)")
     else:
-        ref_ts, ref = source.reference_poses()
-        if len(ref_ts) != len(source):
-            raise InputError(f"{source.path}: {len(source) - len(ref_ts)} frames have no reference pose")
+        ref = source.frame_references()
+    n_ref = sum(r is not None for r in ref)
+    if n_ref < 3:
+        raise InputError(f"{source.path}: only {n_ref} of {len(ref)} frames have a reference pose; at least 3 are "
+                         "needed to score the variants")
     out.mkdir(parents=True, exist_ok=True)
     rows, results = [], {}
     for name, cfg in configs.items():
@@ -82,20 +84,17 @@ def _check_out(out: Path, configs: dict[str, Config], overwrite: bool) -> None:
         RunFolder(out / name).check_new(overwrite)
 
 
-def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
+def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max_diff: float) -> list:
+    """Each selected frame's reference pose: the nearest in time within ``max_diff`` s, else ``None``."""
     from rrto_slam.trajectory import associate
 
-    idx = associate(source.timestamps, ref_ts, max_diff)
-    if (idx < 0).any():
-        raise InputError(f"{source.path}: {int((idx < 0).sum())} of {len(idx)} frames have no reference pose within "
-                         f"{max_diff} s")
-    return ref[idx]
+    return [ref[j] if j >= 0 else None for j in associate(source.timestamps, ref_ts, max_diff)]
 
 
-def _row(name: str, poses: np.ndarray, ref: np.ndarray, summary: dict) -> dict:
-    m = evaluate_trajectory(poses, ref, "sim3", 1).to_dict()
+def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
+    m = evaluate_frames(poses, ref)
     row = {"variant": name, **{k: m[k] for k in ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "paper_ate",
-                                                 "paper_rpe_t", "paper_rpe_r")}}
+                                                 "paper_rpe_t", "paper_rpe_r", "evaluated_frames", "frames")}}
     row["seconds_per_frame"] = summary.get("seconds_per_frame")
     row["confidence_spearman_trans"] = summary.get("confidence_spearman_trans")
     nv = summary.get("novel_views")
@@ -120,12 +119,19 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
     lines = [f"# rrto-slam compare: {source.path.name}", "",
              f"{len(source)} frames (stride {source.stride}) at {w}x{h}. ATE after Sim(3) alignment; RPE over "
              "consecutive frames (RMSE); paper columns: CF-3DGS protocol (normalised trajectories, RPE_t x100, "
-             "means).", "",
+             f"means). {_evaluated_sentence(rows)}", "",
              "| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         cells = ["–" if r.get(k) is None else fmt.format(r[k]) for k, _, fmt in cols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _evaluated_sentence(rows: list[dict]) -> str:
+    n, m = rows[0]["evaluated_frames"], rows[0]["frames"]
+    if n == m:
+        return f"Evaluated on all {m} frames."
+    return f"Evaluated on {n} of {m} frames (the others have no reference pose within the association window)."
 
 
 def open3d_odometry(source: FrameSource) -> tuple[np.ndarray, float]:
@@ -153,18 +159,21 @@ def open3d_odometry(source: FrameSource) -> tuple[np.ndarray, float]:
     return np.stack(poses), elapsed / max(len(poses) - 1, 1)
 
 
-def plot_trajectories(path: Path, ref: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
-    """Reference and every estimate after Sim(3) alignment: top (x-z) and side (x-y) views."""
+def plot_trajectories(path: Path, ref: list, estimates: dict[str, np.ndarray]) -> None:
+    """Reference and every estimate after Sim(3) alignment (on the frames with a reference, ``ref`` one pose or
+    ``None`` per frame): top (x-z) and side (x-y) views."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    keep = [k for k, r in enumerate(ref) if r is not None]
+    ref = np.stack([ref[k] for k in keep])
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     for ax, (i, j, title) in zip(axes, ((0, 2, "top (x-z)"), (0, 1, "side (x-y)"))):
         ax.plot(ref[:, i, 3], ref[:, j, 3], "k-", lw=2, label="reference")
         for name, est in estimates.items():
-            al = align_trajectory(est, ref, "sim3")
+            al = align_trajectory(np.asarray(est)[keep], ref, "sim3")
             ax.plot(al[:, i, 3], al[:, j, 3], lw=1.2, label=name)
         ax.set_title(title)
         ax.set_aspect("equal", adjustable="datalim")
@@ -175,7 +184,7 @@ def plot_trajectories(path: Path, ref: np.ndarray, estimates: dict[str, np.ndarr
     plt.close(fig)
 
 
-def plot_confidence(path: Path, results: dict[str, RunResult], ref: np.ndarray) -> None:
+def plot_confidence(path: Path, results: dict[str, RunResult], ref: list) -> None:
     """c_k per frame above the translational and rotational errors of the tracked transitions."""
     import matplotlib
 

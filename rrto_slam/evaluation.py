@@ -129,23 +129,53 @@ def rpe_rmse(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[
     return float(np.sqrt((t_err**2).mean())), float(np.sqrt((r_err**2).mean()))
 
 
-def transition_errors(deltas_w2c: list, ref_c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def transition_errors(deltas_w2c: list, ref_c2w) -> tuple[np.ndarray, np.ndarray]:
     """Error of each tracked transition ``Delta_hat_{k-1->k}`` (world-to-camera) against the reference motion.
 
-    Returns translation errors (scene units) and rotation errors (degrees) for k = 1..N-1; entries whose delta is
-    ``None`` are NaN.
+    ``ref_c2w``: one camera-to-world reference pose per frame, ``None`` where the frame has none (a gap in a motion
+    capture). Returns translation errors (scene units) and rotation errors (degrees) for k = 1..N-1; a transition
+    whose delta is ``None`` or one of whose frames has no reference is NaN.
     """
-    ref = np.asarray(ref_c2w, np.float64)
-    t_err, r_err = np.full(len(ref) - 1, np.nan), np.full(len(ref) - 1, np.nan)
-    for k in range(1, len(ref)):
+    t_err, r_err = np.full(len(ref_c2w) - 1, np.nan), np.full(len(ref_c2w) - 1, np.nan)
+    for k in range(1, len(ref_c2w)):
         d = deltas_w2c[k]
-        if d is None:
+        if d is None or ref_c2w[k] is None or ref_c2w[k - 1] is None:
             continue
-        true = np.linalg.inv(ref[k]) @ ref[k - 1]  # Delta_{k-1->k} = P_k P_{k-1}^{-1}, P = c2w^{-1}
+        # Delta_{k-1->k} = P_k P_{k-1}^{-1}, P = c2w^-1
+        true = np.linalg.inv(np.asarray(ref_c2w[k], np.float64)) @ np.asarray(ref_c2w[k - 1], np.float64)
         e = np.linalg.inv(true) @ np.asarray(d, np.float64)
         t_err[k - 1] = np.linalg.norm(e[:3, 3])
         r_err[k - 1] = np.degrees(rotation_angle(e[:3, :3]))
     return t_err, r_err
+
+
+def evaluate_frames(est_c2w: np.ndarray, ref_c2w: list, deltas_w2c: list | None = None,
+                    confidences: list | None = None) -> dict:
+    """A run scored on the frames that have a reference: ``ref_c2w`` holds one pose per tracked frame, ``None``
+    where the reference has none within the association window (a motion-capture gap).
+
+    Returns :func:`evaluate_trajectory`'s metrics (Sim(3), delta 1) over the frames with a reference, plus
+    ``evaluated_frames`` and ``frames`` (N of M), and, given the tracked deltas and their c_k, the Spearman
+    correlations of c_k with the error of each transition whose two frames have a reference. Fewer than three
+    frames with a reference: the counts only.
+    """
+    keep = [k for k, r in enumerate(ref_c2w) if r is not None]
+    out = {"evaluated_frames": len(keep), "frames": len(ref_c2w)}
+    if len(keep) < 3:
+        return out
+    est = np.asarray(est_c2w, np.float64)[keep]
+    ref = np.stack([np.asarray(ref_c2w[k], np.float64) for k in keep])
+    out.update(evaluate_trajectory(est, ref, "sim3", 1).to_dict())
+    if deltas_w2c is not None and confidences is not None and any(c is not None for c in confidences):
+        t_err, r_err = transition_errors(deltas_w2c, ref_c2w)
+        conf = np.array([np.nan if c is None else c for c in confidences[1:]])
+        out["confidence_spearman_trans"] = _finite_or_none(spearman(conf, t_err))
+        out["confidence_spearman_rot"] = _finite_or_none(spearman(conf, r_err))
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if np.isfinite(x) else None
 
 
 def spearman(a, b) -> float:

@@ -107,6 +107,14 @@ def check_quaternion(q: np.ndarray, where: str) -> np.ndarray:
     return np.asarray(q, dtype=np.float64) / norm
 
 
+def format_timestamp(ts: float) -> str:
+    """A timestamp at full precision: TUM's six decimals where they hold it exactly, else every digit the float
+    has (``repr``), so reading the text back gives the same number."""
+    ts = float(ts)
+    text = f"{ts:.6f}"
+    return text if float(text) == ts else repr(ts)
+
+
 def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
     """TUM text for camera-to-world poses ``(N, 4, 4)`` and timestamps ``(N,)``."""
     poses_c2w = np.asarray(poses_c2w, dtype=np.float64)
@@ -114,7 +122,7 @@ def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for ts, pose, q in zip(np.asarray(timestamps, dtype=np.float64), poses_c2w, quat):
         t = pose[:3, 3]
-        lines.append(f"{ts:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+        lines.append(f"{format_timestamp(ts)} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
     return "\n".join(lines) + "\n"
 
 
@@ -163,9 +171,13 @@ def read_file_list(path: str | Path) -> list[tuple[float, str]]:
 # -- intrinsics ------------------------------------------------------------------------------------------------
 
 
-def write_intrinsics(path: str | Path, intr: Intrinsics) -> None:
-    """3x3 K, one row per line, the layout of 7-Scenes' camera-intrinsics.txt."""
-    write_text_atomic(path, "\n".join(" ".join(f"{v:.10g}" for v in row) for row in intr.K) + "\n")
+def write_intrinsics(path: str | Path, intr: Intrinsics, distortion: tuple[float, ...] | None = None) -> None:
+    """3x3 K, one row per line (the layout of 7-Scenes' camera-intrinsics.txt), then the distortion coefficients
+    on one line where there are any (:func:`rrto_slam.camera.read_calibration` reads both)."""
+    rows = [" ".join(f"{v:.10g}" for v in row) for row in intr.K]
+    if distortion:
+        rows.append(" ".join(f"{v:.10g}" for v in distortion))
+    write_text_atomic(path, "\n".join(rows) + "\n")
 
 
 # -- COLMAP models -----------------------------------------------------------------------------------------------
@@ -193,6 +205,17 @@ class ColmapCamera:
         p = self.params
         fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if self.model in _SINGLE_FOCAL else (p[0], p[1], p[2], p[3])
         return Intrinsics(float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5, self.width, self.height)
+
+    def opencv_distortion(self) -> tuple[float, ...] | None:
+        """The model's distortion as OpenCV coefficients (k1, k2, p1, p2[, k3, k4, k5, k6]); ``None`` for a pinhole
+        and for models OpenCV's radial-tangential model does not cover (fisheye, FOV)."""
+        p = [float(v) for v in self.params]
+        coeffs = {"SIMPLE_RADIAL": lambda: (p[3], 0.0, 0.0, 0.0), "RADIAL": lambda: (p[3], p[4], 0.0, 0.0),
+                  "OPENCV": lambda: tuple(p[4:8]), "FULL_OPENCV": lambda: tuple(p[4:12])}.get(self.model)
+        if coeffs is None:
+            return None
+        vals = coeffs()
+        return vals if any(vals) else None
 
     @property
     def has_distortion(self) -> bool:

@@ -39,8 +39,8 @@ from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_depth_source
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
-from rrto_slam.evaluation import evaluate_trajectory, spearman, transition_errors
-from rrto_slam.file_interface import write_gaussian_ply, write_text_atomic, write_tum_trajectory
+from rrto_slam.evaluation import evaluate_frames
+from rrto_slam.file_interface import format_timestamp, write_gaussian_ply, write_text_atomic, write_tum_trajectory
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
@@ -546,24 +546,12 @@ class Tracker:
 
 
 def evaluate_against_reference(result: RunResult) -> dict:
-    """The metrics of :func:`rrto_slam.evaluation.evaluate_trajectory` (Sim(3)-aligned, eval's key names) when the
-    source carries reference poses; where the variant computes c_k, the Spearman correlation of c_k with the error
-    of its tracked transition."""
-    pairs = [(e, g) for e, g in zip(result.poses_c2w, result.gt_c2w) if g is not None]
-    if len(pairs) < 3:
+    """:func:`rrto_slam.evaluation.evaluate_frames` of the run against its source's reference poses: the metrics
+    over the frames that have one (eval's key names, ``evaluated_frames`` of ``frames``) and, where the variant
+    computes c_k, its Spearman correlation with the error of each transition; nothing for a source without poses."""
+    if all(g is None for g in result.gt_c2w):
         return {}
-    est, ref = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-    out = evaluate_trajectory(est, ref, "sim3", 1).to_dict()
-    if len(pairs) == len(result.poses_c2w) and any(c is not None for c in result.confidences):
-        t_err, r_err = transition_errors(result.deltas, ref)
-        conf = np.array([np.nan if c is None else c for c in result.confidences[1:]])
-        out["confidence_spearman_trans"] = _finite_or_none(spearman(conf, t_err))
-        out["confidence_spearman_rot"] = _finite_or_none(spearman(conf, r_err))
-    return out
-
-
-def _finite_or_none(x: float) -> float | None:
-    return x if np.isfinite(x) else None
+    return evaluate_frames(result.poses_c2w, result.gt_c2w, result.deltas, result.confidences)
 
 
 def _write_running(folder: RunFolder, source: FrameSource, cfg: Config) -> None:
@@ -598,7 +586,8 @@ def write_run(folder: RunFolder, source: FrameSource, cfg: Config, result: RunRe
         write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud)
     lines = [",".join(FRAME_COLUMNS)]
     for row in result.rows:
-        lines.append(",".join(_fmt(row.get(c, "")) for c in FRAME_COLUMNS))
+        lines.append(",".join(format_timestamp(row[c]) if c == "timestamp" else _fmt(row.get(c, ""))
+                              for c in FRAME_COLUMNS))
     write_text_atomic(folder.file(FRAMES_CSV), "\n".join(lines) + "\n")
     write_text_atomic(folder.file(RUN_JSON), json.dumps(_run_doc(source, cfg, result), indent=2) + "\n")
 

@@ -77,6 +77,7 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
         raise InputError(f"--delta {delta}: the trajectory has {len(est_m)} matched poses, so the RPE frame "
                          f"distance can be at most {len(est_m) - 1}")
     out = evaluate_trajectory(est_m, ref_m, align=align, delta=delta).to_dict()
+    out.update(evaluated_frames=len(est_m), frames=len(ts))  # the estimated poses that have a reference
     if meta is not None and "novel_views" in meta:
         out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})
     return out
@@ -98,7 +99,8 @@ def _refuse_ambiguous(path: Path, matched: np.ndarray) -> None:
 
 
 def format_table(metrics: dict) -> str:
-    rows = [("pairs", f"{metrics['pairs']}"), ("alignment", metrics["align"]),
+    rows = [("evaluated on", f"{metrics['evaluated_frames']} of {metrics['frames']} frames"),
+            ("alignment", metrics["align"]),
             ("ATE RMSE (m)", f"{metrics['ate_rmse']:.4f}"),
             (f"RPE trans RMSE (m, delta {metrics['delta']})", f"{metrics['rpe_trans_rmse']:.4f}"),
             (f"RPE rot RMSE (deg, delta {metrics['delta']})", f"{metrics['rpe_rot_rmse_deg']:.3f}"),

@@ -45,9 +45,14 @@ _BOOKKEEPING = (LOCK, PREVIOUS)
 def source_spec(source) -> dict:
     """What :func:`reopen_source` needs to open ``source`` again with the same frames."""
     i = source.intrinsics
-    return {"kind": source.kind, "path": str(Path(source.path).resolve()), "stride": source.stride,
+    spec = {"kind": source.kind, "path": str(Path(source.path).resolve()), "stride": source.stride,
             "max_frames": source.max_frames, "resolution": list(source.resolution),
             "intrinsics": [i.fx, i.fy, i.cx, i.cy], "frames": len(source), "options": source.options()}
+    if source.distortion:  # the camera the frames came from; "intrinsics" is the pinhole they were undistorted to
+        c = source.input_intrinsics
+        spec["distorted_camera"] = {"intrinsics": [c.fx, c.fy, c.cx, c.cy], "size": [c.width, c.height],
+                                    "distortion": list(source.distortion)}
+    return spec
 
 
 def reopen_source(spec: dict):
@@ -57,9 +62,13 @@ def reopen_source(spec: dict):
     from rrto_slam.data import open_source
 
     w, h = spec["resolution"]
-    fx, fy, cx, cy = spec["intrinsics"]
+    if "distorted_camera" in spec:
+        cam = spec["distorted_camera"]
+        intrinsics, distortion = Intrinsics(*cam["intrinsics"], *cam["size"]), cam["distortion"]
+    else:
+        intrinsics, distortion = Intrinsics(*spec["intrinsics"], w, h), ()
     src = open_source(spec["path"], stride=spec.get("stride", 1), max_frames=spec.get("max_frames"),
-                      resolution=(w, h), intrinsics=Intrinsics(fx, fy, cx, cy, w, h), **spec.get("options", {}))
+                      resolution=(w, h), intrinsics=intrinsics, distortion=distortion, **spec.get("options", {}))
     if "frames" in spec and len(src) != spec["frames"]:
         raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the run tracked from "
                          f"{spec['frames']}; it changed since")

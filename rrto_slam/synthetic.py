@@ -112,23 +112,37 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
     return t_best, sid
 
 
-def render_view(scene: Scene, camera: Intrinsics, cam_to_world: np.ndarray, supersample: int = 2
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Colour (H, W, 3) float32 in [0, 1] (box-filtered over ``supersample``^2 rays) and z-depth (H, W)."""
+def render_view(scene: Scene, camera: Intrinsics, cam_to_world: np.ndarray, supersample: int = 2,
+                distortion: tuple[float, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (H, W, 3) float32 in [0, 1] (box-filtered over ``supersample``^2 rays) and z-depth (H, W).
+
+    With ``distortion`` (OpenCV coefficients) the image is that of a camera with lens distortion: each pixel's ray
+    is its position undistorted (exactly, by iteration), not a resampled pinhole image.
+    """
     h, w, s = camera.height, camera.width, supersample
     offs = (np.arange(s) + 0.5) / s - 0.5
     v, u = np.meshgrid(np.arange(h)[:, None] + offs[None, :], np.arange(w)[:, None] + offs[None, :], indexing="ij")
     u, v = u.reshape(h, s, w, s).transpose(0, 2, 1, 3), v.reshape(h, s, w, s).transpose(0, 2, 1, 3)
-    rays_cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    rays_cam = _pixel_rays(camera, u, v, distortion).reshape(-1, 3)
     rot, origin = cam_to_world[:3, :3], cam_to_world[:3, 3]
     t, sid = cast(scene, origin, rays_cam @ rot.T)
     pts = origin + t[:, None] * (rays_cam @ rot.T)
     rgb = _shade(scene, sid, pts).reshape(h, w, s * s, 3).mean(2)
     # exact z-depth at the pixel centre (the ray with camera-z component 1 has t == z)
-    tc, _ = cast(scene, origin, (np.stack([(np.arange(w)[None, :] - camera.cx) / camera.fx * np.ones((h, 1)),
-                                           (np.arange(h)[:, None] - camera.cy) / camera.fy * np.ones((1, w)),
-                                           np.ones((h, w))], -1).reshape(-1, 3)) @ rot.T)
+    vc, uc = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    tc, _ = cast(scene, origin, _pixel_rays(camera, uc, vc, distortion).reshape(-1, 3) @ rot.T)
     return rgb.astype(np.float32), tc.reshape(h, w).astype(np.float32)
+
+
+def _pixel_rays(camera: Intrinsics, u: np.ndarray, v: np.ndarray, distortion) -> np.ndarray:
+    """Camera-frame rays (..., 3) with z = 1 through pixel positions (u, v) of ``camera`` (with its distortion)."""
+    if not distortion:
+        return np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
+    pts = np.stack([u.ravel(), v.ravel()], -1).reshape(-1, 1, 2).astype(np.float64)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    xy = cv2.undistortPoints(pts, camera.K, np.asarray(distortion, np.float64), criteria=criteria)
+    xy = xy.reshape(*u.shape, 2)
+    return np.concatenate([xy, np.ones((*u.shape, 1))], -1)
 
 
 def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -218,10 +232,12 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 
 
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
-                   motion: str = "smooth", video: bool = True) -> dict:
+                   motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None) -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
 
-    Returns the metadata written to scene.json (intrinsics, path length, frames, seed, motion).
+    ``distortion``: OpenCV coefficients of a lens the images are rendered through (colour and depth alike); the
+    intrinsics files then carry them as their last line. Returns the metadata written to scene.json (intrinsics,
+    distortion, path length, frames, seed, motion).
     """
     from rrto_slam.errors import InputError
     from rrto_slam.file_interface import format_tum_trajectory, write_intrinsics, write_text_atomic
@@ -241,13 +257,13 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     scene = make_scene(seed)
     cam = default_intrinsics(width, height)
     poses = camera_path(frames, seed, motion)
-    stamps = np.arange(frames) / FPS
+    stamps = np.round(np.arange(frames) / FPS, 6)  # as rgb.txt writes them: every file gives the same stamp
     writer = None
     if video:
         writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
     rgb_lines, depth_lines = ["# timestamp filename"], ["# timestamp filename"]
     for k, pose in enumerate(poses):
-        rgb, depth = render_view(scene, cam, pose)
+        rgb, depth = render_view(scene, cam, pose, distortion=distortion)
         bgr = cv2.cvtColor((rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
         cv2.imwrite(str(out / "rgb" / f"{k:06d}.png"), bgr)
         raw = np.clip(np.round(depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
@@ -261,10 +277,11 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     write_text_atomic(out / "rgb.txt", "\n".join(rgb_lines) + "\n")
     write_text_atomic(out / "depth.txt", "\n".join(depth_lines) + "\n")
     write_text_atomic(out / "groundtruth.txt", format_tum_trajectory(stamps, poses))
-    write_intrinsics(out / "intrinsics.txt", cam)
+    write_intrinsics(out / "intrinsics.txt", cam, distortion)
     if video:
-        write_intrinsics(out / "video.intrinsics.txt", cam)
+        write_intrinsics(out / "video.intrinsics.txt", cam, distortion)
     meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion,
-            "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "path_length_m": path_length(poses), "fps": FPS}
+            "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "distortion": list(distortion) if distortion else None,
+            "path_length_m": path_length(poses), "fps": FPS}
     write_text_atomic(out / "scene.json", json.dumps(meta, indent=2) + "\n")
     return meta

@@ -82,7 +82,9 @@ def test_tum_benchmark_intrinsics_by_folder_name(tmp_path, synth_smooth):
     shutil.copytree(synth_smooth, d)
     (d / "intrinsics.txt").unlink()
     src = TumRgbdSource(d)
-    assert src.intrinsics.fx == pytest.approx(517.3 * 80 / 640)
+    assert src.input_intrinsics.fx == pytest.approx(517.3 * 80 / 640)
+    assert src.distortion is not None  # freiburg1's lens: tracked on the undistorted pinhole camera
+    assert TumRgbdSource(d, distortion=()).intrinsics.fx == pytest.approx(517.3 * 80 / 640)
 
 
 def test_video_source_reads_frames_lazily_and_resizes(synth_smooth):

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from rrto_slam import geometry
-from rrto_slam.camera import Intrinsics
+from rrto_slam.camera import Intrinsics, Undistortion, check_distortion, read_calibration
 from rrto_slam.data.registration import SEVEN_SCENES_TRANSLATION, DepthRegistration, seven_scenes_colour
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
@@ -47,6 +47,11 @@ TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
     "freiburg2": (520.9, 521.0, 325.1, 249.7),
     "freiburg3": (535.4, 539.2, 320.1, 247.6),
+}
+# the benchmark's published distortion (d0..d4 = k1, k2, p1, p2, k3); freiburg3's images are already undistorted
+TUM_DISTORTION = {
+    "freiburg1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "freiburg2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
 }
 
 
@@ -113,9 +118,14 @@ def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
 class FrameSource:
     """Base class: subclasses list their native frames; this class applies stride, max_frames and resizing.
 
-    Subclasses set ``self._native_size`` (W, H), ``self._native_intrinsics`` and ``self._timestamps`` and
+    Subclasses set ``self._native_size`` (W, H), ``self._timestamps`` and the camera (:meth:`_set_camera`), and
     implement ``_load(i) -> (rgb uint8 (H, W, 3) RGB, depth float32 metres or None)`` for native index ``i``;
     they may override ``_pose(i)``.
+
+    Lens distortion: where the calibration has it (``distortion``, else the calibration the intrinsics came from:
+    an intrinsics file's distortion line, the TUM benchmark's published coefficients, a COLMAP camera), every
+    frame is undistorted once at native size onto the pinhole camera :class:`~rrto_slam.camera.Undistortion`
+    picks; ``intrinsics`` is then that pinhole camera and ``input_intrinsics`` the camera the frames came from.
     """
 
     kind = "frames"
@@ -131,6 +141,7 @@ class FrameSource:
         max_frames: int | None = None,
         resolution: tuple[int, int] | None = None,
         intrinsics: Intrinsics | None = None,
+        distortion: tuple[float, ...] | list[float] | None = None,
     ) -> None:
         if stride < 1:
             raise InputError(f"stride must be >= 1, got {stride}")
@@ -141,6 +152,10 @@ class FrameSource:
         self.max_frames = max_frames
         self._requested_resolution = resolution
         self._intrinsics_override = intrinsics
+        # None: not given (the calibration's own applies); () or zeros: given as none
+        self._distortion_given = distortion is not None
+        self._distortion_override = check_distortion(distortion) if distortion else None
+        self._native_distortion: tuple[float, ...] | None = None
 
     def _finish_init(self) -> None:
         """Called by subclasses once the native size, intrinsics and timestamps are known."""
@@ -156,7 +171,13 @@ class FrameSource:
         if native is not None and (native.width, native.height) != (w0, h0):
             # intrinsics given at the tracking resolution: bring them to native size for a single convention
             native = native.scaled(w0, h0)
-        self.native_intrinsics = native or self._native_intrinsics
+        self.input_intrinsics = native or self._native_intrinsics
+        if self._distortion_given:
+            dist = self._distortion_override
+        else:  # given intrinsics replace the calibration, its distortion too
+            dist = None if native is not None else self._native_distortion
+        self.undistortion = Undistortion(self.input_intrinsics, dist) if dist else None
+        self.native_intrinsics = self.undistortion.camera if self.undistortion else self.input_intrinsics
         self.intrinsics = self.native_intrinsics.scaled(*self.resolution)
         n = len(self._timestamps)
         self._indices = list(range(0, n, self.stride))[: self.max_frames]
@@ -188,13 +209,15 @@ class FrameSource:
     def reference_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (M,) and camera-to-world reference poses (M, 4, 4) of the selected frames that have one,
         read without loading any image."""
-        ts, poses = [], []
-        for i in self._indices:
-            p = self._pose(i)
-            if p is not None:
-                ts.append(float(self._timestamps[i]))
-                poses.append(p)
+        refs = self.frame_references()
+        ts = [float(self._timestamps[i]) for i, p in zip(self._indices, refs) if p is not None]
+        poses = [p for p in refs if p is not None]
         return np.asarray(ts, dtype=np.float64), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+    def frame_references(self) -> list[np.ndarray | None]:
+        """One camera-to-world reference pose per selected frame, ``None`` where the frame has none (a gap in a
+        motion capture), read without loading any image."""
+        return [self._pose(i) for i in self._indices]
 
     def options(self) -> dict:
         """Keyword arguments, beyond stride / max_frames / resolution / intrinsics, that reopen this source as it is."""
@@ -227,7 +250,24 @@ class FrameSource:
         w, h = self.resolution
         return f"{self.kind} {self.path} ({len(self)} frames at {w}x{h}, depth: {'yes' if self.has_depth else 'no'})"
 
+    @property
+    def distortion(self) -> tuple[float, ...] | None:
+        """The distortion coefficients the frames are undistorted with (OpenCV order), ``None`` for none."""
+        return self.undistortion.coeffs if self.undistortion else None
+
     # -- for subclasses --------------------------------------------------------------------------------------
+    def _set_camera(self, *found: tuple[Intrinsics, tuple[float, ...] | None] | None, guess=None) -> None:
+        """The native camera: the given intrinsics, else the first calibration ``(intrinsics, distortion)`` found,
+        else ``guess()`` (a field-of-view guess, which warns)."""
+        if self._intrinsics_override is not None:
+            self._native_intrinsics = self._intrinsics_override
+            return
+        for calib in found:
+            if calib is not None:
+                self._native_intrinsics, self._native_distortion = calib
+                return
+        self._native_intrinsics = guess()
+
     def _pose(self, i: int) -> np.ndarray | None:
         return None
 
@@ -240,6 +280,8 @@ class FrameSource:
         if depth is not None and depth.shape != rgb.shape[:2]:
             where = self._depth_file(i) or self._frame_name(i)
             raise InputError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]} but colour is {w0}x{h0}")
+        if self.undistortion is not None:
+            rgb, depth = self.undistortion.apply(rgb, depth)
         w, h = self.resolution
         if (w, h) != (w0, h0):
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
@@ -322,10 +364,12 @@ def _check_same_size(files: list[Path], size: tuple[int, int]) -> None:
                              f"{size[0]}x{size[1]}; a sequence needs one image size")
 
 
-def _folder_intrinsics(folder: Path, size: tuple[int, int], names: tuple[str, ...]) -> Intrinsics | None:
+def _folder_calibration(folder: Path, size: tuple[int, int],
+                        names: tuple[str, ...]) -> tuple[Intrinsics, tuple[float, ...] | None] | None:
+    """``(intrinsics, distortion)`` from the first of ``names`` in ``folder`` (:func:`read_calibration`)."""
     for name in names:
         if (folder / name).is_file():
-            return Intrinsics.from_file(folder / name, *size)
+            return read_calibration(folder / name, *size)
     return None
 
 
@@ -361,11 +405,9 @@ class VideoSource(FrameSource):
             count = self._count_frames()
         self.fps = float(rate)
         self._native_size = (first.shape[1], first.shape[0])
-        self._native_intrinsics = (
-            self._intrinsics_override
-            or _folder_intrinsics(self.path.parent, self._native_size, (f"{self.path.stem}.intrinsics.txt",))
-            or _fov_guess(self.path, self._native_size)
-        )
+        self._set_camera(_folder_calibration(self.path.parent, self._native_size,
+                                             (f"{self.path.stem}.intrinsics.txt",)),
+                         guess=lambda: _fov_guess(self.path, self._native_size))
         self._timestamps = np.arange(count) / self.fps
         self._cap: cv2.VideoCapture | None = None
         self._next = 0
@@ -432,11 +474,8 @@ class ImageFolderSource(FrameSource):
             raise InputError(f"{self.path}: no images found ({', '.join(sorted(IMAGE_EXTENSIONS))})")
         self._native_size = _image_size(self._files[0])
         _check_same_size(self._files, self._native_size)
-        self._native_intrinsics = (
-            self._intrinsics_override
-            or _folder_intrinsics(self.path, self._native_size, ("intrinsics.txt", "camera-intrinsics.txt"))
-            or _fov_guess(self.path, self._native_size)
-        )
+        self._set_camera(_folder_calibration(self.path, self._native_size, ("intrinsics.txt", "camera-intrinsics.txt")),
+                         guess=lambda: _fov_guess(self.path, self._native_size))
         self._timestamps = np.arange(len(self._files)) / fps
         self._finish_init()
 
@@ -483,19 +522,16 @@ class TumRgbdSource(FrameSource):
             self._gt = [check_pose(gt_poses[j], where) if j >= 0 else None for j in match]
             self.has_poses = any(p is not None for p in self._gt)
         self._native_size = _image_size(self._rgb_files[0])
-        self._native_intrinsics = (
-            self._intrinsics_override
-            or _folder_intrinsics(self.path, self._native_size, ("intrinsics.txt",))
-            or self._benchmark_intrinsics()
-            or _fov_guess(self.path, self._native_size)
-        )
+        self._set_camera(_folder_calibration(self.path, self._native_size, ("intrinsics.txt",)),
+                         self._benchmark_calibration(), guess=lambda: _fov_guess(self.path, self._native_size))
         self._timestamps = self._rgb_ts
         self._finish_init()
 
-    def _benchmark_intrinsics(self) -> Intrinsics | None:
+    def _benchmark_calibration(self) -> tuple[Intrinsics, tuple[float, ...] | None] | None:
+        """The benchmark's published camera where the folder name says freiburg1/2/3."""
         for key, vals in TUM_INTRINSICS.items():
             if key in self.path.resolve().name:
-                return Intrinsics(*vals, 640, 480).scaled(*self._native_size)
+                return Intrinsics(*vals, 640, 480).scaled(*self._native_size), TUM_DISTORTION.get(key)
         return None
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
@@ -550,8 +586,8 @@ class SevenScenesSource(FrameSource):
         self.has_depth = self._depth[0].is_file()
         self.has_poses = self._pose_files[0].is_file()
         self._native_size = _image_size(self._color[0])
-        depth_camera = (_folder_intrinsics(self.path, self._native_size, ("camera-intrinsics.txt",))
-                        or Intrinsics(*self.NOMINAL, 640, 480).scaled(*self._native_size))
+        calib = _folder_calibration(self.path, self._native_size, ("camera-intrinsics.txt",))
+        depth_camera = calib[0] if calib else Intrinsics(*self.NOMINAL, 640, 480).scaled(*self._native_size)
         register = self.has_depth and not raw_depth
         self._native_intrinsics = (self._intrinsics_override
                                    or (seven_scenes_colour(*self._native_size) if register else depth_camera))
@@ -607,8 +643,8 @@ class SevenScenesSource(FrameSource):
 class ColmapSource(FrameSource):
     """A COLMAP model (``sparse/0`` or ``sparse``, text or binary) beside an ``images/`` folder.
 
-    The layout CF-3DGS uses for Tanks and Temples. Intrinsics and reference poses come from the model; frames
-    are the model's images in natural name order. Distortion parameters are ignored with a warning.
+    The layout CF-3DGS uses for Tanks and Temples. Intrinsics, distortion and reference poses come from the model;
+    frames are the model's images in natural name order. Fisheye models are not undistorted (a warning says so).
     """
 
     kind = "COLMAP"
@@ -631,10 +667,12 @@ class ColmapSource(FrameSource):
         if len(cams) > 1:
             log.warning("%s: %d cameras in the model; using the first image's camera for all", model_dir, len(cams))
         cam = model.cameras[model.images[0].camera_id]
-        if cam.has_distortion:
-            log.warning("%s: camera model %s has distortion, which is ignored", model_dir, cam.model)
+        dist = cam.opencv_distortion()
+        if dist is None and cam.has_distortion:
+            log.warning("%s: camera model %s is not undistorted (radial-tangential models are: SIMPLE_RADIAL, "
+                        "RADIAL, OPENCV, FULL_OPENCV)", model_dir, cam.model)
         self._native_size = _image_size(self._files[0])
-        self._native_intrinsics = self._intrinsics_override or cam.intrinsics().scaled(*self._native_size)
+        self._set_camera((cam.intrinsics().scaled(*self._native_size), dist))
         self._gt = [check_pose(geometry.invert(torch.from_numpy(im.world_to_camera)).numpy(), f"{model_dir} {im.name}")
                     for im in model.images]
         self._timestamps = np.arange(len(self._files)) / fps

@@ -1,0 +1,121 @@
+"""Lens distortion: where it comes from (flag, intrinsics file, TUM benchmark, COLMAP camera), the undistortion of
+every frame onto a pinhole camera, and a run that reopens its source with the same undistortion."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rrto_slam.camera import IntrinsicsError, Undistortion, parse_distortion, read_calibration
+from rrto_slam.cli import main
+from rrto_slam.data import open_source
+from rrto_slam.file_interface import ColmapCamera
+from rrto_slam.run_folder import reopen_source, source_spec
+from rrto_slam.synthetic import camera_path, default_intrinsics, make_scene, render_view, write_sequence
+
+LENS = (-0.3, 0.1, 0.001, -0.001, 0.0)
+
+
+@pytest.fixture(scope="module")
+def lens_sequence(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lens")
+    write_sequence(out, frames=3, width=96, height=72, seed=1, video=False, distortion=LENS)
+    return out
+
+
+def test_frames_are_undistorted_onto_the_pinhole_camera(lens_sequence):
+    src = open_source(lens_sequence)
+    assert src.distortion == LENS
+    assert np.allclose(src.input_intrinsics.K, default_intrinsics(96, 72).K, rtol=1e-9)
+    und = Undistortion(src.input_intrinsics, LENS)
+    assert src.intrinsics == und.camera
+    # frame 1 undistorted against the same view rendered by that pinhole camera: only resampling differs
+    pose = camera_path(3, 1, "smooth")[1]
+    rgb_pin, depth_pin = render_view(make_scene(1), src.intrinsics, pose)
+    frame = src[1]
+    raw = open_source(lens_sequence, distortion=())[1]  # the same frame as recorded, through the lens
+    assert raw.rgb.shape == frame.rgb.shape
+    err, err_raw = np.abs(frame.rgb - rgb_pin).mean(), np.abs(raw.rgb - rgb_pin).mean()
+    assert err < 0.3 * err_raw  # what is left is bilinear resampling of a textured image
+    valid = frame.depth > 0
+    assert valid.mean() > 0.99  # no blank border: the pinhole camera sees only what the lens saw
+    assert np.median(np.abs(frame.depth[valid] - depth_pin[valid]) / depth_pin[valid]) < 0.01
+
+
+def test_the_given_intrinsics_replace_the_calibration_and_its_distortion(lens_sequence):
+    k = default_intrinsics(96, 72)
+    src = open_source(lens_sequence, intrinsics=k)
+    assert src.distortion is None and src.intrinsics == k
+    src = open_source(lens_sequence, intrinsics=k, distortion=LENS)
+    assert src.distortion == LENS and src.input_intrinsics == k
+
+
+def test_a_run_reopens_its_source_with_the_same_undistortion(lens_sequence):
+    src = open_source(lens_sequence, resolution=(48, 36))
+    again = reopen_source(json.loads(json.dumps(source_spec(src))))
+    assert again.distortion == src.distortion and again.intrinsics == src.intrinsics
+    assert np.array_equal(again[2].rgb, src[2].rgb)
+    # a run of a source without distortion reopens without any, whatever the folder's calibration says
+    plain = reopen_source(source_spec(open_source(lens_sequence, distortion=())))
+    assert plain.distortion is None
+
+
+def test_tum_benchmark_folders_get_the_published_distortion(tmp_path):
+    folder = tmp_path / "rgbd_dataset_freiburg1_desk"
+    write_sequence(folder, frames=2, width=64, height=48, seed=0, video=False)
+    (folder / "intrinsics.txt").unlink()
+    src = open_source(folder)
+    assert src.distortion == (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    assert src.input_intrinsics.fx == pytest.approx(517.3 * 64 / 640)
+    fr3 = tmp_path / "rgbd_dataset_freiburg3_office"
+    write_sequence(fr3, frames=2, width=64, height=48, seed=0, video=False)
+    (fr3 / "intrinsics.txt").unlink()
+    assert open_source(fr3).distortion is None  # freiburg3's images are undistorted already
+
+
+def test_intrinsics_file_with_a_distortion_line(tmp_path):
+    f = tmp_path / "k.txt"
+    f.write_text("500 0 320\n0 500 240\n0 0 1\n-0.1 0.01 0 0\n")
+    cam, dist = read_calibration(f, 640, 480)
+    assert (cam.fx, cam.cy) == (500, 240) and dist == (-0.1, 0.01, 0.0, 0.0)
+    f.write_text("500 501 320 240\n0.2 -0.5 0.001 0.002 0.3\n")
+    assert read_calibration(f, 640, 480) == (cam.__class__(500, 501, 320, 240, 640, 480), (0.2, -0.5, 0.001, 0.002, 0.3))
+    f.write_text("500 501 320 240\n")
+    assert read_calibration(f, 640, 480)[1] is None
+    f.write_text("500 501 320 240\n0.2 -0.5 0.1\n")
+    with pytest.raises(IntrinsicsError, match="4, 5 or 8 numbers"):
+        read_calibration(f, 640, 480)
+
+
+def test_distortion_flag(lens_sequence, tmp_path, capsys):
+    assert parse_distortion("0,0,0,0") is None
+    assert parse_distortion("-0.1 0.01 0 0 0.002") == (-0.1, 0.01, 0.0, 0.0, 0.002)
+    for bad in ("1,2", "a,b,c,d", "1,2,3,nan"):
+        with pytest.raises(IntrinsicsError):
+            parse_distortion(bad)
+    assert main(["info", str(lens_sequence), "--distortion", "0,0,0,0"]) == 0
+    assert json.loads(capsys.readouterr().out)["distortion"] is None
+    assert main(["info", str(lens_sequence)]) == 0
+    assert json.loads(capsys.readouterr().out)["distortion"] == list(LENS)
+    assert main(["info", str(lens_sequence), "--distortion", "1,2"]) == 2
+    assert "4, 5 or 8 numbers" in capsys.readouterr().err
+    with pytest.raises(IntrinsicsError, match="maps the image to no pinhole camera"):
+        Undistortion(ColmapCamera(1, "PINHOLE", 640, 480, np.array([500.0, 501, 320, 240])).intrinsics(),
+                     (-0.1, 0.02, 0.001, 0.002, 0.01, 0.1, 0.2, 0.3))
+
+
+@pytest.mark.parametrize("model,params,expected", [
+    ("SIMPLE_RADIAL", [500, 320, 240, -0.1], (-0.1, 0.0, 0.0, 0.0)),
+    ("RADIAL", [500, 320, 240, -0.1, 0.02], (-0.1, 0.02, 0.0, 0.0)),
+    ("OPENCV", [500, 501, 320, 240, -0.1, 0.02, 0.001, 0.002], (-0.1, 0.02, 0.001, 0.002)),
+    ("FULL_OPENCV", [500, 501, 320, 240, -0.1, 0.02, 0.001, 0.002, 0.01, -0.05, 0.01, 0.002],
+     (-0.1, 0.02, 0.001, 0.002, 0.01, -0.05, 0.01, 0.002)),
+    ("PINHOLE", [500, 501, 320, 240], None),
+    ("OPENCV", [500, 501, 320, 240, 0, 0, 0, 0], None),
+    ("OPENCV_FISHEYE", [500, 501, 320, 240, 0.1, 0, 0, 0], None),
+])
+def test_colmap_camera_distortion_in_opencv_order(model, params, expected):
+    cam = ColmapCamera(1, model, 640, 480, np.array(params, np.float64))
+    assert cam.opencv_distortion() == expected
+    if expected is not None:
+        Undistortion(cam.intrinsics(), expected)  # OpenCV takes it
