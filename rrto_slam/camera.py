@@ -173,8 +173,13 @@ class Undistortion:
 
     The pinhole camera (:attr:`camera`, same image size) is the one COLMAP's undistorter picks with no blank
     pixels: every pixel of the undistorted image sees the scene (``cv2.getOptimalNewCameraMatrix`` with alpha 0).
-    Colour is resampled bilinearly; depth by nearest neighbour, so no depth is blended across an edge.
+    Colour is resampled bilinearly. Depth is resampled bilinearly where the source pixel's 3x3 neighbourhood is
+    valid and smooth (within ``DEPTH_SMOOTH`` of its nearest depth) and by nearest neighbour elsewhere, so no depth
+    is blended across an edge or with an invalid pixel, and a slanted wall keeps its slope (nearest alone moves
+    each depth by up to half a pixel, a bias the tracker's depth term then sees).
     """
+
+    DEPTH_SMOOTH = 0.05
 
     def __init__(self, camera: Intrinsics, coeffs: tuple[float, ...]):
         import cv2
@@ -197,6 +202,14 @@ class Undistortion:
 
         mx, my = self._maps
         rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if depth is not None:
-            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return rgb, depth
+        if depth is None:
+            return rgb, None
+
+        def sample(img, how):
+            return cv2.remap(img, mx, my, how, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+        depth = np.ascontiguousarray(depth, np.float32)
+        box = np.ones((3, 3), np.uint8)
+        lo, hi = sample(cv2.erode(depth, box), cv2.INTER_NEAREST), sample(cv2.dilate(depth, box), cv2.INTER_NEAREST)
+        smooth = (lo > 0) & (hi - lo <= self.DEPTH_SMOOTH * lo)
+        return rgb, np.where(smooth, sample(depth, cv2.INTER_LINEAR), sample(depth, cv2.INTER_NEAREST))

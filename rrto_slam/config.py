@@ -115,6 +115,9 @@ class ReliabilityConfig:
     # inverse of the forward solve's warm start). A shared start lets both solves stay near it along directions
     # the images do not constrain, so the cycle would close there whatever the error.
     backward_init: str = "identity"
+    # variants with the feature start: c_k is the cycle term times the share of the PnP inliers that the tracked
+    # transition reprojects within this angle (a shared wrong minimum closes the cycle but misses the features)
+    feature_agree_deg: float = 1.5
 
 
 @dataclass
@@ -309,6 +312,7 @@ RULES: dict[str, tuple | str] = {
     "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0", "tracking.tol_px": ">= 0",
     "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
+    "reliability.feature_agree_deg": "> 0",
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
     "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.tau_c": "[0, 1]",

@@ -50,7 +50,14 @@ from rrto_slam.optimization.window import refine_window
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
-from rrto_slam.tracking import TrackResult, build_local_model, photometric_fit, track_pose
+from rrto_slam.tracking import (
+    FeatureEstimate,
+    TrackResult,
+    build_local_model,
+    feature_delta,
+    photometric_fit,
+    track_pose,
+)
 from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
@@ -265,6 +272,8 @@ class Tracker:
     """
 
     STATE_KEYS = ("records", "gmap", "local", "smoother", "depth_source", "timings", "counts")
+    COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
+              "failures", "turned_starts", "feature_starts")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
@@ -286,8 +295,7 @@ class Tracker:
             self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
                         "window": 0.0, "graph": 0.0}
-        self.counts = {"warm_started": 0, "fell_back": 0, "between_factors": 0, "weak_factors": 0,
-                       "window_refinements": 0, "retries": 0, "failures": 0, "turned_starts": 0}
+        self.counts = dict.fromkeys(self.COUNTS, 0)
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -302,6 +310,7 @@ class Tracker:
         tracker.forward_solver = tracker.backward_solver = track_pose
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state[key])
+        tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **tracker.counts}  # a count newer than the checkpoint
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
@@ -314,16 +323,21 @@ class Tracker:
         depth = self._sensor_depth(frame)
         rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
                           torch.eye(4, dtype=torch.float64), torch.eye(4), rgb, depth, gt_c2w=frame.pose_c2w)
-        init = None
+        init = features = None
         if k == 0:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
         else:
             init, rec.gate = self._warm_start()
             with self._timed("tracking"):
-                res, retried, failed = self._track_checked(rgb, depth, init)
+                features = self._feature_estimate(rgb, rec)
+                candidates = [torch.from_numpy(features.delta)] if features is not None else []
+                res, retried, failed = self._track_checked(rgb, depth, init, candidates)
             rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
                        iterations=res.iters, converged=res.converged, retried=retried, failed=failed,
                        turned_start_deg=res.turned_deg)
+            if rec.feature_inliers is not None:
+                rec.feature_start = res.from_candidate
+                self.counts["feature_starts"] += res.from_candidate
             self.counts["turned_starts"] += res.turned_deg > 0
         prev = self.records[-1] if self.records else None
         lift_depth = self._lift_depth(frame, rec, lookahead)
@@ -333,7 +347,7 @@ class Tracker:
         if k > 0 and rec.failed:
             rec.update(confidence=0.0, c=0.0)  # unreliable: no between factor, no warm start, no window weight
         elif k > 0 and self.variant.needs_confidence:
-            rec.confidence = self._confidence(rec.delta, init, prev, rec)
+            rec.confidence = self._confidence(rec.delta, init, prev, rec, features)
         rec.map_pose = rec.pose.float()
         self._commit(rec, lift_depth, need_local)
         if self.smoother is not None:
@@ -411,7 +425,18 @@ class Tracker:
         rec.update(**info)
         return out
 
-    def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor):
+    def _feature_estimate(self, rgb: Tensor, rec: FrameRecord) -> FeatureEstimate | None:
+        """The sparse-feature PnP estimate of ``Delta_{k-1->k}`` (variants with ``features``, on sensor depth: the
+        reference frame's depth lifts its keypoints), a candidate start of both solves; ``None`` where there is
+        none (``rec.feature_inliers`` says 0 where one was looked for)."""
+        prev = self.records[-1]
+        if not self.variant.features or prev.depth is None:
+            return None
+        est = feature_delta(prev.rgb.numpy(), prev.depth.numpy(), rgb.numpy(), self.cam)
+        rec.feature_inliers = est.inliers if est is not None else 0
+        return est
+
+    def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor, candidates=None):
         """Forward tracking with failure handling (NaN / Inf, a rising loss, an implausible jump).
 
         A failed solve is retried once from identity with a smaller step (100x the Levenberg-Marquardt damping,
@@ -419,15 +444,17 @@ class Tracker:
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
         model, median_depth, splats = self.local.cloud, self.local.median_depth, self.local.measured
+        extra = {"candidates": candidates} if candidates else {}
         res = self.forward_solver(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, median_depth,
-                                  splats)
+                                  splats, **extra)
         if self._plausible(res, model, rgb, init, median_depth):
             return res, False, False
         self.counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
-        res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, median_depth, splats)
+        res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, median_depth, splats,
+                                  **extra)
         if self._plausible(res, model, rgb, eye, median_depth):
             return res, True, False
         self.counts["failures"] += 1
@@ -455,18 +482,28 @@ class Tracker:
         self.counts["warm_started" if used else "fell_back"] += 1
         return torch.from_numpy(init), "prior" if used else "fallback"
 
-    def _confidence(self, delta: Tensor, init: Tensor, prev: FrameRecord, rec: FrameRecord) -> float:
+    def _confidence(self, delta: Tensor, init: Tensor, prev: FrameRecord, rec: FrameRecord,
+                    features: FeatureEstimate | None = None) -> float:
         """DESIGN step 3: track frame k-1 against frame k's own local model, independently of the forward solve:
         from identity (``reliability.backward_init``; or the inverse of the forward solve's start), never from the
-        forward result."""
+        forward result; with a feature estimate, its inverse is the backward solve's candidate start too.
+
+        c_k is the paper's cycle term ``c``; with a feature estimate, times the share of its PnP inliers the forward
+        transition reprojects (:meth:`FeatureEstimate.agreement`): both solves can settle in one wrong minimum
+        near a shared start, which closes the cycle but leaves the features unexplained."""
         rel = self.cfg.reliability
         start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
+        extra = {"candidates": [invert(torch.from_numpy(features.delta))]} if features is not None else {}
         with self._timed("backward_tracking"):
             back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
-                                        self.backend, self.local.median_depth, self.local.measured)
+                                        self.backend, self.local.median_depth, self.local.measured, **extra)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
+        if features is not None:
+            rec.feature_agreement = features.agreement(delta.numpy(), self.cam, rel.feature_agree_deg)
+            c *= rec.feature_agreement
+        rec.update(confidence=c)
         return c
 
     def _add_to_graph(self, rec: FrameRecord) -> None:

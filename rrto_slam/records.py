@@ -16,7 +16,8 @@ import torch
 Tensor = torch.Tensor
 
 FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
-                 "turned_start_deg", "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "factor", "window_rounds",
+                 "turned_start_deg", "feature_inliers", "feature_start", "backward_iters", "c", "e_t", "e_t_norm",
+                 "e_r_deg", "feature_agreement", "confidence", "factor", "window_rounds",
                  "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
                  "gaussians", "inserted", "ms"]
 """frames.csv, in column order; a value the frame does not have (frame 0's confidence, ...) is left empty."""
@@ -51,12 +52,16 @@ class FrameRecord:
     retried: bool | None = None
     failed: bool | None = None
     turned_start_deg: float | None = None
+    # the sparse-feature start: PnP inliers (0: no estimate), and whether the solve started from it
+    feature_inliers: int | None = None
+    feature_start: bool | None = None
     # the backward solve and the cycle behind c_k
     backward_iters: int | None = None
     c: float | None = None
     e_t: float | None = None
     e_t_norm: float | None = None
     e_r_deg: float | None = None
+    feature_agreement: float | None = None  # the share of the PnP inliers the tracked transition explains
     factor: str | None = None  # "between" or "weak"
     # window refinement
     window_rounds: int | None = None

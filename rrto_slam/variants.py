@@ -20,6 +20,8 @@ class Variant:
         consistency: weight of each transition in the window's consistency loss: "none" (photometric only),
             "uniform" (c = 1) or "confidence" (c_k).
         graph: alternate the window refinement with the GTSAM fixed-lag smoother.
+        features: also start the forward solve from a sparse-feature PnP estimate where it fits better (RGB-D:
+            :mod:`rrto_slam.tracking.features`), a basin for turns the photometric start search does not reach.
     """
 
     name: str
@@ -28,6 +30,7 @@ class Variant:
     window: bool = False
     consistency: str = "none"
     graph: bool = False
+    features: bool = False
 
     @property
     def needs_confidence(self) -> bool:
@@ -44,7 +47,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("wj-fb", window=True, consistency="confidence"),
     Variant("full-uniform", motion_prior=True, gate=True, window=True, consistency="uniform"),
     Variant("rrto", motion_prior=True, gate=True, window=True, consistency="confidence"),
-    Variant("rrto-graph", motion_prior=True, gate=True, window=True, consistency="confidence", graph=True),
+    Variant("rrto-graph", motion_prior=True, gate=True, window=True, consistency="confidence", graph=True,
+            features=True),
+    Variant("rrto-graph-photometric-start", motion_prior=True, gate=True, window=True, consistency="confidence",
+            graph=True),
 )}
 
 DEFAULT_VARIANT = "rrto-graph"

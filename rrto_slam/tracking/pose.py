@@ -44,6 +44,8 @@ class TrackResult:
         iters: optimiser iterations run (summed over pyramid levels).
         converged: whether every level stopped on its tolerance rather than its cap (always True for adam).
         turned_deg: the turn of the start the gaze search took (0: the given start was kept).
+        from_candidate: whether the solve started from one of the extra candidate starts (the feature estimate)
+            rather than the given one.
     """
 
     delta: Tensor
@@ -51,19 +53,22 @@ class TrackResult:
     iters: int
     converged: bool
     turned_deg: float = 0.0
+    from_candidate: bool = False
 
 
 def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
                cfg: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
-               depth_splats: Tensor | None = None) -> TrackResult:
+               depth_splats: Tensor | None = None, candidates=()) -> TrackResult:
     """Estimate ``Delta_{ref->k}`` for target image ``rgb`` (H, W, 3) and optional sensor ``depth`` (H, W, 0 =
     invalid), starting from ``init`` (4, 4). ``median_depth`` sets the translation scale of the GN steps.
     ``depth_splats`` (N,) bool: the splats whose centres the GN depth term compares (all when omitted); the
-    tracker passes the ones lifted from measured depth, since a hole filled from its neighbours is not geometry."""
+    tracker passes the ones lifted from measured depth, since a hole filled from its neighbours is not geometry.
+    ``candidates``: further starts (4, 4) for ``gn`` (:func:`search_start`: one replaces ``init`` where it fits
+    better); the ``adam`` protocol starts from ``init`` only."""
     if cfg.solver == "adam":
         return _track_adam(model, camera, rgb, depth, init, cfg, backend)
     if cfg.solver == "gn":
-        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth, depth_splats)
+        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth, depth_splats, candidates)
     raise ValueError(f"unknown tracking solver {cfg.solver!r} (choose 'gn' or 'adam')")
 
 
@@ -333,38 +338,47 @@ def turned_starts(init: Tensor, angles_deg) -> list[Tensor]:
     return starts
 
 
-def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend) -> tuple[Tensor, float]:
-    """The start for the pyramid: ``init``, or the turned start (:func:`turned_starts`) whose colour fit at the
-    coarsest level beats it by ``cfg.start_search_margin`` and every other turned start. Returns the start and its
-    turn from ``init`` in degrees.
+def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend,
+                 candidates=()) -> tuple[Tensor, float, bool]:
+    """The start for the pyramid. First the base: ``init``, or the candidate start (e.g. the feature estimate)
+    whose colour fit at the coarsest level is better than every other; then the base, or its turned start
+    (:func:`turned_starts`) whose fit beats it by ``cfg.start_search_margin`` and every other turned start.
+    Returns the start, its turn from the base in degrees, and whether the base is a candidate.
 
-    The turned starts are first scored from the one render at ``init`` (:func:`turned_fits`: a turn about the
+    The turned starts are first scored from the one render at the base (:func:`turned_fits`: a turn about the
     camera centre moves the image by a homography); the ``SEARCH_RESCORE`` best of them are then scored from
     renders of their own, which decide: the decision 24 renders would take whenever that start ranks in the
     warped top three (a warped fit misses only what turns into view from outside the render), at the cost of four."""
     init = init.double()
-    if not cfg.start_search_deg:
-        return init, 0.0
+    if not cfg.start_search_deg and not len(candidates):
+        return init, 0.0, False
     factor = max(cfg.pyramid)
     target = _pool(rgb, factor)
 
     def fit(loss_covered: tuple[float, int]) -> float:  # a start that covers no pixel fits nothing
         return loss_covered[0] if loss_covered[1] else float("inf")
 
-    cands = turned_starts(init, cfg.start_search_deg)
-    turns = torch.stack([c[:3, :3] @ init[:3, :3].T for c in cands])
-    with torch.no_grad():
-        at_init = render(model, camera, init.to(target.dtype), backend=backend)
-    warped = turned_fits(at_init, camera, target, turns, factor, cfg.min_alpha)
-    best, best_fit = init, fit(_render_fit(at_init, target, cfg.min_alpha, factor))
+    best, at_best, best_fit, from_candidate = init, None, float("inf"), False
+    for i, start in enumerate([init, *(c.double() for c in candidates)]):
+        with torch.no_grad():
+            out = render(model, camera, start.to(target.dtype), backend=backend)
+        f = fit(_render_fit(out, target, cfg.min_alpha, factor))
+        if i == 0 or f < best_fit:
+            best, at_best, best_fit, from_candidate = start, out, f, i > 0
+    if not cfg.start_search_deg:
+        return best, 0.0, from_candidate
+    base = best
+    cands = turned_starts(base, cfg.start_search_deg)
+    turns = torch.stack([c[:3, :3] @ base[:3, :3].T for c in cands])
+    warped = turned_fits(at_best, camera, target, turns, factor, cfg.min_alpha)
     bar = (1 - cfg.start_search_margin) * best_fit
     for i in torch.argsort(warped, stable=True)[:SEARCH_RESCORE].tolist():
         f = fit(_colour_fit(model, camera, target, cands[i], backend, cfg.min_alpha, factor))
         if f < bar and f < best_fit:
             best, best_fit = cands[i], f
-    if best is init:
-        return init, 0.0
-    return best, float(np.degrees(rotation_angle((best[:3, :3] @ init[:3, :3].T).numpy())))
+    if best is base:
+        return base, 0.0, from_candidate
+    return best, float(np.degrees(rotation_angle((best[:3, :3] @ base[:3, :3].T).numpy()))), from_candidate
 
 
 SEARCH_RESCORE = 3  # turned starts re-scored from their own renders after the warped pre-selection
@@ -401,8 +415,8 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
 
 
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
-              depth_splats=None) -> TrackResult:
-    delta, turned = search_start(model, camera, rgb, init, cfg, backend)
+              depth_splats=None, candidates=()) -> TrackResult:
+    delta, turned, from_candidate = search_start(model, camera, rgb, init, cfg, backend, candidates)
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
@@ -415,4 +429,4 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
         total_iters += res.iters
         converged &= res.converged
     loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
-    return TrackResult(delta, loss, total_iters, converged, turned)
+    return TrackResult(delta, loss, total_iters, converged, turned, from_candidate)

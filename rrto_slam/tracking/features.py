@@ -1,0 +1,100 @@
+"""A wide-basin start for the photometric solve: sparse features and PnP (DESIGN section 1, step 2).
+
+The photometric solve converges from a start within its basin, a few degrees of turn at the coarsest level; a
+hand-held camera turns by up to 20 degrees between frames at stride 5. Sparse features do not depend on that
+basin: ORB keypoints of frame k are matched to those of the reference frame k-1, the reference's matched keypoints
+are lifted to 3D by its depth (its camera coordinates, where the local model lives), and PnP with RANSAC gives
+``Delta_{k-1->k}`` directly. The tracker tries it as one more start beside the motion prior / identity and keeps it
+only when its colour fit at the coarsest level is better; the photometric solve then refines whichever won.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rrto_slam.camera import Intrinsics
+
+
+@dataclass
+class FeatureEstimate:
+    """``delta`` (4, 4): ``Delta_{ref->k}`` from PnP; how many matches were lifted to 3D and how many RANSAC kept;
+    the inliers' 3D points (reference camera coordinates) and their keypoints in frame k."""
+
+    delta: np.ndarray
+    matches: int
+    inliers: int
+    points: np.ndarray
+    uv: np.ndarray
+
+    def agreement(self, delta: np.ndarray, camera: Intrinsics, angle_deg: float) -> float:
+        """The share of the inliers that ``delta`` (another estimate of the transition) reprojects onto their
+        keypoints within ``angle_deg`` of view (``f tan(angle)`` pixels): 1 where it explains the matches as PnP
+        does, near 0 for a solve that found another motion."""
+        p = self.points @ np.asarray(delta, np.float64)[:3, :3].T + np.asarray(delta, np.float64)[:3, 3]
+        ahead = p[:, 2] > 1e-9
+        z = np.where(ahead, p[:, 2], 1.0)
+        uv = np.stack([camera.fx * p[:, 0] / z + camera.cx, camera.fy * p[:, 1] / z + camera.cy], 1)
+        err = np.linalg.norm(uv - self.uv, axis=1)
+        tol = max(camera.fx, camera.fy) * np.tan(np.radians(angle_deg))
+        return float(np.mean(ahead & (err <= tol)))
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """ORB at the tracking resolution (a small patch: at 160x120 the default 31-pixel patch leaves little image),
+    Lowe's ratio test, PnP-RANSAC (EPnP hypotheses, then Levenberg-Marquardt on the inliers)."""
+
+    max_features: int = 1000
+    patch: int = 15
+    fast_threshold: int = 7
+    ratio: float = 0.8
+    ransac_px: float = 2.0
+    min_inliers: int = 15
+    seed: int = 0
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, camera: Intrinsics,
+                  cfg: FeatureConfig = FeatureConfig()) -> FeatureEstimate | None:
+    """``Delta_{ref->k}`` for image ``rgb`` from the reference frame's image and depth (H, W; 0 = invalid), or
+    ``None`` where too few matches with depth agree on one pose."""
+    orb = cv2.ORB_create(nfeatures=cfg.max_features, edgeThreshold=cfg.patch // 2 + 1, patchSize=cfg.patch,
+                         fastThreshold=cfg.fast_threshold)
+    kp_ref, des_ref = orb.detectAndCompute(_gray(ref_rgb), None)
+    kp, des = orb.detectAndCompute(_gray(rgb), None)
+    if des_ref is None or des is None or len(kp_ref) < 2 or len(kp) < 2:
+        return None
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_ref, des, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < cfg.ratio * p[1].distance]
+    if len(good) < cfg.min_inliers:
+        return None
+    uv_ref = np.array([kp_ref[m.queryIdx].pt for m in good], np.float64)
+    uv = np.array([kp[m.trainIdx].pt for m in good], np.float64)
+    h, w = ref_depth.shape
+    cols = np.clip(np.rint(uv_ref[:, 0]).astype(int), 0, w - 1)
+    rows = np.clip(np.rint(uv_ref[:, 1]).astype(int), 0, h - 1)
+    z = np.asarray(ref_depth, np.float64)[rows, cols]
+    lifted = np.isfinite(z) & (z > 0)
+    if lifted.sum() < cfg.min_inliers:
+        return None
+    z, uv_ref, uv = z[lifted], uv_ref[lifted], uv[lifted]
+    points = np.stack([(uv_ref[:, 0] - camera.cx) / camera.fx * z, (uv_ref[:, 1] - camera.cy) / camera.fy * z, z], 1)
+    cv2.setRNGSeed(cfg.seed)  # RANSAC's samples: the same pose for the same frames
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, camera.K, None, reprojectionError=cfg.ransac_px,
+                                                 iterationsCount=300, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inliers is None or len(inliers) < cfg.min_inliers:
+        return None
+    idx = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(points[idx], uv[idx], camera.K, None, rvec, tvec)
+    delta = np.eye(4)
+    delta[:3, :3] = cv2.Rodrigues(rvec)[0]
+    delta[:3, 3] = tvec[:, 0]
+    if not np.isfinite(delta).all():
+        return None
+    return FeatureEstimate(delta, int(lifted.sum()), int(len(idx)), points[idx], uv[idx])

@@ -1,0 +1,93 @@
+"""The sparse-feature start: ORB + PnP-RANSAC on a turn beyond the photometric basin, as a candidate the solver
+keeps only where it fits better, and its columns in frames.csv."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam.cli import main
+from rrto_slam.config import load_config
+from rrto_slam.geometry import invert, rotation_angle, se3_exp
+from rrto_slam.render import render
+from rrto_slam.synthetic import camera_path, default_intrinsics, make_scene, render_view
+from rrto_slam.tracking import build_local_model, feature_delta, track_pose
+from rrto_slam.tracking.pose import search_start
+
+
+def _errors(delta, truth):
+    e = np.linalg.inv(np.asarray(truth, np.float64)) @ np.asarray(delta, np.float64)
+    return float(np.linalg.norm(e[:3, 3])), float(np.degrees(rotation_angle(e[:3, :3])))
+
+
+@pytest.fixture(scope="module")
+def big_turn():
+    """Two views of the synthetic room 160x120 apart by an 18-degree yaw, 10 of roll and 3 cm: beyond the
+    photometric solve's basin from identity and beyond the gaze search's 8-degree turns."""
+    cam = default_intrinsics(160, 120)
+    scene = make_scene(2)
+    c2w0 = camera_path(2, 2, "smooth")[0]
+    truth = se3_exp(torch.tensor([0.0, np.radians(18.0), np.radians(10.0), 0.03, 0.0, 0.01],
+                                 dtype=torch.float64)).numpy()  # Delta_{0->1}: camera 0 -> camera 1 coordinates
+    c2w1 = c2w0 @ np.linalg.inv(truth)
+    rgb0, depth0 = render_view(scene, cam, c2w0)
+    rgb1, depth1 = render_view(scene, cam, c2w1)
+    return cam, rgb0, depth0, rgb1, truth, depth1
+
+
+def test_feature_pnp_recovers_a_large_turn(big_turn):
+    cam, rgb0, depth0, rgb1, truth, _ = big_turn
+    est = feature_delta(rgb0, depth0, rgb1, cam)
+    assert est is not None and est.inliers >= 30 and est.inliers <= est.matches
+    err_t, err_r = _errors(est.delta, truth)
+    # a start inside the photometric basin, not the answer: a fraction of a degree of turn, traded against a few
+    # centimetres of sideways motion at the room's 2 m (what 160x120 keypoints resolve)
+    assert err_r < 1.0 and err_t < 0.06, (err_t, err_r)
+    again = feature_delta(rgb0, depth0, rgb1, cam)
+    assert np.array_equal(again.delta, est.delta)  # RANSAC is seeded
+
+
+def test_no_estimate_without_texture_or_depth(big_turn):
+    cam, rgb0, depth0, rgb1, _, _ = big_turn
+    flat = np.full_like(rgb0, 0.5)
+    assert feature_delta(flat, depth0, flat, cam) is None
+    assert feature_delta(rgb0, np.zeros_like(depth0), rgb1, cam) is None
+
+
+def test_the_solver_starts_from_the_candidate_only_where_it_fits_better(big_turn):
+    cam, rgb0, depth0, rgb1, truth, depth1 = big_turn
+    cfg = load_config("default")
+    lm = build_local_model(torch.from_numpy(rgb0), torch.from_numpy(depth0), cam, cfg.local)
+    target = torch.from_numpy(rgb1)
+    est = torch.from_numpy(feature_delta(rgb0, depth0, rgb1, cam).delta)
+    eye = torch.eye(4, dtype=torch.float64)
+    depth = torch.from_numpy(depth1)
+    plain = track_pose(lm.cloud, cam, target, depth, eye, cfg.tracking, median_depth=lm.median_depth)
+    assert _errors(plain.delta, truth)[1] > 5.0 and not plain.from_candidate  # lost from identity
+    res = track_pose(lm.cloud, cam, target, depth, eye, cfg.tracking, median_depth=lm.median_depth,
+                     candidates=[est])
+    assert res.from_candidate
+    err_t, err_r = _errors(res.delta, truth)
+    assert err_r < 0.5 and err_t < 0.01, (err_t, err_r)
+    # a candidate worse than the start is not taken
+    with torch.no_grad():
+        at_truth = render(lm.cloud, cam, torch.from_numpy(truth).float()).rgb
+    wrong = se3_exp(torch.tensor([0.0, -0.3, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+    start, _, from_candidate = search_start(lm.cloud, cam, at_truth, torch.from_numpy(truth), cfg.tracking, "auto",
+                                            [wrong])
+    assert not from_candidate and torch.allclose(invert(start) @ torch.from_numpy(truth), eye, atol=0.2)
+
+
+def test_feature_columns_in_frames_csv(synth_smooth, tmp_path):
+    for variant, expect in (("rrto-graph", True), ("rrto-graph-photometric-start", False)):
+        run = tmp_path / variant
+        assert main(["track", str(synth_smooth), "--variant", variant, "--config", "fast", "--max-frames", "3",
+                     "--out", str(run), "--no-progress"]) == 0
+        with open(run / "frames.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        if expect:
+            assert all(int(r["feature_inliers"]) > 0 for r in rows[1:]) and rows[0]["feature_inliers"] == ""
+            assert {r["feature_start"] for r in rows[1:]} <= {"True", "False"}
+        else:
+            assert all(r["feature_inliers"] == "" and r["feature_start"] == "" for r in rows)
