@@ -25,9 +25,8 @@ RAW_DEPTH_HELP = ("7-Scenes: depth as recorded, not registered to the colour cam
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from rrto_slam.synthetic import write_sequence
-
     from rrto_slam.camera import parse_distortion
+    from rrto_slam.synthetic import write_sequence
 
     distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,

@@ -66,6 +66,7 @@ class TrackingConfig:
     # level is better by ``start_search_margin``. A hand-held camera's shake turns the gaze by several degrees in
     # one frame, beyond the basin of any motion prior and of the coarsest level. Empty: no search.
     start_search_deg: list[float] = field(default_factory=list)
+    start_search_roll_deg: list[float] = field(default_factory=list)  # ... and rolled by these (both signs)
     start_search_margin: float = 0.25
     # failure detection: a solve that moves further than these from its start, or ends with a loss this many
     # times the starting one, is retried from identity with a smaller step, then marked failed
@@ -311,6 +312,7 @@ RULES: dict[str, tuple | str] = {
     "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0", "tracking.fd_step_rot": "> 0",
     "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0", "tracking.tol_px": ">= 0",
     "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
+    "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
     "reliability.feature_agree_deg": "> 0",
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",

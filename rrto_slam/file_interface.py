@@ -122,7 +122,8 @@ def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for ts, pose, q in zip(np.asarray(timestamps, dtype=np.float64), poses_c2w, quat):
         t = pose[:3, 3]
-        lines.append(f"{format_timestamp(ts)} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+        values = " ".join(f"{v:.9f}" for v in (*t, *q))
+        lines.append(f"{format_timestamp(ts)} {values}")
     return "\n".join(lines) + "\n"
 
 

@@ -232,12 +232,13 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 
 
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
-                   motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None) -> dict:
+                   motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None,
+                   camera: Intrinsics | None = None) -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
 
     ``distortion``: OpenCV coefficients of a lens the images are rendered through (colour and depth alike); the
-    intrinsics files then carry them as their last line. Returns the metadata written to scene.json (intrinsics,
-    distortion, path length, frames, seed, motion).
+    intrinsics files then carry them as their last line. ``camera``: the intrinsics (default: 60 degrees across).
+    Returns the metadata written to scene.json (intrinsics, distortion, path length, frames, seed, motion).
     """
     from rrto_slam.errors import InputError
     from rrto_slam.file_interface import format_tum_trajectory, write_intrinsics, write_text_atomic
@@ -255,7 +256,7 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     except OSError as exc:
         raise InputError(f"{out}: cannot write the sequence ({exc.strerror})") from None
     scene = make_scene(seed)
-    cam = default_intrinsics(width, height)
+    cam = camera.scaled(width, height) if camera is not None else default_intrinsics(width, height)
     poses = camera_path(frames, seed, motion)
     stamps = np.round(np.arange(frames) / FPS, 6)  # as rgb.txt writes them: every file gives the same stamp
     writer = None

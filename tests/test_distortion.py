@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from rrto_slam.camera import IntrinsicsError, Undistortion, parse_distortion, read_calibration
+from rrto_slam.camera import Intrinsics, IntrinsicsError, Undistortion, parse_distortion, read_calibration
 from rrto_slam.cli import main
 from rrto_slam.data import open_source
 from rrto_slam.file_interface import ColmapCamera
@@ -79,7 +79,7 @@ def test_intrinsics_file_with_a_distortion_line(tmp_path):
     cam, dist = read_calibration(f, 640, 480)
     assert (cam.fx, cam.cy) == (500, 240) and dist == (-0.1, 0.01, 0.0, 0.0)
     f.write_text("500 501 320 240\n0.2 -0.5 0.001 0.002 0.3\n")
-    assert read_calibration(f, 640, 480) == (cam.__class__(500, 501, 320, 240, 640, 480), (0.2, -0.5, 0.001, 0.002, 0.3))
+    assert read_calibration(f, 640, 480) == (Intrinsics(500, 501, 320, 240, 640, 480), (0.2, -0.5, 0.001, 0.002, 0.3))
     f.write_text("500 501 320 240\n")
     assert read_calibration(f, 640, 480)[1] is None
     f.write_text("500 501 320 240\n0.2 -0.5 0.1\n")
@@ -119,3 +119,29 @@ def test_colmap_camera_distortion_in_opencv_order(model, params, expected):
     assert cam.opencv_distortion() == expected
     if expected is not None:
         Undistortion(cam.intrinsics(), expected)  # OpenCV takes it
+
+
+@pytest.mark.slow
+def test_tracking_through_a_lens_matches_the_pinhole_sequence(tmp_path):
+    """``synth --distortion`` tracked with undistortion scores within 10 % of the same scene and path seen by the
+    pinhole camera the undistortion picks; tracked with the distortion ignored, the turns come out worse. Native
+    240x180 tracked at 120x90, as a camera's frames are tracked below their size."""
+    from rrto_slam.config import load_config
+    from rrto_slam.evaluation import evaluate_frames
+    from rrto_slam.pipeline import track_sequence
+
+    lens = (-0.3, 0.1, 0.001, -0.001, 0.0)
+    write_sequence(tmp_path / "lens", frames=10, width=240, height=180, seed=3, video=False, distortion=lens)
+    pinhole = Undistortion(default_intrinsics(240, 180), lens).camera
+    write_sequence(tmp_path / "pinhole", frames=10, width=240, height=180, seed=3, video=False, camera=pinhole)
+    cfg = load_config("fast", variant="rrto")
+    scores = {}
+    for name, folder, options in (("pinhole", "pinhole", {}), ("lens", "lens", {}),
+                                  ("ignored", "lens", {"distortion": ()})):
+        src = open_source(tmp_path / folder, resolution=(120, 90), **options)
+        res = track_sequence(src, cfg, None, progress=False)
+        m = evaluate_frames(res.poses_c2w, res.gt_c2w)
+        scores[name] = (m["ate_rmse"], m["rpe_rot_rmse_deg"])
+    (ate_p, rot_p), (ate_l, rot_l), (_, rot_i) = scores["pinhole"], scores["lens"], scores["ignored"]
+    assert abs(ate_l - ate_p) <= 0.1 * ate_p and abs(rot_l - rot_p) <= 0.1 * rot_p, scores
+    assert rot_i > 1.1 * rot_p, scores

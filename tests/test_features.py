@@ -9,7 +9,7 @@ import torch
 
 from rrto_slam.cli import main
 from rrto_slam.config import load_config
-from rrto_slam.geometry import invert, rotation_angle, se3_exp
+from rrto_slam.geometry import invert, rotation_angle, se3_exp, se3_log
 from rrto_slam.render import render
 from rrto_slam.synthetic import camera_path, default_intrinsics, make_scene, render_view
 from rrto_slam.tracking import build_local_model, feature_delta, track_pose
@@ -46,6 +46,18 @@ def test_feature_pnp_recovers_a_large_turn(big_turn):
     assert err_r < 1.0 and err_t < 0.06, (err_t, err_r)
     again = feature_delta(rgb0, depth0, rgb1, cam)
     assert np.array_equal(again.delta, est.delta)  # RANSAC is seeded
+
+
+def test_agreement_tells_the_motion_from_a_wrong_minimum(big_turn):
+    """c_k's feature term: a transition that explains the matches scores near 1, one that stayed near the start
+    (the shared wrong minimum a cycle check cannot see) near 0."""
+    cam, rgb0, depth0, rgb1, truth, _ = big_turn
+    est = feature_delta(rgb0, depth0, rgb1, cam)
+    assert est.agreement(est.delta, cam, 1.5) > 0.95
+    assert est.agreement(truth, cam, 1.5) > 0.8
+    assert est.agreement(np.eye(4), cam, 1.5) < 0.05
+    half_turn = se3_exp(0.5 * se3_log(torch.from_numpy(truth))).numpy()  # half way: a solve that stopped short
+    assert est.agreement(half_turn, cam, 1.5) < 0.2
 
 
 def test_no_estimate_without_texture_or_depth(big_turn):

@@ -165,6 +165,13 @@ def test_turned_starts_keep_the_camera_centre():
         assert torch.allclose(invert(s)[:3, 3], centre, atol=1e-12)
         angles.add(round(float(np.degrees(rotation_angle((s[:3, :3] @ init[:3, :3].T).numpy()))), 3))
     assert min(angles) == pytest.approx(4.0) and max(angles) == pytest.approx(np.hypot(8, 8), abs=0.1)
+    rolled = turned_starts(init, [4.0, 8.0], [8.0])
+    assert len(rolled) == 26 and all(torch.equal(a, b) for a, b in zip(rolled, starts))
+    for s, sign in zip(rolled[24:], (1, -1)):
+        turn = s[:3, :3] @ init[:3, :3].T  # about the optical axis: z stays, the image rolls by 8 degrees
+        assert torch.allclose(turn[:, 2], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-12)
+        assert float(turn[1, 0]) == pytest.approx(sign * np.sin(np.radians(8.0)))
+        assert torch.allclose(invert(s)[:3, 3], centre, atol=1e-12)
 
 
 def test_start_search_recovers_a_shaken_gaze(synth_smooth):

@@ -1,8 +1,9 @@
 """Front end: local models of reference frames and relative pose tracking against them.
 
 What other packages may use is exported here: the solvers (``track_pose``, ``photometric_fit``), the local model,
-the sparse-feature start (``feature_delta``), and the pieces the window refinement (:mod:`rrto_slam.optimization.window`) solves with: the per-level alignment
-(``AlignmentLevel``, ``level_config``, ``level_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
+the sparse-feature start (``feature_delta``), and the pieces the window refinement
+(:mod:`rrto_slam.optimization.window`) solves with: the per-level alignment (``AlignmentLevel``, ``level_config``,
+``level_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
 """
 
 from rrto_slam.tracking.features import FeatureEstimate, feature_delta

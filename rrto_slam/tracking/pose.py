@@ -323,18 +323,17 @@ def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
                         dtype=torch.float64)
 
 
-def turned_starts(init: Tensor, angles_deg) -> list[Tensor]:
-    """``init`` turned about the camera centre by every (yaw, pitch) in {0, +-a for a in angles_deg}^2 but (0, 0):
-    ``R(yaw, pitch) @ init``, a change of gaze with the camera's position kept."""
+def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
+    """``init`` turned about the camera centre by every (yaw, pitch) in {0, +-a for a in angles_deg}^2 but (0, 0),
+    then by each roll +-r about the optical axis for r in ``roll_deg``: ``R @ init``, the camera's position kept."""
     values = sorted({0.0, *(float(s) * a for a in angles_deg for s in (1, -1))})
+    turns = [(pitch, yaw, 0.0) for yaw in values for pitch in values if (yaw, pitch) != (0.0, 0.0)]
+    turns += [(0.0, 0.0, float(s) * r) for r in roll_deg for s in (1, -1)]
     starts = []
-    for yaw in values:
-        for pitch in values:
-            if yaw == 0.0 and pitch == 0.0:
-                continue
-            turn = torch.eye(4, dtype=torch.float64)
-            turn[:3, :3] = so3_exp(torch.tensor([np.radians(pitch), np.radians(yaw), 0.0], dtype=torch.float64))
-            starts.append(turn @ init)
+    for angles in turns:
+        turn = torch.eye(4, dtype=torch.float64)
+        turn[:3, :3] = so3_exp(torch.tensor(np.radians(angles), dtype=torch.float64))
+        starts.append(turn @ init)
     return starts
 
 
@@ -368,7 +367,7 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
     if not cfg.start_search_deg:
         return best, 0.0, from_candidate
     base = best
-    cands = turned_starts(base, cfg.start_search_deg)
+    cands = turned_starts(base, cfg.start_search_deg, cfg.start_search_roll_deg)
     turns = torch.stack([c[:3, :3] @ base[:3, :3].T for c in cands])
     warped = turned_fits(at_best, camera, target, turns, factor, cfg.min_alpha)
     bar = (1 - cfg.start_search_margin) * best_fit
