@@ -37,8 +37,9 @@ def test_every_design_variant_is_selectable():
 
     design = ["photometric", "mp-ungated", "mp-gated", "wj-photo", "wj-uniform", "wj-fb", "full-uniform", "rrto",
               "rrto-graph"]
-    assert list(VARIANTS) == design
-    for name in design:
+    extra = ["rrto-graph-photometric-start"]  # rrto-graph without its feature start, so compare shows it on and off
+    assert list(VARIANTS) == design + extra
+    for name in design + extra:
         assert load_config("default", variant=name).variant == name
     with pytest.raises(InputError, match="unknown variant 'nope'; choose one of photometric"):
         load_config("default", variant="nope")

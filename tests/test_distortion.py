@@ -121,6 +121,25 @@ def test_colmap_camera_distortion_in_opencv_order(model, params, expected):
         Undistortion(cam.intrinsics(), expected)  # OpenCV takes it
 
 
+def test_undistorted_frames_are_the_pinhole_sequences_frames(tmp_path):
+    """The same scene and path through a lens and through the pinhole camera its undistortion picks: at half the
+    native size (as a camera's frames are tracked) the undistorted frames are the pinhole frames to a grey level
+    and hundredths of a pixel, depth to 1e-4; as recorded they are not."""
+    import cv2
+
+    lens = (-0.3, 0.1, 0.001, -0.001, 0.0)
+    write_sequence(tmp_path / "lens", frames=2, width=240, height=180, seed=3, video=False, distortion=lens)
+    pinhole = Undistortion(default_intrinsics(240, 180), lens).camera
+    write_sequence(tmp_path / "pinhole", frames=2, width=240, height=180, seed=3, video=False, camera=pinhole)
+    ref = open_source(tmp_path / "pinhole", resolution=(120, 90))[1]
+    und = open_source(tmp_path / "lens", resolution=(120, 90))[1]
+    raw = open_source(tmp_path / "lens", resolution=(120, 90), distortion=())[1]
+    assert np.abs(und.rgb - ref.rgb).mean() < 1.5 / 255 < 0.1 * np.abs(raw.rgb - ref.rgb).mean()
+    gray = [cv2.cvtColor(f.rgb, cv2.COLOR_RGB2GRAY).astype(np.float64) for f in (ref, und)]
+    assert np.hypot(*cv2.phaseCorrelate(*gray)[0]) < 0.05
+    assert np.median(np.abs(und.depth - ref.depth) / ref.depth) < 1e-4 and (und.depth > 0).all()
+
+
 @pytest.mark.slow
 def test_tracking_through_a_lens_matches_the_pinhole_sequence(tmp_path):
     """``synth --distortion`` tracked with undistortion scores within 10 % of the same scene and path seen by the
