@@ -5,7 +5,6 @@ tracking:
   lambda_depth: 10.0
   lambda_depth_fine: 100.0  # the full-resolution level: colour finds the basin, depth settles the pose
   start_search_deg: [4.0, 8.0]  # a shaken gaze: also try the start turned by these yaw / pitch angles
-  start_search_roll_deg: [8.0]  # ... and rolled about the optical axis
   # a level stops once a step moves the image by less than 0.05 of its pixels: a coarse level need only hand the
   # pose to the next one, and the full-resolution steps that follow are a hundredth of a pixel
   tol_px: 0.05

@@ -436,7 +436,7 @@ class Tracker:
         rec.feature_inliers = est.inliers if est is not None else 0
         return est
 
-    def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor, candidates=None):
+    def _track_checked(self, rgb: Tensor, depth: Tensor | None, init: Tensor, candidates=()):
         """Forward tracking with failure handling (NaN / Inf, a rising loss, an implausible jump).
 
         A failed solve is retried once from identity with a smaller step (100x the Levenberg-Marquardt damping,
@@ -444,9 +444,8 @@ class Tracker:
         the caller gives it c = 0. Returns ``(result, retried, failed)``.
         """
         model, median_depth, splats = self.local.cloud, self.local.median_depth, self.local.measured
-        extra = {"candidates": candidates} if candidates else {}
         res = self.forward_solver(model, self.cam, rgb, depth, init, self.cfg.tracking, self.backend, median_depth,
-                                  splats, **extra)
+                                  splats, candidates=candidates)
         if self._plausible(res, model, rgb, init, median_depth):
             return res, False, False
         self.counts["retries"] += 1
@@ -454,7 +453,7 @@ class Tracker:
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
         eye = torch.eye(4, dtype=torch.float64)
         res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, median_depth, splats,
-                                  **extra)
+                                  candidates=candidates)
         if self._plausible(res, model, rgb, eye, median_depth):
             return res, True, False
         self.counts["failures"] += 1
@@ -493,10 +492,11 @@ class Tracker:
         near a shared start, which closes the cycle but leaves the features unexplained."""
         rel = self.cfg.reliability
         start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
-        extra = {"candidates": [invert(torch.from_numpy(features.delta))]} if features is not None else {}
+        candidates = [invert(torch.from_numpy(features.delta))] if features is not None else []
         with self._timed("backward_tracking"):
             back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
-                                        self.backend, self.local.median_depth, self.local.measured, **extra)
+                                        self.backend, self.local.median_depth, self.local.measured,
+                                        candidates=candidates)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)

@@ -19,8 +19,8 @@ def _nan_on(calls_to_break) -> dict:
     the real one. Returns the tracker options for :func:`track_sequence`."""
     state = {"forward": 0}
 
-    def forward(*args):
-        res = track_pose(*args)
+    def forward(*args, **kwargs):
+        res = track_pose(*args, **kwargs)
         state["forward"] += 1
         if state["forward"] in calls_to_break:
             return TrackResult(torch.full((4, 4), float("nan"), dtype=torch.float64), float("nan"), res.iters, False)

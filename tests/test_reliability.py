@@ -72,8 +72,8 @@ def test_backward_solve_start(synth_smooth, start):
     calls = {"forward": [], "backward": []}
 
     def recording(direction):
-        def solve(model, cam, rgb, depth, init, *args):
-            res = track_pose(model, cam, rgb, depth, init, *args)
+        def solve(model, cam, rgb, depth, init, *args, **kwargs):
+            res = track_pose(model, cam, rgb, depth, init, *args, **kwargs)
             calls[direction].append((init.clone(), res.delta.clone()))
             return res
         return solve
