@@ -76,6 +76,20 @@ class TrackingConfig:
 
 
 @dataclass
+class FeatureConfig:
+    """The sparse-feature start of the variants with ``features`` (:mod:`rrto_slam.tracking.features`): ORB at the
+    tracking resolution (a small patch: at 160x120 the default 31-pixel one leaves little image), Lowe's ratio
+    test, PnP-RANSAC (EPnP hypotheses, then Levenberg-Marquardt on the inliers)."""
+
+    max_features: int = 1000
+    patch: int = 15  # ORB patch (and border) in pixels
+    fast_threshold: int = 7
+    ratio: float = 0.8  # Lowe's ratio test
+    ransac_px: float = 2.0  # reprojection tolerance of a RANSAC inlier
+    min_inliers: int = 15  # fewer: no estimate
+
+
+@dataclass
 class MappingConfig:
     """DESIGN section 1 step 5: grow the global model and replay-train it with poses frozen."""
 
@@ -197,6 +211,7 @@ class Config:
     compiled_kernels: bool = True
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
@@ -314,7 +329,9 @@ RULES: dict[str, tuple | str] = {
     "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
-    "reliability.feature_agree_deg": "> 0",
+    "reliability.feature_agree_deg": "> 0", "features.max_features": ">= 1", "features.patch": ">= 3",
+    "features.fast_threshold": ">= 1", "features.ratio": "(0, 1]", "features.ransac_px": "> 0",
+    "features.min_inliers": ">= 4",
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
     "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.tau_c": "[0, 1]",

@@ -432,7 +432,7 @@ class Tracker:
         prev = self.records[-1]
         if not self.variant.features or prev.depth is None:
             return None
-        est = feature_delta(prev.rgb.numpy(), prev.depth.numpy(), rgb.numpy(), self.cam)
+        est = feature_delta(prev.rgb.numpy(), prev.depth.numpy(), rgb.numpy(), self.cam, self.cfg.features)
         rec.feature_inliers = est.inliers if est is not None else 0
         return est
 

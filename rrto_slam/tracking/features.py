@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from rrto_slam.camera import Intrinsics
+from rrto_slam.config import FeatureConfig
 
 
 @dataclass
@@ -42,28 +43,15 @@ class FeatureEstimate:
         return float(np.mean(ahead & (err <= tol)))
 
 
-@dataclass(frozen=True)
-class FeatureConfig:
-    """ORB at the tracking resolution (a small patch: at 160x120 the default 31-pixel patch leaves little image),
-    Lowe's ratio test, PnP-RANSAC (EPnP hypotheses, then Levenberg-Marquardt on the inliers)."""
-
-    max_features: int = 1000
-    patch: int = 15
-    fast_threshold: int = 7
-    ratio: float = 0.8
-    ransac_px: float = 2.0
-    min_inliers: int = 15
-    seed: int = 0
-
-
 def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
 
 
 def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, camera: Intrinsics,
-                  cfg: FeatureConfig = FeatureConfig()) -> FeatureEstimate | None:
+                  cfg: FeatureConfig | None = None) -> FeatureEstimate | None:
     """``Delta_{ref->k}`` for image ``rgb`` from the reference frame's image and depth (H, W; 0 = invalid), or
-    ``None`` where too few matches with depth agree on one pose."""
+    ``None`` where too few matches with depth agree on one pose. ``cfg``: the ``features`` settings (defaults)."""
+    cfg = cfg or FeatureConfig()
     orb = cv2.ORB_create(nfeatures=cfg.max_features, edgeThreshold=cfg.patch // 2 + 1, patchSize=cfg.patch,
                          fastThreshold=cfg.fast_threshold)
     kp_ref, des_ref = orb.detectAndCompute(_gray(ref_rgb), None)
@@ -85,7 +73,7 @@ def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, c
         return None
     z, uv_ref, uv = z[lifted], uv_ref[lifted], uv[lifted]
     points = np.stack([(uv_ref[:, 0] - camera.cx) / camera.fx * z, (uv_ref[:, 1] - camera.cy) / camera.fy * z, z], 1)
-    cv2.setRNGSeed(cfg.seed)  # RANSAC's samples: the same pose for the same frames
+    cv2.setRNGSeed(0)  # RANSAC's samples: the same pose for the same frames
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, camera.K, None, reprojectionError=cfg.ransac_px,
                                                  iterationsCount=300, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
     if not ok or inliers is None or len(inliers) < cfg.min_inliers:
