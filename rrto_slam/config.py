@@ -223,6 +223,19 @@ class Config:
         return dataclasses.asdict(self)
 
 
+def complete(cfg: Any) -> Any:
+    """A config unpickled from an older checkpoint, with every key added since set to its default (in place).
+
+    Unpickling restores the attributes the object had when saved; a field with a ``default_factory`` (a section,
+    a list) has no class attribute to fall back on, so code reading a newer key would fail on resume."""
+    for f in dataclasses.fields(cfg):
+        if f.name not in vars(cfg):
+            setattr(cfg, f.name, f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
+        elif dataclasses.is_dataclass(getattr(cfg, f.name)):
+            complete(getattr(cfg, f.name))
+    return cfg
+
+
 def _apply(obj: Any, key: str, value: Any, where: str) -> None:
     parts = key.split(".")
     target = obj

@@ -34,7 +34,7 @@ from rrto_slam.checkpoint import (
     restore_random_state,
     save_checkpoint,
 )
-from rrto_slam.config import DEPTH_HELP, Config, parse_depth
+from rrto_slam.config import DEPTH_HELP, Config, complete, parse_depth
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_depth_source
@@ -153,7 +153,8 @@ def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
     except BaseException:
         folder.release()
         raise
-    tracker = Tracker.restore(source.intrinsics, state["config"], len(source), state["depth"], state["tracker"])
+    cfg = complete(state["config"])  # a checkpoint written before a key existed
+    tracker = Tracker.restore(source.intrinsics, cfg, len(source), state["depth"], state["tracker"])
     restore_random_state(state)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
              source.describe())

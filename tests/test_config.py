@@ -64,3 +64,18 @@ def test_exponent_floats_without_a_dot(tmp_path):
     preset = tmp_path / "p.yaml"
     preset.write_text("tracking:\n  lr: 2e-4\n")
     assert load_config(preset).tracking.lr == 2e-4
+
+
+def test_a_config_from_an_older_checkpoint_gets_the_keys_added_since():
+    import pickle
+
+    from rrto_slam.config import FeatureConfig, complete
+
+    cfg = load_config("default", ["tracking.lambda_depth=3"])
+    old = pickle.loads(pickle.dumps(cfg))
+    del old.__dict__["features"], old.tracking.__dict__["start_search_roll_deg"]  # as saved before they existed
+    with pytest.raises(AttributeError):
+        _ = old.features
+    complete(old)
+    assert old.features == FeatureConfig() and old.tracking.start_search_roll_deg == []
+    assert old.tracking.lambda_depth == 3 and old == cfg
