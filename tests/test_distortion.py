@@ -164,3 +164,22 @@ def test_tracking_through_a_lens_matches_the_pinhole_sequence(tmp_path):
     (ate_p, rot_p), (ate_l, rot_l), (_, rot_i) = scores["pinhole"], scores["lens"], scores["ignored"]
     assert abs(ate_l - ate_p) <= 0.1 * ate_p and abs(rot_l - rot_p) <= 0.1 * rot_p, scores
     assert rot_i > 1.1 * rot_p, scores
+
+
+def test_a_run_through_a_lens_exports_the_pinhole_camera_and_undistorted_images(lens_sequence, tmp_path):
+    import cv2
+
+    from rrto_slam.export import export_run
+    from rrto_slam.file_interface import read_colmap_model
+
+    run = tmp_path / "run"
+    assert main(["track", str(lens_sequence), "--variant", "photometric", "--config", "fast", "--out", str(run),
+                 "--no-progress"]) == 0
+    src = open_source(lens_sequence)
+    export_run(run, "colmap", tmp_path / "colmap")
+    model = read_colmap_model(tmp_path / "colmap" / "sparse" / "0")
+    cam = model.cameras[1]
+    assert cam.model == "PINHOLE"  # the undistorted camera, no distortion left to model
+    assert np.allclose(cam.intrinsics().K, src.intrinsics.K, rtol=1e-7) and src.distortion == LENS
+    first = cv2.cvtColor(cv2.imread(str(tmp_path / "colmap" / "images" / model.images[0].name)), cv2.COLOR_BGR2RGB)
+    assert np.abs(first / 255.0 - src[0].rgb).max() <= 0.5 / 255 + 1e-6  # the undistorted frame, as tracked
