@@ -124,3 +124,14 @@ def _pids_with(arg: str) -> list[int]:
         except OSError:  # the process ended while we looked
             pass
     return pids
+
+
+def test_bench_distortion_prints_a_line_per_sequence():
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_distortion.py"), "--width", "96", "--height",
+                          "72", "--track", "48x36", "--frames", "3", "--runs", "pinhole,ignored"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    lines = [json.loads(x) for x in res.stdout.splitlines()]
+    assert [x["sequence"] for x in lines] == ["pinhole", "ignored"]
+    assert all(x["ate_rmse"] < 0.01 and x["seconds_per_frame"] > 0 for x in lines)
+    assert lines[0]["fx"] < lines[1]["fx"]  # the undistortion's pinhole camera zooms out from the lens's centre
