@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import FeatureConfig
@@ -36,8 +37,8 @@ class FeatureEstimate:
         does, near 0 for a solve that found another motion."""
         p = self.points @ np.asarray(delta, np.float64)[:3, :3].T + np.asarray(delta, np.float64)[:3, 3]
         ahead = p[:, 2] > 1e-9
-        z = np.where(ahead, p[:, 2], 1.0)
-        uv = np.stack([camera.fx * p[:, 0] / z + camera.cx, camera.fy * p[:, 1] / z + camera.cy], 1)
+        p[~ahead, 2] = 1.0  # behind the camera: counted as missed below, projected anywhere
+        uv = camera.project(torch.from_numpy(p)).numpy()
         err = np.linalg.norm(uv - self.uv, axis=1)
         tol = max(camera.fx, camera.fy) * np.tan(np.radians(angle_deg))
         return float(np.mean(ahead & (err <= tol)))
@@ -72,7 +73,7 @@ def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, c
     if lifted.sum() < cfg.min_inliers:
         return None
     z, uv_ref, uv = z[lifted], uv_ref[lifted], uv[lifted]
-    points = np.stack([(uv_ref[:, 0] - camera.cx) / camera.fx * z, (uv_ref[:, 1] - camera.cy) / camera.fy * z, z], 1)
+    points = camera.unproject(torch.from_numpy(uv_ref), torch.from_numpy(z)).numpy()
     cv2.setRNGSeed(0)  # RANSAC's samples: the same pose for the same frames
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, camera.K, None, reprojectionError=cfg.ransac_px,
                                                  iterationsCount=300, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
