@@ -23,6 +23,8 @@ from rrto_slam.render.projection import EPS_2D, FRUSTUM_SLACK, Splats, sh_colors
 
 Tensor = torch.Tensor
 
+_CHUNK = 256  # Gaussians per parallel work item of the backward kernel
+
 
 @numba.njit(cache=True, inline="always")
 def _to_camera(w2c, means, i):
@@ -111,113 +113,119 @@ def _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, fx, 
     """Chain rule of :func:`_project_kernel` for the kept Gaussians ``index``: ``g`` (M, 7) holds dL/d(u, v, conic
     a, b, c, z, opacity); writes dL/d(means, quats, log_scales, opacity_logits) of those Gaussians (the pose is a
     constant here). The footprint radius carries no gradient, as in the PyTorch projection."""
-    for k in numba.prange(index.shape[0]):
-        i = index[k]
-        x, y, z = _to_camera(w2c, means, i)
-        inv_z = 1.0 / z
-        rx = x * inv_z
-        ry = y * inv_z
-        clx = min(max(rx, -lim_x), lim_x)
-        cly = min(max(ry, -lim_y), lim_y)
-        j00 = fx * inv_z
-        j02 = -fx * clx * inv_z
-        j11 = fy * inv_z
-        j12 = -fy * cly * inv_z
-        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-        qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
-        w_, x_, y_, z_ = qw / qn, qx / qn, qy / qn, qz / qn
+    # scratch matrices once per chunk of Gaussians: allocating them per Gaussian cost more than the arithmetic
+    n = index.shape[0]
+    for chunk in numba.prange((n + _CHUNK - 1) // _CHUNK):
         rg = np.empty((3, 3))
-        rg[0, 0] = 1 - 2 * (y_ * y_ + z_ * z_)
-        rg[0, 1] = 2 * (x_ * y_ - z_ * w_)
-        rg[0, 2] = 2 * (x_ * z_ + y_ * w_)
-        rg[1, 0] = 2 * (x_ * y_ + z_ * w_)
-        rg[1, 1] = 1 - 2 * (x_ * x_ + z_ * z_)
-        rg[1, 2] = 2 * (y_ * z_ - x_ * w_)
-        rg[2, 0] = 2 * (x_ * z_ - y_ * w_)
-        rg[2, 1] = 2 * (y_ * z_ + x_ * w_)
-        rg[2, 2] = 1 - 2 * (x_ * x_ + y_ * y_)
         sc = np.empty(3)
-        for b in range(3):
-            sc[b] = math.exp(log_scales[i, b])
         a = np.empty((2, 3))
-        for c in range(3):
-            a[0, c] = j00 * w2c[0, c] + j02 * w2c[2, c]
-            a[1, c] = j11 * w2c[1, c] + j12 * w2c[2, c]
         m = np.empty((3, 3))
-        for r in range(3):
-            for b in range(3):
-                m[r, b] = rg[r, b] * sc[b]
-        t = np.zeros((2, 3))
-        for r in range(2):
-            for b in range(3):
-                for c in range(3):
-                    t[r, b] += a[r, c] * m[c, b]
-        ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
-        cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
-        cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
-        det = ca * cc - cb * cb
-        d2 = det * det
-        # conic = (c, -b, a) / det
-        g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
-        g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
-        g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
-        g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
+        t = np.empty((2, 3))
         g_t = np.empty((2, 3))
-        for b in range(3):
-            g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
-            g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
-        # T = A M
-        g_a = np.zeros((2, 3))
-        g_m = np.zeros((3, 3))
-        for r in range(2):
-            for c in range(3):
-                for b in range(3):
-                    g_a[r, c] += g_t[r, b] * m[c, b]
-                    g_m[c, b] += a[r, c] * g_t[r, b]
-        # M = R_g diag(s)
+        g_a = np.empty((2, 3))
+        g_m = np.empty((3, 3))
         g_r = np.empty((3, 3))
-        for b in range(3):
-            g_s = 0.0
+        for k in range(chunk * _CHUNK, min(n, (chunk + 1) * _CHUNK)):
+            i = index[k]
+            x, y, z = _to_camera(w2c, means, i)
+            inv_z = 1.0 / z
+            rx = x * inv_z
+            ry = y * inv_z
+            clx = min(max(rx, -lim_x), lim_x)
+            cly = min(max(ry, -lim_y), lim_y)
+            j00 = fx * inv_z
+            j02 = -fx * clx * inv_z
+            j11 = fy * inv_z
+            j12 = -fy * cly * inv_z
+            qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+            qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+            w_, x_, y_, z_ = qw / qn, qx / qn, qy / qn, qz / qn
+            rg[0, 0] = 1 - 2 * (y_ * y_ + z_ * z_)
+            rg[0, 1] = 2 * (x_ * y_ - z_ * w_)
+            rg[0, 2] = 2 * (x_ * z_ + y_ * w_)
+            rg[1, 0] = 2 * (x_ * y_ + z_ * w_)
+            rg[1, 1] = 1 - 2 * (x_ * x_ + z_ * z_)
+            rg[1, 2] = 2 * (y_ * z_ - x_ * w_)
+            rg[2, 0] = 2 * (x_ * z_ - y_ * w_)
+            rg[2, 1] = 2 * (y_ * z_ + x_ * w_)
+            rg[2, 2] = 1 - 2 * (x_ * x_ + y_ * y_)
+            for b in range(3):
+                sc[b] = math.exp(log_scales[i, b])
+            for c in range(3):
+                a[0, c] = j00 * w2c[0, c] + j02 * w2c[2, c]
+                a[1, c] = j11 * w2c[1, c] + j12 * w2c[2, c]
             for r in range(3):
-                g_s += g_m[r, b] * rg[r, b]
-                g_r[r, b] = g_m[r, b] * sc[b]
-            g_log_scales[i, b] = g_s * sc[b]
-        # rotation of the unit quaternion, then its normalisation
-        gw = 2 * (-z_ * g_r[0, 1] + y_ * g_r[0, 2] + z_ * g_r[1, 0] - x_ * g_r[1, 2] - y_ * g_r[2, 0]
-                  + x_ * g_r[2, 1])
-        gx = 2 * (y_ * g_r[0, 1] + z_ * g_r[0, 2] + y_ * g_r[1, 0] - 2 * x_ * g_r[1, 1] - w_ * g_r[1, 2]
-                  + z_ * g_r[2, 0] + w_ * g_r[2, 1] - 2 * x_ * g_r[2, 2])
-        gy = 2 * (-2 * y_ * g_r[0, 0] + x_ * g_r[0, 1] + w_ * g_r[0, 2] + x_ * g_r[1, 0] + z_ * g_r[1, 2]
-                  - w_ * g_r[2, 0] + z_ * g_r[2, 1] - 2 * y_ * g_r[2, 2])
-        gz = 2 * (-2 * z_ * g_r[0, 0] - w_ * g_r[0, 1] + x_ * g_r[0, 2] + w_ * g_r[1, 0] - 2 * z_ * g_r[1, 1]
-                  + y_ * g_r[1, 2] + x_ * g_r[2, 0] + y_ * g_r[2, 1])
-        dot = w_ * gw + x_ * gx + y_ * gy + z_ * gz
-        g_quats[i, 0] = (gw - w_ * dot) / qn
-        g_quats[i, 1] = (gx - x_ * dot) / qn
-        g_quats[i, 2] = (gy - y_ * dot) / qn
-        g_quats[i, 3] = (gz - z_ * dot) / qn
-        # A = J W: only J's four non-zero entries depend on the point
-        g_j00 = g_a[0, 0] * w2c[0, 0] + g_a[0, 1] * w2c[0, 1] + g_a[0, 2] * w2c[0, 2]
-        g_j02 = g_a[0, 0] * w2c[2, 0] + g_a[0, 1] * w2c[2, 1] + g_a[0, 2] * w2c[2, 2]
-        g_j11 = g_a[1, 0] * w2c[1, 0] + g_a[1, 1] * w2c[1, 1] + g_a[1, 2] * w2c[1, 2]
-        g_j12 = g_a[1, 0] * w2c[2, 0] + g_a[1, 1] * w2c[2, 1] + g_a[1, 2] * w2c[2, 2]
-        iz2 = inv_z * inv_z
-        g_x = g[k, 0] * fx * inv_z
-        g_y = g[k, 1] * fy * inv_z
-        g_z = (-g[k, 0] * fx * x - g[k, 1] * fy * y) * iz2 + g[k, 5]
-        g_z += (-g_j00 * fx - g_j11 * fy + g_j02 * fx * clx + g_j12 * fy * cly) * iz2
-        if -lim_x <= rx <= lim_x:  # the clamp passes the gradient inside its range only
-            g_cl = -g_j02 * fx * inv_z
-            g_x += g_cl * inv_z
-            g_z -= g_cl * x * iz2
-        if -lim_y <= ry <= lim_y:
-            g_cl = -g_j12 * fy * inv_z
-            g_y += g_cl * inv_z
-            g_z -= g_cl * y * iz2
-        for c in range(3):
-            g_means[i, c] = w2c[0, c] * g_x + w2c[1, c] * g_y + w2c[2, c] * g_z
-        op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
-        g_logits[i] = g[k, 6] * op * (1.0 - op)
+                for b in range(3):
+                    m[r, b] = rg[r, b] * sc[b]
+            t[:, :] = 0.0
+            for r in range(2):
+                for b in range(3):
+                    for c in range(3):
+                        t[r, b] += a[r, c] * m[c, b]
+            ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
+            cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
+            cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
+            det = ca * cc - cb * cb
+            d2 = det * det
+            # conic = (c, -b, a) / det
+            g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
+            g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
+            g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
+            g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
+            for b in range(3):
+                g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
+                g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
+            # T = A M
+            g_a[:, :] = 0.0
+            g_m[:, :] = 0.0
+            for r in range(2):
+                for c in range(3):
+                    for b in range(3):
+                        g_a[r, c] += g_t[r, b] * m[c, b]
+                        g_m[c, b] += a[r, c] * g_t[r, b]
+            # M = R_g diag(s)
+            for b in range(3):
+                g_s = 0.0
+                for r in range(3):
+                    g_s += g_m[r, b] * rg[r, b]
+                    g_r[r, b] = g_m[r, b] * sc[b]
+                g_log_scales[i, b] = g_s * sc[b]
+            # rotation of the unit quaternion, then its normalisation
+            gw = 2 * (-z_ * g_r[0, 1] + y_ * g_r[0, 2] + z_ * g_r[1, 0] - x_ * g_r[1, 2] - y_ * g_r[2, 0]
+                      + x_ * g_r[2, 1])
+            gx = 2 * (y_ * g_r[0, 1] + z_ * g_r[0, 2] + y_ * g_r[1, 0] - 2 * x_ * g_r[1, 1] - w_ * g_r[1, 2]
+                      + z_ * g_r[2, 0] + w_ * g_r[2, 1] - 2 * x_ * g_r[2, 2])
+            gy = 2 * (-2 * y_ * g_r[0, 0] + x_ * g_r[0, 1] + w_ * g_r[0, 2] + x_ * g_r[1, 0] + z_ * g_r[1, 2]
+                      - w_ * g_r[2, 0] + z_ * g_r[2, 1] - 2 * y_ * g_r[2, 2])
+            gz = 2 * (-2 * z_ * g_r[0, 0] - w_ * g_r[0, 1] + x_ * g_r[0, 2] + w_ * g_r[1, 0] - 2 * z_ * g_r[1, 1]
+                      + y_ * g_r[1, 2] + x_ * g_r[2, 0] + y_ * g_r[2, 1])
+            dot = w_ * gw + x_ * gx + y_ * gy + z_ * gz
+            g_quats[i, 0] = (gw - w_ * dot) / qn
+            g_quats[i, 1] = (gx - x_ * dot) / qn
+            g_quats[i, 2] = (gy - y_ * dot) / qn
+            g_quats[i, 3] = (gz - z_ * dot) / qn
+            # A = J W: only J's four non-zero entries depend on the point
+            g_j00 = g_a[0, 0] * w2c[0, 0] + g_a[0, 1] * w2c[0, 1] + g_a[0, 2] * w2c[0, 2]
+            g_j02 = g_a[0, 0] * w2c[2, 0] + g_a[0, 1] * w2c[2, 1] + g_a[0, 2] * w2c[2, 2]
+            g_j11 = g_a[1, 0] * w2c[1, 0] + g_a[1, 1] * w2c[1, 1] + g_a[1, 2] * w2c[1, 2]
+            g_j12 = g_a[1, 0] * w2c[2, 0] + g_a[1, 1] * w2c[2, 1] + g_a[1, 2] * w2c[2, 2]
+            iz2 = inv_z * inv_z
+            g_x = g[k, 0] * fx * inv_z
+            g_y = g[k, 1] * fy * inv_z
+            g_z = (-g[k, 0] * fx * x - g[k, 1] * fy * y) * iz2 + g[k, 5]
+            g_z += (-g_j00 * fx - g_j11 * fy + g_j02 * fx * clx + g_j12 * fy * cly) * iz2
+            if -lim_x <= rx <= lim_x:  # the clamp passes the gradient inside its range only
+                g_cl = -g_j02 * fx * inv_z
+                g_x += g_cl * inv_z
+                g_z -= g_cl * x * iz2
+            if -lim_y <= ry <= lim_y:
+                g_cl = -g_j12 * fy * inv_z
+                g_y += g_cl * inv_z
+                g_z -= g_cl * y * iz2
+            for c in range(3):
+                g_means[i, c] = w2c[0, c] * g_x + w2c[1, c] * g_y + w2c[2, c] * g_z
+            op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
+            g_logits[i] = g[k, 6] * op * (1.0 - op)
 
 
 def _f64(t: Tensor) -> np.ndarray:
