@@ -168,6 +168,17 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from rrto_slam.sweep import TABLE_MD, load_suite, sweep
+
+    suite = load_suite(args.suite, args.sequence)
+    table = sweep(suite, args.out, address=args.address, cpus_per_run=args.cpus_per_run, resume=args.resume,
+                  max_retries=args.max_retries, progress=not args.no_progress)
+    print((args.out / TABLE_MD).read_text())
+    failed = [r for r in table["runs"] if r.get("status") != "complete"]
+    return 1 if failed else 0
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from rrto_slam.export import export_run
 
@@ -234,6 +245,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "without its own, e.g. a video of a dataset sequence; matched by timestamp")
     _add_track_options(p)
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("sweep", help="every (sequence, variant, seed) of a suite file as a track run on Ray, "
+                       "one table (see rrto_slam/sweep.py for the file)")
+    p.add_argument("suite", type=Path, help="suite YAML: sequences, variants, optional config and seeds")
+    p.add_argument("--out", required=True, type=Path, help="folder for the run folders, table.md / .json and "
+                   "ablation.png")
+    p.add_argument("--sequence", action="append", metavar="PATH", help="track these inputs instead of the suite's "
+                   "sequences (repeatable)")
+    p.add_argument("--address", default=None, help="join a running Ray cluster: auto or HOST:PORT (default: start "
+                   "a local Ray instance on this machine's cores)")
+    p.add_argument("--cpus-per-run", type=int, default=1, metavar="N", help="cores each run declares and its "
+                   "kernels use (default 1)")
+    p.add_argument("--resume", action="store_true", help="continue a sweep in --out: complete runs of the same "
+                   "settings are kept, unfinished ones continue from their checkpoints")
+    p.add_argument("--max-retries", type=int, default=3, help="times a run is retried when its worker dies")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("eval", help="trajectory metrics (evo conventions) of a run or a TUM file against a reference")
     p.add_argument("estimate", type=Path, help="run folder or TUM trajectory file")

@@ -6,6 +6,8 @@ A preset is data: it names values to change from the defaults below, and may ``b
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -221,6 +223,13 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        """A hash of every setting that can change a run's result (all but ``checkpoint_every``): run.json keeps it
+        as ``config_hash``, and ``sweep --resume`` reuses a complete run only when its hash is the one asked for."""
+        settings = {k: v for k, v in self.to_dict().items() if k != "checkpoint_every"}
+        text = json.dumps(settings, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def complete(cfg: Any) -> Any:

@@ -167,12 +167,15 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
     released at the end, however the run ends."""
     set_compiled_kernels(getattr(tracker.cfg, "compiled_kernels", True))
     t_start = time.perf_counter() - loop.elapsed
+    resumed_at = loop.next_position  # 0 for a new run
     complete = False
     try:
         if folder is not None:
             _write_running(folder, source, tracker.cfg)
         status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start)
         result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder)
+        if resumed_at:
+            result.summary["resumed_at_position"] = resumed_at
         if folder is not None:
             stop = _write_outputs(folder, source, tracker, result) or stop
             result.summary["status"] = status = "failed" if isinstance(stop, DiskFullError) else status
@@ -594,7 +597,8 @@ def evaluate_against_reference(result: RunResult) -> dict:
 
 def _write_running(folder: RunFolder, source: FrameSource, cfg: Config) -> None:
     """Mark the folder as a run in progress."""
-    doc = {"status": "running", "variant": cfg.variant, "source": source_spec(source), "config": cfg.to_dict()}
+    doc = {"status": "running", "variant": cfg.variant, "source": source_spec(source), "config": cfg.to_dict(),
+           "config_hash": cfg.fingerprint()}
     write_text_atomic(folder.file(RUN_JSON), json.dumps(doc, indent=2) + "\n")
 
 
@@ -632,7 +636,7 @@ def write_run(folder: RunFolder, source: FrameSource, cfg: Config, result: RunRe
 
 def _run_doc(source: FrameSource, cfg: Config, result: RunResult) -> dict:
     return {**result.summary, "source": source_spec(source), "config": cfg.to_dict(),
-            "versions": _package_versions()}
+            "config_hash": cfg.fingerprint(), "versions": _package_versions()}
 
 
 def _fmt(v) -> str:
