@@ -303,17 +303,17 @@ def sweep(suite: Suite, out: Path, address: str | None = None, cpus_per_run: int
         raise InputError(f"--cpus-per-run {cpus_per_run}: at least 1")
     _check_out(out, resume)
     runs = suite.runs()
-    out.mkdir(parents=True, exist_ok=True)
-    records = {r.key: {"key": r.key, **r.request(), "status": "pending"} for r in runs}
-    previous = _read_json(out / SWEEP_JSON).get("runs", {}) if resume else {}
-    # a folder holding an earlier request of the same name (other options, another path) is tracked anew
-    reuse = {r.key: r.key not in previous or _request_of(previous[r.key]) == _request_of(r.request()) for r in runs}
-    _write_sweep(out, suite, records)
-
     import ray
 
-    started = _connect(ray, address)
+    started = _connect(ray, address)  # before the folder is touched: an unreachable cluster leaves nothing
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        records = {r.key: {"key": r.key, **r.request(), "status": "pending"} for r in runs}
+        previous = _read_json(out / SWEEP_JSON).get("runs", {}) if resume else {}
+        # a folder holding an earlier request of the same name (other options, another path) is tracked anew
+        reuse = {r.key: r.key not in previous or _request_of(previous[r.key]) == _request_of(r.request())
+                 for r in runs}
+        _write_sweep(out, suite, records)
         task = ray.remote(num_cpus=cpus_per_run, max_retries=max_retries)(execute)
         pending = {task.remote(r, str((out / r.key).resolve()), cpus_per_run, reuse[r.key]): r for r in runs}
         slots = max(1, int(ray.cluster_resources().get("CPU", cpus_per_run)) // cpus_per_run)
@@ -367,11 +367,26 @@ def _connect(ray, address: str | None) -> bool:
     if address is None:
         ray.init(num_cpus=os.cpu_count(), **kwargs)
     else:
+        _check_reachable(address)
         try:
             ray.init(address=address, **kwargs)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             raise InputError(f"--address {address}: cannot join a Ray cluster ({_one_line(str(exc))})") from None
     return True
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """``HOST:PORT`` must answer within ``timeout`` s: Ray itself retries an unreachable address for minutes."""
+    if address == "auto" or address.startswith("ray://"):
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--address {address}: give auto or HOST:PORT (the head's GCS port, 6379 by default)")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise InputError(f"--address {address}: no Ray head answers there ({exc.strerror or exc}); start one with "
+                         "`ray start --head` or check the address") from None
 
 
 def _collect(ray, ref, run: RunSpec, max_retries: int) -> dict:

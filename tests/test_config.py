@@ -79,3 +79,12 @@ def test_a_config_from_an_older_checkpoint_gets_the_keys_added_since():
     complete(old)
     assert old.features == FeatureConfig() and old.tracking.start_search_roll_deg == []
     assert old.tracking.lambda_depth == 3 and old == cfg
+
+
+def test_the_fingerprint_follows_every_setting_but_the_checkpoint_interval():
+    base = load_config("default").fingerprint()
+    assert load_config("default").fingerprint() == base  # stable across loads
+    assert load_config("default", ["checkpoint_every=3"]).fingerprint() == base
+    for override in ("seed=1", "tracking.lambda_depth=0", "stride=2"):
+        assert load_config("default", [override]).fingerprint() != base, override
+    assert load_config("default", variant="photometric").fingerprint() != base

@@ -152,43 +152,16 @@ def test_an_earlier_sweep_is_continued_only_with_resume(tmp_path):
         sweep(suite, tmp_path / "new", cpus_per_run=0)
 
 
-# -- Ctrl-C, then --resume (the command line, each with its own local Ray instance) ---------------------------------
-
-@pytest.mark.slow
-def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, tmp_path):
-    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'a'}, checkpoint-every: 2}}]\n"
-                             "variants: [photometric, mp-ungated]\nconfig: fast\n")
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "rrto_slam.cli", "sweep", str(suite), "--out", str(out), "--cpus-per-run", "2",
-           "--no-progress"]
-    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        # runs go one at a time (2 CPUs each): interrupt once the first is complete
-        _wait(lambda: "complete" in (_status(out / "a" / "photometric"), _status(out / "a" / "mp-ungated")),
-              proc=proc)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        proc.kill()
-    assert proc.returncode == 130, err[-2000:]
-    runs = json.loads((out / "sweep.json").read_text())["runs"]
-    status = {k: r["status"] for k, r in runs.items()}
-    assert sorted(status.values()) == ["complete", "interrupted"], status
-    done = next(k for k, s in status.items() if s == "complete")
-    rest = next(k for k, s in status.items() if s != "complete")
-    assert "interrupted" in (out / "table.md").read_text()
-    kept = (out / done / "trajectory.txt").stat().st_mtime_ns
-
-    res = subprocess.run(cmd + ["--resume"], env=ENV, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
-    runs = json.loads((out / "sweep.json").read_text())["runs"]
-    assert runs[done]["status"] == runs[rest]["status"] == "complete"
-    assert runs[done]["action"] == "reused" and runs[rest]["action"] in ("tracked", "resumed")
-    assert (out / done / "trajectory.txt").stat().st_mtime_ns == kept  # not tracked again
-    assert "2 of 2 runs complete" in res.stdout
+def test_an_unreachable_cluster_is_one_line_and_leaves_no_folder(tmp_path):
+    suite = Suite([Sequence("s", str(tmp_path))], ["photometric"])
+    with pytest.raises(InputError, match="no Ray head answers"):
+        sweep(suite, tmp_path / "new", address="127.0.0.1:1")  # Ray itself would retry for minutes
+    with pytest.raises(InputError, match="give auto or HOST:PORT"):
+        sweep(suite, tmp_path / "new", address="head-without-port")
+    assert not (tmp_path / "new").exists()
 
 
-# -- one local Ray instance for the rest -----------------------------------------------------------------------------
+# -- one local Ray instance for the tests below ------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def local_ray():
@@ -237,7 +210,7 @@ def test_the_table_is_eval_of_each_run_folder(two_by_two):
 
 
 @pytest.mark.slow
-def test_a_run_in_a_sweep_equals_the_same_run_alone(two_by_two, seqs, tmp_path):
+def test_a_run_in_a_sweep_equals_the_same_run_alone(two_by_two, seqs, local_ray, tmp_path):
     out, _ = two_by_two
     alone = tmp_path / "alone"
     res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(seqs / "b"), "--out", str(alone),
@@ -245,6 +218,14 @@ def test_a_run_in_a_sweep_equals_the_same_run_alone(two_by_two, seqs, tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (alone / "trajectory.txt").read_text() == (out / "b" / "mp-ungated" / "trajectory.txt").read_text()
+    # and the same run from another process that joins the running Ray instance as it would join a cluster
+    suite = _suite(tmp_path, f"sequences: [{seqs / 'b'}]\nvariants: [mp-ungated]\nconfig: fast\n")
+    address = local_ray.get_runtime_context().gcs_address
+    res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "sweep", str(suite), "--out", str(tmp_path / "joined"),
+                          "--address", address, "--no-progress"], env=ENV, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    joined = tmp_path / "joined" / "b" / "mp-ungated" / "trajectory.txt"
+    assert joined.read_text() == (alone / "trajectory.txt").read_text()
 
 
 @pytest.mark.slow
@@ -287,3 +268,39 @@ def test_resume_reuses_a_run_only_for_the_same_request(seqs, local_ray, tmp_path
     record = run(seqs / "a", True)
     assert record["action"] == "tracked" and record["status"] == "complete"
     assert RunFolder(out / "s" / "photometric").meta()["source"]["path"] == str((seqs / "a").resolve())
+
+
+# -- Ctrl-C, then --resume (the command line, joining the running Ray instance) ----------------------------------------
+
+@pytest.mark.slow
+def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_ray, tmp_path):
+    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'a'}, checkpoint-every: 2}}]\n"
+                             "variants: [photometric, mp-ungated]\nconfig: fast\n")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rrto_slam.cli", "sweep", str(suite), "--out", str(out), "--cpus-per-run", "2",
+           "--no-progress", "--address", local_ray.get_runtime_context().gcs_address]
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # runs go one at a time (2 CPUs each): interrupt once the first is complete
+        _wait(lambda: "complete" in (_status(out / "a" / "photometric"), _status(out / "a" / "mp-ungated")),
+              proc=proc)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    runs = json.loads((out / "sweep.json").read_text())["runs"]
+    status = {k: r["status"] for k, r in runs.items()}
+    assert sorted(status.values()) == ["complete", "interrupted"], status
+    done = next(k for k, s in status.items() if s == "complete")
+    rest = next(k for k, s in status.items() if s != "complete")
+    assert "interrupted" in (out / "table.md").read_text()
+    kept = (out / done / "trajectory.txt").stat().st_mtime_ns
+
+    res = subprocess.run(cmd + ["--resume"], env=ENV, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    runs = json.loads((out / "sweep.json").read_text())["runs"]
+    assert runs[done]["status"] == runs[rest]["status"] == "complete"
+    assert runs[done]["action"] == "reused" and runs[rest]["action"] in ("tracked", "resumed")
+    assert (out / done / "trajectory.txt").stat().st_mtime_ns == kept  # not tracked again
+    assert "2 of 2 runs complete" in res.stdout
