@@ -11,5 +11,10 @@ tracking:
 local:
   max_iters: 100
   psnr_target: 40.0
+  # twice the learning rates of 0.1.0 (default-v1): the fit reaches 40 dB in 22 steps instead of 34, the same
+  # trajectory to 0.1 mm (7-Scenes dev, 16 frames; docs/measurements.md)
+  lr_color: 0.04
+  lr_opacity: 0.1
+  lr_scale: 0.02
 mapping:
   replay_iters: 10
