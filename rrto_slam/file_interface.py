@@ -116,13 +116,15 @@ def format_timestamp(ts: float) -> str:
 
 
 def format_tum_trajectory(timestamps: np.ndarray, poses_c2w: np.ndarray) -> str:
-    """TUM text for camera-to-world poses ``(N, 4, 4)`` and timestamps ``(N,)``."""
+    """TUM text for camera-to-world poses ``(N, 4, 4)`` and timestamps ``(N,)``: 12 decimals, so a metric read back
+    from the file equals the one computed from the poses in memory (at 9, a quaternion's rounding moved the RPE of
+    a 0.05-degree rotation by 1e-6 of itself)."""
     poses_c2w = np.asarray(poses_c2w, dtype=np.float64)
     quat = geometry.rotmat_to_quat(torch.from_numpy(poses_c2w[:, :3, :3].copy())).numpy()
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for ts, pose, q in zip(np.asarray(timestamps, dtype=np.float64), poses_c2w, quat):
         t = pose[:3, 3]
-        values = " ".join(f"{v:.9f}" for v in (*t, *q))
+        values = " ".join(f"{v:.12f}" for v in (*t, *q))
         lines.append(f"{format_timestamp(ts)} {values}")
     return "\n".join(lines) + "\n"
 

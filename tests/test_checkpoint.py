@@ -77,7 +77,7 @@ def _wait_for_checkpoint(run, proc, at_least: int, timeout: float = 300.0) -> No
 def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, tmp_path, kind):
     ref, run = tmp_path / "ref", tmp_path / "run"
     source = small_sequence / "video.mp4" if kind == "video" else small_sequence
-    common = ["--no-progress", "--seed", "7", "--checkpoint-every", "1"]
+    common = ["--no-progress", "--seed", "7", "--checkpoint-every", "1", "--config", "fast"]
     done = subprocess.run(CLI + ["track", str(source), "--out", str(ref)] + common, capture_output=True,
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr
