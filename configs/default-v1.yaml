@@ -1,12 +1,13 @@
 # The default preset as of rrto-slam 0.1.0, kept to measure speed-ups against (tools/bench_tracking.py
 # --presets default-v1,default): the same tracking settings as `default` but every level refined until its step
-# is below 1e-5 in tangent norm, the local model's learning rates of 0.1.0, and the PyTorch reference code for
+# is below 1e-5 in tangent norm, the local model's learning rates and target of 0.1.0, and the PyTorch reference code for
 # projection and depth look-ups.
 base: default
 compiled_kernels: false
 tracking:
   tol_px: 0.0
 local:
+  psnr_target: 40.0
   lr_color: 0.02
   lr_opacity: 0.05
   lr_scale: 0.01

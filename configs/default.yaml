@@ -10,9 +10,9 @@ tracking:
   tol_px: 0.05
 local:
   max_iters: 100
-  psnr_target: 40.0
-  # twice the learning rates of 0.1.0 (default-v1): the fit reaches 40 dB in 22 steps instead of 34, the same
-  # trajectory to 0.1 mm (7-Scenes dev, 16 frames; docs/measurements.md)
+  # twice the learning rates of 0.1.0 (default-v1), to a target 0.5 dB higher: a sharper local model in fewer steps
+  # (docs/measurements.md, "The local model's learning rates")
+  psnr_target: 40.5
   lr_color: 0.04
   lr_opacity: 0.1
   lr_scale: 0.02

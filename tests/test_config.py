@@ -92,7 +92,8 @@ def test_the_fingerprint_follows_every_setting_but_the_checkpoint_interval():
 
 def test_default_v1_keeps_the_settings_it_measures_against():
     v1, now = load_config("default-v1"), load_config("default")
-    assert (v1.local.lr_color, v1.local.lr_opacity, v1.local.lr_scale) == (0.02, 0.05, 0.01)
-    assert (now.local.lr_color, now.local.lr_opacity, now.local.lr_scale) == (0.04, 0.1, 0.02)
+    assert (v1.local.lr_color, v1.local.lr_opacity, v1.local.lr_scale, v1.local.psnr_target) == (0.02, 0.05, 0.01, 40)
+    assert (now.local.lr_color, now.local.lr_opacity, now.local.lr_scale, now.local.psnr_target) == (0.04, 0.1, 0.02,
+                                                                                                     40.5)
     assert (v1.compiled_kernels, v1.tracking.tol_px) == (False, 0.0)
     assert now.compiled_kernels and now.tracking.tol_px == 0.05

@@ -277,7 +277,11 @@ def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_
     suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'a'}, checkpoint-every: 2}}]\n"
                              "variants: [photometric, mp-ungated]\nconfig: fast\n")
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "rrto_slam.cli", "sweep", str(suite), "--out", str(out), "--cpus-per-run", "2",
+    # Ctrl-C as at a terminal: a process started in the background of a non-interactive shell (as a test run may
+    # be) inherits SIGINT ignored, and Python then raises no KeyboardInterrupt for it
+    cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+           "from rrto_slam.cli import main; sys.exit(main(sys.argv[1:]))",
+           "sweep", str(suite), "--out", str(out), "--cpus-per-run", "2",
            "--no-progress", "--address", local_ray.get_runtime_context().gcs_address]
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
