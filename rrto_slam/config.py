@@ -313,10 +313,10 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
             if p in chain:
                 raise InputError(f"{p}: 'base:' presets form a cycle")
             chain.append(p)
-            data = _read_yaml(p)
+            data = read_yaml_mapping(p)
             p = preset_path(data["base"]) if data.get("base") else None
     for p in reversed(chain):
-        for k, v in _read_yaml(p).items():
+        for k, v in read_yaml_mapping(p).items():
             if k != "base":
                 _apply(cfg, k, v, str(p))
     for item in overrides or []:
@@ -426,11 +426,12 @@ def _in_range(value: Any, rule: str) -> bool:
     return {">=": value >= float(bound), ">": value > float(bound)}[op]
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml_mapping(path: Path, what: str = "a config file") -> dict[str, Any]:
+    """A YAML file that must hold a mapping (a preset, a suite); anything else is one :class:`InputError`."""
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(Path(path).read_text()) or {}
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML ({exc})") from None
     if not isinstance(data, dict):
-        raise InputError(f"{path}: a config file must be a mapping of keys to values")
+        raise InputError(f"{path}: {what} must be a mapping of keys to values")
     return data

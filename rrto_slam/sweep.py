@@ -37,8 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
+from rrto_slam.config import read_yaml_mapping
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.file_interface import write_text_atomic
 from rrto_slam.run_folder import CHECKPOINT, RunFolder
@@ -141,12 +140,7 @@ def load_suite(path: Path, sequences: list[str] | None = None) -> Suite:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such suite file")
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
-    if not isinstance(doc, dict):
-        raise InputError(f"{path}: a suite is a mapping with sequences and variants")
+    doc = read_yaml_mapping(path, "a suite file")
     unknown = set(doc) - {"sequences", "variants", "config", "seeds"}
     if unknown:
         raise InputError(f"{path}: unknown key {sorted(unknown)[0]!r} (a suite has sequences, variants, config, "

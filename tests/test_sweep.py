@@ -94,7 +94,8 @@ seeds: [0, 1]
     ("sequences: [x/a, y/a]\nvariants: [photometric]", "two sequences are named 'a'"),
     ("sequences: [a]\nvariants: [photometric]\nseeds: [1, 1]", "seeds must be"),
     ("sequences: [{stride: 2}]\nvariants: [photometric]", "needs a path"),
-    ("[1, 2", "not a YAML file"),
+    ("[1, 2", "not valid YAML"),
+    ("- a\n- b", "a suite file must be a mapping"),
 ])
 def test_bad_suites_are_one_line_errors(tmp_path, text, message):
     with pytest.raises(InputError, match=message):
