@@ -235,6 +235,7 @@ def execute(run: RunSpec, run_dir: str, threads: int | None = None, reuse: bool 
     from rrto_slam.pipeline import resume_run, track_sequence
     from rrto_slam.report import evaluate
 
+    _interruptible()
     t0 = time.perf_counter()
     host = socket.gethostname()
     record = {"key": run.key, **run.request(), "run_dir": run_dir, "host": host, "pid": os.getpid()}
@@ -277,6 +278,17 @@ def execute(run: RunSpec, run_dir: str, threads: int | None = None, reuse: bool 
         record.update(status="failed", reason=_one_line(f"{type(exc).__name__}: {exc}"))
     record["seconds"] = time.perf_counter() - t0
     return record
+
+
+def _interruptible() -> None:
+    """Ray cancels a running task (Ctrl-C of the sweep) by raising KeyboardInterrupt through Python's SIGINT handler
+    in its worker; a worker that inherited SIGINT ignored (Ray started from a background shell, ``nohup ray start``)
+    would never see it and run on. Tasks run in the worker's main thread, where the handler can be set."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _one_line(text: str) -> str:
