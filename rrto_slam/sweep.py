@@ -37,13 +37,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rrto_slam.config import read_yaml_mapping
+from rrto_slam.config import preset_path, read_yaml_mapping
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.file_interface import write_text_atomic
 from rrto_slam.run_folder import CHECKPOINT, RunFolder
 from rrto_slam.variants import VARIANTS
-
-log = logging.getLogger(__name__)
 
 SWEEP_JSON = "sweep.json"
 TABLE_MD = "table.md"
@@ -123,16 +121,15 @@ class Suite:
         return [RunSpec(seq, v, s, self.config) for seq in self.sequences for v in self.variants for s in seeds]
 
 
-def _track_options() -> dict[str, bool]:
-    """Long option name (underscored) -> whether it is a flag, for every option of ``rrto-slam track``."""
+def _track_options() -> set[str]:
+    """The long option names (underscored) of ``rrto-slam track``."""
     import argparse
 
     from rrto_slam.cli import build_parser
 
     parser = build_parser()
     track = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["track"]
-    return {a.dest: isinstance(a, argparse._StoreTrueAction) for a in track._actions
-            if a.option_strings and a.dest != "help"}
+    return {a.dest for a in track._actions if a.option_strings and a.dest != "help"}
 
 
 def load_suite(path: Path, sequences: list[str] | None = None) -> Suite:
@@ -179,13 +176,15 @@ def load_suite(path: Path, sequences: list[str] | None = None) -> Suite:
 
 
 def _config_ref(config: str, base: Path) -> str:
-    """A preset name as it is; a YAML file relative to the suite made absolute (checked by ``track``)."""
+    """A preset name as it is, a YAML file relative to the suite made absolute; refused here, before any run starts,
+    when there is no such preset or file."""
     if config.endswith((".yaml", ".yml")) and not Path(config).is_absolute():
-        return str(base / config)
+        config = str(base / config)
+    preset_path(config)
     return config
 
 
-def _sequence(entry, i: int, base: Path, options: dict[str, bool], suite: Path) -> Sequence:
+def _sequence(entry, i: int, base: Path, options: set[str], suite: Path) -> Sequence:
     where = f"{suite}: sequence {i + 1}"
     if isinstance(entry, str):
         entry = {"path": entry}

@@ -95,6 +95,8 @@ seeds: [0, 1]
     ("sequences: [a]\nvariants: [photometric]\nseeds: [1, 1]", "seeds must be"),
     ("sequences: [{stride: 2}]\nvariants: [photometric]", "needs a path"),
     ("[1, 2", "not valid YAML"),
+    ("sequences: [a]\nvariants: [photometric]\nconfig: nopreset", "nopreset: no such config file or preset"),
+    ("sequences: [{path: a, config: missing.yaml}]\nvariants: [photometric]", "missing.yaml: no such config file"),
     ("- a\n- b", "a suite file must be a mapping"),
 ])
 def test_bad_suites_are_one_line_errors(tmp_path, text, message):
