@@ -28,11 +28,16 @@ row instead of waiting.
 
 from __future__ import annotations
 
+import _thread
+import contextlib
 import json
 import logging
 import math
 import os
+import signal
 import socket
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +52,9 @@ SWEEP_JSON = "sweep.json"
 TABLE_MD = "table.md"
 TABLE_JSON = "table.json"
 ABLATION_PNG = "ablation.png"
+# written by the driver on Ctrl-C: each task stops at its next frame (its run keeps its checkpoint), queued tasks
+# return at once. Never ``ray.cancel``: a cancel that races a task's reply crashes Ray's driver (ray#54527)
+STOP_MARKER = "sweep.stop"
 
 # options the sweep sets itself, per run
 _RESERVED = {"out", "resume", "variant", "seed", "overwrite", "no_progress", "input"}
@@ -230,14 +238,25 @@ def execute(run: RunSpec, run_dir: str, threads: int | None = None, reuse: bool 
     request), a complete run of the same ``config_hash`` is kept and an unfinished one continued from its
     checkpoint; anything else is tracked anew. Never raises for the run's own failures: they come back as
     ``status: failed`` with a one-line reason."""
+    t0 = time.perf_counter()
+    host = socket.gethostname()
+    record = {"key": run.key, **run.request(), "run_dir": run_dir, "host": host, "pid": os.getpid()}
+    stop = Path(run_dir).parent.parent / STOP_MARKER
+    if stop.exists():
+        return {**record, "status": "interrupted", "reason": "interrupted", "seconds": 0.0}
+    try:
+        with _stopped_by(stop):
+            return _execute(run, run_dir, record, t0, threads, reuse)
+    except KeyboardInterrupt:  # the stop marker seen as the run ended: its run.json says how far it got
+        return {**record, "status": "interrupted", "reason": "interrupted", "seconds": time.perf_counter() - t0}
+
+
+def _execute(run: RunSpec, run_dir: str, record: dict, t0: float, threads: int | None, reuse: bool) -> dict:
     from rrto_slam.cli import _open_input, _track_config, build_parser
     from rrto_slam.pipeline import resume_run, track_sequence
     from rrto_slam.report import evaluate
 
-    _interruptible()
-    t0 = time.perf_counter()
-    host = socket.gethostname()
-    record = {"key": run.key, **run.request(), "run_dir": run_dir, "host": host, "pid": os.getpid()}
+    host = record["host"]
     if threads:
         set_threads(threads)
     folder = RunFolder(run_dir)
@@ -279,15 +298,33 @@ def execute(run: RunSpec, run_dir: str, threads: int | None = None, reuse: bool 
     return record
 
 
-def _interruptible() -> None:
-    """Ray cancels a running task (Ctrl-C of the sweep) by raising KeyboardInterrupt through Python's SIGINT handler
-    in its worker; a worker that inherited SIGINT ignored (Ray started from a background shell, ``nohup ray start``)
-    would never see it and run on. Tasks run in the worker's main thread, where the handler can be set."""
-    import signal
-    import threading
+@contextlib.contextmanager
+def _stopped_by(marker: Path, poll: float = 0.5):
+    """While the block runs, a thread watches for the sweep's stop marker and then raises KeyboardInterrupt in the
+    task (Ray runs a task in its worker's main thread), which ends the run ``interrupted`` with its checkpoint, as
+    Ctrl-C ends ``track``. SIGINT's handler is set to Python's default for it: a worker that inherited SIGINT
+    ignored (Ray started from a background shell, ``nohup ray start``) would otherwise never see it."""
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    done = threading.Event()
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    def watch():
+        while not done.wait(poll):
+            if marker.exists():
+                if main:
+                    _thread.interrupt_main(signal.SIGINT)
+                return
+
+    watcher = threading.Thread(target=watch, name="sweep-stop", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        done.set()
+        watcher.join()
+        if main:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _one_line(text: str) -> str:
@@ -313,6 +350,7 @@ def sweep(suite: Suite, out: Path, address: str | None = None, cpus_per_run: int
     started = _connect(ray, address)  # before the folder is touched: an unreachable cluster leaves nothing
     try:
         out.mkdir(parents=True, exist_ok=True)
+        (out / STOP_MARKER).unlink(missing_ok=True)  # an earlier sweep's Ctrl-C
         records = {r.key: {"key": r.key, **r.request(), "status": "pending"} for r in runs}
         previous = _read_json(out / SWEEP_JSON).get("runs", {}) if resume else {}
         # a folder holding an earlier request of the same name (other options, another path) is tracked anew
@@ -335,7 +373,7 @@ def sweep(suite: Suite, out: Path, address: str | None = None, cpus_per_run: int
                 bar.set_postfix(done=len(runs) - len(pending) - failed, running=min(len(pending), slots),
                                 failed=failed)
         except KeyboardInterrupt:
-            _cancel(ray, pending, records)
+            _stop(ray, out, pending, records)
             raise
         finally:
             bar.close()
@@ -408,16 +446,22 @@ def _collect(ray, ref, run: RunSpec, max_retries: int) -> dict:
         return {**base, "status": "failed", "reason": _one_line(f"{type(exc).__name__}: {exc}")}
 
 
-def _cancel(ray, pending: dict, records: dict) -> None:
-    """Ctrl-C: each running task gets a KeyboardInterrupt (its run ends ``interrupted``, checkpoint kept)."""
-    for ref in pending:
-        ray.cancel(ref)
-    deadline = time.monotonic() + 30.0
-    while pending and time.monotonic() < deadline:
-        done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
-        for ref in done:
-            run = pending.pop(ref)
-            records[run.key] = _collect(ray, ref, run, 0)
+def _stop(ray, out: Path, pending: dict, records: dict, timeout: float = 120.0) -> None:
+    """Ctrl-C: the stop marker ends each running task at its next frame (its run ends ``interrupted``, checkpoint
+    kept) and each queued one as it starts; what has not answered within ``timeout`` s (a second Ctrl-C cuts it
+    short) is recorded ``interrupted`` and ends with this driver's job."""
+    print("rrto-slam: stopping the sweep's runs (their checkpoints are kept; Ctrl-C again to leave at once)",
+          file=sys.stderr)
+    (out / STOP_MARKER).touch()
+    deadline = time.monotonic() + timeout
+    try:
+        while pending and time.monotonic() < deadline:
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in done:
+                run = pending.pop(ref)
+                records[run.key] = _collect(ray, ref, run, 0)
+    except KeyboardInterrupt:
+        pass
     for run in pending.values():
         records[run.key] = {"key": run.key, **run.request(), "status": "interrupted", "reason": "interrupted"}
 

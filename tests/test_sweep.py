@@ -16,7 +16,7 @@ import pytest
 
 from rrto_slam.errors import InputError
 from rrto_slam.run_folder import RunFolder
-from rrto_slam.sweep import RunSpec, Sequence, Suite, aggregate, load_suite, sweep
+from rrto_slam.sweep import STOP_MARKER, RunSpec, Sequence, Suite, aggregate, load_suite, sweep
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "NUMBA_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
@@ -288,9 +288,9 @@ def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_
            "--no-progress", "--address", local_ray.get_runtime_context().gcs_address]
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        # runs go one at a time (2 CPUs each): interrupt once the first is complete
-        _wait(lambda: "complete" in (_status(out / "a" / "photometric"), _status(out / "a" / "mp-ungated")),
-              proc=proc)
+        # runs go one at a time (2 CPUs each): interrupt once the first is complete and the second is tracking
+        _wait(lambda: sorted(map(str, (_status(out / "a" / "photometric"), _status(out / "a" / "mp-ungated"))))
+              == ["complete", "running"], proc=proc)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
@@ -302,6 +302,8 @@ def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_
     done = next(k for k, s in status.items() if s == "complete")
     rest = next(k for k, s in status.items() if s != "complete")
     assert "interrupted" in (out / "table.md").read_text()
+    # the run that was going stopped as `track` stops on Ctrl-C
+    assert _status(out / rest) == "interrupted"
     kept = (out / done / "trajectory.txt").stat().st_mtime_ns
 
     res = subprocess.run(cmd + ["--resume"], env=ENV, capture_output=True, text=True, timeout=300)
@@ -311,3 +313,4 @@ def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_
     assert runs[done]["action"] == "reused" and runs[rest]["action"] in ("tracked", "resumed")
     assert (out / done / "trajectory.txt").stat().st_mtime_ns == kept  # not tracked again
     assert "2 of 2 runs complete" in res.stdout
+    assert not (out / STOP_MARKER).exists()
