@@ -20,8 +20,10 @@ demo: $(STAMP)
 	$(VENV)/bin/rrto-slam synth --out $(DEMO_DIR)/sample --frames 30 --width 160 --height 120 --seed 0
 	$(VENV)/bin/rrto-slam track $(DEMO_DIR)/sample --out $(DEMO_DIR)/run --overwrite
 
+# one test file per worker, a worker per core: the module-scoped fixtures (a local Ray instance, rendered
+# sequences) are made once, and a test's single-threaded stretches overlap another's
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) tools/bench_render.py

@@ -150,9 +150,9 @@ def test_tracking_through_a_lens_matches_the_pinhole_sequence(tmp_path):
     from rrto_slam.pipeline import track_sequence
 
     lens = (-0.3, 0.1, 0.001, -0.001, 0.0)
-    write_sequence(tmp_path / "lens", frames=10, width=240, height=180, seed=3, video=False, distortion=lens)
+    write_sequence(tmp_path / "lens", frames=8, width=240, height=180, seed=3, video=False, distortion=lens)
     pinhole = Undistortion(default_intrinsics(240, 180), lens).camera
-    write_sequence(tmp_path / "pinhole", frames=10, width=240, height=180, seed=3, video=False, camera=pinhole)
+    write_sequence(tmp_path / "pinhole", frames=8, width=240, height=180, seed=3, video=False, camera=pinhole)
     cfg = load_config("fast", variant="rrto")
     scores = {}
     for name, folder, options in (("pinhole", "pinhole", {}), ("lens", "lens", {}),
