@@ -163,7 +163,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
         reference = load_reference(args.gt, raw_depth=args.raw_depth)
     compare(src, configs, args.out, with_open3d=args.with_open3d, progress=not args.no_progress,
-            reference=reference, overwrite=args.overwrite)
+            reference=reference, overwrite=args.overwrite, with_colmap=args.with_colmap,
+            colmap_width=args.colmap_width)
     print((args.out / "compare.md").read_text())
     return 0
 
@@ -241,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", required=True, help="comma-separated, e.g. photometric,rrto,rrto-graph")
     p.add_argument("--out", required=True, type=Path, help="folder for compare.md / .json, figures, run folders")
     p.add_argument("--with-open3d", action="store_true", help="add Open3D's RGB-D odometry (hybrid) as a row")
+    p.add_argument("--with-colmap", action="store_true", help="add COLMAP (pycolmap: SIFT, sequential matching, "
+                   "incremental mapping) on the same frames as a row; the known intrinsics stay fixed")
+    p.add_argument("--colmap-width", type=int, default=None, metavar="W",
+                   help="width of the frames COLMAP sees (default: the input's native size)")
     p.add_argument("--gt", type=Path, default=None, help="reference poses (TUM file or dataset folder) for an input "
                    "without its own, e.g. a video of a dataset sequence; matched by timestamp")
     _add_track_options(p)

@@ -1,7 +1,8 @@
 """``rrto-slam compare``: several variants on the same frames and settings, one table and two figures.
 
 Every variant's run folder is kept under the output folder, so any row can be re-evaluated with ``rrto-slam eval``.
-``--with-open3d`` adds Open3D's frame-to-frame RGB-D odometry (hybrid colour + depth term) as a reference row.
+``--with-open3d`` adds Open3D's frame-to-frame RGB-D odometry (hybrid colour + depth term) as a reference row,
+``--with-colmap`` COLMAP on the same frames (:mod:`rrto_slam.colmap_baseline`), with the frames it registered.
 """
 
 from __future__ import annotations
@@ -24,14 +25,19 @@ COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "S
            ("lpips", "LPIPS", "{:.3f}"), ("ate_rmse", "ATE (m)", "{:.4f}"), ("rpe_trans_rmse", "RPE_t (m)", "{:.4f}"),
            ("rpe_rot_rmse_deg", "RPE_r (deg)", "{:.3f}"), ("paper_ate", "paper ATE", "{:.4f}"),
            ("paper_rpe_t", "paper RPE_t", "{:.3f}"), ("paper_rpe_r", "paper RPE_r", "{:.3f}"),
-           ("confidence_spearman_trans", "Spearman(c, e_t)", "{:.2f}"), ("seconds_per_frame", "s/frame", "{:.2f}")]
+           ("confidence_spearman_trans", "Spearman(c, e_t)", "{:.2f}"), ("registered", "registered", "{}"),
+           ("seconds_per_frame", "s/frame", "{:.2f}")]
+BASELINES = ("open3d", "colmap")  # folders of the reference rows beside the run folders
 
 
 def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_open3d: bool = False,
             progress: bool = True, reference: tuple[np.ndarray, np.ndarray] | None = None,
-            max_diff: float = 0.01, overwrite: bool = False) -> list[dict]:
+            max_diff: float = 0.01, overwrite: bool = False, with_colmap: bool = False,
+            colmap_width: int | None = None) -> list[dict]:
     """Run each ``configs[name]`` on ``source`` into ``out/name``; write compare.md, compare.json and figures.
 
+    ``with_colmap``: a row for COLMAP on the same frames (``colmap_width`` pixels wide, default native), its
+    images, database and sparse model in ``out/colmap``.
     ``reference``: (timestamps, camera-to-world poses) to score against, for a source without its own poses (a
     video of a dataset sequence); each tracked frame takes the nearest reference pose within ``max_diff`` s.
     Every run folder is checked before the first run starts; runs already there are replaced only with
@@ -39,6 +45,10 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     """
     out = Path(out)
     _check_out(out, configs, overwrite)
+    if with_open3d and not source.has_depth:
+        raise InputError(f"{source.path}: the Open3D RGB-D odometry row needs depth")
+    if with_colmap:
+        _check_pycolmap()
     if reference is not None:
         ref = _reference_for(source, *reference, max_diff)
     elif not source.has_poses:
@@ -55,16 +65,19 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         res = track_sequence(source, cfg, out / name, progress=progress, overwrite=overwrite)
         results[name] = res
         rows.append(_row(name, res.poses_c2w, ref, res.summary))
+    estimates = {name: res.poses_c2w for name, res in results.items()}
     if with_open3d:
-        if not source.has_depth:
-            raise InputError(f"{source.path}: the Open3D RGB-D odometry row needs depth")
         poses, spf = open3d_odometry(source)
         (out / "open3d").mkdir(exist_ok=True)
         write_tum_trajectory(out / "open3d" / "trajectory.txt", source.timestamps, poses)
         rows.append(_row("open3d-hybrid", poses, ref, {"seconds_per_frame": spf}))
+        estimates["open3d-hybrid"] = poses
+    if with_colmap:
+        rows.append(_colmap_row(source, ref, out / "colmap", colmap_width))
+        estimates["colmap"] = _colmap_estimate(out / "colmap", source)
     write_text_atomic(out / "compare.json", json.dumps(rows, indent=2) + "\n")
     write_text_atomic(out / "compare.md", format_markdown(rows, source))
-    plot_trajectories(out / "trajectories.png", ref, {r["variant"]: p for r, p in _trajectories(rows, results, out)})
+    plot_trajectories(out / "trajectories.png", ref, estimates)
     with_c = {n: r for n, r in results.items() if any(c is not None for c in r.confidences)}
     if with_c:
         plot_confidence(out / "confidence.png", with_c, ref)
@@ -76,7 +89,7 @@ def _check_out(out: Path, configs: dict[str, Config], overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: --out must be a folder, this is a file")
     if out.is_dir() and not (out / "compare.json").is_file():
-        foreign = [q for q in out.iterdir() if q.name != "open3d" and not RunFolder(q).is_run()]
+        foreign = [q for q in out.iterdir() if q.name not in BASELINES and not RunFolder(q).is_run()]
         if foreign:
             raise InputError(f"{out}: the folder holds files that are not a comparison's ({foreign[0].name}); "
                              "give --out a new or empty folder")
@@ -103,14 +116,45 @@ def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
     return row
 
 
-def _trajectories(rows, results: dict[str, RunResult], out: Path):
-    for r in rows:
-        if r["variant"] in results:
-            yield r, results[r["variant"]].poses_c2w
-        else:
-            from rrto_slam.file_interface import read_tum_trajectory
+def _check_pycolmap() -> None:
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError as exc:
+        raise InputError(f"--with-colmap needs pycolmap ({exc}); pip install pycolmap") from None
 
-            yield r, read_tum_trajectory(out / "open3d" / "trajectory.txt")[1]
+
+def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None) -> dict:
+    """COLMAP's row: scored on the frames it registered that have a reference; the others are missing."""
+    from rrto_slam.colmap_baseline import run_colmap
+
+    res = run_colmap(source, folder, width)
+    got = [k for k, p in enumerate(res.poses_c2w) if p is not None]
+    ts = np.asarray(source.timestamps)
+    if got:
+        write_tum_trajectory(folder / "trajectory.txt", ts[got], np.stack([res.poses_c2w[k] for k in got]))
+    else:
+        (folder / "trajectory.txt").unlink(missing_ok=True)
+    poses = np.stack([p if p is not None else np.eye(4) for p in res.poses_c2w])
+    scored = [r if res.poses_c2w[k] is not None else None for k, r in enumerate(ref)]
+    row = _row("colmap", poses, scored, {"seconds_per_frame": res.seconds_per_frame})
+    row["frames"] = len(ref)  # evaluated_frames counts what COLMAP registered and the reference has
+    row["registered"] = f"{res.registered}/{len(res.poses_c2w)}"
+    row["colmap"] = {"size": list(res.size), "fixed_intrinsics": res.fixed_intrinsics,
+                     "registered": res.registered}
+    return row
+
+
+def _colmap_estimate(folder: Path, source: FrameSource) -> list:
+    """COLMAP's poses per frame (None where not registered), from its trajectory file."""
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    out: list = [None] * len(source)
+    if (folder / "trajectory.txt").is_file():
+        ts, poses = read_tum_trajectory(folder / "trajectory.txt")
+        where = {round(float(t), 6): p for t, p in zip(ts, poses)}
+        for k, t in enumerate(source.timestamps):
+            out[k] = where.get(round(float(t), 6))
+    return out
 
 
 def format_markdown(rows: list[dict], source: FrameSource) -> str:
@@ -124,7 +168,22 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
     for r in rows:
         cells = ["–" if r.get(k) is None else fmt.format(r[k]) for k, _, fmt in cols]
         lines.append("| " + " | ".join(cells) + " |")
+    for r in rows:
+        if "colmap" in r:
+            c = r["colmap"]
+            lines += ["", f"colmap: pycolmap {_pycolmap_version()}, CPU SIFT, sequential matching, incremental "
+                      f"mapping on the same frames at {c['size'][0]}x{c['size'][1]}, "
+                      + ("the input's intrinsics as a fixed PINHOLE camera" if c["fixed_intrinsics"] else
+                         "intrinsics estimated by COLMAP")
+                      + f". It registered {c['registered']} of {r['frames']} frames; the others are missing from "
+                      "its scores. COLMAP is monocular: its scale comes from the Sim(3) alignment."]
     return "\n".join(lines) + "\n"
+
+
+def _pycolmap_version() -> str:
+    import pycolmap
+
+    return pycolmap.__version__
 
 
 def _evaluated_sentence(rows: list[dict]) -> str:
@@ -168,12 +227,15 @@ def plot_trajectories(path: Path, ref: list, estimates: dict[str, np.ndarray]) -
     import matplotlib.pyplot as plt
 
     keep = [k for k, r in enumerate(ref) if r is not None]
-    ref = np.stack([ref[k] for k in keep])
+    ref_all = np.stack([ref[k] for k in keep])
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     for ax, (i, j, title) in zip(axes, ((0, 2, "top (x-z)"), (0, 1, "side (x-y)"))):
-        ax.plot(ref[:, i, 3], ref[:, j, 3], "k-", lw=2, label="reference")
+        ax.plot(ref_all[:, i, 3], ref_all[:, j, 3], "k-", lw=2, label="reference")
         for name, est in estimates.items():
-            al = align_trajectory(np.asarray(est)[keep], ref, "sim3")
+            both = [k for k in keep if est[k] is not None]  # a baseline may leave frames without a pose
+            if len(both) < 3:
+                continue
+            al = align_trajectory(np.stack([est[k] for k in both]), np.stack([ref[k] for k in both]), "sim3")
             ax.plot(al[:, i, 3], al[:, j, 3], lw=1.2, label=name)
         ax.set_title(title)
         ax.set_aspect("equal", adjustable="datalim")

@@ -132,6 +132,7 @@ class FrameSource:
     has_depth = False
     has_poses = False
     registration = None  # a DepthRegistration where the source registers its depth to the colour camera
+    intrinsics_guessed = False  # True where no calibration was given or found (a field-of-view guess)
 
     def __init__(
         self,
@@ -258,7 +259,8 @@ class FrameSource:
     # -- for subclasses --------------------------------------------------------------------------------------
     def _set_camera(self, *found: tuple[Intrinsics, tuple[float, ...] | None] | None, guess=None) -> None:
         """The native camera: the given intrinsics, else the first calibration ``(intrinsics, distortion)`` found,
-        else ``guess()`` (a field-of-view guess, which warns)."""
+        else ``guess()`` (a field-of-view guess, which warns; ``intrinsics_guessed`` says so)."""
+        self.intrinsics_guessed = False
         if self._intrinsics_override is not None:
             self._native_intrinsics = self._intrinsics_override
             return
@@ -267,6 +269,7 @@ class FrameSource:
                 self._native_intrinsics, self._native_distortion = calib
                 return
         self._native_intrinsics = guess()
+        self.intrinsics_guessed = True
 
     def _pose(self, i: int) -> np.ndarray | None:
         return None
