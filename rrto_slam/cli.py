@@ -180,6 +180,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from rrto_slam.viewer import view
+
+    return view(args.run, host=args.host, port=args.port)
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from rrto_slam.export import export_run
 
@@ -250,6 +256,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "without its own, e.g. a video of a dataset sequence; matched by timestamp")
     _add_track_options(p)
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("view", help="a run in the browser: splats, cameras coloured by c_k, the reference, a time "
+                       "slider (viser)")
+    p.add_argument("run", type=Path, help="a run folder")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=None, help="default: the first free port from 8080")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("sweep", help="every (sequence, variant, seed) of a suite file as a track run on Ray, "
                        "one table (see rrto_slam/sweep.py for the file)")

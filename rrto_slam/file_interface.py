@@ -428,9 +428,11 @@ def natural_key(name: str) -> list:
 # -- 3DGS PLY ----------------------------------------------------------------------------------------------------
 
 
-def write_gaussian_ply(path: str | Path, cloud) -> None:
+def write_gaussian_ply(path: str | Path, cloud, frames=None) -> None:
     """The standard 3DGS layout (binary little-endian): x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2
-    rot_0..3, with ``f_dc = (rgb - 0.5) / SH_C0``, opacity as a logit, log scales, quaternion (w, x, y, z)."""
+    rot_0..3, with ``f_dc = (rgb - 0.5) / SH_C0``, opacity as a logit, log scales, quaternion (w, x, y, z).
+    ``frames``: each Gaussian's tracked frame of insertion, one more property ``frame`` (3DGS viewers ignore it;
+    ``rrto-slam view`` shows the map as it grew)."""
     from rrto_slam.render.gaussians import SH_C0
 
     c = cloud.detach().to("cpu")
@@ -444,6 +446,9 @@ def write_gaussian_ply(path: str | Path, cloud) -> None:
         names += [f"f_rest_{i}" for i in range(rest.shape[1])]
     cols += [c.opacity_logits.numpy()[:, None], c.log_scales.numpy(), c.quats.numpy()]
     names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    if frames is not None:
+        cols.append(np.asarray(frames).reshape(n, 1))
+        names.append("frame")
     data = np.concatenate([np.asarray(a, np.float32).reshape(n, -1) for a in cols], axis=1)
     header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
     header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
@@ -457,20 +462,8 @@ def read_gaussian_ply(path: str | Path):
     from rrto_slam.render.gaussians import SH_C0, GaussianCloud
 
     path = Path(path)
-    raw = path.read_bytes()
-    end = raw.find(b"end_header\n")
-    if not raw.startswith(b"ply") or end < 0:
-        raise InputError(f"{path}: not a PLY file")
-    header = raw[:end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in header:
-        raise InputError(f"{path}: only binary little-endian PLY is supported")
-    n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
-    names = [h.split()[2] for h in header if h.startswith("property float")]
-    data = np.frombuffer(raw[end + len(b"end_header\n"):], dtype="<f4")
-    if data.size != n * len(names):
-        raise InputError(f"{path}: truncated PLY ({data.size} values for {n} x {len(names)})")
-    data = data.reshape(n, len(names))
-    col = {nm: i for i, nm in enumerate(names)}
+    data, col = _read_ply_vertices(path)
+    n = len(data)
 
     def take(*keys):
         try:
@@ -483,6 +476,29 @@ def read_gaussian_ply(path: str | Path):
     return GaussianCloud(take("x", "y", "z"), take("rot_0", "rot_1", "rot_2", "rot_3"),
                          take("scale_0", "scale_1", "scale_2"), take("opacity")[:, 0],
                          take("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5, sh_rest)
+
+
+def read_gaussian_frames(path: str | Path) -> np.ndarray | None:
+    """Each Gaussian's frame of insertion (the ``frame`` property rrto-slam writes), ``None`` where absent."""
+    data, col = _read_ply_vertices(Path(path))
+    return data[:, col["frame"]].astype(np.int64) if "frame" in col else None
+
+
+def _read_ply_vertices(path: Path) -> tuple[np.ndarray, dict[str, int]]:
+    """(N, properties) float32 vertex data of a binary little-endian PLY and each property's column."""
+    raw = path.read_bytes()
+    end = raw.find(b"end_header\n")
+    if not raw.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file")
+    header = raw[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise InputError(f"{path}: only binary little-endian PLY is supported")
+    n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+    names = [h.split()[2] for h in header if h.startswith("property float")]
+    data = np.frombuffer(raw[end + len(b"end_header\n"):], dtype="<f4")
+    if data.size != n * len(names):
+        raise InputError(f"{path}: truncated PLY ({data.size} values for {n} x {len(names)})")
+    return data.reshape(n, len(names)), {nm: i for i, nm in enumerate(names)}
 
 
 # -- nerfstudio ---------------------------------------------------------------------------------------------------

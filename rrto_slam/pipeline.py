@@ -625,7 +625,7 @@ def write_run(folder: RunFolder, source: FrameSource, cfg: Config, result: RunRe
     if len(result.poses_c2w):
         write_tum_trajectory(folder.file(TRAJECTORY), result.timestamps, result.poses_c2w)
     if gmap is not None and gmap.cloud is not None:
-        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud)
+        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud, gmap.born.numpy())
     lines = [",".join(FRAME_COLUMNS)]
     for row in result.rows:
         lines.append(",".join(format_timestamp(row[c]) if c == "timestamp" else _fmt(row.get(c, ""))

@@ -38,7 +38,8 @@ def main(argv=None) -> int:
     first_spf = None
     variants = args.variants.split(",") if args.variants else [None]
     for preset, variant in [(p, v) for p in args.presets.split(",") for v in variants]:
-        run = root / (preset if variant is None else f"{preset}-{variant}")
+        name = Path(preset).stem  # a preset name, or a YAML file's name
+        run = root / (name if variant is None else f"{name}-{variant}")
         cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
                "--stride", str(args.stride), "--no-progress"]
         if variant:

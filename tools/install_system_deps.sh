@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # System packages rrto-slam needs on Debian/Ubuntu: libusb for open3d's import, libgomp for torch/numba
-# threads, Vulkan/Mesa for open3d's offscreen renderer. Installs only what is missing.
+# threads, Vulkan/Mesa for open3d's offscreen renderer, chromium for the viewer's browser test (headless,
+# software WebGL). Installs only what is missing.
 set -euo pipefail
-pkgs=(libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers)
+pkgs=(libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers chromium)
 missing=()
 if command -v dpkg-query >/dev/null 2>&1; then
   for p in "${pkgs[@]}"; do
