@@ -30,7 +30,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,
-                          video=not args.no_video, distortion=distortion)
+                          video=not args.no_video, distortion=distortion, speed=args.speed)
     print(json.dumps({"out": str(args.out), **meta}))
     return 0
 
@@ -217,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", choices=("smooth", "jerky", "pauses"), default="smooth",
                    help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--speed", type=int, default=1, help="path frames covered per frame: faster motion, wider "
+                   "baselines (e.g. for COLMAP)")
     p.add_argument("--distortion", default=None, help="render through a lens with this distortion "
                    "k1,k2,p1,p2[,k3] (OpenCV's order); the intrinsics files carry it")
     p.set_defaults(func=_cmd_synth)

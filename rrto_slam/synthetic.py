@@ -233,11 +233,13 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
                    motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None,
-                   camera: Intrinsics | None = None) -> dict:
+                   camera: Intrinsics | None = None, speed: int = 1) -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
 
     ``distortion``: OpenCV coefficients of a lens the images are rendered through (colour and depth alike); the
     intrinsics files then carry them as their last line. ``camera``: the intrinsics (default: 60 degrees across).
+    ``speed``: the camera covers ``speed`` frames of the path per frame (every ``speed``-th pose of a path
+    ``speed`` times as long): faster motion, wider baselines, at the cost of ``frames`` renders.
     Returns the metadata written to scene.json (intrinsics, distortion, path length, frames, seed, motion).
     """
     from rrto_slam.errors import InputError
@@ -257,7 +259,9 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
         raise InputError(f"{out}: cannot write the sequence ({exc.strerror})") from None
     scene = make_scene(seed)
     cam = camera.scaled(width, height) if camera is not None else default_intrinsics(width, height)
-    poses = camera_path(frames, seed, motion)
+    if speed < 1:
+        raise InputError(f"--speed {speed}: at least 1")
+    poses = camera_path(frames * speed, seed, motion)[::speed]
     stamps = np.round(np.arange(frames) / FPS, 6)  # as rgb.txt writes them: every file gives the same stamp
     writer = None
     if video:
@@ -281,7 +285,7 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     write_intrinsics(out / "intrinsics.txt", cam, distortion)
     if video:
         write_intrinsics(out / "video.intrinsics.txt", cam, distortion)
-    meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion,
+    meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion, "speed": speed,
             "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "distortion": list(distortion) if distortion else None,
             "path_length_m": path_length(poses), "fps": FPS}
     write_text_atomic(out / "scene.json", json.dumps(meta, indent=2) + "\n")

@@ -194,7 +194,7 @@ def test_a_full_disk_keeps_the_last_checkpoint_and_the_run_resumes(seq, tmp_path
     from rrto_slam.data import open_source
     from rrto_slam.file_interface import atomic_write
 
-    def ply_on_a_full_disk(path, cloud):
+    def ply_on_a_full_disk(path, cloud, frames=None):
         with atomic_write(path, "wb") as f:
             f.write(b"ply\n")
             raise OSError(errno.ENOSPC, "No space left on device")

@@ -34,15 +34,15 @@ def test_compare_two_variants_and_open3d(synth_smooth, tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def colmap_sequence(tmp_path_factory):
-    """48 synthetic frames at 320x240, tracked at stride 4 (12 frames: enough baseline for COLMAP's initial pair);
-    the frames at positions 5 and 11 are blank, so COLMAP cannot register them."""
+    """12 synthetic frames at 320x240, every fourth pose of a 48-frame path (enough baseline for COLMAP's initial
+    pair); the frames at positions 5 and 11 are blank, so COLMAP cannot register them."""
     import cv2
 
     from rrto_slam.synthetic import write_sequence
 
     seq = tmp_path_factory.mktemp("colmap") / "seq"
-    write_sequence(seq, frames=48, width=320, height=240, seed=0, video=False)
-    for native in (20, 44):
+    write_sequence(seq, frames=12, width=320, height=240, seed=0, video=False, speed=4)
+    for native in (5, 11):
         cv2.imwrite(str(seq / "rgb" / f"{native:06d}.png"), np.full((240, 320, 3), 128, np.uint8))
     return seq
 
@@ -54,8 +54,8 @@ def test_compare_with_colmap_scores_what_colmap_registered(colmap_sequence, tmp_
     from rrto_slam.data import open_source
 
     out = tmp_path / "cmp"
-    assert main(["compare", str(colmap_sequence), "--variants", "photometric", "--stride", "4", "--resolution",
-                 "160x120", "--config", "fast", "--out", str(out), "--with-colmap", "--no-progress"]) == 0
+    assert main(["compare", str(colmap_sequence), "--variants", "photometric", "--resolution", "160x120",
+                 "--config", "fast", "--out", str(out), "--with-colmap", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     rows = {r["variant"]: r for r in json.loads((out / "compare.json").read_text())}
     row = rows["colmap"]
@@ -63,7 +63,7 @@ def test_compare_with_colmap_scores_what_colmap_registered(colmap_sequence, tmp_
     assert row["registered"] == "10/12" and row["evaluated_frames"] == 10 and row["frames"] == 12
     assert row["colmap"] == {"size": [320, 240], "fixed_intrinsics": True, "registered": 10}  # native size
     assert "| colmap |" in printed and "It registered 10 of 12 frames" in printed and "Sim(3)" in printed
-    src = open_source(colmap_sequence, stride=4, resolution=(160, 120))
+    src = open_source(colmap_sequence, resolution=(160, 120))
     ref = src.frame_references()
     path = sum(np.linalg.norm(ref[k + 1][:3, 3] - ref[k][:3, 3]) for k in range(len(ref) - 1))
     assert row["ate_rmse"] < 0.005 * path and row["seconds_per_frame"] > 0

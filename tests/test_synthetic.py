@@ -79,3 +79,12 @@ def test_paths_smooth_and_jerky():
 def test_default_intrinsics_are_centred():
     cam = default_intrinsics(160, 120)
     assert cam.cx == 79.5 and cam.cy == 59.5 and cam.fx == cam.fy
+
+
+def test_speed_takes_every_kth_pose_of_a_longer_path(tmp_path):
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    meta = write_sequence(tmp_path / "fast", frames=3, width=32, height=24, seed=2, video=False, speed=4)
+    ts, poses = read_tum_trajectory(tmp_path / "fast" / "groundtruth.txt")
+    assert np.allclose(poses, camera_path(12, 2)[::4], atol=1e-6) and meta["speed"] == 4
+    assert np.allclose(np.diff(ts), 1 / 30, atol=1e-5)  # the frame rate stays: the camera moves 4x as fast
