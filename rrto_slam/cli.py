@@ -115,18 +115,40 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from rrto_slam.errors import InputError
     from rrto_slam.pipeline import resume_run, track_sequence
 
-    if args.resume is not None:
-        if args.input is not None or args.out is not None or args.overwrite:
-            raise InputError("--resume RUN continues RUN with its own input and settings; give it alone")
-        result, out = resume_run(args.resume, progress=not args.no_progress), args.resume
-    else:
-        if args.input is None or args.out is None:
-            raise InputError("track needs INPUT and --out RUN (or --resume RUN)")
-        cfg = _track_config(args, args.variant)
-        src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
-        log.info("input: %s", src.describe())
-        result = track_sequence(src, cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite)
-        out = args.out
+    viewer = None
+    if args.view:
+        from rrto_slam.viewer import LiveViewer
+
+        viewer = LiveViewer(args.view_host, args.view_port)
+        print(f"rrto-slam: watch the run at {viewer.url}", flush=True)
+    try:
+        if args.resume is not None:
+            if args.input is not None or args.out is not None or args.overwrite:
+                raise InputError("--resume RUN continues RUN with its own input and settings; give it alone")
+            result = resume_run(args.resume, progress=not args.no_progress, on_frame=viewer)
+            out = args.resume
+        else:
+            if args.input is None or args.out is None:
+                raise InputError("track needs INPUT and --out RUN (or --resume RUN)")
+            cfg = _track_config(args, args.variant)
+            src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
+            log.info("input: %s", src.describe())
+            result = track_sequence(src, cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
+                                    on_frame=viewer)
+            out = args.out
+        _print_track_summary(result, out)
+        if viewer is not None:
+            from rrto_slam.viewer import serve_until_interrupted
+
+            viewer.finish()
+            serve_until_interrupted(f"rrto-slam: the run stays at {viewer.url} (Ctrl-C to stop)")
+    finally:
+        if viewer is not None:
+            viewer.stop()
+    return 0
+
+
+def _print_track_summary(result, out: Path) -> None:
     s = result.summary
     print(f"tracked {s['frames_tracked']}/{s['frames_total']} frames in {s['seconds_total']:.1f} s "
           f"({s['seconds_per_frame']:.2f} s/frame, variant {s['variant']}); outputs in {out}/ "
@@ -137,7 +159,6 @@ def _cmd_track(args: argparse.Namespace) -> int:
               f"{evaluated_on(s)}")
     elif "evaluated_frames" in s:
         print(f"not evaluated: {s['evaluated_frames']} of {s['frames']} frames have a reference pose (3 are needed)")
-    return 0
 
 
 def evaluated_on(metrics: dict) -> str:
@@ -242,6 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint every N tracked frames (default 10; 0: never)")
     p.add_argument("--variant", default=None, help="a row of DESIGN section 2 (default rrto-graph): "
                    + ", ".join(VARIANTS))
+    p.add_argument("--view", action="store_true", help="watch the run in the browser as it is tracked (as `view` "
+                   "shows a run); the viewer stays up after the run until Ctrl-C")
+    p.add_argument("--view-host", default="127.0.0.1", help="the viewer's address (with --view)")
+    p.add_argument("--view-port", type=int, default=None, help="the viewer's port (default: the first free from 8080)")
     _add_track_options(p)
     p.set_defaults(func=_cmd_track)
 

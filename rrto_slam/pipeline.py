@@ -120,7 +120,7 @@ def _package_versions() -> dict:
 
 
 def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None, progress: bool = True,
-                   overwrite: bool = False, **tracker_options) -> RunResult:
+                   overwrite: bool = False, on_frame=None, **tracker_options) -> RunResult:
     """Run the pipeline over ``source`` and, with ``out_dir``, write the run folder (:mod:`rrto_slam.run_folder`).
 
     The run folder holds trajectory.txt (TUM, camera-to-world), gaussians.ply (3DGS layout), run.json and
@@ -129,6 +129,7 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     fails part-way keeps the frames tracked so far in those files, with run.json's ``status`` saying so. Every
     check of the input and the settings, and loading a depth network, come before the folder is touched; a folder
     holding a run is replaced only with ``overwrite``. ``tracker_options`` go to :class:`Tracker` (its solvers).
+    ``on_frame(tracker, record, frame)`` is called after each tracked frame (``track --view`` updates its viewer).
     """
     if out_dir is not None:
         RunFolder(out_dir).check_new(overwrite)  # read-only: a refused folder is said before the slower checks
@@ -137,10 +138,10 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     np.random.seed(cfg.seed)
     tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg), **tracker_options)
     folder = RunFolder(out_dir).claim_new(overwrite) if out_dir is not None else None
-    return _run_loop(source, tracker, LoopState(), folder, progress)
+    return _run_loop(source, tracker, LoopState(), folder, progress, on_frame)
 
 
-def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
+def resume_run(run_dir: Path, progress: bool = True, on_frame=None) -> RunResult:
     """Continue the run in ``run_dir`` from its checkpoint (a run killed at any point, SIGKILL included).
 
     The source is reopened as the checkpoint describes it; the tracker, its optimisers, the smoother and every
@@ -158,11 +159,11 @@ def resume_run(run_dir: Path, progress: bool = True) -> RunResult:
     restore_random_state(state)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
              source.describe())
-    return _run_loop(source, tracker, state["loop"], folder, progress)
+    return _run_loop(source, tracker, state["loop"], folder, progress, on_frame)
 
 
 def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
-              progress: bool) -> RunResult:
+              progress: bool, on_frame=None) -> RunResult:
     """Track from ``loop.next_position`` to the end of ``source``, then write the outputs; ``folder`` (locked) is
     released at the end, however the run ends."""
     set_compiled_kernels(getattr(tracker.cfg, "compiled_kernels", True))
@@ -172,7 +173,7 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
     try:
         if folder is not None:
             _write_running(folder, source, tracker.cfg)
-        status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start)
+        status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start, on_frame)
         result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder)
         if resumed_at:
             result.summary["resumed_at_position"] = resumed_at
@@ -198,7 +199,7 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
 
 
 def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
-                  progress: bool, t_start: float) -> tuple[str, BaseException | None, str | None]:
+                  progress: bool, t_start: float, on_frame=None) -> tuple[str, BaseException | None, str | None]:
     """The loop over the source's frames: ``("complete", None, None)``, or the status, the exception that ended it
     and what run.json says of it."""
     cfg = tracker.cfg
@@ -222,6 +223,8 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
             current = source.source_index(position)  # set before loading: a frame that fails to load is named
             frame = ahead.pop(position) if position in ahead else source[position]
             rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
+            if on_frame is not None:
+                on_frame(tracker, rec, frame)
             bar.update(1)
             postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
             if rec.c is not None:

@@ -57,7 +57,8 @@ ABLATION_PNG = "ablation.png"
 STOP_MARKER = "sweep.stop"
 
 # options the sweep sets itself, per run
-_RESERVED = {"out", "resume", "variant", "seed", "overwrite", "no_progress", "input"}
+_RESERVED = {"out", "resume", "variant", "seed", "overwrite", "no_progress", "input", "view", "view_host",
+             "view_port"}
 _PATH_OPTIONS = ("intrinsics_file",)
 # (key in eval's metrics, column heading, format); the paper columns follow the CF-3DGS protocol
 TRAJECTORY_COLUMNS = [("ate_rmse", "ATE (m)", "{:.4f}"), ("rpe_trans_rmse", "RPE_t (m)", "{:.4f}"),

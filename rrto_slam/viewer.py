@@ -229,15 +229,9 @@ class RunViewer:
                                                              scene.covariances[sel].astype(np.float32),
                                                              scene.rgbs[sel].astype(np.float32),
                                                              scene.opacities[sel].astype(np.float32))
-        fov = 2.0 * np.arctan(scene.height / (2.0 * scene.fy))
         for k, pose in enumerate(scene.poses_c2w):
-            name = f"/cameras/{k:05d}"
-            handle = s.add_camera_frustum(name, fov=fov, aspect=scene.width / scene.height, scale=size,
-                                          thickness=0.08 * size, color=confidence_colour(scene.confidences[k]),
-                                          image=scene.thumbnails[k] if k < len(scene.thumbnails) else None,
-                                          format="jpeg", wxyz=_wxyz(pose[:3, :3]), position=pose[:3, 3])
-            handle.on_click(lambda _event, k=k: self._select(scene, k))
-            self.nodes[name] = handle
+            self._camera(k, pose, scene.confidences[k], scene.thumbnails[k] if k < len(scene.thumbnails) else None,
+                         (scene.width, scene.height, scene.fy), size)
         if n > 1:
             self.nodes["/trajectory"] = s.add_line_segments("/trajectory", _segments(centres), (40, 90, 220),
                                                             thickness=0.03 * size)
@@ -245,17 +239,30 @@ class RunViewer:
             ref = scene.reference_c2w[:, :3, 3]
             self.nodes["/reference"] = s.add_line_segments("/reference", _segments(ref), (20, 20, 20),
                                                             thickness=0.03 * size)
-        self._aim(scene, extent)
+        self._aim(scene.poses_c2w[0], np.median(scene.centers, axis=0) if scene.centers is not None else None, extent)
         self._panel(scene)
 
-    def _aim(self, scene: RunScene, extent: float) -> None:
-        """Open on the whole run: from behind and above the first camera, looking at the middle of the map."""
-        first = scene.poses_c2w[0]
-        target = np.median(scene.centers, axis=0) if scene.centers is not None else first[:3, 3]
+    def _camera(self, k: int, pose_c2w: np.ndarray, c: float | None, thumb: np.ndarray | None, camera: tuple,
+                size: float) -> None:
+        """Frustum ``/cameras/<k>`` (added again under the same name, it replaces the one there)."""
+        w, h, fy = camera
+        name = f"/cameras/{k:05d}"
+        handle = self.server.scene.add_camera_frustum(
+            name, fov=2.0 * np.arctan(h / (2.0 * fy)), aspect=w / h, scale=size, thickness=0.08 * size,
+            color=confidence_colour(c), image=thumb, format="jpeg", wxyz=_wxyz(pose_c2w[:3, :3]),
+            position=pose_c2w[:3, 3])
+        if thumb is not None:
+            handle.on_click(lambda _event, thumb=thumb: self._show_frame(thumb))
+        self.nodes[name] = handle
+
+    def _aim(self, first: np.ndarray, target: np.ndarray | None, extent: float) -> None:
+        """Open just behind and above the first camera, looking at the middle of the map (from much further, the
+        splats of a low-resolution map cover less than a pixel each and the viewer's anti-aliasing fades them)."""
+        target = first[:3, 3] if target is None else target
         reach = max(extent, 0.5 * float(np.linalg.norm(target - first[:3, 3])), 0.1)
         back, up = -first[:3, 2], -first[:3, 1]  # the camera's -z and -y (OpenCV axes)
         cam = self.server.initial_camera
-        cam.position = tuple(first[:3, 3] + 1.5 * reach * back + 0.8 * reach * up)
+        cam.position = tuple(first[:3, 3] + 0.6 * reach * back + 0.3 * reach * up)
         cam.look_at = tuple(target)
         cam.up = tuple(up)
 
@@ -280,9 +287,8 @@ class RunViewer:
         self._frame = gui.add_image(scene.thumbnails[-1] if scene.thumbnails else np.zeros((8, 8, 3), np.uint8),
                                     label="frame (click a camera)")
 
-    def _select(self, scene: RunScene, k: int) -> None:
-        if k < len(scene.thumbnails):
-            self._frame.image = scene.thumbnails[k]
+    def _show_frame(self, image: np.ndarray) -> None:
+        self._frame.image = image
 
     def show_until(self, frame: int) -> None:
         """The model and cameras as they were at ``frame``."""
@@ -295,6 +301,81 @@ class RunViewer:
     def stop(self) -> None:
         with contextlib.redirect_stdout(io.StringIO()):
             self.server.stop()
+
+
+class LiveViewer(RunViewer):
+    """``track --view``: the run as it is tracked. Called after each tracked frame (``on_frame`` of
+    :func:`~rrto_slam.pipeline.track_sequence`): the new camera, and those the window refinement moved; the map
+    every ``map_every`` frames; the frame beside the map's render at its pose; the numbers so far."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int | None = None, map_every: int = 5,
+                 threshold: float = 0.5):
+        super().__init__(host, port)
+        self.map_every, self.threshold = map_every, threshold
+        self.thumbs: list[np.ndarray] = []
+        gui = self.server.gui
+        self._numbers = gui.add_markdown("**tracking**")
+        gui.add_markdown(f"c_k: red = not reliable, green = reliable; the mark is the factor threshold "
+                         f"{threshold:.2f}")
+        gui.add_image(colour_bar(threshold), label="c_k")
+        self._frame = gui.add_image(np.zeros((8, 16, 3), np.uint8), label="frame | the map's render there")
+        self._size = None
+
+    def _show_frame(self, image: np.ndarray) -> None:
+        self._frame.image = image
+
+    def __call__(self, tracker, rec, frame) -> None:
+        import torch
+
+        from rrto_slam.render import render
+
+        records = tracker.records
+        k = len(records) - 1
+        cam = tracker.cam
+        self.tracker = tracker
+        self.thumbs += [None] * (k - len(self.thumbs))  # a resumed run: the frames before it have no thumbnail
+        self.thumbs.append(_thumbnail(frame.rgb))
+        poses = {i: np.linalg.inv(records[i].pose.double().numpy()) for i in range(max(0, k - tracker.cfg.window.size),
+                                                                                    k + 1)}
+        if self._size is None or k % self.map_every == 0:
+            centres = np.stack([np.linalg.inv(r.pose.double().numpy())[:3, 3] for r in records])
+            self._size = max(0.02, 0.06 * float(np.linalg.norm(np.ptp(centres, axis=0)))) if k else 0.05
+        for i, pose in poses.items():  # the new camera and the window's, which refinement moved
+            self._camera(i, pose, records[i].confidence, self.thumbs[i], (cam.width, cam.height, cam.fy), self._size)
+        cloud = tracker.gmap.cloud if tracker.gmap is not None else None
+        if cloud is not None and (k % self.map_every == 0):
+            self._map(cloud)
+            if k == 0:
+                self._aim(poses[0], np.median(cloud.means.detach().numpy(), axis=0), 1.0)
+        if cloud is not None:
+            with torch.no_grad():
+                out = render(cloud.detach(), cam, rec.pose.to(torch.float32), backend=tracker.backend)
+            side = _thumbnail(out.rgb.clamp(0, 1).numpy())
+            if side.shape == self.thumbs[-1].shape:
+                self._show_frame(np.concatenate([self.thumbs[-1], side], axis=1))
+        spent = sum(tracker.timings.values())
+        self._numbers.content = (f"**tracking**: frame {k + 1}" + (f" of {tracker.n_frames}" if tracker.n_frames
+                                                                     else "")
+                                 + f"\n\n- s/frame: {spent / (k + 1):.2f}\n- variant: {tracker.cfg.variant}")
+
+    def finish(self) -> None:
+        """The final poses of every camera and the final map."""
+        tracker = getattr(self, "tracker", None)
+        if tracker is None:
+            return
+        cam = tracker.cam
+        for i, r in enumerate(tracker.records):
+            self._camera(i, np.linalg.inv(r.pose.double().numpy()), r.confidence,
+                         self.thumbs[i] if i < len(self.thumbs) else None,
+                         (cam.width, cam.height, cam.fy), self._size or 0.05)
+        if tracker.gmap is not None and tracker.gmap.cloud is not None:
+            self._map(tracker.gmap.cloud)
+
+    def _map(self, cloud) -> None:
+        centers, cov, rgbs, opacities = _splats(cloud.detach())
+        self.nodes["/map/live"] = self.server.scene.add_gaussian_splats(
+            "/map/live", centers.astype(np.float32), cov.astype(np.float32), rgbs.astype(np.float32),
+            opacities.astype(np.float32))
 
 
 def _segments(points: np.ndarray) -> np.ndarray:
@@ -325,10 +406,18 @@ def view(run: Path, host: str = "127.0.0.1", port: int | None = None) -> int:
     viewer = RunViewer(host, port)
     try:
         viewer.show(scene)
-        print(f"rrto-slam: viewing {run} at {viewer.url} (Ctrl-C to stop)", flush=True)
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        return 0
+        serve_until_interrupted(f"rrto-slam: viewing {run} at {viewer.url} (Ctrl-C to stop)")
     finally:
         viewer.stop()
+    return 0
+
+
+def serve_until_interrupted(message: str) -> None:
+    """Print ``message``, then wait (the viewer's threads serve) until Ctrl-C or SIGTERM: a Ctrl-C as soon as the
+    message is out ends it just the same."""
+    try:
+        print(message, flush=True)
+        while True:
+            time.sleep(0.5)  # short sleeps: the server's threads starve while this thread blocks in one long wait
+    except KeyboardInterrupt:
+        pass

@@ -19,13 +19,18 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def seq(tmp_path_factory):
     from rrto_slam.synthetic import write_sequence
 
-    base = tmp_path_factory.mktemp("view")
-    write_sequence(base / "seq", frames=6, width=80, height=60, seed=0, video=False)
-    assert main(["track", str(base / "seq"), "--out", str(base / "run"), "--config", "fast", "--no-progress"]) == 0
-    return base / "run"
+    out = tmp_path_factory.mktemp("view") / "seq"
+    write_sequence(out, frames=6, width=80, height=60, seed=0, video=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(seq):
+    assert main(["track", str(seq), "--out", str(seq.parent / "run"), "--config", "fast", "--no-progress"]) == 0
+    return seq.parent / "run"
 
 
 def test_the_scene_is_the_run(run):
@@ -119,3 +124,50 @@ def test_the_page_draws_the_scene_in_a_browser(run, tmp_path):
     drawn = (np.abs(view - 255).sum(axis=2) > 60).mean()
     colourful = ((view.max(axis=2) - view.min(axis=2)) > 60).mean()
     assert drawn > 0.05 and colourful > 0.02, (drawn, colourful)
+
+
+def test_the_live_viewer_follows_the_run(seq):
+    from rrto_slam.config import load_config
+    from rrto_slam.data import open_source
+    from rrto_slam.pipeline import track_sequence
+    from rrto_slam.viewer import LiveViewer
+
+    viewer = LiveViewer(map_every=2)
+    seen = []
+
+    def watch(tracker, rec, frame):
+        viewer(tracker, rec, frame)
+        seen.append((len(tracker.records), sorted(n for n in viewer.nodes if n.startswith("/cameras/"))))
+
+    try:
+        res = track_sequence(open_source(seq), load_config("fast"), None, progress=False, on_frame=watch)
+        # a camera per tracked frame as it is committed, and the map from the first frame on
+        assert [n for n, _ in seen] == list(range(1, 7))
+        assert all(cams == [f"/cameras/{k:05d}" for k in range(n)] for n, cams in seen)
+        assert "/map/live" in viewer.nodes
+        assert viewer._frame.image.shape == (60, 160, 3)  # the frame beside the map's render at its pose
+        assert "frame 6 of 6" in viewer._numbers.content
+        viewer.finish()  # every camera at its final pose
+        pos = viewer.nodes["/cameras/00005"].position
+        assert np.allclose(pos, res.poses_c2w[5][:3, 3], atol=1e-5)
+    finally:
+        viewer.stop()
+
+
+def test_track_view_serves_while_tracking_and_stays_until_ctrl_c(seq, tmp_path):
+    cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+           "from rrto_slam.cli import main; sys.exit(main(sys.argv[1:]))", "track", str(seq), "--out",
+           str(tmp_path / "run"), "--config", "fast", "--no-progress", "--view"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        url = re.search(r"http://\S+", proc.stdout.readline()).group(0)
+        with urllib.request.urlopen(url, timeout=10) as page:
+            assert page.status == 200
+        lines = [proc.stdout.readline() for _ in range(3)]  # tracked ..., ATE ..., stays at ...
+        assert lines[0].startswith("tracked 6/6 frames") and "stays at" in lines[2], lines
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0, proc.stderr.read()[-2000:]
+    finally:
+        proc.kill()
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["status"] == "complete"
