@@ -175,8 +175,9 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
                       f"mapping on the same frames at {c['size'][0]}x{c['size'][1]}, "
                       + ("the input's intrinsics as a fixed PINHOLE camera" if c["fixed_intrinsics"] else
                          "intrinsics estimated by COLMAP")
-                      + f". It registered {c['registered']} of {r['frames']} frames; the others are missing from "
-                      "its scores. COLMAP is monocular: its scale comes from the Sim(3) alignment."]
+                      + f". It registered {c['registered']} of {r['frames']} frames"
+                      + ("; the others are missing from its scores" if c["registered"] < r["frames"] else "")
+                      + ". COLMAP is monocular: its scale comes from the Sim(3) alignment."]
     return "\n".join(lines) + "\n"
 
 
