@@ -112,3 +112,27 @@ def test_truncated_colmap_binary(tmp_path):
     (tmp_path / "images.bin").write_bytes(data[:40])
     with pytest.raises(InputError, match="truncated"):
         read_colmap_model(tmp_path)
+
+
+def test_colmap_models_agree_with_pycolmap(tmp_path):
+    """What export writes loads in COLMAP (pycolmap) with the same poses and camera, and a model COLMAP writes
+    (binary, COLMAP 4's layout with rigs and frames) reads back here the same."""
+    import pycolmap
+
+    model = _colmap_model()
+    write_colmap_text(tmp_path / "ours", model)
+    rec = pycolmap.Reconstruction(tmp_path / "ours")
+    assert rec.num_reg_images() == 4 and rec.num_points3D() == 10
+    assert rec.cameras[1].model.name == "PINHOLE" and np.allclose(rec.cameras[1].params, model.cameras[1].params)
+    for im in model.images:
+        w2c = np.eye(4)
+        w2c[:3] = rec.find_image_with_name(im.name).cam_from_world().matrix()
+        assert np.abs(w2c - im.world_to_camera).max() < 1e-9
+    (tmp_path / "colmap").mkdir()
+    rec.write_binary(tmp_path / "colmap")
+    assert (tmp_path / "colmap" / "rigs.bin").is_file()
+    back = read_colmap_model(tmp_path / "colmap")
+    assert [im.name for im in back.images] == [im.name for im in model.images]
+    for a, b in zip(model.images, back.images):
+        assert np.abs(a.world_to_camera - b.world_to_camera).max() < 1e-9
+    assert np.allclose(back.points_xyz, model.points_xyz, atol=1e-6)
