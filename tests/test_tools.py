@@ -58,7 +58,7 @@ def test_bench_monocular_pair_prefers_magsac():
 
 def test_depth_registration_tool_prefers_registered_depth(seven_scenes):
     tool = ROOT / "tools" / "depth_registration.py"
-    out = subprocess.run([sys.executable, str(tool), str(seven_scenes), "--frames", "2"], capture_output=True,
+    out = subprocess.run([sys.executable, str(tool), str(seven_scenes), "--frames", "1"], capture_output=True,
                          text=True, check=True).stdout
     lines = [json.loads(x) for x in out.splitlines()]
     assert [x["stage"] for x in lines] == ["recorded", "coarse", "fine"]

@@ -30,7 +30,7 @@ def find_browser() -> str | None:
 def shoot(browser: str, url: str, out: Path, width: int, height: int, ready_text: str = "between factors",
           timeout: float = 120.0) -> None:
     """Open ``url`` in headless ``browser`` and save a screenshot once the page shows ``ready_text`` (the viewer's
-    panel has arrived over its websocket) and the drawing has settled (two shots a second apart are the same).
+    panel has arrived over its websocket) and the drawing has settled (5 s, then three equal shots).
     Driven over the DevTools protocol: Chromium's own ``--screenshot`` fires on virtual time, before a websocket's
     scene arrives."""
     import base64
@@ -76,14 +76,16 @@ def shoot(browser: str, url: str, out: Path, width: int, height: int, ready_text
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"{url}: the page never showed {ready_text!r}")
                 time.sleep(0.5)
-            # software WebGL takes a while over the splats: shoot until two shots a second apart are the same
-            shot, previous = None, None
-            while shot is None or shot != previous:
+            # software WebGL takes a while over the splats (longer on a loaded machine): give it 5 s, then shoot
+            # until three shots a second apart are the same
+            time.sleep(5.0)
+            shots: list = []
+            while len(shots) < 3 or len(set(shots[-3:])) > 1:
                 if time.monotonic() > deadline:
                     break
-                previous = shot
                 time.sleep(1.0)
-                shot = call("Page.captureScreenshot", format="png")["data"]
+                shots.append(call("Page.captureScreenshot", format="png")["data"])
+            shot = shots[-1]
         out.write_bytes(base64.b64decode(shot))
     finally:
         proc.kill()
