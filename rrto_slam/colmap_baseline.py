@@ -23,7 +23,7 @@ import numpy as np
 
 from rrto_slam.data import FrameSource, open_source
 from rrto_slam.errors import InputError
-from rrto_slam.file_interface import colmap_camera_from_intrinsics
+from rrto_slam.file_interface import colmap_camera_from_intrinsics, write_rgb_image
 
 log = logging.getLogger(__name__)
 
@@ -117,15 +117,9 @@ def colmap_options(intrinsics=None):
 
 
 def _write_images(src: FrameSource, folder: Path) -> list[str]:
-    import cv2
-
-    names = []
-    for k, frame in enumerate(src):
-        name = f"{k:06d}.png"
-        rgb = np.clip(np.rint(frame.rgb * 255.0), 0, 255).astype(np.uint8)
-        if not cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-            raise InputError(f"{folder / name}: cannot write the frame for COLMAP")
-        names.append(name)
+    names = [f"{k:06d}.png" for k in range(len(src))]
+    for name, frame in zip(names, src):
+        write_rgb_image(folder / name, frame.rgb)
     return names
 
 

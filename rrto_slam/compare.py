@@ -73,8 +73,8 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         rows.append(_row("open3d-hybrid", poses, ref, {"seconds_per_frame": spf}))
         estimates["open3d-hybrid"] = poses
     if with_colmap:
-        rows.append(_colmap_row(source, ref, out / "colmap", colmap_width))
-        estimates["colmap"] = _colmap_estimate(out / "colmap", source)
+        row, estimates["colmap"] = _colmap_row(source, ref, out / "colmap", colmap_width)
+        rows.append(row)
     write_text_atomic(out / "compare.json", json.dumps(rows, indent=2) + "\n")
     write_text_atomic(out / "compare.md", format_markdown(rows, source))
     plot_trajectories(out / "trajectories.png", ref, estimates)
@@ -123,8 +123,9 @@ def _check_pycolmap() -> None:
         raise InputError(f"--with-colmap needs pycolmap ({exc}); pip install pycolmap") from None
 
 
-def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None) -> dict:
-    """COLMAP's row: scored on the frames it registered that have a reference; the others are missing."""
+def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None) -> tuple[dict, list]:
+    """COLMAP's row, scored on the frames it registered that have a reference (the others are missing), and its
+    pose per frame (None where it registered none)."""
     from rrto_slam.colmap_baseline import run_colmap
 
     res = run_colmap(source, folder, width)
@@ -141,20 +142,7 @@ def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None)
     row["registered"] = f"{res.registered}/{len(res.poses_c2w)}"
     row["colmap"] = {"size": list(res.size), "fixed_intrinsics": res.fixed_intrinsics,
                      "registered": res.registered}
-    return row
-
-
-def _colmap_estimate(folder: Path, source: FrameSource) -> list:
-    """COLMAP's poses per frame (None where not registered), from its trajectory file."""
-    from rrto_slam.file_interface import read_tum_trajectory
-
-    out: list = [None] * len(source)
-    if (folder / "trajectory.txt").is_file():
-        ts, poses = read_tum_trajectory(folder / "trajectory.txt")
-        where = {round(float(t), 6): p for t, p in zip(ts, poses)}
-        for k, t in enumerate(source.timestamps):
-            out[k] = where.get(round(float(t), 6))
-    return out
+    return row, res.poses_c2w
 
 
 def format_markdown(rows: list[dict], source: FrameSource) -> str:

@@ -6,7 +6,6 @@ import logging
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from rrto_slam.camera import Intrinsics
@@ -18,6 +17,7 @@ from rrto_slam.file_interface import (
     read_gaussian_ply,
     write_colmap_text,
     write_nerfstudio,
+    write_rgb_image,
 )
 from rrto_slam.run_folder import GAUSSIANS, TRAJECTORY, RunFolder
 
@@ -41,9 +41,7 @@ def _write_images(folder: RunFolder, out_images: Path, names: list[str]) -> bool
     indices = folder.tracked_indices()[: len(names)]
     out_images.mkdir(parents=True, exist_ok=True)
     for index, name in zip(indices, names):
-        rgb = (src[position[index]].rgb * 255 + 0.5).astype(np.uint8)
-        if not cv2.imwrite(str(out_images / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-            raise InputError(f"{out_images / name}: could not write the image")
+        write_rgb_image(out_images / name, src[position[index]].rgb)
     return True
 
 

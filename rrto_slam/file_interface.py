@@ -174,6 +174,15 @@ def read_file_list(path: str | Path) -> list[tuple[float, str]]:
 # -- intrinsics ------------------------------------------------------------------------------------------------
 
 
+def write_rgb_image(path: str | Path, rgb: np.ndarray) -> None:
+    """An (H, W, 3) RGB frame in [0, 1] as an 8-bit image file (PNG, JPEG: by the suffix)."""
+    import cv2
+
+    img = (np.clip(np.asarray(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+        raise InputError(f"{path}: could not write the image")
+
+
 def write_intrinsics(path: str | Path, intr: Intrinsics, distortion: tuple[float, ...] | None = None) -> None:
     """3x3 K, one row per line (the layout of 7-Scenes' camera-intrinsics.txt), then the distortion coefficients
     on one line where there are any (:func:`rrto_slam.camera.read_calibration` reads both)."""

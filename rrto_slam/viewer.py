@@ -217,8 +217,8 @@ class RunViewer:
         s = self.server.scene
         n = len(scene.poses_c2w)
         centres = scene.poses_c2w[:, :3, 3]
-        extent = float(np.linalg.norm(np.ptp(centres, axis=0))) if n > 1 else 1.0
-        size = max(0.02, 0.06 * extent)
+        extent = _extent(centres)
+        size = _frustum_size(centres)
         if scene.centers is not None:
             born = scene.born if scene.born is not None else np.zeros(len(scene.centers), np.int64)
             for a, b in scene.map_stretches():
@@ -321,9 +321,6 @@ class LiveViewer(RunViewer):
         self._frame = gui.add_image(np.zeros((8, 16, 3), np.uint8), label="frame | the map's render there")
         self._size = None
 
-    def _show_frame(self, image: np.ndarray) -> None:
-        self._frame.image = image
-
     def __call__(self, tracker, rec, frame) -> None:
         import torch
 
@@ -338,8 +335,7 @@ class LiveViewer(RunViewer):
         poses = {i: np.linalg.inv(records[i].pose.double().numpy()) for i in range(max(0, k - tracker.cfg.window.size),
                                                                                     k + 1)}
         if self._size is None or k % self.map_every == 0:
-            centres = np.stack([np.linalg.inv(r.pose.double().numpy())[:3, 3] for r in records])
-            self._size = max(0.02, 0.06 * float(np.linalg.norm(np.ptp(centres, axis=0)))) if k else 0.05
+            self._size = _frustum_size(np.stack([np.linalg.inv(r.pose.double().numpy())[:3, 3] for r in records]))
         for i, pose in poses.items():  # the new camera and the window's, which refinement moved
             self._camera(i, pose, records[i].confidence, self.thumbs[i], (cam.width, cam.height, cam.fy), self._size)
         cloud = tracker.gmap.cloud if tracker.gmap is not None else None
@@ -376,6 +372,15 @@ class LiveViewer(RunViewer):
         self.nodes["/map/live"] = self.server.scene.add_gaussian_splats(
             "/map/live", centers.astype(np.float32), cov.astype(np.float32), rgbs.astype(np.float32),
             opacities.astype(np.float32))
+
+
+def _extent(centres: np.ndarray) -> float:
+    """The diagonal of the cameras' bounding box (1 for a single camera)."""
+    return float(np.linalg.norm(np.ptp(centres, axis=0))) if len(centres) > 1 else 1.0
+
+
+def _frustum_size(centres: np.ndarray) -> float:
+    return max(0.02, 0.06 * _extent(centres))
 
 
 def _segments(points: np.ndarray) -> np.ndarray:
