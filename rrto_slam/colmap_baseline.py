@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rrto_slam.data import FrameSource, open_source
+from rrto_slam.data import FrameSource
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import colmap_camera_from_intrinsics, write_rgb_image
 
@@ -42,15 +42,10 @@ class ColmapResult:
 
 def colmap_source(source: FrameSource, width: int | None = None) -> FrameSource:
     """``source``'s frames (same stride, frame cap, undistortion) at native size, or ``width`` pixels wide."""
-    w0, h0 = source.native_intrinsics.width, source.native_intrinsics.height
-    if width is None or width == w0:
-        size = (w0, h0)
-    elif width < 16:
-        raise InputError(f"--colmap-width {width}: at least 16 pixels")
-    else:
-        size = (int(width), max(1, round(h0 * width / w0)))
-    return open_source(source.path, stride=source.stride, max_frames=source.max_frames, resolution=size,
-                       intrinsics=source.input_intrinsics, distortion=source.distortion or (), **source.options())
+    try:
+        return source.at_width(width)
+    except InputError as exc:
+        raise InputError(f"--colmap-{exc}") from None
 
 
 def run_colmap(source: FrameSource, workdir: Path, width: int | None = None) -> ColmapResult:

@@ -169,6 +169,30 @@ class GraphConfig:
 
 
 @dataclass
+class BundleConfig:
+    """DESIGN section 1 step 7: global bundle adjustment of a monocular run over SIFT feature tracks."""
+
+    enabled: bool = False  # monocular input only, any variant
+    width: int | None = None  # image width the features are found at; None = the input's native size
+    max_features: int = 4000  # SIFT keypoints per frame
+    ratio: float = 0.8  # Lowe's ratio test
+    span: int = 4  # each frame is matched to the next `span` frames
+    min_matches: int = 20  # a pair with fewer verified matches adds none
+    verify_px: float = 1.0  # essential-matrix inlier threshold (pixels at the feature size)
+    min_track: int = 3  # frames a track must be seen in
+    init_px: float = 8.0  # a track whose triangulation at the tracked poses reprojects worse (median) is dropped
+    min_parallax_deg: float = 1.0  # a track seen under less parallax fixes no depth, hence no scale: dropped
+    min_tracks: int = 50  # fewer usable tracks: the tracked poses stand
+    huber_px: float = 2.0  # Huber threshold of the projection factors (pixels)
+    rotation_sigma: float = 0.005  # rad; a tracked transition's rotation sigma is this / sqrt(c_k)
+    min_confidence: float = 0.05  # c_k below this counts as this
+    translation_sigma: float = 1.0  # scene units: loose, the tracks place the frames
+    iterations: int = 100  # Levenberg-Marquardt iterations per solve
+    rounds: int = 2  # solves; before each but the first, observations off by more than outlier_px leave
+    outlier_px: float = 3.0
+
+
+@dataclass
 class GeometricDepthConfig:
     """Monocular depth from flow and triangulation (:mod:`rrto_slam.depth.geometric`)."""
 
@@ -218,6 +242,7 @@ class Config:
     reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    bundle: BundleConfig = field(default_factory=BundleConfig)
     geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
     network: NetworkDepthConfig = field(default_factory=NetworkDepthConfig)
 

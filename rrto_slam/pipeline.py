@@ -44,6 +44,7 @@ from rrto_slam.file_interface import format_timestamp, write_gaussian_ply, write
 from rrto_slam.geometry import invert, rotation_angle
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
+from rrto_slam.optimization.bundle import bundle_adjust
 from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
 from rrto_slam.optimization.window import refine_window
@@ -246,6 +247,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
 def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: str, error: str | None,
                elapsed: float, folder: RunFolder | None) -> RunResult:
     cfg, held = tracker.cfg, loop.held
+    bundle = tracker.bundle_adjust(source) if status == "complete" else None
     result = tracker.result()
     n = len(result.timestamps)
     views = None
@@ -264,6 +266,8 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
     }
     if getattr(tracker.depth_source, "init_pair", None) is not None:
         result.summary["initial_pair"] = tracker.depth_source.init_pair
+    if bundle is not None:
+        result.summary["bundle"] = bundle
     if views is not None:
         result.summary["novel_views"] = views
     result.summary.update(evaluate_against_reference(result))
@@ -301,7 +305,7 @@ class Tracker:
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
             self.smoother = PoseSmoother(lag=cfg.window.size - 1, noise=noise, insert_threshold=g.insert_threshold)
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
-                        "window": 0.0, "graph": 0.0}
+                        "window": 0.0, "graph": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
@@ -563,6 +567,28 @@ class Tracker:
                 r.map_pose = moved
         self.counts["window_refinements"] += 1
         rec.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
+
+    # -- after the last frame -------------------------------------------------------------------------------------
+    def bundle_adjust(self, source: FrameSource) -> dict | None:
+        """DESIGN step 7, on monocular input with ``bundle.enabled``: every committed pose refined by a global
+        bundle adjustment over SIFT feature tracks found at ``bundle.width`` (native by default); the map's Gaussians
+        follow their frames (pose and depth scale). Returns what run.json records, ``None`` where the stage does not
+        apply."""
+        if not (self.cfg.bundle.enabled and self.depth != "sensor"):
+            return None
+        with self._timed("bundle"):
+            src = source.at_width(self.cfg.bundle.width)
+            images = (src[r.position].rgb for r in self.records)
+            res = bundle_adjust(images, [r.pose.numpy() for r in self.records], src.intrinsics,
+                                [r.confidence for r in self.records[1:]], self.cfg.bundle)
+            if res is None:
+                return {"applied": False}
+            for k, (r, new, scale) in enumerate(zip(self.records, res.poses, res.depth_scales)):
+                new = torch.from_numpy(new)
+                if self.gmap is not None:
+                    self.gmap.move_frame(k, r.map_pose, new.float(), float(scale))
+                r.pose, r.map_pose = new, new.float()
+        return {"applied": True, **res.summary(), "size": list(src.resolution)}
 
     # -- bookkeeping ----------------------------------------------------------------------------------------------
     @contextmanager

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from rrto_slam.config import MappingConfig
@@ -136,3 +137,27 @@ def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
     with torch.no_grad():  # frame 1's Gaussians look the same from its new pose as they did from the old one
         after = render(gmap.cloud.select(mine), cam, moved).rgb
     assert float((after - before).abs().max()) < 1e-3
+
+
+def test_moving_a_frame_with_a_depth_scale_keeps_its_view_and_scales_its_depth(synth_smooth):
+    """Bundle adjustment's correction: the frame's Gaussians follow its new pose and their camera depth (and size)
+    is multiplied by the frame's depth scale, so the frame still sees the same image."""
+    from rrto_slam.geometry import se3_exp
+
+    cam, frames = _frames(synth_smooth, 12)
+    gmap = GlobalMap(cam, MappingConfig(replay_iters=0, densify_every=0))
+    committed = _Committed(gmap)
+    committed.add(*frames[0])
+    committed.add(*frames[11])
+    _, _, w2c = frames[11]
+    mine = gmap.born == 1
+    with torch.no_grad():
+        before = render(gmap.cloud.select(mine), cam, w2c)
+    moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
+    gmap.move_frame(1, w2c, moved, scale=1.25)
+    with torch.no_grad():
+        after = render(gmap.cloud.select(mine), cam, moved)
+    assert float((after.rgb - before.rgb).abs().mean()) < 2e-3  # the same picture from the new pose
+    covered = before.alpha > 0.9
+    ratio = after.expected_depth()[covered] / before.expected_depth()[covered]
+    assert float(ratio.median()) == pytest.approx(1.25, rel=1e-3)

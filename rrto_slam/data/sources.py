@@ -224,6 +224,18 @@ class FrameSource:
         """Keyword arguments, beyond stride / max_frames / resolution / intrinsics, that reopen this source as it is."""
         return {}
 
+    def at_width(self, width: int | None = None) -> FrameSource:
+        """The same frames (stride, frame cap, undistortion) at native size, or ``width`` pixels wide."""
+        w0, h0 = self.native_intrinsics.width, self.native_intrinsics.height
+        if width is None or width == w0:
+            size = (w0, h0)
+        elif width < 16:
+            raise InputError(f"width {width}: at least 16 pixels")
+        else:
+            size = (int(width), max(1, round(h0 * width / w0)))
+        return type(self)(self.path, stride=self.stride, max_frames=self.max_frames, resolution=size,
+                          intrinsics=self.input_intrinsics, distortion=self.distortion or (), **self.options())
+
     def check_frames(self) -> None:
         """Every selected frame's files, checked from their headers and last bytes before a run starts: colour
         present, readable, complete and of the sequence's size; depth (where the source has it) present, 16-bit,

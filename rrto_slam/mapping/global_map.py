@@ -7,6 +7,7 @@ faint ones are pruned.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -195,15 +196,23 @@ class GlobalMap:
         refinement aligns frames after ``frame`` to, so no frame is pulled towards its own insertion."""
         return self.cloud.detach().select(self.born <= frame)
 
-    def move_frame(self, frame: int, old: Tensor, new: Tensor) -> None:
-        """Frame ``frame``'s pose changed from world-to-camera ``old`` to ``new`` (window refinement): the Gaussians
-        it inserted move rigidly with it, so they keep their place in that camera's view."""
+    def move_frame(self, frame: int, old: Tensor, new: Tensor, scale: float = 1.0) -> None:
+        """Frame ``frame``'s pose changed from world-to-camera ``old`` to ``new`` (window refinement, bundle
+        adjustment): the Gaussians it inserted move with it, so they keep their place in that camera's view; with
+        ``scale`` their distance from the camera (and their size) is also multiplied by it (the bundle adjustment's
+        change of the frame's depth scale)."""
         sel = self.born == frame
         if not bool(sel.any()):
             return
-        move = (invert(new.double()) @ old.double()).to(self.cloud.means.dtype)  # world -> world
+        dtype = self.cloud.means.dtype
         with torch.no_grad():
-            moved = to_world(self.cloud.select(sel), move)
+            if scale == 1.0:
+                moved = to_world(self.cloud.select(sel), (invert(new.double()) @ old.double()).to(dtype))
+            else:
+                in_camera = to_world(self.cloud.select(sel), old.double().to(dtype))
+                in_camera.means = in_camera.means * scale
+                moved = to_world(in_camera, invert(new.double()).to(dtype))
+                self.cloud.log_scales[sel] = self.cloud.log_scales[sel] + math.log(scale)
             self.cloud.means[sel] = moved.means
             self.cloud.quats[sel] = moved.quats
 

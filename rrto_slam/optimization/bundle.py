@@ -1,0 +1,270 @@
+"""Global bundle adjustment over the tracked frames of a monocular run (DESIGN section 1, step 7).
+
+A monocular tracker holds its scale only through its own map: the depth of every new reference frame is the
+model's, rendered at a pose that was itself tracked against that model, so the scale can slide a little with every
+frame and never come back. Sparse feature tracks do not slide: a point seen in many frames ties all of them to
+one 3D position. After tracking, SIFT features of every tracked frame (at the input's native size: the finest
+geometry there is) are matched to those of the next ``span`` frames, each pair verified by an essential matrix,
+and chained into tracks. Each track is triangulated from the tracked poses, and one Levenberg-Marquardt solve
+(GTSAM) moves poses and points together: a projection factor (Huber, in pixels) per observation, and the
+tracked transitions as between factors whose rotation information is scaled by c_k as in the smoother and whose
+translation is loose (it carries the drift being removed: it only keeps a frame no track reaches from moving
+freely). The gauge: the first pose is fixed, and the distance from it to the farthest pose keeps the tracked
+value (one range factor), so the output is in the tracker's scene units and ``eval``'s Sim(3) is still the only
+scale it needs.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import gtsam
+import numpy as np
+
+from rrto_slam.camera import Intrinsics
+from rrto_slam.config import BundleConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BundleResult:
+    """Refined world-to-camera poses (one per input pose) and what the solve saw."""
+
+    poses: list[np.ndarray]
+    depth_scales: np.ndarray  # (n,) per frame: median ratio of its tracks' camera depths after / before the solve
+    tracks: int  # triangulated tracks that entered the solve
+    observations: int
+    rmse_px_before: float  # reprojection RMSE of the kept observations at the tracked poses
+    rmse_px_after: float
+    seconds: float
+
+    def summary(self) -> dict:
+        return {"tracks": self.tracks, "observations": self.observations,
+                "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
+                "seconds": round(self.seconds, 2)}
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """SIFT keypoints (K, 2) in OpenCV pixel coordinates and descriptors (K, 128) of each (H, W, 3) image of the
+    iterable ``images`` (read once: only the features are kept)."""
+    sift = cv2.SIFT_create(nfeatures=cfg.max_features)
+    out = []
+    for rgb in images:
+        kp, des = sift.detectAndCompute(_gray(rgb), None)
+        uv = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
+        out.append((uv, des if des is not None else np.zeros((0, 128), np.float32)))
+    return out
+
+
+def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
+    """(M, 2) keypoint indices (in a, in b): ratio-test matches that an essential matrix keeps."""
+    (uv_a, des_a), (uv_b, des_b) = a, b
+    if len(uv_a) < 8 or len(uv_b) < 8:
+        return np.zeros((0, 2), np.int64)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_a, des_b, k=2)
+    pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
+                      if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance], np.int64).reshape(-1, 2)
+    if len(pairs) < cfg.min_matches:
+        return np.zeros((0, 2), np.int64)
+    cv2.setRNGSeed(0)
+    _, mask = cv2.findEssentialMat(uv_a[pairs[:, 0]], uv_b[pairs[:, 1]], camera.K, method=cv2.USAC_MAGSAC,
+                                   prob=0.999, threshold=cfg.verify_px)
+    if mask is None:
+        return np.zeros((0, 2), np.int64)
+    kept = pairs[mask.ravel().astype(bool)]
+    return kept if len(kept) >= cfg.min_matches else np.zeros((0, 2), np.int64)
+
+
+def build_tracks(features, camera: Intrinsics, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
+    """Chain verified pairwise matches into tracks [(frame, keypoint), ...], one observation per frame at most."""
+    offsets = np.cumsum([0] + [len(f[0]) for f in features])
+    parent = np.arange(offsets[-1])
+
+    def find(x):
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for i in range(len(features)):
+        for j in range(i + 1, min(len(features), i + 1 + cfg.span)):
+            for a, b in match_pair(features[i], features[j], camera, cfg):
+                ra, rb = find(offsets[i] + a), find(offsets[j] + b)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[tuple[int, int]]] = {}
+    frame_of = np.searchsorted(offsets, np.arange(offsets[-1]), side="right") - 1
+    for g in range(offsets[-1]):
+        groups.setdefault(find(g), []).append((int(frame_of[g]), int(g - offsets[frame_of[g]])))
+    tracks = []
+    for obs in groups.values():
+        frames = [f for f, _ in obs]
+        if len(obs) >= cfg.min_track and len(set(frames)) == len(frames):  # two keypoints in one frame: ambiguous
+            tracks.append(sorted(obs))
+    return tracks
+
+
+def triangulate(uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics) -> np.ndarray:
+    """Linear (DLT) triangulation of one point from (n, 2) pixels seen at n world-to-camera poses."""
+    k = camera.K
+    rows = []
+    for (u, v), p in zip(uv, poses):
+        proj = k @ p[:3]
+        rows.append(u * proj[2] - proj[0])
+        rows.append(v * proj[2] - proj[1])
+    _, _, vt = np.linalg.svd(np.asarray(rows))
+    x = vt[-1]
+    return x[:3] / x[3] if abs(x[3]) > 1e-12 else np.full(3, np.nan)
+
+
+def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics):
+    """Per-observation pixel error and camera depth of ``point``."""
+    cam = np.stack([p[:3, :3] @ point + p[:3, 3] for p in poses])
+    z = cam[:, 2]
+    safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
+    proj = np.stack([camera.fx * cam[:, 0] / safe + camera.cx, camera.fy * cam[:, 1] / safe + camera.cy], 1)
+    return np.linalg.norm(proj - uv, axis=1), z
+
+
+def _parallax_deg(point: np.ndarray, poses: list[np.ndarray]) -> float:
+    centres = [-p[:3, :3].T @ p[:3, 3] for p in poses]
+    rays = [(point - c) / max(np.linalg.norm(point - c), 1e-12) for c in centres]
+    best = 1.0
+    for i in range(len(rays)):
+        for j in range(i + 1, len(rays)):
+            best = min(best, float(rays[i] @ rays[j]))
+    return float(np.degrees(np.arccos(np.clip(best, -1.0, 1.0))))
+
+
+def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidences: list[float | None],
+                  cfg: BundleConfig) -> BundleResult | None:
+    """Refine world-to-camera ``poses`` (one per image of the iterable ``images``, at ``camera``'s size) with
+    feature tracks.
+
+    ``confidences[k]``: c_k of the transition into pose k+1 (``None`` where it was not measured). Returns
+    ``None`` where too few tracks survive to constrain the trajectory (the tracked poses then stand).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    n = len(poses)
+    if n < 3:
+        return None
+    features = detect(images, cfg)
+    if len(features) != n:
+        raise ValueError(f"{len(features)} images for {n} poses")
+    tracks = build_tracks(features, camera, cfg)
+    kept = []
+    for obs in tracks:
+        uv = np.array([features[f][0][i] for f, i in obs])
+        ps = [poses[f] for f, _ in obs]
+        x = triangulate(uv, ps, camera)
+        if not np.isfinite(x).all():
+            continue
+        err, z = _reprojection(x, uv, ps, camera)
+        if (z <= 0).any() or np.median(err) > cfg.init_px or _parallax_deg(x, ps) < cfg.min_parallax_deg:
+            continue
+        kept.append((obs, uv, x))
+    seen = {f for obs, _, _ in kept for f, _ in obs}
+    if len(kept) < cfg.min_tracks or len(seen) < n // 2:
+        log.warning("bundle adjustment: %d usable tracks over %d of %d frames; the tracked poses stand",
+                    len(kept), len(seen), n)
+        return None
+    c2w = [np.linalg.inv(p) for p in poses]
+    before = [_reprojection(x, uv, [poses[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
+    points = [x for _, _, x in kept]
+    for round_ in range(cfg.rounds):
+        c2w, points = _solve(kept, c2w, points, camera, confidences, cfg)
+        if round_ + 1 < cfg.rounds:  # COLMAP's rule: observations the solution cannot explain leave, then solve again
+            kept, points = _drop_outliers(kept, points, c2w, camera, cfg)
+    refined = [np.linalg.inv(c) for c in c2w]
+    after = [_reprojection(x, uv, [refined[f] for f, _ in obs], camera)[0] for (obs, uv, _), x in zip(kept, points)]
+    rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
+    out = BundleResult(refined, _depth_scales(kept, points, poses, refined), len(kept),
+                       sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0)
+    log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
+             out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, out.seconds)
+    return out
+
+
+def _x(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def _l(j: int) -> int:
+    return gtsam.symbol("l", j)
+
+
+def _solve(kept, c2w, points, camera: Intrinsics, confidences, cfg: BundleConfig):
+    """One Levenberg-Marquardt solve over poses (camera-to-world) and points from the given values."""
+    n = len(c2w)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k in range(n):
+        values.insert(_x(k), _pose(c2w[k]))
+    graph.add(gtsam.PriorFactorPose3(_x(0), _pose(c2w[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    far = int(np.argmax([np.linalg.norm(c[:3, 3] - c2w[0][:3, 3]) for c in c2w]))
+    dist = float(np.linalg.norm(c2w[far][:3, 3] - c2w[0][:3, 3]))
+    if far > 0 and dist > 0:
+        graph.add(gtsam.RangeFactorPose3(_x(0), _x(far), dist, gtsam.noiseModel.Isotropic.Sigma(1, 1e-4 * dist)))
+    for k in range(n - 1):
+        c = confidences[k] if k < len(confidences) and confidences[k] is not None else 0.0
+        sig_r = cfg.rotation_sigma / np.sqrt(max(c, cfg.min_confidence))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sig_r] * 3 + [cfg.translation_sigma] * 3))
+        # the translation sigma is loose: where tracks reach a frame they alone decide where it is
+        graph.add(gtsam.BetweenFactorPose3(_x(k), _x(k + 1), _pose(np.linalg.inv(c2w[k]) @ c2w[k + 1]), noise))
+    pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px),
+                                         gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
+    cal = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
+    for j, ((obs, uv, _), x) in enumerate(zip(kept, points)):
+        values.insert(_l(j), gtsam.Point3(*x))
+        for (f, _), p in zip(obs, uv):
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), pix, _x(f), _l(j), cal))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.iterations)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    return ([result.atPose3(_x(k)).matrix() for k in range(n)],
+            [np.asarray(result.atPoint3(_l(j))) for j in range(len(kept))])
+
+
+def _drop_outliers(kept, points, c2w, camera: Intrinsics, cfg: BundleConfig):
+    """Observations reprojecting more than ``cfg.outlier_px`` off leave their track; a track left with fewer than
+    ``cfg.min_track`` observations leaves the solve."""
+    w2c = [np.linalg.inv(c) for c in c2w]
+    out, out_points = [], []
+    for (obs, uv, _), x in zip(kept, points):
+        err, z = _reprojection(x, uv, [w2c[f] for f, _ in obs], camera)
+        good = (err <= cfg.outlier_px) & (z > 0)
+        if good.sum() >= cfg.min_track:
+            out.append(([o for o, g in zip(obs, good) if g], uv[good], x))
+            out_points.append(x)
+    return out, out_points
+
+
+def _depth_scales(kept, points, poses, refined) -> np.ndarray:
+    """Per frame, the median over its tracks of (camera depth after) / (camera depth before); frames no track
+    reaches take the value interpolated between their neighbours'."""
+    ratios: dict[int, list[float]] = {}
+    for (obs, _, x0), x1 in zip(kept, points):
+        for f, _ in obs:
+            z0 = poses[f][2, :3] @ x0 + poses[f][2, 3]
+            z1 = refined[f][2, :3] @ x1 + refined[f][2, 3]
+            if z0 > 0 and z1 > 0:
+                ratios.setdefault(f, []).append(z1 / z0)
+    frames = sorted(ratios)
+    if not frames:
+        return np.ones(len(poses))
+    return np.interp(np.arange(len(poses)), frames, [float(np.median(ratios[f])) for f in frames])
+
+
+def _pose(m: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(m[:3, :3]), m[:3, 3])

@@ -1,0 +1,88 @@
+"""Global bundle adjustment over feature tracks (rrto_slam.optimization.bundle): it removes a scale drift."""
+
+import numpy as np
+import pytest
+
+from rrto_slam.config import BundleConfig
+from rrto_slam.data import open_source
+from rrto_slam.evaluation import ate_rmse, path_length
+from rrto_slam.optimization.bundle import bundle_adjust
+from rrto_slam.synthetic import write_sequence
+
+
+@pytest.fixture(scope="module")
+def fast_pass(tmp_path_factory):
+    """12 frames at 240x180 of a path covered twice as fast as the default (6 cm per frame)."""
+    seq = tmp_path_factory.mktemp("bundle") / "seq"
+    write_sequence(seq, frames=12, width=240, height=180, seed=0, speed=2, video=False)
+    src = open_source(seq)
+    return src, [f.rgb for f in src], np.stack([f.pose_c2w for f in src])
+
+
+def drifted(ref: np.ndarray, shrink: float, noise: float, seed: int = 0) -> np.ndarray:
+    """Each step of ``ref`` shorter by ``shrink`` per frame (a monocular tracker's scale sliding), plus noise."""
+    rng = np.random.default_rng(seed)
+    est = ref.copy()
+    for k in range(1, len(ref)):
+        step = ref[k, :3, 3] - ref[k - 1, :3, 3]
+        est[k, :3, 3] = est[k - 1, :3, 3] + step * (1 - shrink * k) + rng.normal(0, noise, 3)
+    return est
+
+
+def test_bundle_adjustment_removes_a_scale_drift(fast_pass):
+    src, images, ref = fast_pass
+    est = drifted(ref, shrink=0.04, noise=0.002)  # the last step is 44 % short
+    before = ate_rmse(est, ref)
+    res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                        BundleConfig())
+    assert res is not None and res.tracks > 200 and res.rmse_px_after < 0.5 < res.rmse_px_before
+    after = np.stack([np.linalg.inv(p) for p in res.poses])
+    assert ate_rmse(after, ref) < 0.1 * before
+    assert np.allclose(after[0], est[0], atol=1e-6)  # the gauge: the first pose stays
+    # the scale of the output is the tracked one (first pose to the farthest), and the drift is gone from it
+    steps = np.linalg.norm(np.diff(after[:, :3, 3], axis=0), axis=1)
+    ref_steps = np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1)
+    ratio = steps / ref_steps
+    assert ratio[:4].mean() == pytest.approx(ratio[-4:].mean(), rel=0.05)
+
+
+def test_bundle_adjustment_leaves_an_exact_trajectory_alone(fast_pass):
+    src, images, ref = fast_pass
+    res = bundle_adjust(images, [np.linalg.inv(p) for p in ref], src.intrinsics, [1.0] * (len(ref) - 1),
+                        BundleConfig())
+    after = np.stack([np.linalg.inv(p) for p in res.poses])
+    # features at 240x180 on a band-limited texture: 2 mm of the 0.66 m path, where the drift test starts at 3 cm
+    assert ate_rmse(after, ref, "none") < 0.005 * path_length(ref)
+    assert np.allclose(res.depth_scales, 1.0, atol=0.01)
+
+
+def test_too_few_tracks_leave_the_poses_as_tracked(fast_pass):
+    src, images, ref = fast_pass
+    flat = [np.full_like(images[0], 0.5)] * len(images)  # no texture: no features
+    assert bundle_adjust(flat, [np.linalg.inv(p) for p in ref], src.intrinsics, [1.0] * (len(ref) - 1),
+                         BundleConfig()) is None
+    with pytest.raises(ValueError, match="images for"):
+        bundle_adjust(images[:-1], [np.linalg.inv(p) for p in ref], src.intrinsics, [1.0] * (len(ref) - 1),
+                      BundleConfig())
+
+
+def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
+    """`track video.mp4 --set bundle.enabled=true`: run.json says what the stage did, at the video's own size."""
+    import json
+
+    from rrto_slam.cli import main
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=10, width=160, height=120, seed=0, speed=2)
+    run = tmp_path / "run"
+    assert main(["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--resolution", "80x60",
+                 "--variant", "photometric", "--set", "bundle.enabled=true"]) == 0
+    doc = json.loads((run / "run.json").read_text())
+    assert doc["bundle"]["applied"] and doc["bundle"]["size"] == [160, 120] and doc["bundle"]["tracks"] > 50
+    assert doc["bundle"]["rmse_px_after"] < doc["bundle"]["rmse_px_before"]
+    assert doc["stage_seconds"]["bundle"] > 0
+    _, est = read_tum_trajectory(run / "trajectory.txt")
+    _, ref = read_tum_trajectory(seq / "groundtruth.txt")
+    # tracked at 80x60 alone: 0.029 m (7 % of the 0.41 m path); adjusted over 160x120 features: 0.004 m
+    assert ate_rmse(est, ref) < 0.02 * path_length(ref)
