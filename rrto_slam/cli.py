@@ -30,7 +30,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,
-                          video=not args.no_video, distortion=distortion, speed=args.speed)
+                          video=not args.no_video, distortion=distortion, speed=args.speed, room=args.room,
+                          texture=args.texture)
     print(json.dumps({"out": str(args.out), **meta}))
     return 0
 
@@ -229,14 +230,21 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     sub = ap.add_subparsers(dest="command", required=True)
 
+    from rrto_slam.synthetic import MOTIONS, ROOMS, TEXTURES
+
     p = sub.add_parser("synth", help="render a synthetic textured-room sequence with exact ground truth")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--height", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--motion", choices=("smooth", "jerky", "pauses"), default="smooth",
-                   help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path")
+    p.add_argument("--motion", choices=MOTIONS, default="smooth",
+                   help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path; forward: the "
+                   "camera looks where it goes")
+    p.add_argument("--room", choices=tuple(ROOMS), default="default",
+                   help="large: a hall three times the size (distant walls, little parallax)")
+    p.add_argument("--texture", choices=TEXTURES, default="rich",
+                   help="weak: walls, floor and ceiling nearly flat; only the objects carry detail")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--speed", type=int, default=1, help="path frames covered per frame: faster motion, wider "
                    "baselines (e.g. for COLMAP)")

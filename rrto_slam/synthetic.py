@@ -2,7 +2,10 @@
 
 A room (textured walls, floor and ceiling) holding a few spheres and boxes, each surface with its own
 band-limited procedural texture (sums of random 3D gratings, several scales, per-channel mixes: no flat
-colours), seen along a known camera path. Everything is deterministic from the seed.
+colours), seen along a known camera path. Everything is deterministic from the seed. Variations that make
+monocular tracking harder: a ``large`` room (a hall three times as wide, deep and high: distant walls, little
+parallax), ``weak`` texture (room faces painted nearly flat: only the objects carry detail) and ``forward`` motion
+(the camera looks where it goes: the parallax vanishes at the image centre).
 
 World frame: y points down (OpenCV-like), the floor is at y = +ROOM_HALF[1]. Poses written are
 camera-to-world, camera axes OpenCV.
@@ -11,7 +14,7 @@ camera-to-world, camera axes OpenCV.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -21,6 +24,8 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.evaluation import path_length
 
 ROOM_HALF = np.array([3.0, 1.5, 3.0])  # half extents of the room box (m)
+ROOMS = {"default": 1.0, "large": 3.0}  # room sizes: the factor on ROOM_HALF (and on where the objects stand)
+TEXTURES = ("rich", "weak")
 STEP_M = 0.03  # nominal camera travel per frame (m)
 TEXTURE_FREQS = (0.6, 12.0)  # grating frequencies, cycles per metre: band-limited for 2 cm pixels at 2 m
 DEPTH_FACTOR = 5000.0  # TUM RGB-D depth PNG scale
@@ -40,24 +45,35 @@ class Scene:
     spheres: np.ndarray  # (S, 4) centre xyz, radius
     boxes: np.ndarray  # (B, 6) min xyz, max xyz
     surfaces: list[_Surface]  # 6 room faces, then spheres, then boxes
+    half: np.ndarray = field(default_factory=lambda: ROOM_HALF.copy())  # the room box's half extents (m)
 
 
-def make_scene(seed: int) -> Scene:
-    # Objects stand in the far half of the room (z >= 1.5), clear of every camera path camera_path() makes.
+def make_scene(seed: int, room: str = "default", texture: str = "rich") -> Scene:
+    """The scene of ``seed``: ``room`` one of ROOMS, ``texture`` ``rich`` or ``weak`` (room faces nearly flat:
+    a twentieth of the contrast, nothing finer than 1.5 cycles per metre; the objects keep their texture)."""
+    if room not in ROOMS:
+        raise ValueError(f"room must be one of {', '.join(ROOMS)}, got {room!r}")
+    if texture not in TEXTURES:
+        raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, got {texture!r}")
+    # Objects stand in the far half of the room (z >= 1.5 m, times the room's factor), clear of every camera path
+    # camera_path() makes; the floor is y = half[1] whatever the room.
+    g = ROOMS[room]
+    half = ROOM_HALF * g
     rng = np.random.default_rng(seed)
     spheres = []
     for _ in range(3):
         r = rng.uniform(0.25, 0.5)
-        c = np.array([rng.uniform(-2.2, 2.2), ROOM_HALF[1] - r - rng.uniform(0, 0.6), rng.uniform(1.6 + r, 2.9 - r)])
+        c = np.array([g * rng.uniform(-2.2, 2.2), half[1] - r - rng.uniform(0, 0.6), g * rng.uniform(1.6 + r, 2.9 - r)])
         spheres.append([*c, r])
     boxes = []
     for _ in range(3):
         size = rng.uniform([0.4, 0.4, 0.4], [1.0, 1.2, 1.0])
-        lo = np.array([rng.uniform(-2.8, 2.8 - size[0]), ROOM_HALF[1] - size[1], rng.uniform(1.5, 2.9 - size[2])])
+        lo = np.array([g * rng.uniform(-2.8, 2.8 - size[0]), half[1] - size[1], g * rng.uniform(1.5, 2.9 - size[2])])
         boxes.append([*lo, *(lo + size)])
     n_surf = 6 + len(spheres) + len(boxes)
     surfaces = []
-    for _ in range(n_surf):
+    for i in range(n_surf):
+        weak = texture == "weak" and i < 6
         k = 24
         d = rng.normal(size=(k, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -65,9 +81,13 @@ def make_scene(seed: int) -> Scene:
         # mostly luminance texture with some chroma, amplitude falling with frequency (natural-image-like)
         amp = 0.35 * (f / TEXTURE_FREQS[0]) ** -0.35 / np.sqrt(k)
         mix = amp[:, None] * (rng.normal(size=(k, 1)) + 0.35 * rng.normal(size=(k, 3)))
+        if i < 6 and g > 1:
+            f = f / g  # a hall's walls are seen from g times as far: their texture is as coarse on the image
+        if weak:
+            mix = mix * np.where(f <= 1.5, 0.05, 0.0)[:, None]
         surfaces.append(_Surface(rng.uniform(0.25, 0.75, size=3), d * (2 * np.pi * f)[:, None],
                                  rng.uniform(0, 2 * np.pi, size=k), mix))
-    return Scene(np.array(spheres), np.array(boxes), surfaces)
+    return Scene(np.array(spheres), np.array(boxes), surfaces, half)
 
 
 def _shade(scene: Scene, surf_id: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -90,7 +110,7 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
         for axis in range(3):
             d = dirs[:, axis]
             for sign, face in ((1, 2 * axis), (-1, 2 * axis + 1)):
-                t = (sign * ROOM_HALF[axis] - origin[axis]) / d
+                t = (sign * scene.half[axis] - origin[axis]) / d
                 hit = (t > 0) & (t < t_best)
                 t_best[hit], sid[hit] = t[hit], face
         for i, (cx, cy, cz, r) in enumerate(scene.spheres):
@@ -158,7 +178,7 @@ def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
     return pose
 
 
-MOTIONS = ("smooth", "jerky", "pauses")
+MOTIONS = ("smooth", "jerky", "pauses", "forward")
 
 
 def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
@@ -169,7 +189,9 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     then travels on in a new direction with a new swing: what a gated motion prior must survive. ``pauses``: the
     smooth path, but the camera stands still for 5 frames from a third of the way, and from half way turns on the
     spot (1 degree per frame, no travel) for 6 frames: the stretches without parallax that monocular depth must
-    survive without rescaling the scene.
+    survive without rescaling the scene. ``forward``: the camera travels an oval (3.6 x 2.8 m) in the near half of
+    the room and looks along its way, its gaze swinging by 2 degrees: forward motion, whose parallax vanishes at the
+    focus of expansion in the middle of the image.
     """
     if motion not in MOTIONS:
         raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
@@ -177,6 +199,8 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     pos = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.1), rng.uniform(-1.2, -0.6)])
     yaw = rng.uniform(-0.4, 0.4)
     poses = []
+    if motion == "forward":
+        return _forward_path(n_frames, rng)
     if motion in ("smooth", "pauses"):
         phase = rng.uniform(0, 2 * np.pi, size=4)
         travel, turn = _pause_schedule(n_frames) if motion == "pauses" else (np.arange(n_frames) * STEP_M,
@@ -215,6 +239,26 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     return np.stack(poses)
 
 
+def _forward_path(n_frames: int, rng: np.random.Generator) -> np.ndarray:
+    centre, radii = np.array([0.0, -0.1, -0.5]), np.array([1.8, 1.4])
+    phase0 = rng.uniform(0, 2 * np.pi)
+    sense = rng.choice([-1.0, 1.0])
+    sway = rng.uniform(0, 2 * np.pi, size=2)
+    # the oval's parameter advanced by arc length, so each frame travels STEP_M
+    fine = np.linspace(0, 2 * np.pi, 4097)
+    pts = np.stack([radii[0] * np.cos(fine), radii[1] * np.sin(fine)], 1)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    poses = []
+    start = np.interp(phase0, fine, arc)
+    for k in range(n_frames):
+        u = np.interp((start + sense * k * STEP_M) % arc[-1], arc, fine)
+        p = centre + np.array([radii[0] * np.cos(u), 0.03 * np.sin(k * STEP_M / 0.7 + sway[0]), radii[1] * np.sin(u)])
+        tangent = sense * np.array([-radii[0] * np.sin(u), 0.0, radii[1] * np.cos(u)])
+        a = np.arctan2(tangent[0], tangent[2]) + np.radians(2.0) * np.sin(k * STEP_M / 0.5 + sway[1])
+        poses.append(look_at(p, p + np.array([np.sin(a), 0.03, np.cos(a)])))
+    return np.stack(poses)
+
+
 def _pause_schedule(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Path parameter (metres travelled) and extra yaw (radians) per frame for the ``pauses`` motion."""
     still = range(n_frames // 3, n_frames // 3 + 5)
@@ -233,13 +277,15 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
                    motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None,
-                   camera: Intrinsics | None = None, speed: int = 1) -> dict:
+                   camera: Intrinsics | None = None, speed: int = 1, room: str = "default",
+                   texture: str = "rich") -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
 
     ``distortion``: OpenCV coefficients of a lens the images are rendered through (colour and depth alike); the
     intrinsics files then carry them as their last line. ``camera``: the intrinsics (default: 60 degrees across).
     ``speed``: the camera covers ``speed`` frames of the path per frame (every ``speed``-th pose of a path
-    ``speed`` times as long): faster motion, wider baselines, at the cost of ``frames`` renders.
+    ``speed`` times as long): faster motion, wider baselines, at the cost of ``frames`` renders. ``room`` and
+    ``texture``: see :func:`make_scene`.
     Returns the metadata written to scene.json (intrinsics, distortion, path length, frames, seed, motion).
     """
     from rrto_slam.errors import InputError
@@ -257,7 +303,10 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
         (out / "depth").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"{out}: cannot write the sequence ({exc.strerror})") from None
-    scene = make_scene(seed)
+    if room not in ROOMS or texture not in TEXTURES:
+        raise InputError(f"--room {room} --texture {texture}: rooms are {', '.join(ROOMS)}, textures "
+                         f"{', '.join(TEXTURES)}")
+    scene = make_scene(seed, room, texture)
     cam = camera.scaled(width, height) if camera is not None else default_intrinsics(width, height)
     if speed < 1:
         raise InputError(f"--speed {speed}: at least 1")
@@ -286,6 +335,7 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     if video:
         write_intrinsics(out / "video.intrinsics.txt", cam, distortion)
     meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion, "speed": speed,
+            "room": room, "texture": texture,
             "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "distortion": list(distortion) if distortion else None,
             "path_length_m": path_length(poses), "fps": FPS}
     write_text_atomic(out / "scene.json", json.dumps(meta, indent=2) + "\n")

@@ -88,3 +88,52 @@ def test_speed_takes_every_kth_pose_of_a_longer_path(tmp_path):
     ts, poses = read_tum_trajectory(tmp_path / "fast" / "groundtruth.txt")
     assert np.allclose(poses, camera_path(12, 2)[::4], atol=1e-6) and meta["speed"] == 4
     assert np.allclose(np.diff(ts), 1 / 30, atol=1e-5)  # the frame rate stays: the camera moves 4x as fast
+
+
+def test_forward_motion_looks_where_it_goes():
+    poses = camera_path(120, 4, "forward")
+    steps = np.diff(poses[:, :3, 3], axis=0)
+    length = np.linalg.norm(steps, axis=1)
+    assert np.allclose(length, STEP_M, rtol=0.02)  # arc-length parametrised: every frame travels STEP_M
+    gaze = poses[:-1, :3, 2]  # optical axes in the world
+    angle = np.degrees(np.arccos(np.clip((steps / length[:, None] * gaze).sum(1), -1, 1)))
+    assert angle.max() < 5.0  # the travel is along the view (2 degrees of sway, 1.7 of pitch, the height's wobble)
+    smooth = camera_path(120, 4, "smooth")
+    sideways = np.degrees(np.arccos(np.clip((np.diff(smooth[:, :3, 3], axis=0) / STEP_M * smooth[:-1, :3, 2]).sum(1),
+                                            -1, 1)))
+    assert np.median(sideways) > 20.0  # what the other paths do instead
+    scene = make_scene(4)
+    objects_near = min(scene.spheres[:, 2] - scene.spheres[:, 3]) - poses[:, 2, 3].max()
+    assert objects_near > 0.4 and np.all(np.abs(poses[:, :3, 3]) < scene.half - 0.5)  # clear of objects and walls
+
+
+def test_a_large_room_is_farther_and_weak_texture_is_nearly_flat():
+    cam = default_intrinsics(80, 60)
+    pose = camera_path(2, 0, "smooth")[0]
+    _, depth = render_view(make_scene(0), cam, pose, supersample=1)
+    _, far = render_view(make_scene(0, room="large"), cam, pose, supersample=1)
+    assert np.median(far) > 2.5 * np.median(depth)
+    assert np.all(np.abs(make_scene(0, room="large").half) == 3 * np.array([3.0, 1.5, 3.0]))
+
+    def detail(rgb):  # mean gradient magnitude of the grey image
+        g = rgb.mean(-1)
+        return float(np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean())
+
+    rich, _ = render_view(make_scene(0), cam, pose)
+    weak, _ = render_view(make_scene(0, texture="weak"), cam, pose)
+    assert detail(weak) < 0.2 * detail(rich)
+    # the objects keep their texture: a weak-textured frame that sees them is not flat
+    assert weak.std() > 0.005
+
+
+def test_room_and_texture_reach_the_files(tmp_path):
+    from rrto_slam.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "2", "--width", "40", "--height", "30",
+                 "--no-video", "--room", "large", "--texture", "weak", "--motion", "forward"]) == 0
+    meta = json.loads((tmp_path / "s" / "scene.json").read_text())
+    assert (meta["room"], meta["texture"], meta["motion"]) == ("large", "weak", "forward")
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    _, ref = read_tum_trajectory(tmp_path / "s" / "groundtruth.txt")
+    assert np.allclose(ref, camera_path(2, 0, "forward"), atol=1e-6)
