@@ -7,6 +7,12 @@ essential-matrix estimator: the relative pose's translation-direction and rotati
 
     python tools/bench_monocular.py pair --frames 8 --partner 5 --seed 0
 
+``bundle``: the bundle adjustment stage (``bundle.*`` settings, DESIGN step 7) applied to a finished run's tracked
+poses: ATE (Sim(3)) and the step-length ratio of the first and last thirds before and after, without tracking again
+(the stage only reads the tracked poses and c_k, so this is the trajectory ``--set bundle.enabled=true`` writes).
+
+    python tools/bench_monocular.py bundle RUN [--gt DATASET] [--set bundle.span=6 ...] [--write OUT.txt]
+
 ``steps``: the ratio of estimated to reference camera-step length over consecutive segments of a run (one scale for
 the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
 
@@ -75,6 +81,64 @@ def cmd_pair(args) -> int:
     return 0
 
 
+def _thirds(est: np.ndarray, ref: np.ndarray) -> list[float]:
+    """Estimated / reference step length over the first and the last third of matched poses."""
+    step_est = np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)
+    step_ref = np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1)
+    third = max(1, len(step_est) // 3)
+    return [round(float(step_est[s].sum() / step_ref[s].sum()), 3) for s in (slice(0, third), slice(-third, None))]
+
+
+def cmd_bundle(args) -> int:
+    import time
+
+    from rrto_slam.config import load_config
+    from rrto_slam.evaluation import ate_rmse
+    from rrto_slam.optimization.bundle import bundle_adjust
+    from rrto_slam.pipeline import read_frames_csv
+    from rrto_slam.report import load_reference
+    from rrto_slam.run_folder import RunFolder
+    from rrto_slam.trajectory import Trajectory
+
+    run = Path(args.run)
+    doc = json.loads((run / "run.json").read_text())
+    cfg = load_config(None, [f"{k}={json.dumps(v)}" for k, v in _flat(doc["config"]) if k.startswith("bundle.")]
+                      + list(args.set or []))
+    src = RunFolder(run).reopen_source()
+    traj = Trajectory.read_tum(run / "trajectory.txt")
+    rows = read_frames_csv(run / "frames.csv")
+    conf = [float(r["confidence"]) if r.get("confidence") else None for r in rows[1:]]
+    native = src.at_width(cfg.bundle.width)
+    stamps = native.timestamps
+    positions = [int(np.argmin(np.abs(stamps - t))) for t in traj.timestamps]
+    t0 = time.perf_counter()
+    res = bundle_adjust((native[p].rgb for p in positions), [np.linalg.inv(p) for p in traj.poses],
+                        native.intrinsics, conf, cfg.bundle)
+    seconds = time.perf_counter() - t0
+    after = traj if res is None else Trajectory(traj.timestamps, np.stack([np.linalg.inv(p) for p in res.poses]))
+    if args.write:
+        after.write_tum(args.write)
+    out = {"run": str(run), "frames": len(traj), "size": list(native.resolution), "seconds": round(seconds, 1),
+           **(res.summary() if res is not None else {"applied": False})}
+    gt = Path(args.gt) if args.gt else None
+    if gt is not None or src.has_poses:
+        ref = Trajectory(*(load_reference(gt) if gt is not None else src.reference_poses()))
+        for name, t in (("before", traj), ("after", after)):
+            e, r = t.associate(ref, args.max_diff)
+            out[f"ate_{name}"] = round(ate_rmse(e.poses, r.poses), 5)
+            out[f"step_ratio_thirds_{name}"] = _thirds(e.poses, r.poses)
+    print(json.dumps(out))
+    return 0
+
+
+def _flat(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
 def cmd_steps(args) -> int:
     from rrto_slam.evaluation import associate_trajectories
     from rrto_slam.file_interface import read_tum_trajectory
@@ -103,6 +167,13 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--thresholds", type=float, nargs="+", default=[1.0, 0.5, 0.25])
     p.set_defaults(func=cmd_pair)
+    p = sub.add_parser("bundle")
+    p.add_argument("run")
+    p.add_argument("--gt", default=None, help="reference poses (default: the run's own source)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="bundle.* settings, e.g. bundle.span=6")
+    p.add_argument("--write", default=None, help="write the adjusted trajectory (TUM) here")
+    p.add_argument("--max-diff", type=float, default=0.01)
+    p.set_defaults(func=cmd_bundle)
     p = sub.add_parser("steps")
     p.add_argument("run")
     p.add_argument("--gt", required=True)
