@@ -11,7 +11,7 @@ essential-matrix estimator: the relative pose's translation-direction and rotati
 poses: ATE (Sim(3)) and the step-length ratio of the first and last thirds before and after, without tracking again
 (the stage only reads the tracked poses and c_k, so this is the trajectory ``--set bundle.enabled=true`` writes).
 
-    python tools/bench_monocular.py bundle RUN [--gt DATASET] [--set bundle.span=6 ...] [--write OUT.txt]
+    python tools/bench_monocular.py bundle RUN [--gt DATASET] [--set bundle.span=6 ...] [--focal F] [--write OUT.txt]
 
 ``steps``: the ratio of estimated to reference camera-step length over consecutive segments of a run (one scale for
 the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
@@ -90,6 +90,7 @@ def _thirds(est: np.ndarray, ref: np.ndarray) -> list[float]:
 
 
 def cmd_bundle(args) -> int:
+    import dataclasses
     import time
 
     from rrto_slam.config import load_config
@@ -112,8 +113,11 @@ def cmd_bundle(args) -> int:
     stamps = native.timestamps
     positions = [int(np.argmin(np.abs(stamps - t))) for t in traj.timestamps]
     t0 = time.perf_counter()
-    res = bundle_adjust((native[p].rgb for p in positions), [np.linalg.inv(p) for p in traj.poses],
-                        native.intrinsics, conf, cfg.bundle)
+    cam = native.intrinsics
+    if args.focal is not None:  # the adjustment's camera only: the tracked poses stay as they were tracked
+        cam = dataclasses.replace(cam, fx=args.focal, fy=args.focal)
+    res = bundle_adjust((native[p].rgb for p in positions), [np.linalg.inv(p) for p in traj.poses], cam, conf,
+                        cfg.bundle)
     seconds = time.perf_counter() - t0
     after = traj if res is None else Trajectory(traj.timestamps, np.stack([np.linalg.inv(p) for p in res.poses]))
     if args.write:
@@ -172,6 +176,8 @@ def main(argv=None) -> int:
     p.add_argument("--gt", default=None, help="reference poses (default: the run's own source)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="bundle.* settings, e.g. bundle.span=6")
     p.add_argument("--write", default=None, help="write the adjusted trajectory (TUM) here")
+    p.add_argument("--focal", type=float, default=None, help="the adjustment's focal length (pixels at the feature "
+                   "size) in place of the run's")
     p.add_argument("--max-diff", type=float, default=0.01)
     p.set_defaults(func=cmd_bundle)
     p = sub.add_parser("steps")
