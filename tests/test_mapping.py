@@ -118,7 +118,8 @@ def test_each_gaussian_remembers_the_frame_that_inserted_it_through_densificatio
     assert len(gmap.geometry_before(1)) == len(gmap)
 
 
-def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
+def _two_frames_and_a_move(synth_smooth):
+    """A map of frames 0 and 11, frame 11's pose, which Gaussians it inserted, and a new pose for it."""
     from rrto_slam.geometry import se3_exp
 
     cam, frames = _frames(synth_smooth, 12)
@@ -126,12 +127,16 @@ def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
     committed = _Committed(gmap)
     committed.add(*frames[0])
     committed.add(*frames[11])
-    rgb, _, w2c = frames[11]
-    mine = gmap.born == 1
+    w2c = frames[11][2]
+    moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
+    return cam, gmap, w2c, gmap.born == 1, moved
+
+
+def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
+    cam, gmap, w2c, mine, moved = _two_frames_and_a_move(synth_smooth)
     with torch.no_grad():
         before = render(gmap.cloud.select(mine), cam, w2c).rgb
     others = gmap.cloud.means[~mine].detach().clone()
-    moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
     gmap.move_frame(1, w2c, moved)
     assert torch.equal(gmap.cloud.means[~mine], others)
     with torch.no_grad():  # frame 1's Gaussians look the same from its new pose as they did from the old one
@@ -142,18 +147,9 @@ def test_moving_a_frame_moves_its_own_gaussians_only(synth_smooth):
 def test_moving_a_frame_with_a_depth_scale_keeps_its_view_and_scales_its_depth(synth_smooth):
     """Bundle adjustment's correction: the frame's Gaussians follow its new pose and their camera depth (and size)
     is multiplied by the frame's depth scale, so the frame still sees the same image."""
-    from rrto_slam.geometry import se3_exp
-
-    cam, frames = _frames(synth_smooth, 12)
-    gmap = GlobalMap(cam, MappingConfig(replay_iters=0, densify_every=0))
-    committed = _Committed(gmap)
-    committed.add(*frames[0])
-    committed.add(*frames[11])
-    _, _, w2c = frames[11]
-    mine = gmap.born == 1
+    cam, gmap, w2c, mine, moved = _two_frames_and_a_move(synth_smooth)
     with torch.no_grad():
         before = render(gmap.cloud.select(mine), cam, w2c)
-    moved = (se3_exp(torch.tensor([0.01, -0.02, 0.005, 0.03, 0.0, -0.02], dtype=torch.float64)) @ w2c.double()).float()
     gmap.move_frame(1, w2c, moved, scale=1.25)
     with torch.no_grad():
         after = render(gmap.cloud.select(mine), cam, moved)
