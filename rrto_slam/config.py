@@ -172,9 +172,13 @@ class GraphConfig:
 class BundleConfig:
     """DESIGN section 1 step 7: global bundle adjustment of a monocular run over SIFT feature tracks."""
 
-    enabled: bool = False  # monocular input only, any variant
+    # monocular input only: null = the variant decides (DESIGN section 2: rrto-graph has it), true / false = forced
+    enabled: bool | None = None
     width: int | None = None  # image width the features are found at; None = the input's native size
+    features: str = "colmap"  # the front end: "colmap" (pycolmap's SIFT, sequential matching, verification) or
+    # "opencv" (OpenCV's SIFT matched to the next `span` frames, an essential matrix per pair)
     max_features: int = 4000  # SIFT keypoints per frame
+    contrast_threshold: float = 0.04  # OpenCV's SIFT contrast threshold (COLMAP's peak threshold is about 0.02 here)
     ratio: float = 0.8  # Lowe's ratio test
     span: int = 4  # each frame is matched to the next `span` frames
     min_matches: int = 20  # a pair with fewer verified matches adds none
@@ -183,10 +187,15 @@ class BundleConfig:
     init_px: float = 8.0  # a track whose triangulation at the tracked poses reprojects worse (median) is dropped
     min_parallax_deg: float = 1.0  # a track seen under less parallax fixes no depth, hence no scale: dropped
     min_tracks: int = 50  # fewer usable tracks: the tracked poses stand
+    min_frame_tracks: int = 20  # so do they where any frame sees fewer usable tracks than this
     huber_px: float = 2.0  # Huber threshold of the projection factors (pixels)
     rotation_sigma: float = 0.005  # rad; a tracked transition's rotation sigma is this / sqrt(c_k)
     min_confidence: float = 0.05  # c_k below this counts as this
     translation_sigma: float = 1.0  # scene units: loose, the tracks place the frames
+    # the camera in the solve: "fixed" (as given), "focal" (the focal length refined), "radial" (also k1, k2)
+    intrinsics: str = "fixed"
+    focal_sigma: float = 0.2  # the focal length's prior sigma, a fraction of it
+    radial_sigma: float = 0.5  # k1, k2's prior sigma
     iterations: int = 100  # Levenberg-Marquardt iterations per solve
     rounds: int = 2  # solves; before each but the first, observations off by more than outlier_px leave
     outlier_px: float = 3.0
@@ -387,6 +396,15 @@ RULES: dict[str, tuple | str] = {
     "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",
+    "bundle.enabled": (None, True, False), "bundle.intrinsics": ("fixed", "focal", "radial"),
+    "bundle.features": ("colmap", "opencv"),
+    "bundle.width": ">= 16 or null", "bundle.max_features": ">= 8", "bundle.contrast_threshold": "> 0",
+    "bundle.ratio": "(0, 1]", "bundle.span": ">= 1", "bundle.min_matches": ">= 8", "bundle.verify_px": "> 0",
+    "bundle.min_track": ">= 2", "bundle.init_px": "> 0", "bundle.min_parallax_deg": ">= 0",
+    "bundle.min_tracks": ">= 1", "bundle.min_frame_tracks": ">= 0", "bundle.huber_px": "> 0",
+    "bundle.rotation_sigma": "> 0",
+    "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
+    "bundle.rounds": ">= 1", "bundle.outlier_px": "> 0", "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
 }
 
 

@@ -570,11 +570,12 @@ class Tracker:
 
     # -- after the last frame -------------------------------------------------------------------------------------
     def bundle_adjust(self, source: FrameSource) -> dict | None:
-        """DESIGN step 7, on monocular input with ``bundle.enabled``: every committed pose refined by a global
-        bundle adjustment over SIFT feature tracks found at ``bundle.width`` (native by default); the map's Gaussians
-        follow their frames (pose and depth scale). Returns what run.json records, ``None`` where the stage does not
-        apply."""
-        if not (self.cfg.bundle.enabled and self.depth != "sensor"):
+        """DESIGN step 7, on monocular input for the variants with ``bundle`` (or with ``bundle.enabled`` true):
+        every committed pose refined by a global bundle adjustment over SIFT feature tracks found at
+        ``bundle.width`` (native by default); the map's Gaussians follow their frames (pose and depth scale).
+        Returns what run.json records, ``None`` where the stage does not apply."""
+        enabled = self.cfg.bundle.enabled
+        if self.depth == "sensor" or not (enabled or (enabled is None and self.variant.bundle)):
             return None
         with self._timed("bundle"):
             src = source.at_width(self.cfg.bundle.width)

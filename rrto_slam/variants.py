@@ -22,6 +22,8 @@ class Variant:
         graph: alternate the window refinement with the GTSAM fixed-lag smoother.
         features: also start the forward solve from a sparse-feature PnP estimate where it fits better (RGB-D:
             :mod:`rrto_slam.tracking.features`), a basin for turns the photometric start search does not reach.
+        bundle: on monocular input, a global bundle adjustment over SIFT feature tracks once every frame is
+            tracked (:mod:`rrto_slam.optimization.bundle`; ``bundle.enabled`` overrides it either way).
     """
 
     name: str
@@ -31,6 +33,7 @@ class Variant:
     consistency: str = "none"
     graph: bool = False
     features: bool = False
+    bundle: bool = False
 
     @property
     def needs_confidence(self) -> bool:
@@ -48,9 +51,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("full-uniform", motion_prior=True, gate=True, window=True, consistency="uniform"),
     Variant("rrto", motion_prior=True, gate=True, window=True, consistency="confidence"),
     Variant("rrto-graph", motion_prior=True, gate=True, window=True, consistency="confidence", graph=True,
-            features=True),
+            features=True, bundle=True),
     Variant("rrto-graph-photometric-start", motion_prior=True, gate=True, window=True, consistency="confidence",
-            graph=True),
+            graph=True, bundle=True),
 )}
 
 DEFAULT_VARIANT = "rrto-graph"

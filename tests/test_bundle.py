@@ -29,12 +29,13 @@ def drifted(ref: np.ndarray, shrink: float, noise: float, seed: int = 0) -> np.n
     return est
 
 
-def test_bundle_adjustment_removes_a_scale_drift(fast_pass):
+@pytest.mark.parametrize("features", ["colmap", "opencv"])
+def test_bundle_adjustment_removes_a_scale_drift(fast_pass, features):
     src, images, ref = fast_pass
     est = drifted(ref, shrink=0.04, noise=0.002)  # the last step is 44 % short
     before = ate_rmse(est, ref)
     res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                        BundleConfig())
+                        BundleConfig(features=features))
     assert res is not None and res.tracks > 200 and res.rmse_px_after < 0.5 < res.rmse_px_before
     after = np.stack([np.linalg.inv(p) for p in res.poses])
     assert ate_rmse(after, ref) < 0.1 * before
@@ -54,6 +55,25 @@ def test_bundle_adjustment_leaves_an_exact_trajectory_alone(fast_pass):
     # features at 240x180 on a band-limited texture: 2 mm of the 0.66 m path, where the drift test starts at 3 cm
     assert ate_rmse(after, ref, "none") < 0.005 * path_length(ref)
     assert np.allclose(res.depth_scales, 1.0, atol=0.01)
+
+
+def test_the_variant_decides_unless_the_setting_does(synth_smooth):
+    """rrto-graph adjusts monocular runs, the paper's variants do not (photometric stays CF-3DGS), sensor depth
+    never; ``bundle.enabled`` forces it either way."""
+    from rrto_slam.config import load_config
+    from rrto_slam.pipeline import Tracker
+
+    src = open_source(synth_smooth / "video.mp4")
+
+    def applies(variant, depth, overrides=()):
+        cfg = load_config("default", list(overrides), variant=variant)
+        tracker = Tracker(src.intrinsics, cfg, len(src), depth=depth)
+        return tracker.bundle_adjust(src) is not None  # nothing tracked: where it applies it says applied: false
+
+    assert applies("rrto-graph", "geometric") and not applies("photometric", "geometric")
+    assert not applies("rrto-graph", "sensor")
+    assert applies("photometric", "geometric", ["bundle.enabled=true"])
+    assert not applies("rrto-graph", "geometric", ["bundle.enabled=false"])
 
 
 def test_too_few_tracks_leave_the_poses_as_tracked(fast_pass):
@@ -84,5 +104,6 @@ def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
     assert doc["stage_seconds"]["bundle"] > 0
     _, est = read_tum_trajectory(run / "trajectory.txt")
     _, ref = read_tum_trajectory(seq / "groundtruth.txt")
-    # tracked at 80x60 alone: 0.029 m (7 % of the 0.41 m path); adjusted over 160x120 features: 0.004 m
-    assert ate_rmse(est, ref) < 0.02 * path_length(ref)
+    # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path); adjusted over COLMAP's 160x120 features 0.0094 m
+    # (2.3 %; OpenCV's front end: 0.0040 m)
+    assert ate_rmse(est, ref) < 0.03 * path_length(ref)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import gtsam
@@ -40,11 +41,12 @@ class BundleResult:
     rmse_px_before: float  # reprojection RMSE of the kept observations at the tracked poses
     rmse_px_after: float
     seconds: float
+    camera: dict  # the camera the solution holds: fx, fy, cx, cy, k1, k2 (refined with ``bundle.intrinsics``)
 
     def summary(self) -> dict:
         return {"tracks": self.tracks, "observations": self.observations,
                 "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
-                "seconds": round(self.seconds, 2)}
+                "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
 
 def _gray(rgb: np.ndarray) -> np.ndarray:
@@ -54,7 +56,7 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
 def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """SIFT keypoints (K, 2) in OpenCV pixel coordinates and descriptors (K, 128) of each (H, W, 3) image of the
     iterable ``images`` (read once: only the features are kept)."""
-    sift = cv2.SIFT_create(nfeatures=cfg.max_features)
+    sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
     out = []
     for rgb in images:
         kp, des = sift.detectAndCompute(_gray(rgb), None)
@@ -82,9 +84,66 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
     return kept if len(kept) >= cfg.min_matches else np.zeros((0, 2), np.int64)
 
 
-def build_tracks(features, camera: Intrinsics, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
-    """Chain verified pairwise matches into tracks [(frame, keypoint), ...], one observation per frame at most."""
-    offsets = np.cumsum([0] + [len(f[0]) for f in features])
+def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig):
+    """OpenCV's front end: SIFT keypoints of each image and the verified matches of each frame with the next
+    ``cfg.span``. Returns (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices})."""
+    features = detect(images, cfg)
+    matches = {(i, j): match_pair(features[i], features[j], camera, cfg)
+               for i in range(len(features)) for j in range(i + 1, min(len(features), i + 1 + cfg.span))}
+    return [uv for uv, _ in features], matches
+
+
+def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
+    """COLMAP's front end through pycolmap (the one ``compare --with-colmap`` runs): SIFT on the CPU with the
+    camera as one fixed PINHOLE camera, sequential matching (each frame against the next 10, plus COLMAP's
+    quadratic overlap), two-view geometric verification. Same results as :func:`opencv_matches`; keypoints in the
+    OpenCV pixel convention."""
+    import tempfile
+
+    import pycolmap
+
+    from rrto_slam.colmap_baseline import colmap_options
+    from rrto_slam.file_interface import write_rgb_image
+
+    if not log.isEnabledFor(logging.DEBUG):  # COLMAP's own progress lines only with --debug
+        pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
+    with tempfile.TemporaryDirectory(prefix="rrto-bundle-") as tmp:
+        folder, db_path = Path(tmp) / "images", Path(tmp) / "database.db"
+        folder.mkdir()
+        names = []
+        for k, rgb in enumerate(images):
+            names.append(f"{k:06d}.png")
+            write_rgb_image(folder / names[-1], rgb)
+        reader, extraction, _ = colmap_options(camera)
+        extraction.sift.max_num_features = cfg.max_features
+        pycolmap.extract_features(db_path, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = 0  # the same matches for the same frames (COLMAP seeds from time else)
+        pycolmap.match_sequential(db_path, verification_options=verification, device=pycolmap.Device.cpu)
+        db = pycolmap.Database.open(db_path)
+        try:
+            frame_of = {im.image_id: int(im.name.split(".")[0]) for im in db.read_all_images()}
+            keypoints = [np.zeros((0, 2))] * len(names)
+            for image_id, k in frame_of.items():
+                keypoints[k] = np.asarray(db.read_keypoints(image_id), np.float64)[:, :2] - 0.5
+            matches = {}
+            for pair, geometry in zip(*db.read_two_view_geometries()):
+                a, b = pycolmap.pair_id_to_image_pair(pair)
+                inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
+                if len(inliers) >= cfg.min_matches:
+                    i, j = frame_of[a], frame_of[b]
+                    matches[(i, j) if i < j else (j, i)] = inliers if i < j else inliers[:, ::-1]
+        finally:
+            db.close()
+    return keypoints, matches
+
+
+def build_tracks(keypoints, matches, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
+    """Chain pairwise matches ({(i, j): (M, 2) keypoint indices}) into tracks [(frame, keypoint), ...] seen in at
+    least ``cfg.min_track`` frames, one observation per frame (a track holding two keypoints of a frame is
+    ambiguous and dropped)."""
+    offsets = np.cumsum([0] + [len(uv) for uv in keypoints])
     parent = np.arange(offsets[-1])
 
     def find(x):
@@ -95,12 +154,11 @@ def build_tracks(features, camera: Intrinsics, cfg: BundleConfig) -> list[list[t
             parent[x], x = root, parent[x]
         return root
 
-    for i in range(len(features)):
-        for j in range(i + 1, min(len(features), i + 1 + cfg.span)):
-            for a, b in match_pair(features[i], features[j], camera, cfg):
-                ra, rb = find(offsets[i] + a), find(offsets[j] + b)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
+    for (i, j), pairs in sorted(matches.items()):
+        for a, b in pairs:
+            ra, rb = find(offsets[i] + a), find(offsets[j] + b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
     groups: dict[int, list[tuple[int, int]]] = {}
     frame_of = np.searchsorted(offsets, np.arange(offsets[-1]), side="right") - 1
     for g in range(offsets[-1]):
@@ -108,7 +166,7 @@ def build_tracks(features, camera: Intrinsics, cfg: BundleConfig) -> list[list[t
     tracks = []
     for obs in groups.values():
         frames = [f for f, _ in obs]
-        if len(obs) >= cfg.min_track and len(set(frames)) == len(frames):  # two keypoints in one frame: ambiguous
+        if len(obs) >= cfg.min_track and len(set(frames)) == len(frames):
             tracks.append(sorted(obs))
     return tracks
 
@@ -126,12 +184,18 @@ def triangulate(uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics) -> 
     return x[:3] / x[3] if abs(x[3]) > 1e-12 else np.full(3, np.nan)
 
 
-def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics):
-    """Per-observation pixel error and camera depth of ``point``."""
+def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera):
+    """Per-observation pixel error and camera depth of ``point``; ``camera`` an Intrinsics or the solve's lens
+    parameters [fx, fy, cx, cy, k1, k2] (radial distortion of the normalised coordinates, as GTSAM's Cal3DS2)."""
+    fx, fy, cx, cy, k1, k2 = ((camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0)
+                              if isinstance(camera, Intrinsics) else camera)
     cam = np.stack([p[:3, :3] @ point + p[:3, 3] for p in poses])
     z = cam[:, 2]
     safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
-    proj = np.stack([camera.fx * cam[:, 0] / safe + camera.cx, camera.fy * cam[:, 1] / safe + camera.cy], 1)
+    x, y = cam[:, 0] / safe, cam[:, 1] / safe
+    r2 = x * x + y * y
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    proj = np.stack([fx * x * radial + cx, fy * y * radial + cy], 1)
     return np.linalg.norm(proj - uv, axis=1), z
 
 
@@ -159,13 +223,15 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    features = detect(images, cfg)
-    if len(features) != n:
-        raise ValueError(f"{len(features)} images for {n} poses")
-    tracks = build_tracks(features, camera, cfg)
+    images = list(images) if cfg.features == "colmap" else images  # COLMAP reads files: written once, then freed
+    keypoints, matches = (colmap_matches if cfg.features == "colmap" else opencv_matches)(images, camera, cfg)
+    if len(keypoints) != n:
+        raise ValueError(f"{len(keypoints)} images for {n} poses")
+    del images
+    tracks = build_tracks(keypoints, matches, cfg)
     kept = []
     for obs in tracks:
-        uv = np.array([features[f][0][i] for f, i in obs])
+        uv = np.array([keypoints[f][i] for f, i in obs])
         ps = [poses[f] for f, _ in obs]
         x = triangulate(uv, ps, camera)
         if not np.isfinite(x).all():
@@ -174,23 +240,26 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
         if (z <= 0).any() or np.median(err) > cfg.init_px or _parallax_deg(x, ps) < cfg.min_parallax_deg:
             continue
         kept.append((obs, uv, x))
-    seen = {f for obs, _, _ in kept for f, _ in obs}
-    if len(kept) < cfg.min_tracks or len(seen) < n // 2:
-        log.warning("bundle adjustment: %d usable tracks over %d of %d frames; the tracked poses stand",
-                    len(kept), len(seen), n)
+    per_frame = np.bincount([f for obs, _, _ in kept for f, _ in obs], minlength=n)
+    if len(kept) < cfg.min_tracks or per_frame.min() < cfg.min_frame_tracks:
+        log.warning("bundle adjustment: %d usable tracks, %d in the frame with fewest (%d needed in every frame); "
+                    "the tracked poses stand", len(kept), per_frame.min(), cfg.min_frame_tracks)
         return None
+    log.info("bundle adjustment: %d usable tracks, %d to %d per frame", len(kept), per_frame.min(), per_frame.max())
     c2w = [np.linalg.inv(p) for p in poses]
     before = [_reprojection(x, uv, [poses[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
     points = [x for _, _, x in kept]
+    lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
     for round_ in range(cfg.rounds):
-        c2w, points = _solve(kept, c2w, points, camera, confidences, cfg)
+        c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
         if round_ + 1 < cfg.rounds:  # COLMAP's rule: observations the solution cannot explain leave, then solve again
-            kept, points = _drop_outliers(kept, points, c2w, camera, cfg)
+            kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
     refined = [np.linalg.inv(c) for c in c2w]
-    after = [_reprojection(x, uv, [refined[f] for f, _ in obs], camera)[0] for (obs, uv, _), x in zip(kept, points)]
+    after = [_reprojection(x, uv, [refined[f] for f, _ in obs], lens)[0] for (obs, uv, _), x in zip(kept, points)]
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
     out = BundleResult(refined, _depth_scales(kept, points, poses, refined), len(kept),
-                       sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0)
+                       sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0,
+                       dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))))
     log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
              out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, out.seconds)
     return out
@@ -204,8 +273,9 @@ def _l(j: int) -> int:
     return gtsam.symbol("l", j)
 
 
-def _solve(kept, c2w, points, camera: Intrinsics, confidences, cfg: BundleConfig):
-    """One Levenberg-Marquardt solve over poses (camera-to-world) and points from the given values."""
+def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
+    """One Levenberg-Marquardt solve over poses (camera-to-world), points and, with ``cfg.intrinsics`` ``focal`` or
+    ``radial``, the camera, from the given values. ``lens``: [fx, fy, cx, cy, k1, k2]."""
     n = len(c2w)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -224,19 +294,35 @@ def _solve(kept, c2w, points, camera: Intrinsics, confidences, cfg: BundleConfig
         graph.add(gtsam.BetweenFactorPose3(_x(k), _x(k + 1), _pose(np.linalg.inv(c2w[k]) @ c2w[k + 1]), noise))
     pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px),
                                          gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
-    cal = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
+    fx, fy, cx, cy, k1, k2 = lens
+    key = gtsam.symbol("K", 0)
+    if cfg.intrinsics == "fixed":
+        cal = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
+        factor = lambda p, f, j: gtsam.GenericProjectionFactorCal3_S2(p, pix, _x(f), _l(j), cal)  # noqa: E731
+    else:
+        # one focal length (and k1, k2) free under a weak prior at the given camera (GTSAM's Cal3Bundler: square
+        # pixels, the principal point held); the features of one video barely see the rest
+        cal = gtsam.Cal3Bundler(0.5 * (fx + fy), k1, k2, cx, cy)
+        radial = cfg.radial_sigma if cfg.intrinsics == "radial" else 1e-6  # "held": tight, not singular
+        sigmas = np.array([cfg.focal_sigma * cal.fx(), radial, radial])
+        values.insert(key, cal)
+        graph.add(gtsam.PriorFactorCal3Bundler(key, cal, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        factor = lambda p, f, j: gtsam.GeneralSFMFactor2Cal3Bundler(p, pix, _x(f), _l(j), key)  # noqa: E731
     for j, ((obs, uv, _), x) in enumerate(zip(kept, points)):
         values.insert(_l(j), gtsam.Point3(*x))
         for (f, _), p in zip(obs, uv):
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*p), pix, _x(f), _l(j), cal))
+            graph.add(factor(gtsam.Point2(*p), f, j))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.iterations)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    if cfg.intrinsics != "fixed":
+        k = result.atCal3Bundler(key)
+        lens = np.array([k.fx(), k.fx(), cx, cy, k.k1(), k.k2()])
     return ([result.atPose3(_x(k)).matrix() for k in range(n)],
-            [np.asarray(result.atPoint3(_l(j))) for j in range(len(kept))])
+            [np.asarray(result.atPoint3(_l(j))) for j in range(len(kept))], lens)
 
 
-def _drop_outliers(kept, points, c2w, camera: Intrinsics, cfg: BundleConfig):
+def _drop_outliers(kept, points, c2w, camera, cfg: BundleConfig):
     """Observations reprojecting more than ``cfg.outlier_px`` off leave their track; a track left with fewer than
     ``cfg.min_track`` observations leaves the solve."""
     w2c = [np.linalg.inv(c) for c in c2w]
