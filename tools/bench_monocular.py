@@ -13,6 +13,12 @@ poses: ATE (Sim(3)) and the step-length ratio of the first and last thirds befor
 
     python tools/bench_monocular.py bundle RUN [--gt DATASET] [--set bundle.span=6 ...] [--focal F] [--write OUT.txt]
 
+``colmap-model``: the same solve (``bundle_adjust``'s GTSAM problem, ``bundle.*`` settings) over a COLMAP model's own
+tracks and observations (``compare --with-colmap`` keeps it in OUT/colmap/sparse/0), started from COLMAP's poses or
+from a run's (``--init``, points re-triangulated there); the frames' timestamps come from RUN's trajectory.txt.
+
+    python tools/bench_monocular.py colmap-model OUT/colmap/sparse/0 RUN --gt DATASET [--init RUN]
+
 ``steps``: the ratio of estimated to reference camera-step length over consecutive segments of a run (one scale for
 the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
 
@@ -135,6 +141,51 @@ def cmd_bundle(args) -> int:
     return 0
 
 
+def cmd_colmap_model(args) -> int:
+    import pycolmap
+
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.config import BundleConfig
+    from rrto_slam.evaluation import ate_rmse
+    from rrto_slam.optimization import bundle as B
+    from rrto_slam.report import load_reference
+    from rrto_slam.trajectory import Trajectory
+
+    rec = pycolmap.Reconstruction(args.model)
+    frame_of = {im.image_id: int(Path(im.name).stem) for im in rec.images.values()}
+    (camera,) = rec.cameras.values()
+    fx, fy, cx, cy = camera.params[:4]  # PINHOLE, COLMAP's pixel convention
+    cam = Intrinsics(fx, fy, cx - 0.5, cy - 0.5, camera.width, camera.height)
+    traj = Trajectory.read_tum(Path(args.run) / "trajectory.txt")
+    w2c = [np.eye(4) for _ in traj.timestamps]
+    for im in rec.images.values():
+        w2c[frame_of[im.image_id]][:3] = im.cam_from_world().matrix()
+    if args.init:
+        w2c = [np.linalg.inv(p) for p in Trajectory.read_tum(Path(args.init) / "trajectory.txt").poses]
+    kept = []
+    for point in rec.points3D.values():
+        obs = sorted((frame_of[e.image_id], e.point2D_idx, np.asarray(rec.images[e.image_id].points2D[e.point2D_idx].xy)
+                      - 0.5) for e in point.track.elements)
+        uv = np.array([o[2] for o in obs])
+        x = B.triangulate(uv, [w2c[f] for f, _, _ in obs], cam) if args.init else np.asarray(point.xyz)
+        kept.append(([(f, i) for f, i, _ in obs], uv, x))
+    cfg = BundleConfig()
+    c2w, points = [np.linalg.inv(p) for p in w2c], [x for _, _, x in kept]
+    lens = np.array([cam.fx, cam.fy, cam.cx, cam.cy, 0.0, 0.0])
+    for r in range(cfg.rounds):
+        c2w, points, lens = B._solve(kept, c2w, points, lens, [0.9] * (len(c2w) - 1), cfg)
+        if r + 1 < cfg.rounds:
+            kept, points = B._drop_outliers(kept, points, c2w, lens, cfg)
+    ref = Trajectory(*load_reference(Path(args.gt)))
+    out = {"model": str(args.model), "tracks": len(kept), "init": args.init or "colmap"}
+    for name, poses in (("colmap", [np.linalg.inv(p) for p in w2c] if not args.init else None), ("solved", c2w)):
+        if poses is not None:
+            e, r = Trajectory(traj.timestamps, np.stack(poses)).associate(ref, args.max_diff)
+            out[f"ate_{name}"] = round(ate_rmse(e.poses, r.poses), 5)
+    print(json.dumps(out))
+    return 0
+
+
 def _flat(d: dict, prefix: str = ""):
     for k, v in d.items():
         if isinstance(v, dict):
@@ -180,6 +231,13 @@ def main(argv=None) -> int:
                    "size) in place of the run's")
     p.add_argument("--max-diff", type=float, default=0.01)
     p.set_defaults(func=cmd_bundle)
+    p = sub.add_parser("colmap-model")
+    p.add_argument("model")
+    p.add_argument("run", help="a run over the same frames: its trajectory.txt gives the timestamps")
+    p.add_argument("--gt", required=True)
+    p.add_argument("--init", default=None, help="start from this run's poses instead of COLMAP's")
+    p.add_argument("--max-diff", type=float, default=0.01)
+    p.set_defaults(func=cmd_colmap_model)
     p = sub.add_parser("steps")
     p.add_argument("run")
     p.add_argument("--gt", required=True)
