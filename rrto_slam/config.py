@@ -198,6 +198,7 @@ class BundleConfig:
     radial_sigma: float = 0.5  # k1, k2's prior sigma
     iterations: int = 100  # Levenberg-Marquardt iterations per solve
     rounds: int = 2  # solves; before each but the first, observations off by more than outlier_px leave
+    retriangulations: int = 1  # then every track triangulated again at the refined poses, and `rounds` more solves
     outlier_px: float = 3.0
 
 
@@ -404,7 +405,8 @@ RULES: dict[str, tuple | str] = {
     "bundle.min_tracks": ">= 1", "bundle.min_frame_tracks": ">= 0", "bundle.huber_px": "> 0",
     "bundle.rotation_sigma": "> 0",
     "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
-    "bundle.rounds": ">= 1", "bundle.outlier_px": "> 0", "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
+    "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
+    "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
 }
 
 

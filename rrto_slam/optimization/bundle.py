@@ -171,24 +171,34 @@ def build_tracks(keypoints, matches, cfg: BundleConfig) -> list[list[tuple[int, 
     return tracks
 
 
-def triangulate(uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics) -> np.ndarray:
-    """Linear (DLT) triangulation of one point from (n, 2) pixels seen at n world-to-camera poses."""
-    k = camera.K
+def triangulate(uv: np.ndarray, poses: list[np.ndarray], camera) -> np.ndarray:
+    """Linear (DLT) triangulation of one point from (n, 2) pixels seen at n world-to-camera poses; ``camera`` an
+    Intrinsics or the solve's lens parameters [fx, fy, cx, cy, k1, k2]."""
+    fx, fy, cx, cy, k1, k2 = _lens(camera)
+    xy = (np.asarray(uv, np.float64) - [cx, cy]) / [fx, fy]
+    distorted = xy.copy()
+    for _ in range(10 if (k1 or k2) else 0):  # undo the radial term by fixed-point iteration
+        r2 = (xy**2).sum(1, keepdims=True)
+        xy = distorted / (1.0 + k1 * r2 + k2 * r2 * r2)
     rows = []
-    for (u, v), p in zip(uv, poses):
-        proj = k @ p[:3]
-        rows.append(u * proj[2] - proj[0])
-        rows.append(v * proj[2] - proj[1])
+    for (x, y), p in zip(xy, poses):
+        rows.append(x * p[2] - p[0])
+        rows.append(y * p[2] - p[1])
     _, _, vt = np.linalg.svd(np.asarray(rows))
-    x = vt[-1]
-    return x[:3] / x[3] if abs(x[3]) > 1e-12 else np.full(3, np.nan)
+    h = vt[-1]
+    return h[:3] / h[3] if abs(h[3]) > 1e-12 else np.full(3, np.nan)
+
+
+def _lens(camera) -> tuple:
+    if isinstance(camera, Intrinsics):
+        return camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0
+    return tuple(float(v) for v in camera)
 
 
 def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera):
     """Per-observation pixel error and camera depth of ``point``; ``camera`` an Intrinsics or the solve's lens
     parameters [fx, fy, cx, cy, k1, k2] (radial distortion of the normalised coordinates, as GTSAM's Cal3DS2)."""
-    fx, fy, cx, cy, k1, k2 = ((camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0)
-                              if isinstance(camera, Intrinsics) else camera)
+    fx, fy, cx, cy, k1, k2 = _lens(camera)
     cam = np.stack([p[:3, :3] @ point + p[:3, 3] for p in poses])
     z = cam[:, 2]
     safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
@@ -229,17 +239,8 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
         raise ValueError(f"{len(keypoints)} images for {n} poses")
     del images
     tracks = build_tracks(keypoints, matches, cfg)
-    kept = []
-    for obs in tracks:
-        uv = np.array([keypoints[f][i] for f, i in obs])
-        ps = [poses[f] for f, _ in obs]
-        x = triangulate(uv, ps, camera)
-        if not np.isfinite(x).all():
-            continue
-        err, z = _reprojection(x, uv, ps, camera)
-        if (z <= 0).any() or np.median(err) > cfg.init_px or _parallax_deg(x, ps) < cfg.min_parallax_deg:
-            continue
-        kept.append((obs, uv, x))
+    lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
+    kept = _usable(tracks, keypoints, poses, lens, cfg)
     per_frame = np.bincount([f for obs, _, _ in kept for f, _ in obs], minlength=n)
     if len(kept) < cfg.min_tracks or per_frame.min() < cfg.min_frame_tracks:
         log.warning("bundle adjustment: %d usable tracks, %d in the frame with fewest (%d needed in every frame); "
@@ -248,12 +249,14 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     log.info("bundle adjustment: %d usable tracks, %d to %d per frame", len(kept), per_frame.min(), per_frame.max())
     c2w = [np.linalg.inv(p) for p in poses]
     before = [_reprojection(x, uv, [poses[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
-    points = [x for _, _, x in kept]
-    lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
-    for round_ in range(cfg.rounds):
-        c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
-        if round_ + 1 < cfg.rounds:  # COLMAP's rule: observations the solution cannot explain leave, then solve again
-            kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
+    for cycle in range(cfg.retriangulations + 1):
+        if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
+            kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
+        points = [x for _, _, x in kept]
+        for round_ in range(cfg.rounds):
+            c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
+            if round_ + 1 < cfg.rounds:  # COLMAP's rule: observations the solution cannot explain leave, then again
+                kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
     refined = [np.linalg.inv(c) for c in c2w]
     after = [_reprojection(x, uv, [refined[f] for f, _ in obs], lens)[0] for (obs, uv, _), x in zip(kept, points)]
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
@@ -263,6 +266,23 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
              out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, out.seconds)
     return out
+
+
+def _usable(tracks, keypoints, poses, lens, cfg: BundleConfig) -> list:
+    """(observations, pixels, point) of each track that triangulates at ``poses``: in front of every camera, median
+    reprojection error within ``cfg.init_px``, seen under at least ``cfg.min_parallax_deg``."""
+    kept = []
+    for obs in tracks:
+        uv = np.array([keypoints[f][i] for f, i in obs])
+        ps = [poses[f] for f, _ in obs]
+        x = triangulate(uv, ps, lens)
+        if not np.isfinite(x).all():
+            continue
+        err, z = _reprojection(x, uv, ps, lens)
+        if (z <= 0).any() or np.median(err) > cfg.init_px or _parallax_deg(x, ps) < cfg.min_parallax_deg:
+            continue
+        kept.append((obs, uv, x))
+    return kept
 
 
 def _x(k: int) -> int:
