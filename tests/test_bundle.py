@@ -104,6 +104,6 @@ def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
     assert doc["stage_seconds"]["bundle"] > 0
     _, est = read_tum_trajectory(run / "trajectory.txt")
     _, ref = read_tum_trajectory(seq / "groundtruth.txt")
-    # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path); adjusted over COLMAP's 160x120 features 0.0094 m
-    # (2.3 %; OpenCV's front end: 0.0040 m)
+    # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path); adjusted over COLMAP's 160x120 features 0.0086 m
+    # (2.1 %; OpenCV's front end: 0.0035 m)
     assert ate_rmse(est, ref) < 0.03 * path_length(ref)
