@@ -170,7 +170,7 @@ class GraphConfig:
 
 @dataclass
 class BundleConfig:
-    """DESIGN section 1 step 7: global bundle adjustment of a monocular run over SIFT feature tracks."""
+    """Global bundle adjustment of a monocular run over SIFT feature tracks, after the last frame."""
 
     # monocular input only: null = the variant decides (DESIGN section 2: rrto-graph has it), true / false = forced
     enabled: bool | None = None

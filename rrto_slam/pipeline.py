@@ -570,7 +570,7 @@ class Tracker:
 
     # -- after the last frame -------------------------------------------------------------------------------------
     def bundle_adjust(self, source: FrameSource) -> dict | None:
-        """DESIGN step 7, on monocular input for the variants with ``bundle`` (or with ``bundle.enabled`` true):
+        """After the last frame, on monocular input for the variants with ``bundle`` (or with ``bundle.enabled`` true):
         every committed pose refined by a global bundle adjustment over SIFT feature tracks found at
         ``bundle.width`` (native by default); the map's Gaussians follow their frames (pose and depth scale).
         Returns what run.json records, ``None`` where the stage does not apply."""

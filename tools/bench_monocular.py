@@ -7,7 +7,7 @@ essential-matrix estimator: the relative pose's translation-direction and rotati
 
     python tools/bench_monocular.py pair --frames 8 --partner 5 --seed 0
 
-``bundle``: the bundle adjustment stage (``bundle.*`` settings, DESIGN step 7) applied to a finished run's tracked
+``bundle``: the bundle adjustment stage (``bundle.*`` settings) applied to a finished run's tracked
 poses: ATE (Sim(3)) and the step-length ratio of the first and last thirds before and after, without tracking again
 (the stage only reads the tracked poses and c_k, so this is the trajectory ``--set bundle.enabled=true`` writes).
 

@@ -1,4 +1,4 @@
-"""Global bundle adjustment over the tracked frames of a monocular run (DESIGN section 1, step 7).
+"""Global bundle adjustment over the tracked frames of a monocular run, once the last frame is tracked.
 
 A monocular tracker holds its scale only through its own map: the depth of every new reference frame is the
 model's, rendered at a pose that was itself tracked against that model, so the scale can slide a little with every
