@@ -4,14 +4,15 @@ A monocular tracker holds its scale only through its own map: the depth of every
 model's, rendered at a pose that was itself tracked against that model, so the scale can slide a little with every
 frame and never come back. Sparse feature tracks do not slide: a point seen in many frames ties all of them to
 one 3D position. After tracking, SIFT features of every tracked frame (at the input's native size: the finest
-geometry there is) are matched to those of the next ``span`` frames, each pair verified by an essential matrix,
-and chained into tracks. Each track is triangulated from the tracked poses, and one Levenberg-Marquardt solve
-(GTSAM) moves poses and points together: a projection factor (Huber, in pixels) per observation, and the
-tracked transitions as between factors whose rotation information is scaled by c_k as in the smoother and whose
-translation is loose (it carries the drift being removed: it only keeps a frame no track reaches from moving
-freely). The gauge: the first pose is fixed, and the distance from it to the farthest pose keeps the tracked
-value (one range factor), so the output is in the tracker's scene units and ``eval``'s Sim(3) is still the only
-scale it needs.
+geometry there is) are matched along the sequence and verified pair by pair (COLMAP's front end through pycolmap,
+or OpenCV's: ``bundle.features``), and chained into tracks. Each track is triangulated from the tracked poses, and
+Levenberg-Marquardt solves (GTSAM) move poses and points together: a projection factor (Huber, in pixels) per
+observation, and the tracked transitions as between factors whose rotation information is scaled by c_k as in the
+smoother and whose translation is loose (it carries the drift being removed: it only keeps a frame no track
+reaches from moving freely). Observations a solve cannot explain leave; every track is then triangulated again at
+the refined poses and solved again. The gauge: the first pose is fixed, and the distance from it to the farthest
+pose keeps the tracked value (one range factor), so the output is in the tracker's scene units and ``eval``'s
+Sim(3) is still the only scale it needs. Too few tracks, or a frame that sees too few: the tracked poses stand.
 """
 
 from __future__ import annotations
