@@ -580,8 +580,13 @@ class Tracker:
         with self._timed("bundle"):
             src = source.at_width(self.cfg.bundle.width)
             images = (src[r.position].rgb for r in self.records)
-            res = bundle_adjust(images, [r.pose.numpy() for r in self.records], src.intrinsics,
-                                [r.confidence for r in self.records[1:]], self.cfg.bundle)
+            try:
+                res = bundle_adjust(images, [r.pose.numpy() for r in self.records], src.intrinsics,
+                                    [r.confidence for r in self.records[1:]], self.cfg.bundle)
+            except (RuntimeError, ValueError, OSError) as exc:  # a solve GTSAM cannot factor, COLMAP's own errors:
+                # the run's tracking stands, and keeps its outputs
+                log.warning("bundle adjustment failed (%s: %s); the tracked poses stand", type(exc).__name__, exc)
+                return {"applied": False, "error": f"{type(exc).__name__}: {exc}"}
             if res is None:
                 return {"applied": False}
             for k, (r, new, scale) in enumerate(zip(self.records, res.poses, res.depth_scales)):

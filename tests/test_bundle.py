@@ -107,3 +107,20 @@ def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
     # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path); adjusted over COLMAP's 160x120 features 0.0086 m
     # (2.1 %; OpenCV's front end: 0.0035 m)
     assert ate_rmse(est, ref) < 0.03 * path_length(ref)
+
+
+def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplog):
+    """GTSAM refusing a singular system (or COLMAP failing) at the end of a long run must not lose the run."""
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.config import load_config
+
+    def singular(*args, **kwargs):
+        raise RuntimeError("Indeterminant linear system detected while working near variable x3")
+
+    monkeypatch.setattr(pipeline, "bundle_adjust", singular)
+    src = open_source(synth_smooth / "video.mp4")
+    tracker = pipeline.Tracker(src.intrinsics, load_config("default"), len(src), depth="geometric")
+    out = tracker.bundle_adjust(src)
+    assert out == {"applied": False, "error": "RuntimeError: Indeterminant linear system detected while working "
+                                              "near variable x3"}
+    assert "the tracked poses stand" in caplog.text
