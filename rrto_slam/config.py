@@ -177,11 +177,12 @@ class BundleConfig:
     width: int | None = None  # image width the features are found at; None = the input's native size
     features: str = "colmap"  # the front end: "colmap" (pycolmap's SIFT, sequential matching, verification) or
     # "opencv" (OpenCV's SIFT matched to the next `span` frames, an essential matrix per pair)
-    max_features: int = 4000  # SIFT keypoints per frame
+    max_features: int = 4000  # SIFT keypoints per frame (both front ends)
+    min_matches: int = 20  # a pair with fewer verified matches adds none (both)
+    # the OpenCV front end only (COLMAP's uses its own defaults: sequential overlap 10, its verification)
     contrast_threshold: float = 0.04  # OpenCV's SIFT contrast threshold (COLMAP's peak threshold is about 0.02 here)
     ratio: float = 0.8  # Lowe's ratio test
     span: int = 4  # each frame is matched to the next `span` frames
-    min_matches: int = 20  # a pair with fewer verified matches adds none
     verify_px: float = 1.0  # essential-matrix inlier threshold (pixels at the feature size)
     min_track: int = 3  # frames a track must be seen in
     init_px: float = 8.0  # a track whose triangulation at the tracked poses reprojects worse (median) is dropped
