@@ -109,8 +109,9 @@ def cmd_bundle(args) -> int:
 
     run = Path(args.run)
     doc = json.loads((run / "run.json").read_text())
-    cfg = load_config(None, [f"{k}={json.dumps(v)}" for k, v in _flat(doc["config"]) if k.startswith("bundle.")]
-                      + list(args.set or []))
+    recorded = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in _flat(doc["config"])
+                if k.startswith("bundle.")]  # the run's own bundle settings, then --set
+    cfg = load_config(None, recorded + list(args.set or []))
     src = RunFolder(run).reopen_source()
     traj = Trajectory.read_tum(run / "trajectory.txt")
     rows = read_frames_csv(run / "frames.csv")

@@ -211,13 +211,12 @@ def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], ca
 
 
 def _parallax_deg(point: np.ndarray, poses: list[np.ndarray]) -> float:
-    centres = [-p[:3, :3].T @ p[:3, 3] for p in poses]
-    rays = [(point - c) / max(np.linalg.norm(point - c), 1e-12) for c in centres]
-    best = 1.0
-    for i in range(len(rays)):
-        for j in range(i + 1, len(rays)):
-            best = min(best, float(rays[i] @ rays[j]))
-    return float(np.degrees(np.arccos(np.clip(best, -1.0, 1.0))))
+    """The widest angle (degrees) between two of the rays from the cameras' centres to ``point``."""
+    p = np.asarray(poses)
+    centres = -np.einsum("nji,nj->ni", p[:, :3, :3], p[:, :3, 3])  # -R^T t per pose
+    rays = point - centres
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
 
 
 def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidences: list[float | None],
