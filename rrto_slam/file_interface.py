@@ -174,12 +174,23 @@ def read_file_list(path: str | Path) -> list[tuple[float, str]]:
 # -- intrinsics ------------------------------------------------------------------------------------------------
 
 
+def rgb_to_u8(rgb: np.ndarray) -> np.ndarray:
+    """An image in [0, 1] as 8 bits, rounded (the one quantisation every writer and feature detector uses)."""
+    return (np.clip(np.asarray(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+
+
+def gray_u8(rgb: np.ndarray) -> np.ndarray:
+    """An (H, W, 3) RGB frame in [0, 1] as 8-bit grey, for OpenCV's detectors and optical flow."""
+    import cv2
+
+    return cv2.cvtColor(rgb_to_u8(rgb), cv2.COLOR_RGB2GRAY)
+
+
 def write_rgb_image(path: str | Path, rgb: np.ndarray) -> None:
     """An (H, W, 3) RGB frame in [0, 1] as an 8-bit image file (PNG, JPEG: by the suffix)."""
     import cv2
 
-    img = (np.clip(np.asarray(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb_to_u8(rgb), cv2.COLOR_RGB2BGR)):
         raise InputError(f"{path}: could not write the image")
 
 

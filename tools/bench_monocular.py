@@ -48,6 +48,7 @@ def _depth_error(depth: np.ndarray, ref: np.ndarray) -> dict:
 def cmd_pair(args) -> int:
     from rrto_slam.data import open_source
     from rrto_slam.depth import geometric as G
+    from rrto_slam.file_interface import gray_u8
     from rrto_slam.geometry import rotation_angle
     from rrto_slam.synthetic import write_sequence
 
@@ -61,7 +62,7 @@ def cmd_pair(args) -> int:
     dis_medium = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
 
     flows = {"dis-full": G.dense_flow,
-             "dis-medium": lambda x, y: dis_medium.calc(G._gray(x), G._gray(y), None)}
+             "dis-medium": lambda x, y: dis_medium.calc(gray_u8(x), gray_u8(y), None)}
     estimators = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
     for fname, flow in flows.items():
         fw, bw = flow(a.rgb, b.rgb), flow(b.rgb, a.rgb)
@@ -170,13 +171,9 @@ def cmd_colmap_model(args) -> int:
         uv = np.array([o[2] for o in obs])
         x = B.triangulate(uv, [w2c[f] for f, _, _ in obs], cam) if args.init else np.asarray(point.xyz)
         kept.append(([(f, i) for f, i, _ in obs], uv, x))
-    cfg = BundleConfig()
-    c2w, points = [np.linalg.inv(p) for p in w2c], [x for _, _, x in kept]
     lens = np.array([cam.fx, cam.fy, cam.cx, cam.cy, 0.0, 0.0])
-    for r in range(cfg.rounds):
-        c2w, points, lens = B._solve(kept, c2w, points, lens, [0.9] * (len(c2w) - 1), cfg)
-        if r + 1 < cfg.rounds:
-            kept, points = B._drop_outliers(kept, points, c2w, lens, cfg)
+    kept, c2w, _, _ = B.solve_rounds(kept, [np.linalg.inv(p) for p in w2c], lens, [0.9] * (len(w2c) - 1),
+                                     BundleConfig())
     ref = Trajectory(*load_reference(Path(args.gt)))
     out = {"model": str(args.model), "tracks": len(kept), "init": args.init or "colmap"}
     for name, poses in (("colmap", [np.linalg.inv(p) for p in w2c] if not args.init else None), ("solved", c2w)):

@@ -29,6 +29,7 @@ import numpy as np
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import GeometricDepthConfig
+from rrto_slam.file_interface import gray_u8
 
 log = logging.getLogger(__name__)
 
@@ -46,10 +47,6 @@ class PairGeometry:
         return float(np.median(self.parallax_deg[self.valid])) if self.valid.any() else 0.0
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
-
-
 def dense_flow(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     """(H, W, 2) optical flow from a to b in pixels: OpenCV's DIS down to full resolution (8 px patches every 3 px,
     25 descent and 10 variational iterations). Triangulated with the exact pose, the synthetic pair (0, 5) at
@@ -61,7 +58,7 @@ def dense_flow(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     dis.setPatchStride(3)
     dis.setGradientDescentIterations(25)
     dis.setVariationalRefinementIterations(10)
-    return dis.calc(_gray(rgb_a), _gray(rgb_b), None)
+    return dis.calc(gray_u8(rgb_a), gray_u8(rgb_b), None)
 
 
 def forward_backward_mask(fw: np.ndarray, bw: np.ndarray, tol_px: float) -> np.ndarray:

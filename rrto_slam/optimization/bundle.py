@@ -27,6 +27,8 @@ import numpy as np
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import BundleConfig
+from rrto_slam.file_interface import gray_u8
+from rrto_slam.optimization.factor_graph import pose3
 
 log = logging.getLogger(__name__)
 
@@ -50,17 +52,13 @@ class BundleResult:
                 "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
-
-
 def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """SIFT keypoints (K, 2) in OpenCV pixel coordinates and descriptors (K, 128) of each (H, W, 3) image of the
     iterable ``images`` (read once: only the features are kept)."""
     sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
     out = []
     for rgb in images:
-        kp, des = sift.detectAndCompute(_gray(rgb), None)
+        kp, des = sift.detectAndCompute(gray_u8(rgb), None)
         uv = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
         out.append((uv, des if des is not None else np.zeros((0, 128), np.float32)))
     return out
@@ -97,8 +95,8 @@ def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig):
 def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
     """COLMAP's front end through pycolmap (the one ``compare --with-colmap`` runs): SIFT on the CPU with the
     camera as one fixed PINHOLE camera, sequential matching (each frame against the next 10, plus COLMAP's
-    quadratic overlap), two-view geometric verification. Same results as :func:`opencv_matches`; keypoints in the
-    OpenCV pixel convention."""
+    quadratic overlap), two-view geometric verification. Returns what :func:`opencv_matches` returns; keypoints in
+    the OpenCV pixel convention."""
     import tempfile
 
     import pycolmap
@@ -233,11 +231,9 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    images = list(images) if cfg.features == "colmap" else images  # COLMAP reads files: written once, then freed
     keypoints, matches = (colmap_matches if cfg.features == "colmap" else opencv_matches)(images, camera, cfg)
     if len(keypoints) != n:
         raise ValueError(f"{len(keypoints)} images for {n} poses")
-    del images
     tracks = build_tracks(keypoints, matches, cfg)
     lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
     kept = _usable(tracks, keypoints, poses, lens, cfg)
@@ -252,15 +248,11 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     for cycle in range(cfg.retriangulations + 1):
         if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
             kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
-        points = [x for _, _, x in kept]
-        for round_ in range(cfg.rounds):
-            c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
-            if round_ + 1 < cfg.rounds:  # COLMAP's rule: observations the solution cannot explain leave, then again
-                kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
+        kept, c2w, points, lens = solve_rounds(kept, c2w, lens, confidences, cfg)
     refined = [np.linalg.inv(c) for c in c2w]
     after = [_reprojection(x, uv, [refined[f] for f, _ in obs], lens)[0] for (obs, uv, _), x in zip(kept, points)]
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
-    out = BundleResult(refined, _depth_scales(kept, points, poses, refined), len(kept),
+    out = BundleResult(refined, _depth_scales(kept, points, poses, camera, refined), len(kept),
                        sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0,
                        dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))))
     log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
@@ -285,6 +277,18 @@ def _usable(tracks, keypoints, poses, lens, cfg: BundleConfig) -> list:
     return kept
 
 
+def solve_rounds(kept, c2w, lens: np.ndarray, confidences, cfg: BundleConfig):
+    """``cfg.rounds`` solves from the tracks' points (``kept``: (observations, pixels, point)) and camera-to-world
+    ``c2w``; before each but the first, the observations the last solution cannot explain leave (COLMAP's rule).
+    Returns the tracks kept, the poses, the points and the lens parameters."""
+    points = [x for _, _, x in kept]
+    for round_ in range(cfg.rounds):
+        c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
+        if round_ + 1 < cfg.rounds:
+            kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
+    return kept, c2w, points, lens
+
+
 def _x(k: int) -> int:
     return gtsam.symbol("x", k)
 
@@ -300,8 +304,8 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for k in range(n):
-        values.insert(_x(k), _pose(c2w[k]))
-    graph.add(gtsam.PriorFactorPose3(_x(0), _pose(c2w[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        values.insert(_x(k), pose3(c2w[k]))
+    graph.add(gtsam.PriorFactorPose3(_x(0), pose3(c2w[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
     far = int(np.argmax([np.linalg.norm(c[:3, 3] - c2w[0][:3, 3]) for c in c2w]))
     dist = float(np.linalg.norm(c2w[far][:3, 3] - c2w[0][:3, 3]))
     if far > 0 and dist > 0:
@@ -311,7 +315,7 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
         sig_r = cfg.rotation_sigma / np.sqrt(max(c, cfg.min_confidence))
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sig_r] * 3 + [cfg.translation_sigma] * 3))
         # the translation sigma is loose: where tracks reach a frame they alone decide where it is
-        graph.add(gtsam.BetweenFactorPose3(_x(k), _x(k + 1), _pose(np.linalg.inv(c2w[k]) @ c2w[k + 1]), noise))
+        graph.add(gtsam.BetweenFactorPose3(_x(k), _x(k + 1), pose3(np.linalg.inv(c2w[k]) @ c2w[k + 1]), noise))
     pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px),
                                          gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
     fx, fy, cx, cy, k1, k2 = lens
@@ -356,11 +360,13 @@ def _drop_outliers(kept, points, c2w, camera, cfg: BundleConfig):
     return out, out_points
 
 
-def _depth_scales(kept, points, poses, refined) -> np.ndarray:
-    """Per frame, the median over its tracks of (camera depth after) / (camera depth before); frames no track
-    reaches take the value interpolated between their neighbours'."""
+def _depth_scales(kept, points, poses, camera: Intrinsics, refined) -> np.ndarray:
+    """Per frame, the median over its tracks of (camera depth in the solution) / (camera depth of the same track
+    triangulated at the tracked poses, where the map put it); frames no track reaches take the value interpolated
+    between their neighbours'."""
     ratios: dict[int, list[float]] = {}
-    for (obs, _, x0), x1 in zip(kept, points):
+    for (obs, uv, _), x1 in zip(kept, points):
+        x0 = triangulate(uv, [poses[f] for f, _ in obs], camera)
         for f, _ in obs:
             z0 = poses[f][2, :3] @ x0 + poses[f][2, 3]
             z1 = refined[f][2, :3] @ x1 + refined[f][2, 3]
@@ -370,7 +376,3 @@ def _depth_scales(kept, points, poses, refined) -> np.ndarray:
     if not frames:
         return np.ones(len(poses))
     return np.interp(np.arange(len(poses)), frames, [float(np.median(ratios[f])) for f in frames])
-
-
-def _pose(m: np.ndarray) -> gtsam.Pose3:
-    return gtsam.Pose3(gtsam.Rot3(m[:3, :3]), m[:3, 3])

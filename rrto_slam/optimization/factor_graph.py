@@ -91,7 +91,7 @@ class PoseSmoother:
         """The anchor: a tight prior on the first pose."""
         self._log("add_first", k, world_to_camera)
         self._add_pose(k, world_to_camera)
-        self._graph.add(gtsam.PriorFactorPose3(key(k), _pose(np.linalg.inv(world_to_camera)), self.noise.prior()))
+        self._graph.add(gtsam.PriorFactorPose3(key(k), pose3(np.linalg.inv(world_to_camera)), self.noise.prior()))
 
     def add_transition(self, k_prev: int, k: int, delta: np.ndarray, confidence: float,
                        initial_world_to_camera: np.ndarray) -> bool:
@@ -100,7 +100,7 @@ class PoseSmoother:
         """
         self._log("add_transition", k_prev, k, delta, confidence, initial_world_to_camera)
         self._add_pose(k, initial_world_to_camera)
-        measured = _pose(np.linalg.inv(delta))
+        measured = pose3(np.linalg.inv(delta))
         confident = confidence >= self.insert_threshold
         noise = self.noise.between(confidence) if confident else self.noise.weak()
         self._graph.add(gtsam.BetweenFactorPose3(key(k_prev), key(k), measured, noise))
@@ -113,7 +113,7 @@ class PoseSmoother:
     def add_relative(self, a: int, b: int, delta: np.ndarray, sigmas) -> None:
         """Any other relative measurement ``Delta_{a->b}`` (e.g. the photometric window refinement's result)."""
         self._log("add_relative", a, b, delta, sigmas)
-        measured = _pose(np.linalg.inv(delta))
+        measured = pose3(np.linalg.inv(delta))
         self._graph.add(gtsam.BetweenFactorPose3(key(a), key(b), measured, self.noise.sigmas(sigmas)))
 
     def set_window(self, anchor: int, world_to_camera: dict[int, np.ndarray], sigmas) -> None:
@@ -127,7 +127,7 @@ class PoseSmoother:
                   list(sigmas))
         noise = self.noise.sigmas(sigmas)
         self._staged_window = {
-            i: gtsam.PriorFactorPose3(key(i), _pose(np.linalg.inv(p_i)), noise)
+            i: gtsam.PriorFactorPose3(key(i), pose3(np.linalg.inv(p_i)), noise)
             for i, p_i in sorted(world_to_camera.items()) if i != anchor
         }
 
@@ -135,7 +135,7 @@ class PoseSmoother:
         if k in self._known:
             raise ValueError(f"pose {k} was already added")
         self._known.add(k)
-        self._values.insert(key(k), _pose(np.linalg.inv(world_to_camera)))
+        self._values.insert(key(k), pose3(np.linalg.inv(world_to_camera)))
         self._stamps[key(k)] = float(k)
 
     # -- solving ---------------------------------------------------------------------------------------------
@@ -176,6 +176,7 @@ class PoseSmoother:
         return sum(graph.at(i) is not None for i in range(graph.size()))
 
 
-def _pose(matrix: np.ndarray) -> gtsam.Pose3:
+def pose3(matrix: np.ndarray) -> gtsam.Pose3:
+    """A 4x4 rigid transform as a GTSAM Pose3."""
     m = np.asarray(matrix, dtype=np.float64)
     return gtsam.Pose3(gtsam.Rot3(m[:3, :3]), m[:3, 3])

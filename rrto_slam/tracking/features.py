@@ -18,6 +18,7 @@ import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import FeatureConfig
+from rrto_slam.file_interface import gray_u8
 
 
 @dataclass
@@ -44,10 +45,6 @@ class FeatureEstimate:
         return float(np.mean(ahead & (err <= tol)))
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2GRAY)
-
-
 def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, camera: Intrinsics,
                   cfg: FeatureConfig | None = None) -> FeatureEstimate | None:
     """``Delta_{ref->k}`` for image ``rgb`` from the reference frame's image and depth (H, W; 0 = invalid), or
@@ -55,8 +52,8 @@ def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, c
     cfg = cfg or FeatureConfig()
     orb = cv2.ORB_create(nfeatures=cfg.max_features, edgeThreshold=cfg.patch // 2 + 1, patchSize=cfg.patch,
                          fastThreshold=cfg.fast_threshold)
-    kp_ref, des_ref = orb.detectAndCompute(_gray(ref_rgb), None)
-    kp, des = orb.detectAndCompute(_gray(rgb), None)
+    kp_ref, des_ref = orb.detectAndCompute(gray_u8(ref_rgb), None)
+    kp, des = orb.detectAndCompute(gray_u8(rgb), None)
     if des_ref is None or des is None or len(kp_ref) < 2 or len(kp) < 2:
         return None
     pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_ref, des, k=2)
