@@ -110,22 +110,34 @@ def test_reference_kernels_switch(reference_kernels):
 
 
 def test_levenberg_marquardt_core_solves_a_least_squares_problem():
+    """The shared core converges, and linearises each accepted point from its trial evaluation: one evaluation of
+    the residual per trial, none again for the linearisation, and the final small step's trial without the
+    Jacobian."""
     from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
 
     target = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    calls = {"fresh": 0, "full": 0, "cheap": 0}
 
     def residual(x):  # a mildly non-linear least-squares problem with its minimum at target
         return torch.cat([x - target, 0.1 * (x - target) ** 2])
 
-    def linearize(x):
-        r = residual(x)
-        jac = torch.autograd.functional.jacobian(residual, x)
+    def linearize(x, kept):
+        if kept is None or kept[1] is None:
+            calls["fresh"] += 1
+            kept = (residual(x), torch.autograd.functional.jacobian(residual, x))
+        r, jac = kept
         return Linearization(0.5 * float(r @ r), jac.T @ r, jac.T @ jac)
 
-    res = levenberg_marquardt(torch.zeros(3, dtype=torch.float64), linearize,
-                              lambda x, lin: 0.5 * float(residual(x) @ residual(x)), lambda x, s: x + s,
+    def evaluate(x, lin, full):
+        calls["full" if full else "cheap"] += 1
+        r = residual(x)
+        return 0.5 * float(r @ r), (r, torch.autograd.functional.jacobian(residual, x) if full else None)
+
+    res = levenberg_marquardt(torch.zeros(3, dtype=torch.float64), linearize, evaluate, lambda x, s: x + s,
                               lambda s: float(s.norm()) < 1e-10, 50, 1e-3)
     assert res.converged and res.iters < 20 and torch.allclose(res.x, target, atol=1e-8)
+    assert calls["fresh"] == 1 and calls["cheap"] == 1 and calls["full"] == res.iters - 1
+    assert res.kept is not None and torch.equal(res.kept[0], residual(res.x))
 
 
 def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):

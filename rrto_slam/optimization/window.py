@@ -196,22 +196,22 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         ratio = first["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
 
-        def linearize(ps, levels=levels, cons=cons, lin=None):
-            lin = _linearize(levels, ps, steps, n) if lin is None else lin
+        def linearize(ps, kept, levels=levels, cons=cons, lin=None):
+            lin = _linearize(levels, ps, steps, n, kept) if lin is None else lin
             g_c, h_c = cons.derivatives(ps)
             return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
                                  torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
 
-        def evaluate(cand, lin, levels=levels, cons=cons):
-            photo = sum(lvl.cost(lvl.residuals(cand[i + 1], lin.aux[i])[0], lin.aux[i])[0]
-                        for i, lvl in enumerate(levels)) / (n + 1)
-            return photo + cons.value(cand)
+        def evaluate(cand, lin, full, levels=levels, cons=cons):
+            trials = [lvl.trial(cand[i + 1], lin.aux[i], steps if full else None)
+                      for i, lvl in enumerate(levels)]
+            return sum(t[0] for t in trials) / (n + 1) + cons.value(cand), [t[1] for t in trials]
 
         def retract(ps, step):
             step = step.reshape(n, 6)
             return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
 
-        start = linearize(poses, lin=first)
+        start = linearize(poses, None, lin=first)
         before = start.cost if before is None else before
         small = level_tolerance(tracking, camera, factor, median_depth)  # on the stacked step: its largest pose
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
@@ -221,11 +221,12 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     return WindowResult(poses, iters, before if before is not None else total, total)
 
 
-def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int) -> dict:
-    """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks."""
+def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None) -> dict:
+    """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks;
+    ``kept``: each pose's probe from the accepted trial step, where there is one."""
     out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
     for i, lvl in enumerate(levels):
-        r, mask, jac = lvl.linearize(poses[i + 1], steps)
+        r, mask, jac = lvl.linearize(poses[i + 1], steps, kept[i] if kept is not None else None)
         cost, wts = lvl.cost(r, mask)
         n_col = mask[0].numel() * 3
         jw = jac * wts[:, None]

@@ -1,9 +1,10 @@
 """The Levenberg-Marquardt core shared by the tracker (one pose) and the window refinement (several poses).
 
-The caller supplies the model: ``linearize(x)`` returns the cost at ``x``, its gradient and Gauss-Newton Hessian
-and whatever the trial evaluations need (masks, compositing order); ``evaluate(x, lin)`` the cost of a trial
-point under that linearisation's masks; ``retract(x, step)`` the trial point. Each iteration tries up to four
-dampings (Marquardt's scaling by the Hessian's diagonal) and keeps the first that lowers the cost.
+The caller supplies the model: ``linearize(x, kept)`` returns the cost at ``x``, its gradient and Gauss-Newton
+Hessian and whatever the trial evaluations need (masks, compositing order); ``evaluate(x, lin, full)`` the cost of
+a trial point under that linearisation's masks, and what it rendered there, which the linearisation at an accepted
+point starts from (``kept``); ``retract(x, step)`` the trial point. Each iteration tries up to four dampings
+(Marquardt's scaling by the Hessian's diagonal) and keeps the first that lowers the cost.
 """
 
 from __future__ import annotations
@@ -34,16 +35,25 @@ class LMResult:
     cost: float
     iters: int
     converged: bool  # stopped on ``small`` or on no further decrease, not on the iteration cap
+    kept: Any = None  # the evaluation at ``x`` (see :func:`levenberg_marquardt`)
 
 
-def levenberg_marquardt(x, linearize: Callable[[Any], Linearization], evaluate: Callable[[Any, Linearization], float],
+def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
+                        evaluate: Callable[[Any, Linearization, bool], tuple[float, Any]],
                         retract: Callable[[Any, Tensor], Any], small: Callable[[Tensor], bool], max_iters: int,
                         lam: float, diag_floor: float = 1e-9, attempts: int = 4,
-                        first: Linearization | None = None) -> LMResult:
+                        first: Linearization | None = None, kept: Any = None, full_last: bool = False) -> LMResult:
     """Minimise from ``x`` for at most ``max_iters`` iterations; stop once an accepted step is ``small`` or no
     damping lowers the cost. ``lam``: the initial damping (divided by 3 after a success, times 4 after a failure).
-    ``first``: the linearisation at ``x`` where the caller already has it."""
-    lin = first if first is not None else linearize(x)
+
+    ``evaluate(x, lin, full)`` returns the trial cost and what it computed on the way (the render at the trial
+    point); with ``full`` that includes what ``linearize(x, kept)`` needs, so an accepted step's point is
+    linearised from its trial evaluation instead of being rendered again. A trial whose step is ``small`` ends the
+    solve when accepted and is evaluated without (``full_last``: with, for a caller that goes on from the final
+    point, as the next pyramid level does). ``first``: the linearisation at ``x`` where the caller already has it;
+    ``kept``: else what an evaluation at ``x`` returned, for the first linearisation.
+    ``LMResult.kept``: the evaluation at the returned point, where there is one."""
+    lin = first if first is not None else linearize(x, kept)
     iters = 0
     for _ in range(max_iters):
         iters += 1
@@ -57,17 +67,19 @@ def levenberg_marquardt(x, linearize: Callable[[Any], Linearization], evaluate: 
                 lam *= 10
                 continue
             cand = retract(x, step)
-            cost = evaluate(cand, lin)
+            cost, at_cand = evaluate(cand, lin, full_last or not small(step))
             if np.isfinite(cost) and cost < lin.cost:
-                x = cand
+                x, kept = cand, at_cand
                 lam = max(lam / 3, 1e-7)
                 improved = True
                 break
             lam *= 4
-        if not improved or small(step):
-            return LMResult(x, lin.cost if not improved else cost, iters, True)
-        lin = linearize(x)  # masks and order follow the accepted point
-    return LMResult(x, lin.cost, iters, False)
+        if not improved:
+            return LMResult(x, lin.cost, iters, True, None)
+        if small(step):
+            return LMResult(x, cost, iters, True, kept)
+        lin = linearize(x, kept)  # masks follow the accepted point
+    return LMResult(x, lin.cost, iters, False, kept)
 
 
 def step_pixels(step: Tensor, focal: float, median_depth: float) -> float:

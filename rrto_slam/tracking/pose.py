@@ -138,17 +138,40 @@ def _pool(img: Tensor, factor: int) -> Tensor:
     return x if img.dim() == 3 else x[..., 0]
 
 
+@dataclass
+class Probe:
+    """The model rendered once at ``delta`` (full resolution, compositing order ``order``): colour and alpha, with
+    ``steps`` also the colour's pose Jacobian (the forward-mode pass of the ``cpu`` compositor; ``None`` on other
+    backends, which take central differences) and, with depth, the splat-centre depth residuals at ``delta`` and at
+    the twelve central-difference poses (rows 1-12; row 0 alone without ``steps``). Every pyramid level pools its
+    residuals and Jacobian from one, so a pose is rendered once however many levels and trial steps look at it."""
+
+    delta: Tensor
+    order: Tensor
+    rgb: Tensor  # (H, W, 3) float64
+    alpha: Tensor  # (H, W)
+    steps: Tensor | None = None
+    jac: Tensor | None = None  # (H, W, 3, 6)
+    depth: Tensor | None = None  # (1 or 13, N) residuals
+    depth_ok: Tensor | None = None
+
+
 class AlignmentLevel:
     """One pyramid level. The model is always rendered at full resolution; render and target are then
     area-averaged by the same factor, so a coarse level is a low-passed version of the same cost (rendering the
-    splats directly at low resolution would point-sample them and keep the basin of convergence narrow)."""
+    splats directly at low resolution would point-sample them and keep the basin of convergence narrow).
+
+    A linearisation's masks are ``(covered pixels, depth splats, compositing order)``; the order is the one of the
+    :class:`Probe` it was taken from, and its trial steps render under the same order, so the cost is a smooth
+    function of the pose around it. A trial's probe becomes the next linearisation when the step is accepted."""
 
     def __init__(self, model, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, factor: int,
                  cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None):
         self.factor = factor
         self.camera, self.model, self.cfg, self.backend = camera, model, cfg, backend
-        self.rgb = _pool(rgb, factor)
+        self.rgb = _pool(rgb, factor).double()
         self.use_depth = depth is not None and cfg.lambda_depth > 0
+        self.forward_mode = resolve_backend(backend, model.means.device) == "cpu"
         if self.use_depth:
             # target depth and validity for bilinear look-ups at the splat centres
             self.depth_np = np.ascontiguousarray(depth.to(torch.float64).numpy())
@@ -158,72 +181,85 @@ class AlignmentLevel:
                 means = means[depth_splats]
             self.means = np.ascontiguousarray(means.numpy())
 
-    def fix_order_at(self, delta: Tensor) -> None:
-        """Fix the compositing order at ``delta`` (camera depth of every splat) for the renders that follow."""
+    def order_at(self, delta: Tensor) -> Tensor:
+        """The compositing order at ``delta``: the camera depth of every splat centre."""
         d = delta.to(self.model.means.dtype)
-        self.order = (self.model.means.detach() @ d[2, :3] + d[2, 3]).detach()
+        return (self.model.means.detach() @ d[2, :3] + d[2, 3]).detach()
 
-    def residuals(self, delta: Tensor, mask: tuple[Tensor, Tensor | None] | None = None):
-        """Stacked residual vector at ``delta``, and the masks it used (colour pixels, depth splats).
-
-        Without ``mask`` the masks and the compositing order are taken at ``delta``; with it (the finite
-        differences and the trial steps of one iteration) the same pixels, splats and order are used, so the
-        residual is a smooth function of the pose around the linearisation point.
-        """
-        if mask is None:
-            self.fix_order_at(delta)
+    def probe(self, delta: Tensor, steps: Tensor | None = None, order: Tensor | None = None) -> Probe:
+        """Render at ``delta`` under ``order`` (default: the order at ``delta``); with ``steps`` also what a
+        linearisation needs (:class:`Probe`)."""
+        order = self.order_at(delta) if order is None else order
+        jac = None
         with torch.no_grad():
-            out = render(self.model, self.camera, delta.to(self.rgb.dtype), backend=self.backend,
-                         sort_depths=self.order)
-        rgb = _pool(out.rgb, self.factor)
-        depth_res = None
+            if steps is not None and self.forward_mode:
+                rgb, alpha, jac = render_pose_jacobian(self.model, self.camera, delta.to(self.model.means.dtype),
+                                                       sort_depths=order)
+            else:
+                out = render(self.model, self.camera, delta.to(self.model.means.dtype), backend=self.backend,
+                             sort_depths=order)
+                rgb, alpha = out.rgb, out.alpha
+        probe = Probe(delta, order, rgb.double(), alpha, steps, jac)
         if self.use_depth:
-            depth_res, depth_ok = self._depth_residuals(delta)
-        if mask is None:
-            covered = _pool((out.alpha > self.cfg.min_alpha).to(rgb.dtype), self.factor) > 0.999
-            mask = (covered, depth_ok if self.use_depth else None)
-        parts = [((rgb - self.rgb) * mask[0][..., None]).reshape(-1).double()]
-        if self.use_depth:
-            parts.append(depth_res * mask[1])
-        return torch.cat(parts), mask
+            poses = delta.double()[None]
+            if steps is not None:  # the residual at delta and at the twelve central-difference poses, one look-up
+                e = torch.diag(steps)
+                poses = torch.cat([poses, se3_exp(torch.cat([e, -e])) @ delta.double()])
+            probe.depth, probe.depth_ok = self._depth_residuals(poses)
+        return probe
 
-    def linearize(self, delta: Tensor, steps: Tensor) -> tuple[Tensor, tuple, Tensor]:
-        """Residuals, masks and the (n, 6) Jacobian at ``delta`` for a left perturbation [omega, v].
+    def masks(self, probe: Probe) -> tuple[Tensor, Tensor | None, Tensor]:
+        """The masks a linearisation at ``probe`` fixes: pooled pixels the model covers, splats with a valid depth
+        look-up, and the probe's compositing order."""
+        covered = _pool((probe.alpha > self.cfg.min_alpha).to(torch.float64), self.factor) > 0.999
+        return covered, probe.depth_ok[0] if self.use_depth else None, probe.order
+
+    def residuals_at(self, probe: Probe, mask) -> Tensor:
+        """Stacked residual vector (colour of the pooled pixels, then depth per splat) of ``probe`` under ``mask``."""
+        parts = [((_pool(probe.rgb, self.factor) - self.rgb) * mask[0][..., None]).reshape(-1)]
+        if self.use_depth:
+            parts.append(probe.depth[0] * mask[1])
+        return torch.cat(parts)
+
+    def residuals(self, delta: Tensor, mask=None) -> tuple[Tensor, tuple]:
+        """Residual vector at ``delta`` and the masks it used: without ``mask`` those taken at ``delta``; with it
+        (a linearisation's) the same pixels, splats and order."""
+        probe = self.probe(delta, order=None if mask is None else mask[2])
+        mask = self.masks(probe) if mask is None else mask
+        return self.residuals_at(probe, mask), mask
+
+    def linearize(self, delta: Tensor, steps: Tensor, probe: Probe | None = None) -> tuple[Tensor, tuple, Tensor]:
+        """Residuals, masks and the (n, 6) Jacobian at ``delta`` for a left perturbation [omega, v], from ``probe``
+        (a render at ``delta`` taken with ``steps``) where given.
 
         The colour block comes from one forward-mode pass of the CPU compositor where that backend is in use,
-        else from central differences (twelve renders) at a frozen compositing order; the depth block, which
+        else from central differences (twelve renders) at the probe's compositing order; the depth block, which
         needs no rendering, always from central differences.
         """
-        if resolve_backend(self.backend, self.model.means.device) != "cpu":
-            r, mask = self.residuals(delta)
-            jac = torch.empty(r.numel(), 6, dtype=torch.float64)
+        if probe is None or probe.steps is None:
+            probe = self.probe(delta, steps)
+        mask = self.masks(probe)
+        r = self.residuals_at(probe, mask)
+        covered = mask[0]
+        if probe.jac is not None:
+            h, w = covered.shape
+            jac_c = _pool(probe.jac.reshape(*probe.jac.shape[:2], 18), self.factor).reshape(h, w, 3, 6)
+            jac_c = (jac_c * covered[..., None, None]).reshape(-1, 6)
+        else:
+            n_col = covered.numel() * 3
+            jac_c = torch.empty(n_col, 6, dtype=torch.float64)
             for i in range(6):
                 # central differences: one-sided ones carry an h/2 curvature term that fine texture makes large
                 e = torch.zeros(6, dtype=torch.float64)
                 e[i] = steps[i]
-                r_plus, _ = self.residuals(se3_exp(e) @ delta, mask)
-                r_minus, _ = self.residuals(se3_exp(-e) @ delta, mask)
-                jac[:, i] = (r_plus - r_minus) / (2 * steps[i])
-            return r, mask, jac
-        self.fix_order_at(delta)
-        rgb, alpha, jac_rgb = render_pose_jacobian(self.model, self.camera, delta.to(self.rgb.dtype),
-                                                   sort_depths=self.order)
-        covered = _pool((alpha > self.cfg.min_alpha).to(torch.float64), self.factor) > 0.999
-        h, w = covered.shape
-        jac_c = _pool(jac_rgb.reshape(*jac_rgb.shape[:2], 18), self.factor).reshape(h, w, 3, 6)
-        parts_r = [((_pool(rgb, self.factor) - self.rgb.double()) * covered[..., None]).reshape(-1)]
-        parts_j = [(jac_c * covered[..., None, None]).reshape(-1, 6)]
-        depth_ok = None
+                r_plus = self.residuals(se3_exp(e) @ delta, mask)[0][:n_col]
+                r_minus = self.residuals(se3_exp(-e) @ delta, mask)[0][:n_col]
+                jac_c[:, i] = (r_plus - r_minus) / (2 * steps[i])
+        parts_j = [jac_c]
         if self.use_depth:
-            # the residual at delta and at the twelve central-difference poses, in one batched look-up
-            e = torch.diag(steps)
-            poses = torch.cat([delta.double()[None], se3_exp(torch.cat([e, -e])) @ delta.double()])
-            d_all, ok_all = self._depth_residuals(poses)
-            d_res, depth_ok = d_all[0], ok_all[0]
-            jac_d = ((d_all[1:7] - d_all[7:]) / (2 * steps[:, None])).T
-            parts_r.append(d_res * depth_ok)
-            parts_j.append(jac_d * depth_ok[:, None])
-        return torch.cat(parts_r), (covered, depth_ok), torch.cat(parts_j)
+            jac_d = ((probe.depth[1:7] - probe.depth[7:]) / (2 * probe.steps[:, None])).T
+            parts_j.append(jac_d * mask[1][:, None])
+        return r, mask, torch.cat(parts_j)
 
     def _depth_residuals(self, delta: Tensor) -> tuple[Tensor, Tensor]:
         """Per splat: camera-k z of its centre minus the sensor depth where it projects (bilinear).
@@ -244,17 +280,20 @@ class AlignmentLevel:
             return res[0], ok[0]
         return res, ok
 
-    def normal_equations(self, delta: Tensor, steps: Tensor) -> Linearization:
+    def normal_equations(self, delta: Tensor, steps: Tensor, probe: Probe | None = None) -> Linearization:
         """The robust Gauss-Newton system at ``delta``: cost, ``J^T W r`` and ``J^T W J`` (unnormalised sums, as the
-        cost is a mean: the step is the same), with the masks for :meth:`trial_cost`."""
-        r, mask, jac = self.linearize(delta, steps)
+        cost is a mean: the step is the same), with the masks for :meth:`trial`."""
+        r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
         return Linearization(cost, jw.T @ r, jac.T @ jw, mask)
 
-    def trial_cost(self, delta: Tensor, lin: Linearization) -> float:
-        """The cost at a trial pose under ``lin``'s masks and compositing order."""
-        return self.cost(self.residuals(delta, lin.aux)[0], lin.aux)[0]
+    def trial(self, delta: Tensor, mask, steps: Tensor | None = None) -> tuple[float, Probe]:
+        """The cost at a trial pose under a linearisation's masks and compositing order, and the trial's probe
+        (taken with ``steps``: what the linearisation there needs, should the step be accepted and the solve go
+        on)."""
+        probe = self.probe(delta, steps, mask[2])
+        return self.cost(self.residuals_at(probe, mask), mask)[0], probe
 
     def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
         """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
@@ -419,13 +458,20 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
-    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+    kept = None  # the render at the current pose, handed from level to level
+    levels = list(zip(cfg.pyramid, cfg.gn_iters))
+    for i, (factor, cap) in enumerate(levels):
         level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats)
-        res = levenberg_marquardt(delta, lambda d, lvl=level: lvl.normal_equations(d, steps), level.trial_cost,
+        res = levenberg_marquardt(delta, lambda d, probe, lvl=level: lvl.normal_equations(d, steps, probe),
+                                  lambda d, lin, full, lvl=level: lvl.trial(d, lin.aux, steps if full else None),
                                   lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
-                                  cap, cfg.lm_lambda)
-        delta = res.x
+                                  cap, cfg.lm_lambda, kept=kept, full_last=i < len(levels) - 1)
+        delta, kept = res.x, res.kept
         total_iters += res.iters
         converged &= res.converged
-    loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
+    if kept is not None and kept.delta is delta:  # the final trial's render: the reported loss needs no other
+        covered = kept.alpha > cfg.min_alpha
+        loss = float(photometric_loss(kept.rgb, rgb.double(), 0.0, covered))
+    else:
+        loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
     return TrackResult(delta, loss, total_iters, converged, turned, from_candidate)
