@@ -71,6 +71,35 @@ def test_consistency_loss_hand_computed():
     assert float(val) == pytest.approx(4 * (1 - np.cos(a)) / 9, rel=1e-9)
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.02, 0.5])
+def test_consistency_derivatives_in_closed_form(noise):
+    """The window's L_cons gradient is autograd's; its Gauss-Newton Hessian is autograd's exact Hessian where the
+    measurements are met (the dropped second-order terms vanish there) and positive semi-definite everywhere."""
+    from rrto_slam.optimization.window import _Consistency
+
+    gen = torch.Generator().manual_seed(3)
+    rnd = lambda scale: scale * torch.randn(6, generator=gen, dtype=torch.float64)  # noqa: E731
+    poses = [torch.eye(4, dtype=torch.float64)]
+    for _ in range(4):
+        poses.append(se3_exp(rnd(0.05)) @ poses[-1])
+    meas = torch.stack([poses[i + 1] @ torch.linalg.inv(poses[i]) @ se3_exp(rnd(noise)) for i in range(4)])
+    w = torch.tensor([0.9, 0.2, 0.7, 1.0], dtype=torch.float64)
+    base = torch.stack(poses)
+
+    def f(x):
+        cur = torch.cat([base[:1], se3_exp(x.reshape(4, 6)) @ base[1:]])
+        return 0.3 * consistency_loss(cur, meas, w)
+
+    x0 = torch.zeros(24, dtype=torch.float64)
+    grad, hess = _Consistency(meas, w, 0.3, 1e-3).derivatives(poses)
+    ref_grad = torch.autograd.functional.jacobian(f, x0)
+    assert (grad - ref_grad).abs().max() <= 1e-12 * max(1.0, float(ref_grad.abs().max()))
+    assert torch.allclose(hess, hess.T, atol=1e-12) and float(torch.linalg.eigvalsh(hess).min()) > -1e-10
+    if noise == 0.0:
+        ref_hess = torch.autograd.functional.hessian(f, x0)
+        assert (hess - ref_hess).abs().max() <= 1e-10 * float(ref_hess.abs().max())
+
+
 def test_photometric_only_ignores_the_measurements(window):
     """wj-photo: without weights the consistency term is absent, so wildly wrong measurements change nothing."""
     cam, model, images, depths, gt, noisy, measured, cfg = window

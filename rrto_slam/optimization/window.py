@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig, WindowConfig
-from rrto_slam.geometry import invert, se3_exp
+from rrto_slam.geometry import hat, invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, render
 from rrto_slam.tracking import (
@@ -145,8 +145,8 @@ def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: W
 
 
 class _Consistency:
-    """``lambda_cons * L_cons`` as a function of the stacked left updates of the free poses, with its exact
-    gradient and (PSD-projected) Hessian."""
+    """``lambda_cons * L_cons`` as a function of the stacked left updates of the free poses: its value, exact
+    gradient and Gauss-Newton Hessian."""
 
     def __init__(self, meas: Tensor, w: Tensor, lam: float, eps: float):
         self.meas, self.w, self.lam, self.eps = meas, w, lam, eps
@@ -157,21 +157,49 @@ class _Consistency:
         return self.lam * float(consistency_loss(torch.stack(poses), self.meas, self.w, self.eps))
 
     def derivatives(self, poses: list[Tensor]) -> tuple[Tensor, Tensor]:
+        """Gradient and Gauss-Newton Hessian at the update 0, in closed form.
+
+        Under ``P_i <- exp(xi_i) P_i`` the relative pose ``A_i = P_i P_{i-1}^-1`` moves by ``G(xi_i) A_i - A_i
+        G(xi_{i-1})`` (``G`` the se(3) generator; the anchor's xi is 0). ``L_R`` is a mean of squares of
+        ``M = R R_hat^T - I`` and ``L_t`` a SmoothL1 (beta 1) of ``d = (t - t_hat) / s``: the gradient is exact, the
+        Hessian keeps the first-order terms (``J^T J``, zero where SmoothL1 is linear), positive semi-definite as
+        the photometric blocks' are."""
         n = len(poses) - 1
+        dim = 6 * n
         if self.lam == 0:
-            return torch.zeros(6 * n, dtype=torch.float64), torch.zeros(6 * n, 6 * n, dtype=torch.float64)
-        base = torch.stack(poses)
-
-        def f(x):
-            cur = torch.cat([base[:1], se3_exp(x.reshape(n, 6)) @ base[1:]])
-            return self.lam * consistency_loss(cur, self.meas, self.w, self.eps)
-
-        x0 = torch.zeros(6 * n, dtype=torch.float64)
-        # vectorized: one batched backward instead of one per coordinate (5x faster here, the same numbers)
-        grad = torch.autograd.functional.jacobian(f, x0, vectorize=True)
-        hess = torch.autograd.functional.hessian(f, x0, vectorize=True)
-        evals, evecs = torch.linalg.eigh(0.5 * (hess + hess.T))
-        return grad, (evecs * evals.clamp_min(0.0)) @ evecs.T
+            return torch.zeros(dim, dtype=torch.float64), torch.zeros(dim, dim, dtype=torch.float64)
+        p = torch.stack(poses)
+        rel = p[1:] @ invert(p[:-1])
+        rot, t = rel[:, :3, :3], rel[:, :3, 3]
+        r_hat, t_hat = self.meas[:, :3, :3], self.meas[:, :3, 3]
+        eye = torch.eye(3, dtype=torch.float64)
+        gen = hat(eye)  # (3, 3, 3): [e_k]x
+        # d R and d t per transition (n, 12, ...): the first six columns move pose i, the last six pose i-1
+        d_rot = torch.zeros(n, 12, 3, 3, dtype=torch.float64)
+        d_rot[:, :3] = gen[None] @ rot[:, None]
+        d_rot[:, 6:9] = -rot[:, None] @ gen[None]
+        d_t = torch.zeros(n, 12, 3, dtype=torch.float64)
+        d_t[:, :3] = torch.linalg.cross(eye[None], t[:, None], dim=-1)  # row k: e_k x t
+        d_t[:, 3:6] = eye
+        d_t[:, 9:] = -rot.transpose(1, 2)  # row j: -R e_j
+        m = (rot @ r_hat.transpose(1, 2) - eye).reshape(n, 9)
+        j_m = (d_rot @ r_hat.transpose(1, 2)[:, None]).reshape(n, 12, 9)
+        s = torch.linalg.norm(t_hat, dim=-1).clamp_min(self.eps)
+        d = (t - t_hat) / s[:, None]
+        j_d = d_t / s[:, None, None]
+        inside = d.abs() < 1.0  # SmoothL1: quadratic inside beta = 1, linear outside
+        slope = torch.where(inside, d, d.sign())
+        scale = self.lam * self.w / self.w.sum().clamp_min(self.eps)  # (n,)
+        g_loc = scale[:, None] * ((2 / 9) * (j_m @ m[..., None])[..., 0] + (1 / 3) * (j_d @ slope[..., None])[..., 0])
+        h_loc = scale[:, None, None] * ((2 / 9) * j_m @ j_m.transpose(1, 2)
+                                        + (1 / 3) * (j_d * inside[:, None]) @ j_d.transpose(1, 2))
+        grad = torch.zeros(dim + 6, dtype=torch.float64)  # a leading block for the anchor, dropped below
+        hess = torch.zeros(dim + 6, dim + 6, dtype=torch.float64)
+        for i in range(n):  # transition i + 1: pose i + 1 is block i + 1, pose i block i (0: the anchor)
+            idx = torch.cat([torch.arange(6 * (i + 1), 6 * (i + 2)), torch.arange(6 * i, 6 * (i + 1))])
+            grad[idx] += g_loc[i]
+            hess[idx[:, None], idx[None, :]] += h_loc[i]
+        return grad[6:], hess[6:, 6:]
 
 
 def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend,
