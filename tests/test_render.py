@@ -190,9 +190,11 @@ def test_pose_jacobian_pass_matches_autograd_gradient():
     pose = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.05, 0.02, 0.1]))
     target = torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(4))
     order = cloud.means @ pose[2, :3] + pose[2, 3]
-    rgb, alpha, jac = render_pose_jacobian(cloud, CAM, pose, sort_depths=order)
+    at, jac = render_pose_jacobian(cloud, CAM, pose, sort_depths=order)
+    rgb = at.rgb
     ref = render(cloud, CAM, pose, backend="cpu", sort_depths=order)
-    assert (rgb.float() - ref.rgb).abs().max() < 1e-6 and (alpha.float() - ref.alpha).abs().max() < 1e-6
+    for a, b in ((at.rgb, ref.rgb), (at.depth, ref.depth), (at.alpha, ref.alpha)):
+        assert (a.float() - b).abs().max() < 1e-6
     xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
     out = render(cloud, CAM, (se3_exp(xi) @ pose.double()).float(), backend="cpu", sort_depths=order)
     (0.5 * ((out.rgb - target) ** 2).sum()).backward()

@@ -29,7 +29,7 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import hat, invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
-from rrto_slam.render import GaussianCloud, render
+from rrto_slam.render import GaussianCloud, RenderOutput, render
 from rrto_slam.tracking import (
     AlignmentLevel,
     Linearization,
@@ -104,15 +104,20 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
 def _paper_photo(cloud, camera, images, depths, poses: Tensor, tracking: TrackingConfig, backend) -> Tensor:
     """The photometric part of ``L_window`` as the paper writes it (L1 / SSIM, + the depth L1 when enabled), the
     mean over |W| frames; the anchor's term is constant and counted as zero."""
+    renders = [render(cloud, camera, poses[i].to(images[i].dtype), backend=backend) for i in range(1, len(poses))]
+    return _paper_photo_of(renders, images, depths, tracking)
+
+
+def _paper_photo_of(renders: list[RenderOutput], images, depths, tracking: TrackingConfig) -> Tensor:
+    """:func:`_paper_photo` from the renders (rgb, depth, alpha) of the free poses, already made."""
     photo = 0.0
-    for i in range(1, len(poses)):
-        out = render(cloud, camera, poses[i].to(images[i].dtype), backend=backend)
-        term = photometric_loss(out.rgb, images[i], tracking.lambda_ssim)
-        if tracking.lambda_depth > 0 and depths[i] is not None:
-            valid = (depths[i] > 0) & (out.alpha > tracking.min_alpha)
-            term = term + tracking.lambda_depth * depth_l1(out.expected_depth(), depths[i], valid)
+    for out, image, depth in zip(renders, images[1:], depths[1:]):
+        term = photometric_loss(out.rgb.to(image.dtype), image, tracking.lambda_ssim)
+        if tracking.lambda_depth > 0 and depth is not None:
+            valid = (depth > 0) & (out.alpha > tracking.min_alpha)
+            term = term + tracking.lambda_depth * depth_l1(out.expected_depth().to(depth.dtype), depth, valid)
         photo = photo + term
-    return photo / len(poses)
+    return photo / len(images)
 
 
 def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps):
@@ -207,9 +212,6 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     n = len(poses) - 1
     steps = fd_steps(tracking, median_depth)
     paper = None
-    if lam_cons > 0:
-        with torch.no_grad():
-            paper = float(_paper_photo(cloud, camera, images, depths, torch.stack(poses), tracking, backend))
     iters = 0
     before = None
     total = 0.0
@@ -217,7 +219,10 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
-        first = _linearize(levels, poses, steps, n)
+        probes = [lvl.probe(poses[i + 1], steps) for i, lvl in enumerate(levels)]
+        if paper is None and lam_cons > 0:  # at the poses the window came with, from the first level's renders
+            paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking))
+        first = _linearize(levels, poses, steps, n, probes)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
         # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
@@ -247,6 +252,10 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         poses, total = res.x, res.cost
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)
+
+
+def _as_render(probe) -> RenderOutput:
+    return RenderOutput(probe.rgb, probe.rendered_depth, probe.alpha)
 
 
 def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None) -> dict:

@@ -146,9 +146,9 @@ def _needs_pytorch_projection(cloud: GaussianCloud, world_to_camera: Tensor) -> 
 def render_pose_jacobian(
     cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, *, sort_depths: Tensor | None = None,
     near: float = 0.01, tile_size: int | None = None,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Colour (H, W, 3), alpha (H, W) and the colour's Jacobian (H, W, 3, 6) w.r.t. a left perturbation
-    ``exp(xi) @ world_to_camera``, xi = [omega, v], in one forward-mode pass of the ``cpu`` compositor.
+) -> tuple[RenderOutput, Tensor]:
+    """The render (colour, depth and alpha, float64, no splats) and the colour's Jacobian (H, W, 3, 6) w.r.t. a left
+    perturbation ``exp(xi) @ world_to_camera``, xi = [omega, v], in one forward-mode pass of the ``cpu`` compositor.
 
     The Jacobian carries the motion of the splat centres on the image, which is what moves texture; the change
     of each splat's 2D shape with the pose (a second-order effect for small splats) is left out. Float64, no
@@ -166,8 +166,10 @@ def render_pose_jacobian(
         order = splats.depths if sort_depths is None else sort_depths[splats.index]
         bins = bin_splats(splats.means2d.cpu().numpy(), splats.radii.cpu().numpy(), order.cpu().numpy(),
                           camera.width, camera.height, tile_size or DEFAULT_TILE_SIZE["cpu"])
-        return composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
-                                      splats.depths, tangents.reshape(-1, 2, 6), bins, camera.width, camera.height)
+        rgb, depth, alpha, jac = composite_cpu_pose_jvp(splats.means2d, splats.conics, splats.opacities, splats.colors,
+                                                        splats.depths, tangents.reshape(-1, 2, 6), bins, camera.width,
+                                                        camera.height)
+        return RenderOutput(rgb, depth, alpha), jac
 
 
 def _pose_tangents_reference(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor,

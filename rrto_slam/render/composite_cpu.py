@@ -341,8 +341,8 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
                            depths: Tensor, tangents: Tensor, bins: TileBins, width: int, height: int):
     """Forward compositing plus the Jacobian of the colour w.r.t. 6 pose directions.
 
-    ``tangents`` (M, 2, 6): d mean2d / d xi for each splat. Returns rgb (H, W, 3), alpha (H, W) and
-    jac (H, W, 3, 6), all float64 tensors (no autograd).
+    ``tangents`` (M, 2, 6): d mean2d / d xi for each splat. Returns rgb (H, W, 3), depth (H, W, accumulated),
+    alpha (H, W) and jac (H, W, 3, 6), all float64 tensors (no autograd).
     """
     rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
     tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()  # (M, [dx_0..5, dy_0..5])
@@ -354,4 +354,4 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
     jac = np.empty((height, width, 3, 6))
     _forward_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans, last, jac)
     restore_torch_threads()
-    return torch.from_numpy(rgb), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)
+    return torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)

@@ -150,6 +150,7 @@ class Probe:
     order: Tensor
     rgb: Tensor  # (H, W, 3) float64
     alpha: Tensor  # (H, W)
+    rendered_depth: Tensor  # (H, W), accumulated (:class:`~rrto_slam.render.RenderOutput`)
     steps: Tensor | None = None
     jac: Tensor | None = None  # (H, W, 3, 6)
     depth: Tensor | None = None  # (1 or 13, N) residuals
@@ -193,13 +194,12 @@ class AlignmentLevel:
         jac = None
         with torch.no_grad():
             if steps is not None and self.forward_mode:
-                rgb, alpha, jac = render_pose_jacobian(self.model, self.camera, delta.to(self.model.means.dtype),
-                                                       sort_depths=order)
+                out, jac = render_pose_jacobian(self.model, self.camera, delta.to(self.model.means.dtype),
+                                                sort_depths=order)
             else:
                 out = render(self.model, self.camera, delta.to(self.model.means.dtype), backend=self.backend,
                              sort_depths=order)
-                rgb, alpha = out.rgb, out.alpha
-        probe = Probe(delta, order, rgb.double(), alpha, steps, jac)
+        probe = Probe(delta, order, out.rgb.double(), out.alpha, out.depth, steps, jac)
         if self.use_depth:
             poses = delta.double()[None]
             if steps is not None:  # the residual at delta and at the twelve central-difference poses, one look-up
