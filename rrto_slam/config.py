@@ -158,7 +158,9 @@ class WindowConfig:
 class GraphConfig:
     """DESIGN section 1 step 6: the GTSAM fixed-lag smoother (lag = the window)."""
 
-    rounds: int = 2  # photometric refinement / factor solve alternations per frame
+    # photometric refinement / factor solve alternations per frame, at most: the next round is skipped once the factor
+    # solve moves no window pose by ``tracking.tol_px`` pixels (0: every round runs)
+    rounds: int = 2
     insert_threshold: float = 0.5  # c_k at or above this enters as a between factor, else a weak factor
     # [rotation (rad) x3, translation (scene units) x3]; a tracked transition's sigmas are these / sqrt(c_k)
     base_sigmas: list[float] = field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])

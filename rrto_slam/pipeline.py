@@ -41,7 +41,7 @@ from rrto_slam.depth.monocular import make_depth_source
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import evaluate_frames
 from rrto_slam.file_interface import format_timestamp, write_gaussian_ply, write_text_atomic, write_tum_trajectory
-from rrto_slam.geometry import invert, rotation_angle
+from rrto_slam.geometry import invert, rotation_angle, se3_log
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.optimization.bundle import bundle_adjust
@@ -59,6 +59,7 @@ from rrto_slam.tracking import (
     photometric_fit,
     track_pose,
 )
+from rrto_slam.tracking.lm import step_pixels
 from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
@@ -542,31 +543,39 @@ class Tracker:
         window = self.records[s:]
         weights = self._window_weights(window)
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1
-        iters = 0
+        iters = done = 0
         cloud = self.gmap.geometry_before(s) if self.cfg.window.older_geometry else self.gmap.cloud
-        for _ in range(rounds):
+        focal, tol_px = max(self.cam.fx, self.cam.fy), self.cfg.tracking.tol_px
+        while done < rounds:
             with self._timed("window"):
                 res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],
                                     [r.pose for r in window], [r.delta for r in window[1:]], weights,
                                     self.cfg.window, self.cfg.tracking, self.backend, self.local.median_depth,
                                     self.cfg.reliability.eps)
             iters += res.iters
+            done += 1
             for r, p in zip(window[1:], res.poses[1:]):
                 r.pose = p
             if self.smoother is not None:
+                moved = 0.0  # the factor solve's largest image motion of a window pose, pixels
                 with self._timed("graph"):
                     self.smoother.set_window(s, {s + j: p.numpy() for j, p in enumerate(res.poses)},
                                              self.cfg.graph.refine_sigmas)
                     for i, p in self.smoother.solve().items():
                         if s <= i <= k:
-                            self.records[i].pose = torch.from_numpy(p)
+                            solved = torch.from_numpy(p)
+                            step = se3_log(solved @ invert(self.records[i].pose))
+                            moved = max(moved, step_pixels(step, focal, self.local.median_depth))
+                            self.records[i].pose = solved
+                if moved < tol_px:  # the alternation has settled: a photometric round would stop at its first step
+                    break
         if self.cfg.mapping.follow_refined:
             for i, r in enumerate(window[1:], start=s + 1):
                 moved = r.pose.float()
                 self.gmap.move_frame(i, r.map_pose, moved)
                 r.map_pose = moved
         self.counts["window_refinements"] += 1
-        rec.update(window_rounds=rounds, window_iters=iters, window_loss=res.loss_after)
+        rec.update(window_rounds=done, window_iters=iters, window_loss=res.loss_after)
 
     # -- after the last frame -------------------------------------------------------------------------------------
     def bundle_adjust(self, source: FrameSource) -> dict | None:

@@ -108,3 +108,16 @@ def test_gaze_search_tracks_the_jolts_of_a_jerky_sequence(gated_runs):
     turned = [j for j, r in enumerate(searched.rows) if r.get("turned_start_deg", 0) > 0]
     assert set(turned) & set(jolts) and searched.summary["transitions"]["turned_starts"] == len(turned)
     assert plain.summary["transitions"]["turned_starts"] == 0
+
+
+def test_window_rounds_stop_once_the_factor_solve_settles(synth_smooth, tmp_path):
+    """``graph.rounds`` is a cap: a second photometric round runs only where the factor solve moved a window pose by
+    ``tracking.tol_px`` pixels or more; with ``tol_px: 0`` every round runs."""
+    src = open_source(synth_smooth, max_frames=6)
+    rounds = {}
+    for tol in (0.0, 0.05):
+        track_sequence(src, load_config("fast", [f"tracking.tol_px={tol}"], variant="rrto-graph"), tmp_path / str(tol),
+                       progress=False)
+        rounds[tol] = [int(r["window_rounds"]) for r in read_frames_csv(tmp_path / str(tol) / "frames.csv")[1:]]
+    assert rounds[0.0] == [2] * 5
+    assert set(rounds[0.05]) <= {1, 2} and 1 in rounds[0.05]
