@@ -480,7 +480,9 @@ class Tracker:
         angle = float(np.degrees(rotation_angle(step[:3, :3].numpy())))
         if float(step[:3, 3].norm()) > tc.max_jump_trans * median_depth or angle > tc.max_jump_rot_deg:
             return False
-        start = photometric_fit(model, self.cam, rgb, init, self.backend, tc.min_alpha)
+        start = res.init_loss
+        if start is None:
+            start = photometric_fit(model, self.cam, rgb, init, self.backend, tc.min_alpha)
         return not (np.isfinite(start) and res.loss > tc.max_loss_rise * start + 1e-6)
 
     def _warm_start(self) -> tuple[Tensor, str]:

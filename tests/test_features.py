@@ -86,7 +86,7 @@ def test_the_solver_starts_from_the_candidate_only_where_it_fits_better(big_turn
     with torch.no_grad():
         at_truth = render(lm.cloud, cam, torch.from_numpy(truth).float()).rgb
     wrong = se3_exp(torch.tensor([0.0, -0.3, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64))
-    start, _, from_candidate = search_start(lm.cloud, cam, at_truth, torch.from_numpy(truth), cfg.tracking, "auto",
+    start, _, from_candidate, _ = search_start(lm.cloud, cam, at_truth, torch.from_numpy(truth), cfg.tracking, "auto",
                                             [wrong])
     assert not from_candidate and torch.allclose(invert(start) @ torch.from_numpy(truth), eye, atol=0.2)
 

@@ -165,7 +165,7 @@ def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):
 def test_warped_turn_fits_match_rendered_ones(synth_smooth):
     """The gaze search's pre-selection: the fit of a turned start from one warped render is the fit of its own render
     to within a few percent, so the ranking the re-scoring starts from is the right one."""
-    from rrto_slam.tracking.pose import SEARCH_RESCORE, _colour_fit, _pool, turned_fits, turned_starts
+    from rrto_slam.tracking.pose import SEARCH_RESCORE, WARP_TOLERANCE, _colour_fit, _pool, turned_fits, turned_starts
 
     src = open_source(synth_smooth)
     f0, f1 = src[0], src[1]
@@ -180,7 +180,7 @@ def test_warped_turn_fits_match_rendered_ones(synth_smooth):
     warped = turned_fits(at_init, cam, target, torch.stack([c[:3, :3] for c in cands]), 4, 0.5)
     # at 80x60 an 8-degree turn brings a tenth of the view in from outside the render: fits agree to ~10 % there,
     # and the best turned start is among the warped pre-selection that gets rendered
-    assert ((warped - exact).abs() / exact).max() < 0.15
+    assert ((warped - exact).abs() / exact).max() < WARP_TOLERANCE
     assert int(torch.argmin(exact)) in torch.argsort(warped)[:SEARCH_RESCORE].tolist()
 
 

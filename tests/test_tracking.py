@@ -199,5 +199,5 @@ def test_start_search_keeps_a_good_start(synth_smooth):
     cam, f0, f1, gt = _pair(synth_smooth)
     cfg = load_config("default", ["tracking.start_search_deg=[4,8]"])
     lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
-    start, turned, _ = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
+    start, turned, _, _ = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
     assert torch.equal(start, gt.double()) and turned == 0.0

@@ -46,6 +46,7 @@ class TrackResult:
         turned_deg: the turn of the start the gaze search took (0: the given start was kept).
         from_candidate: whether the solve started from one of the extra candidate starts (the feature estimate)
             rather than the given one.
+        init_loss: :func:`photometric_fit` at the given start, where the solve rendered it anyway (else None).
     """
 
     delta: Tensor
@@ -54,6 +55,7 @@ class TrackResult:
     converged: bool
     turned_deg: float = 0.0
     from_candidate: bool = False
+    init_loss: float | None = None
 
 
 def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
@@ -377,49 +379,60 @@ def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
 
 
 def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend,
-                 candidates=()) -> tuple[Tensor, float, bool]:
+                 candidates=()) -> tuple[Tensor, float, bool, float | None]:
     """The start for the pyramid. First the base: ``init``, or the candidate start (e.g. the feature estimate)
     whose colour fit at the coarsest level is better than every other; then the base, or its turned start
     (:func:`turned_starts`) whose fit beats it by ``cfg.start_search_margin`` and every other turned start.
-    Returns the start, its turn from the base in degrees, and whether the base is a candidate.
+    Returns the start, its turn from the base in degrees, whether the base is a candidate, and the full-resolution
+    fit at ``init`` (:func:`photometric_fit`; ``None`` where nothing was rendered).
 
     The turned starts are first scored from the one render at the base (:func:`turned_fits`: a turn about the
     camera centre moves the image by a homography); the ``SEARCH_RESCORE`` best of them are then scored from
     renders of their own, which decide: the decision 24 renders would take whenever that start ranks in the
-    warped top three (a warped fit misses only what turns into view from outside the render), at the cost of four."""
+    warped top three (a warped fit misses only what turns into view from outside the render). A turned start whose
+    warped fit is more than ``WARP_TOLERANCE`` above the bar cannot pass it and is not rendered: on smooth motion
+    none is, and the search costs no render beyond the base's."""
     init = init.double()
     if not cfg.start_search_deg and not len(candidates):
-        return init, 0.0, False
+        return init, 0.0, False, None
     factor = max(cfg.pyramid)
     target = _pool(rgb, factor)
 
     def fit(loss_covered: tuple[float, int]) -> float:  # a start that covers no pixel fits nothing
         return loss_covered[0] if loss_covered[1] else float("inf")
 
-    best, at_best, best_fit, from_candidate = init, None, float("inf"), False
+    best, at_best, best_fit, from_candidate, init_loss = init, None, float("inf"), False, None
     for i, start in enumerate([init, *(c.double() for c in candidates)]):
         with torch.no_grad():
             out = render(model, camera, start.to(target.dtype), backend=backend)
         f = fit(_render_fit(out, target, cfg.min_alpha, factor))
+        if i == 0:
+            init_loss = _render_fit(out, rgb, cfg.min_alpha, 1)[0]
         if i == 0 or f < best_fit:
             best, at_best, best_fit, from_candidate = start, out, f, i > 0
     if not cfg.start_search_deg:
-        return best, 0.0, from_candidate
+        return best, 0.0, from_candidate, init_loss
     base = best
     cands = turned_starts(base, cfg.start_search_deg, cfg.start_search_roll_deg)
     turns = torch.stack([c[:3, :3] @ base[:3, :3].T for c in cands])
     warped = turned_fits(at_best, camera, target, turns, factor, cfg.min_alpha)
     bar = (1 - cfg.start_search_margin) * best_fit
     for i in torch.argsort(warped, stable=True)[:SEARCH_RESCORE].tolist():
+        if not warped[i] < (1 + WARP_TOLERANCE) * bar:
+            break  # sorted: no later one can pass either
         f = fit(_colour_fit(model, camera, target, cands[i], backend, cfg.min_alpha, factor))
         if f < bar and f < best_fit:
             best, best_fit = cands[i], f
     if best is base:
-        return base, 0.0, from_candidate
-    return best, float(np.degrees(rotation_angle((best[:3, :3] @ base[:3, :3].T).numpy()))), from_candidate
+        return base, 0.0, from_candidate, init_loss
+    turned = float(np.degrees(rotation_angle((best[:3, :3] @ base[:3, :3].T).numpy())))
+    return best, turned, from_candidate, init_loss
 
 
 SEARCH_RESCORE = 3  # turned starts re-scored from their own renders after the warped pre-selection
+# relative error of a warped fit against the turned start's own render, at most (an 8-degree turn at 80x60, where a
+# tenth of the view comes in from outside the render; tests/test_kernels.py, test_warped_turn_fits_match_rendered_ones)
+WARP_TOLERANCE = 0.15
 
 
 def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: int, min_alpha: float) -> Tensor:
@@ -454,7 +467,7 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
 
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
               depth_splats=None, candidates=()) -> TrackResult:
-    delta, turned, from_candidate = search_start(model, camera, rgb, init, cfg, backend, candidates)
+    delta, turned, from_candidate, init_loss = search_start(model, camera, rgb, init, cfg, backend, candidates)
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
@@ -474,4 +487,4 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
         loss = float(photometric_loss(kept.rgb, rgb.double(), 0.0, covered))
     else:
         loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
-    return TrackResult(delta, loss, total_iters, converged, turned, from_candidate)
+    return TrackResult(delta, loss, total_iters, converged, turned, from_candidate, init_loss)
