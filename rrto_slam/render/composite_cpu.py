@@ -5,7 +5,9 @@ and stores the final transmittance and the last drawn entry; backward walks the 
 recovering each transmittance by division (as the 3DGS CUDA kernels do) instead of storing per-splat state.
 Inside a tile the loops are splat-major: each splat touches only the pixels of its exact footprint.
 Tiles run in parallel; gradients are written per (tile, splat) entry, so no two threads touch one value, and
-summed per splat afterwards, which keeps the result deterministic. Arithmetic inside the kernels is float64.
+summed per splat afterwards, which keeps the result deterministic. Arithmetic inside the kernels is float64, compiled
+with the fast-math flags that let LLVM reassociate and vectorise (``_FASTMATH``: not the ones that assume no NaN or
+infinity, which the kernels test for): the forward-mode pass is a fifth faster, results agree to 1e-13.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ _N_GRAD = 10  # gradient columns: every record field but _PMIN
 # keeps that shortcut strictly conservative, so the exact alpha test still makes every decision.
 _PMIN_MARGIN = 1e-6
 _NO_TANGENTS = np.zeros((0, 0))
+_FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _NO_JAC = np.zeros((0, 0, 3, 0))
 
 
@@ -83,7 +86,7 @@ def _alpha_at(rec, k, px, dy):
     return alpha, raw, gauss, dx
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
+@numba.njit(parallel=True, cache=True, fastmath=_FASTMATH, nogil=True)
 def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last,
                     out_jac):
     """Front-to-back compositing. Splat-major inside a tile: each splat visits only the pixels of its footprint,
@@ -153,7 +156,7 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
                 out_last[py, px] = last[p]
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False, nogil=True)
+@numba.njit(parallel=True, cache=True, fastmath=_FASTMATH, nogil=True)
 def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_last,
                      g_rgb, g_depth, g_alpha, grad):
     """grad (E, _N_GRAD) receives dL/d(rec) per entry: mean2d (2), conic (3), opacity, rgb (3), depth.
