@@ -204,3 +204,16 @@ def test_pose_jacobian_pass_matches_autograd_gradient():
     lateral = [0, 1, 2, 3, 4]
     assert torch.allclose(g[lateral], xi.grad[lateral], rtol=0.05, atol=0.05 * xi.grad.abs().max()), (g, xi.grad)
     assert torch.sign(g[5]) == torch.sign(xi.grad[5])
+
+
+def test_depth_order_is_a_stable_argsort():
+    """The binning's radix sort orders float32 depths as numpy's stable sort does: negatives, ties (by index),
+    signed zeros and infinities included."""
+    from rrto_slam.render.composite import depth_order
+
+    rng = np.random.default_rng(5)
+    cases = [rng.random(20000), rng.standard_normal(3000) * 5, np.round(rng.random(4000) * 20),
+             np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, 2.0, 2.0, 1.0, -0.0])]
+    for depths in cases:
+        x = depths.astype(np.float32)
+        assert np.array_equal(depth_order(x), np.argsort(x, kind="stable"))

@@ -20,14 +20,16 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 import rrto_slam  # noqa: E402,F401,I001  (first: sets the OpenMP wait policy before torch loads libgomp)
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bench_render import load_frame  # noqa: E402
-from rrto_slam.optimization.window import consistency_loss  # noqa: E402
+from rrto_slam.optimization.window import _Consistency, consistency_loss  # noqa: E402
 from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402
 from rrto_slam.render import bin_splats, project, render, set_compiled_kernels  # noqa: E402
+from rrto_slam.render.composite import depth_order  # noqa: E402
 from rrto_slam.render.composite_cpu import _pack  # noqa: E402
 from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
 from rrto_slam.render.projection_cpu import project_cpu  # noqa: E402
@@ -66,6 +68,8 @@ def main(argv=None):
         emit("project", "compiled", timed(lambda: project_cpu(cloud, cam, pose), args.runs))
         s = project_cpu(cloud, cam, pose)
         m2, radii, z = s.means2d.numpy(), s.radii.numpy(), s.depths.numpy()
+        emit("depth order", "reference", timed(lambda: np.argsort(z, kind="stable"), args.runs))
+        emit("depth order", "compiled", timed(lambda: depth_order(z.astype(np.float32)), args.runs))
         emit("bin", "compiled", timed(lambda: bin_splats(m2, radii, z, cam.width, cam.height, 16), args.runs))
         bins = bin_splats(m2, radii, z, cam.width, cam.height, 16)
         emit("pack", "compiled", timed(lambda: _pack(s.means2d, s.conics, s.opacities, s.colors, s.depths, bins.ids),
@@ -101,10 +105,11 @@ def main(argv=None):
         return consistency_loss(cur, meas, w)
 
     x0 = torch.zeros(6 * n, dtype=torch.float64)
-    for vec in (False, True):
-        emit("window consistency gradient + Hessian", "vectorized" if vec else "per coordinate",
-             timed(lambda v=vec: (torch.autograd.functional.jacobian(f, x0, vectorize=v),
-                                  torch.autograd.functional.hessian(f, x0, vectorize=v)), args.runs))
+    emit("window consistency gradient + Hessian", "autograd",
+         timed(lambda: (torch.autograd.functional.jacobian(f, x0, vectorize=True),
+                        torch.autograd.functional.hessian(f, x0, vectorize=True)), args.runs))
+    emit("window consistency gradient + Hessian", "closed form",
+         timed(lambda: _Consistency(meas, w, 1.0, 1e-3).derivatives(list(poses)), args.runs))
     return 0
 
 

@@ -48,15 +48,46 @@ def bin_splats(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width
                tile_size: int = 16) -> TileBins:
     """Assign each splat to every tile its 3-sigma square touches, each tile's list sorted by depth.
 
-    Args: ``means2d`` (M, 2), ``radii`` (M,), ``depths`` (M,) as numpy; the image size in pixels.
+    Args: ``means2d`` (M, 2), ``radii`` (M,), ``depths`` (M,) as numpy; the image size in pixels. Depths are
+    ordered at float32 precision (a tenth of a millimetre at a metre), ties by splat index.
     """
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
-    order = np.argsort(depths, kind="stable")
+    order = depth_order(np.ascontiguousarray(depths, dtype=np.float32))
     ranges, ids = _bin_kernel(np.ascontiguousarray(means2d, dtype=np.float64),
-                              np.ascontiguousarray(radii, dtype=np.float64), order.astype(np.int64),
-                              tile_size, tiles_x, tiles_y)
+                              np.ascontiguousarray(radii, dtype=np.float64), order, tile_size, tiles_x, tiles_y)
     return TileBins(tile_size, tiles_x, tiles_y, ranges, ids)
+
+
+@numba.njit(cache=True, nogil=True)
+def depth_order(depths: np.ndarray) -> np.ndarray:
+    """``np.argsort(depths, kind="stable")`` of float32 ``depths`` (no NaN), as an LSD radix sort: three passes of
+    11 bits over the order-preserving integer image of the floats (tools/bench_stages.py times it beside numpy's)."""
+    n = depths.shape[0]
+    keys = depths.view(np.uint32).copy()
+    for i in range(n):  # negative floats reversed below the positive ones: unsigned order is float order
+        if keys[i] == np.uint32(0x80000000):
+            keys[i] = 0  # -0.0 ties with 0.0
+        keys[i] = ~keys[i] if keys[i] >> 31 else keys[i] | np.uint32(0x80000000)
+    idx = np.arange(n)
+    tmp = np.empty(n, np.int64)
+    count = np.empty(2048, np.int64)
+    for shift in (0, 11, 22):
+        count[:] = 0
+        for i in range(n):
+            count[(keys[idx[i]] >> shift) & 2047] += 1
+        total = 0
+        for b in range(2048):
+            c = count[b]
+            count[b] = total
+            total += c
+        for i in range(n):
+            j = idx[i]
+            b = (keys[j] >> shift) & 2047
+            tmp[count[b]] = j
+            count[b] += 1
+        idx, tmp = tmp, idx
+    return idx
 
 
 @numba.njit(cache=True, nogil=True)
