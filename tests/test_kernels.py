@@ -194,3 +194,27 @@ def test_compiled_pose_tangents_match_the_pytorch_ones():
     ref = _pose_tangents_reference(cloud, CAM, POSE, index)
     out = torch.from_numpy(pose_tangents(cloud, CAM, POSE, index)).reshape(-1, 2, 6)
     assert len(index) > 200 and (ref - out).abs().max() <= 1e-4 * ref.abs().max()
+
+
+def test_compiled_local_fit_takes_the_autograd_steps(synth_smooth):
+    """The local model's fit on the kernels directly: step for step the parameters of the autograd loop (float64
+    Adam against PyTorch's float32), and the PSNR it reports is that of the model it returns."""
+    import dataclasses
+
+    from rrto_slam.losses import psnr
+    from rrto_slam.render.gaussians import lift_rgbd
+    from rrto_slam.tracking.local_model import _fit_autograd, _fit_compiled
+
+    src = open_source(synth_smooth)
+    frame, cam = src[0], src.intrinsics
+    cfg = dataclasses.replace(load_config("default").local, psnr_target=99.0, max_iters=6)
+    rgb, depth = torch.from_numpy(frame.rgb), torch.from_numpy(frame.depth)
+    fresh = lambda: lift_rgbd(rgb, depth, cam, opacity=cfg.opacity, scale_factor=cfg.scale_factor)  # noqa: E731
+    ref, ref_iters, _ = _fit_autograd(fresh(), rgb, cam, cfg, "cpu")
+    out, iters, quality = _fit_compiled(fresh(), rgb, cam, cfg)
+    assert iters == ref_iters == 6
+    for name in ("colors", "opacity_logits", "log_scales"):
+        assert (getattr(out, name) - getattr(ref, name)).abs().max() < 1e-5, name
+        assert getattr(out, name).dtype == getattr(ref, name).dtype
+    with torch.no_grad():
+        assert quality == pytest.approx(psnr(render(out, cam, torch.eye(4), backend="cpu").rgb, rgb), abs=1e-3)

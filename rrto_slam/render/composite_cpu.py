@@ -244,8 +244,13 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
 
 def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,
           ids: np.ndarray) -> np.ndarray:
-    rec = _gather_records(_as_f64(means2d), _as_f64(conics), _as_f64(opacities), _as_f64(colors), _as_f64(depths),
-                          ids)
+    return pack_records(_as_f64(means2d), _as_f64(conics), _as_f64(opacities), _as_f64(colors), _as_f64(depths), ids)
+
+
+def pack_records(means2d: np.ndarray, conics: np.ndarray, opacities: np.ndarray, colors: np.ndarray,
+                 depths: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """One contiguous float64 record per (tile, splat) entry ``ids``, the layout the kernels read."""
+    rec = _gather_records(means2d, conics, opacities, colors, depths, ids)
     restore_torch_threads()
     return rec
 
@@ -274,17 +279,37 @@ def _gather_records(means2d, conics, opacities, colors, depths, ids):
     return rec
 
 
+def composite_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int):
+    """The forward pass on packed records (:func:`pack_records`): rgb (H, W, 3), accumulated depth (H, W), final
+    transmittance (H, W) and the last drawn entry per pixel (H, W), all numpy; the last two are what
+    :func:`composite_backward_arrays` needs."""
+    rgb = np.empty((height, width, 3), np.float64)
+    depth = np.empty((height, width), np.float64)
+    trans = np.empty((height, width), np.float64)
+    last = np.empty((height, width), np.int64)
+    _forward_kernel(rec, _NO_TANGENTS, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans,
+                    last, _NO_JAC)
+    restore_torch_threads()
+    return rgb, depth, trans, last
+
+
+def composite_backward_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int, trans: np.ndarray,
+                              last: np.ndarray, g_rgb: np.ndarray, g_depth: np.ndarray, g_alpha: np.ndarray,
+                              n: int) -> np.ndarray:
+    """dL / d(record fields) summed per splat, (n, 10): mean2d (2), conic (3), opacity, rgb (3), depth, from the
+    loss's gradients w.r.t. the forward pass's rgb, depth and alpha (float64 numpy, contiguous)."""
+    grad = np.zeros((len(bins.ids), _N_GRAD), np.float64)
+    _backward_kernel(rec, bins.ranges, width, height, bins.tile_size, bins.tiles_x, trans, last, g_rgb, g_depth,
+                     g_alpha, grad)
+    restore_torch_threads()
+    return _sum_per_splat(grad, bins.ids, n)
+
+
 class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, depths, bins: TileBins, width: int, height: int):
         rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
-        rgb = np.empty((height, width, 3), np.float64)
-        depth = np.empty((height, width), np.float64)
-        trans = np.empty((height, width), np.float64)
-        last = np.empty((height, width), np.int64)
-        _forward_kernel(rec, _NO_TANGENTS, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth,
-                        trans, last, _NO_JAC)
-        restore_torch_threads()
+        rgb, depth, trans, last = composite_arrays(rec, bins, width, height)
         ctx.bins, ctx.size, ctx.n = bins, (width, height), means2d.shape[0]
         ctx.rec, ctx.trans, ctx.last = rec, trans, last
         dtype, dev = means2d.dtype, means2d.device
@@ -294,14 +319,10 @@ class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_alpha):
         width, height = ctx.size
-        bins = ctx.bins
         as_np = lambda g: np.ascontiguousarray(g.detach().to(torch.float64).cpu().numpy())  # noqa: E731
-        grad = np.zeros((len(bins.ids), _N_GRAD), np.float64)
-        _backward_kernel(ctx.rec, bins.ranges, width, height, bins.tile_size, bins.tiles_x, ctx.trans, ctx.last,
-                         as_np(g_rgb), as_np(g_depth), as_np(g_alpha), grad)
-        restore_torch_threads()
-        dtype, dev = g_rgb.dtype, g_rgb.device
-        per_splat = torch.from_numpy(_sum_per_splat(grad, bins.ids, ctx.n)).to(dtype=dtype, device=dev)
+        grad = composite_backward_arrays(ctx.rec, ctx.bins, width, height, ctx.trans, ctx.last, as_np(g_rgb),
+                                         as_np(g_depth), as_np(g_alpha), ctx.n)
+        per_splat = torch.from_numpy(grad).to(dtype=g_rgb.dtype, device=g_rgb.device)
         return (per_splat[:, 0:2], per_splat[:, 2:5], per_splat[:, 5], per_splat[:, 6:9], per_splat[:, 9],
                 None, None, None)
 

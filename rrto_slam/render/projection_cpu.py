@@ -232,6 +232,35 @@ def _f64(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to(torch.float64).cpu().numpy())
 
 
+def _frustum_limits(camera: Intrinsics) -> tuple[float, float]:
+    return FRUSTUM_SLACK * (0.5 * camera.width / camera.fx), FRUSTUM_SLACK * (0.5 * camera.height / camera.fy)
+
+
+def project_arrays(means: np.ndarray, quats: np.ndarray, log_scales: np.ndarray, opacity_logits: np.ndarray,
+                   w2c: np.ndarray, camera: Intrinsics, near: float = 0.01) -> np.ndarray:
+    """The projection on float64 numpy arrays: (N, 9) rows of u, v, conic a, b, c, z, radius, opacity and keep
+    (1.0 where the Gaussian can touch the image)."""
+    lim_x, lim_y = _frustum_limits(camera)
+    out = np.empty((means.shape[0], 9))
+    _project_kernel(means, quats, log_scales, opacity_logits, w2c, float(camera.fx), float(camera.fy),
+                    float(camera.cx), float(camera.cy), camera.width, camera.height, near, lim_x, lim_y, out)
+    restore_torch_threads()
+    return out
+
+
+def project_backward_arrays(means: np.ndarray, quats: np.ndarray, log_scales: np.ndarray,
+                            opacity_logits: np.ndarray, w2c: np.ndarray, camera: Intrinsics, index: np.ndarray,
+                            g: np.ndarray) -> list[np.ndarray]:
+    """The chain rule of :func:`project_arrays` for the kept Gaussians ``index``: ``g`` (M, 7) holds dL/d(u, v,
+    conic a, b, c, z, opacity); returns dL/d(means, quats, log_scales, opacity_logits) (zero where not kept)."""
+    lim_x, lim_y = _frustum_limits(camera)
+    grads = [np.zeros_like(a) for a in (means, quats, log_scales, opacity_logits)]
+    _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, float(camera.fx), float(camera.fy),
+                             lim_x, lim_y, index, g, *grads)
+    restore_torch_threads()
+    return grads
+
+
 class _ProjectCPU(torch.autograd.Function):
     """Compiled projection with a hand-written backward to the Gaussians (not to the pose)."""
 
@@ -239,26 +268,19 @@ class _ProjectCPU(torch.autograd.Function):
     def forward(ctx, means, quats, log_scales, opacity_logits, w2c, camera, near):
         arrays = [_f64(means), _f64(quats), _f64(log_scales), _f64(opacity_logits)]
         w2c_np = _f64(w2c)
-        lim_x = FRUSTUM_SLACK * (0.5 * camera.width / camera.fx)
-        lim_y = FRUSTUM_SLACK * (0.5 * camera.height / camera.fy)
-        out = np.empty((means.shape[0], 9))
-        _project_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
-                        camera.width, camera.height, near, lim_x, lim_y, out)
-        restore_torch_threads()
+        out = project_arrays(*arrays, w2c_np, camera, near)
         index = np.flatnonzero(out[:, 8] > 0.5)
         dtypes = [t.dtype for t in (means, quats, log_scales, opacity_logits)]
-        ctx.saved = (arrays, w2c_np, camera, lim_x, lim_y, index, dtypes)
+        ctx.saved = (arrays, w2c_np, camera, index, dtypes)
         index_t = torch.from_numpy(index)
         ctx.mark_non_differentiable(index_t)
         return index_t, torch.from_numpy(out[index])
 
     @staticmethod
     def backward(ctx, _g_index, g_sel):
-        arrays, w2c_np, camera, lim_x, lim_y, index, dtypes = ctx.saved
-        grads = [np.zeros_like(a) for a in arrays]
+        arrays, w2c_np, camera, index, dtypes = ctx.saved
         g = np.ascontiguousarray(g_sel.to(torch.float64).cpu().numpy()[:, [0, 1, 2, 3, 4, 5, 7]])
-        _project_backward_kernel(*arrays, w2c_np, float(camera.fx), float(camera.fy), lim_x, lim_y, index, g, *grads)
-        restore_torch_threads()
+        grads = project_backward_arrays(*arrays, w2c_np, camera, index, g)
         return (*(torch.from_numpy(gr).to(dt) for gr, dt in zip(grads, dtypes)), None, None, None)
 
 

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import LocalModelConfig
 from rrto_slam.losses import psnr
-from rrto_slam.render import GaussianCloud, render
+from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, compiled_kernels, render, resolve_backend
+from rrto_slam.render.composite_cpu import composite_arrays, composite_backward_arrays, pack_records
 from rrto_slam.render.gaussians import lift_rgbd
+from rrto_slam.render.projection_cpu import project_arrays, project_backward_arrays
 
 Tensor = torch.Tensor
 
@@ -34,20 +38,27 @@ def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: Local
         rgb: (H, W, 3) in [0, 1]; depth: (H, W) z-depth, every pixel > 0 (fill holes first).
         measured: optional (H, W) bool, the pixels whose depth was measured rather than filled; kept per splat
             so tracking can compare geometry on measured splats only.
-    Stops when the render reaches ``cfg.psnr_target`` dB or after ``cfg.max_iters`` Adam steps.
+    Stops when the render reaches ``cfg.psnr_target`` dB or after ``cfg.max_iters`` Adam steps (on the L1 colour
+    loss; colours clamped to [0, 1] after each step). On the ``cpu`` backend with the compiled kernels the loop runs
+    on them directly (:func:`_fit_compiled`), else through autograd.
     """
     cloud = lift_rgbd(rgb, depth, camera, opacity=cfg.opacity, scale_factor=cfg.scale_factor)
+    if resolve_backend(backend, cloud.means.device) == "cpu" and compiled_kernels() and cloud.sh_rest is None:
+        cloud, iters, quality = _fit_compiled(cloud, rgb, camera, cfg)
+    else:
+        cloud, iters, quality = _fit_autograd(cloud, rgb, camera, cfg, backend)
+    kept = measured.reshape(-1)[(depth > 0).reshape(-1)] if measured is not None else None
+    return LocalModel(cloud, iters, quality, float(depth.median()), kept)
+
+
+def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig, backend: str):
     eye = torch.eye(4, dtype=rgb.dtype, device=rgb.device)
     iters = 0
     with torch.no_grad():
         quality = psnr(render(cloud, camera, eye, backend=backend).rgb, rgb)
     if cfg.max_iters > 0 and quality < cfg.psnr_target:
-        cloud.requires_grad_(True, names=("colors", "opacity_logits", "log_scales"))
-        opt = torch.optim.Adam([
-            {"params": [cloud.colors], "lr": cfg.lr_color},
-            {"params": [cloud.opacity_logits], "lr": cfg.lr_opacity},
-            {"params": [cloud.log_scales], "lr": cfg.lr_scale},
-        ])
+        cloud.requires_grad_(True, names=FITTED)
+        opt = torch.optim.Adam([{"params": [getattr(cloud, name)], "lr": lr} for name, lr in _rates(cfg)])
         while iters < cfg.max_iters:
             opt.zero_grad(set_to_none=True)
             out = render(cloud, camera, eye, backend=backend)
@@ -61,5 +72,69 @@ def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: Local
             if quality >= cfg.psnr_target:
                 break
         cloud = cloud.detach()
-    kept = measured.reshape(-1)[(depth > 0).reshape(-1)] if measured is not None else None
-    return LocalModel(cloud, iters, quality, float(depth.median()), kept)
+    return cloud, iters, quality
+
+
+FITTED = ("colors", "opacity_logits", "log_scales")
+_ADAM_BETAS, _ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which the autograd loop uses
+
+
+def _rates(cfg: LocalModelConfig) -> list[tuple[str, float]]:
+    return list(zip(FITTED, (cfg.lr_color, cfg.lr_opacity, cfg.lr_scale)))
+
+
+def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig):
+    """:func:`_fit_autograd` on the ``cpu`` backend's kernels without autograd: per step the projection at the
+    identity, binning, the compositor forward and backward of the L1 loss, the projection's chain rule to the fitted
+    parameters, and Adam's update as PyTorch writes it (in float64). The same steps, without the per-operation
+    overhead that was a third of each; the render before the first step is the one that measures the start."""
+    f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
+    means, quats = f64(cloud.means), f64(cloud.quats)
+    params = {name: f64(getattr(cloud, name)) for name in FITTED}
+    moments = {name: (np.zeros_like(p), np.zeros_like(p)) for name, p in params.items()}
+    target = f64(rgb)
+    eye = np.eye(4)
+    h, w = camera.height, camera.width
+    no_grad = np.zeros((h, w))
+    iters, quality = 0, float("nan")
+    while True:
+        out = project_arrays(means, quats, params["log_scales"], params["opacity_logits"], eye, camera)
+        index = np.flatnonzero(out[:, 8] > 0.5)
+        sel = out[index]
+        means2d, conics = np.ascontiguousarray(sel[:, 0:2]), np.ascontiguousarray(sel[:, 2:5])
+        depths, opacities = np.ascontiguousarray(sel[:, 5]), np.ascontiguousarray(sel[:, 7])
+        bins = bin_splats(means2d, sel[:, 6], depths, w, h, DEFAULT_TILE_SIZE["cpu"])
+        rec = pack_records(means2d, conics, opacities, params["colors"][index], depths, bins.ids)
+        image, _, trans, last = composite_arrays(rec, bins, w, h)
+        quality = _psnr(image, target)  # of the render before this step, as in the autograd loop
+        if iters >= cfg.max_iters or quality >= cfg.psnr_target:
+            break
+        g_image = np.sign(image - target) / image.size  # d mean|image - target| / d image
+        g = composite_backward_arrays(rec, bins, w, h, trans, last, g_image, no_grad, no_grad, len(index))
+        g_proj = np.ascontiguousarray(g[:, [0, 1, 2, 3, 4, 9, 5]])  # mean2d, conic, depth, opacity
+        _, _, g_scales, g_logits = project_backward_arrays(means, quats, params["log_scales"],
+                                                           params["opacity_logits"], eye, camera, index, g_proj)
+        g_colors = np.zeros_like(params["colors"])
+        g_colors[index] = g[:, 6:9]
+        iters += 1
+        for (name, lr), grad in zip(_rates(cfg), (g_colors, g_logits, g_scales)):
+            _adam_step(params[name], grad, *moments[name], lr, iters)
+        np.clip(params["colors"], 0.0, 1.0, out=params["colors"])
+    fitted = {name: torch.from_numpy(params[name]).to(getattr(cloud, name).dtype) for name in FITTED}
+    return GaussianCloud(cloud.means, cloud.quats, fitted["log_scales"], fitted["opacity_logits"],
+                         fitted["colors"]), iters, quality
+
+
+def _adam_step(param: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray, lr: float, step: int) -> None:
+    """``torch.optim.Adam``'s update (default betas and eps, no weight decay), in place."""
+    b1, b2 = _ADAM_BETAS
+    m += (1 - b1) * (grad - m)
+    v *= b2
+    v += (1 - b2) * grad * grad
+    denom = np.sqrt(v) / np.sqrt(1 - b2 ** step) + _ADAM_EPS
+    param -= lr / (1 - b1 ** step) * m / denom
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a - b) ** 2))
+    return float("inf") if mse == 0 else -10 * math.log10(mse)
