@@ -69,17 +69,19 @@ def _tile_bounds(t, tiles_x, tile_size, width, height):
 
 
 @numba.njit(cache=True, inline="always")
-def _alpha_at(rec, k, px, dy):
-    """Alpha of entry k at pixel column px (dy = mean_y - row), by the shared rules; -1 where it is skipped.
+def _alpha_at(mx, ca, cb, cc, op, pmin, px, dy):
+    """Alpha of a splat (centre x ``mx``, conic ``ca, cb, cc``, opacity ``op``, power floor ``pmin``: its record's
+    fields, read once per splat by the caller) at pixel column px (dy = mean_y - row), by the shared rules; -1
+    where it is skipped.
 
     Returns (alpha, raw = opacity * gauss, gauss, dx).
     """
-    dx = rec[k, _MX] - px
-    power = -0.5 * (rec[k, _CA] * dx * dx + rec[k, _CC] * dy * dy) - rec[k, _CB] * dx * dy
-    if power > 0.0 or power < rec[k, _PMIN]:
+    dx = mx - px
+    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+    if power > 0.0 or power < pmin:
         return -1.0, 0.0, 0.0, dx
     gauss = math.exp(power)
-    raw = rec[k, _OP] * gauss
+    raw = op * gauss
     alpha = min(ALPHA_MAX, raw)
     if alpha < ALPHA_MIN:
         return -1.0, raw, gauss, dx
@@ -112,36 +114,38 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
             if active == 0:
                 break
             bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
+            mx, my, ca, cb, cc = rec[k, _MX], rec[k, _MY], rec[k, _CA], rec[k, _CB], rec[k, _CC]
+            op, pmin, cr, cg, cbl, cz = rec[k, _OP], rec[k, _PMIN], rec[k, _R], rec[k, _G], rec[k, _B], rec[k, _Z]
             for py in range(by0, by1 + 1):
-                dy = rec[k, _MY] - py
+                dy = my - py
                 for px in range(bx0, bx1 + 1):
                     p = (py - y0) * w + (px - x0)
                     if done[p]:
                         continue
-                    alpha, raw, _, dx = _alpha_at(rec, k, px, dy)
+                    alpha, raw, _, dx = _alpha_at(mx, ca, cb, cc, op, pmin, px, dy)
                     if alpha < 0.0:
                         continue
-                    t_next = trans[p] * (1.0 - alpha)
+                    tp = trans[p]
+                    t_next = tp * (1.0 - alpha)
                     if t_next < T_MIN:
                         done[p] = True
                         active -= 1
                         continue
-                    tp = trans[p]
                     wt = alpha * tp
                     if n_dir > 0:
-                        gx = -(rec[k, _CA] * dx + rec[k, _CB] * dy)  # d power / d mean2d
-                        gy = -(rec[k, _CB] * dx + rec[k, _CC] * dy)
+                        gx = -(ca * dx + cb * dy)  # d power / d mean2d
+                        gy = -(cb * dx + cc * dy)
                         for j in range(n_dir):
                             d_alpha = raw * (gx * tan[k, j] + gy * tan[k, n_dir + j]) if raw <= ALPHA_MAX else 0.0
                             d_w = d_alpha * tp + alpha * d_trans[p, j]
-                            d_acc[p, 0, j] += d_w * rec[k, _R]
-                            d_acc[p, 1, j] += d_w * rec[k, _G]
-                            d_acc[p, 2, j] += d_w * rec[k, _B]
+                            d_acc[p, 0, j] += d_w * cr
+                            d_acc[p, 1, j] += d_w * cg
+                            d_acc[p, 2, j] += d_w * cbl
                             d_trans[p, j] = d_trans[p, j] * (1.0 - alpha) - tp * d_alpha
-                    acc[p, 0] += wt * rec[k, _R]
-                    acc[p, 1] += wt * rec[k, _G]
-                    acc[p, 2] += wt * rec[k, _B]
-                    acc[p, 3] += wt * rec[k, _Z]
+                    acc[p, 0] += wt * cr
+                    acc[p, 1] += wt * cg
+                    acc[p, 2] += wt * cbl
+                    acc[p, 3] += wt * cz
                     trans[p] = t_next
                     last[p] = k
         for py in range(y0, y1):
@@ -187,6 +191,8 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
                 g_pix[p, 4] = g_alpha[py, px] * out_t[py, px]  # dL/dA * T_final, reused per splat
         for k in range(k_max, ranges[t] - 1, -1):
             bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
+            mx, my, ca, cb, cc = rec[k, _MX], rec[k, _MY], rec[k, _CA], rec[k, _CB], rec[k, _CC]
+            op, pmin, cr, cg, cbl, cz = rec[k, _OP], rec[k, _PMIN], rec[k, _R], rec[k, _G], rec[k, _B], rec[k, _Z]
             g_mx = 0.0
             g_my = 0.0
             g_ca = 0.0
@@ -198,35 +204,36 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
             g_b = 0.0
             g_z = 0.0
             for py in range(by0, by1 + 1):
-                dy = rec[k, _MY] - py
+                dy = my - py
                 for px in range(bx0, bx1 + 1):
                     p = (py - y0) * w + (px - x0)
                     if k > last[p]:
                         continue
-                    alpha, raw, gauss, dx = _alpha_at(rec, k, px, dy)
+                    alpha, raw, gauss, dx = _alpha_at(mx, ca, cb, cc, op, pmin, px, dy)
                     if alpha < 0.0:
                         continue
                     one_m = 1.0 - alpha
-                    trans[p] = trans[p] / one_m  # transmittance in front of this splat
-                    wt = alpha * trans[p]
-                    g_r += wt * g_pix[p, 0]
-                    g_g += wt * g_pix[p, 1]
-                    g_b += wt * g_pix[p, 2]
-                    g_z += wt * g_pix[p, 3]
-                    d_alpha = trans[p] * (g_pix[p, 0] * (rec[k, _R] - behind[p, 0])
-                                          + g_pix[p, 1] * (rec[k, _G] - behind[p, 1])
-                                          + g_pix[p, 2] * (rec[k, _B] - behind[p, 2])
-                                          + g_pix[p, 3] * (rec[k, _Z] - behind[p, 3])) + g_pix[p, 4] / one_m
-                    behind[p, 0] = alpha * rec[k, _R] + one_m * behind[p, 0]
-                    behind[p, 1] = alpha * rec[k, _G] + one_m * behind[p, 1]
-                    behind[p, 2] = alpha * rec[k, _B] + one_m * behind[p, 2]
-                    behind[p, 3] = alpha * rec[k, _Z] + one_m * behind[p, 3]
+                    tp = trans[p] / one_m  # transmittance in front of this splat
+                    trans[p] = tp
+                    wt = alpha * tp
+                    g0, g1, g2, g3 = g_pix[p, 0], g_pix[p, 1], g_pix[p, 2], g_pix[p, 3]
+                    g_r += wt * g0
+                    g_g += wt * g1
+                    g_b += wt * g2
+                    g_z += wt * g3
+                    b0, b1, b2, b3 = behind[p, 0], behind[p, 1], behind[p, 2], behind[p, 3]
+                    d_alpha = tp * (g0 * (cr - b0) + g1 * (cg - b1) + g2 * (cbl - b2) + g3 * (cz - b3)) \
+                        + g_pix[p, 4] / one_m
+                    behind[p, 0] = alpha * cr + one_m * b0
+                    behind[p, 1] = alpha * cg + one_m * b1
+                    behind[p, 2] = alpha * cbl + one_m * b2
+                    behind[p, 3] = alpha * cz + one_m * b3
                     if raw > ALPHA_MAX:
                         continue  # clamped: no gradient to opacity or shape
                     g_op += d_alpha * gauss
                     d_power = d_alpha * raw
-                    g_mx -= d_power * (rec[k, _CA] * dx + rec[k, _CB] * dy)
-                    g_my -= d_power * (rec[k, _CB] * dx + rec[k, _CC] * dy)
+                    g_mx -= d_power * (ca * dx + cb * dy)
+                    g_my -= d_power * (cb * dx + cc * dy)
                     g_ca -= 0.5 * d_power * dx * dx
                     g_cb -= d_power * dx * dy
                     g_cc -= 0.5 * d_power * dy * dy
