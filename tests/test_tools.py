@@ -103,8 +103,9 @@ def _json_lines(script, *argv, timeout=300):
 def test_bench_stages_times_each_part_compiled_and_reference():
     lines = _json_lines("bench_stages.py", "--width", 48, "--height", 36, "--runs", 2)
     parts = {(d["part"], d["kernels"]) for d in lines}
-    for part in ("render", "linearise (colour JVP + depth differences)", "depth residuals at 13 poses"):
+    for part in ("render", "linearise (colour JVP + depth differences)", "depth residuals at 13 poses", "depth order"):
         assert {(part, "reference"), (part, "compiled")} <= parts
+    assert {("window consistency gradient + Hessian", k) for k in ("autograd", "closed form")} <= parts
     assert all(d["ms"] > 0 for d in lines)
 
 
@@ -135,3 +136,13 @@ def test_bench_distortion_prints_a_line_per_sequence():
     assert [x["sequence"] for x in lines] == ["pinhole", "ignored"]
     assert all(x["ate_rmse"] < 0.01 and x["seconds_per_frame"] > 0 for x in lines)
     assert lines[0]["fx"] < lines[1]["fx"]  # the undistortion's pinhole camera zooms out from the lens's centre
+
+
+def test_bench_tracking_refuses_an_out_folder_that_holds_a_run(tmp_path, synth_smooth):
+    """A run folder left by an earlier benchmark stops it before the first preset, not after minutes of it."""
+    (tmp_path / "default").mkdir()
+    (tmp_path / "default" / "run.json").write_text("{}")
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
+                          "fast,default", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "already hold a run" in res.stderr and res.stdout == ""
+    assert not (tmp_path / "fast").exists()

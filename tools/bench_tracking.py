@@ -37,9 +37,15 @@ def main(argv=None) -> int:
     root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
     first_spf = None
     variants = args.variants.split(",") if args.variants else [None]
+    plan = []
     for preset, variant in [(p, v) for p in args.presets.split(",") for v in variants]:
         name = Path(preset).stem  # a preset name, or a YAML file's name
-        run = root / (name if variant is None else f"{name}-{variant}")
+        plan.append((preset, variant, root / (name if variant is None else f"{name}-{variant}")))
+    taken = [str(run) for _, _, run in plan if run.is_dir() and any(run.iterdir())]
+    if taken:  # track refuses to overwrite a run; say so before the first preset has run for minutes
+        print(f"bench_tracking.py: {', '.join(taken)} already hold a run: pick another --out", file=sys.stderr)
+        return 2
+    for preset, variant, run in plan:
         cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
                "--stride", str(args.stride), "--no-progress"]
         if variant:
