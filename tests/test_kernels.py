@@ -198,23 +198,22 @@ def test_compiled_pose_tangents_match_the_pytorch_ones():
 
 def test_compiled_local_fit_takes_the_autograd_steps(synth_smooth):
     """The local model's fit on the kernels directly: step for step the parameters of the autograd loop (float64
-    Adam against PyTorch's float32), and the PSNR it reports is that of the model it returns."""
+    Adam against PyTorch's float32), and the same stop with the same reported PSNR, at the cap and at the target."""
     import dataclasses
 
-    from rrto_slam.losses import psnr
     from rrto_slam.render.gaussians import lift_rgbd
     from rrto_slam.tracking.local_model import _fit_autograd, _fit_compiled
 
     src = open_source(synth_smooth)
     frame, cam = src[0], src.intrinsics
-    cfg = dataclasses.replace(load_config("default").local, psnr_target=99.0, max_iters=6)
     rgb, depth = torch.from_numpy(frame.rgb), torch.from_numpy(frame.depth)
-    fresh = lambda: lift_rgbd(rgb, depth, cam, opacity=cfg.opacity, scale_factor=cfg.scale_factor)  # noqa: E731
-    ref, ref_iters, _ = _fit_autograd(fresh(), rgb, cam, cfg, "cpu")
-    out, iters, quality = _fit_compiled(fresh(), rgb, cam, cfg)
-    assert iters == ref_iters == 6
-    for name in ("colors", "opacity_logits", "log_scales"):
-        assert (getattr(out, name) - getattr(ref, name)).abs().max() < 1e-5, name
-        assert getattr(out, name).dtype == getattr(ref, name).dtype
-    with torch.no_grad():
-        assert quality == pytest.approx(psnr(render(out, cam, torch.eye(4), backend="cpu").rgb, rgb), abs=1e-3)
+    for overrides in ({"psnr_target": 99.0, "max_iters": 6}, {"psnr_target": 30.0, "max_iters": 100}):
+        cfg = dataclasses.replace(load_config("default").local, **overrides)
+        start = [lift_rgbd(rgb, depth, cam, opacity=cfg.opacity, scale_factor=cfg.scale_factor) for _ in range(2)]
+        ref, ref_iters, ref_quality = _fit_autograd(start[0], rgb, cam, cfg, "cpu")
+        out, iters, quality = _fit_compiled(start[1], rgb, cam, cfg)
+        assert iters == ref_iters and 0 < iters <= cfg.max_iters
+        assert quality == pytest.approx(ref_quality, abs=1e-4)
+        for name in ("colors", "opacity_logits", "log_scales"):
+            assert (getattr(out, name) - getattr(ref, name)).abs().max() < 1e-5, name
+            assert getattr(out, name).dtype == getattr(ref, name).dtype

@@ -86,8 +86,9 @@ def _rates(cfg: LocalModelConfig) -> list[tuple[str, float]]:
 def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig):
     """:func:`_fit_autograd` on the ``cpu`` backend's kernels without autograd: per step the projection at the
     identity, binning, the compositor forward and backward of the L1 loss, the projection's chain rule to the fitted
-    parameters, and Adam's update as PyTorch writes it (in float64). The same steps, without the per-operation
-    overhead that was a third of each; the render before the first step is the one that measures the start."""
+    parameters, and Adam's update as PyTorch writes it (in float64). The same steps and stop (the step after the
+    render that reaches the target is taken, as there), without autograd's per-operation overhead; the render
+    before the first step is the one that measures the start."""
     f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
     means, quats = f64(cloud.means), f64(cloud.quats)
     params = {name: f64(getattr(cloud, name)) for name in FITTED}
@@ -107,8 +108,8 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         rec = pack_records(means2d, conics, opacities, params["colors"][index], depths, bins.ids)
         image, _, trans, last = composite_arrays(rec, bins, w, h)
         quality = _psnr(image, target)  # of the render before this step, as in the autograd loop
-        if iters >= cfg.max_iters or quality >= cfg.psnr_target:
-            break
+        if iters == 0 and (cfg.max_iters <= 0 or quality >= cfg.psnr_target):
+            break  # the lifted model is good enough as it is
         g_image = np.sign(image - target) / image.size  # d mean|image - target| / d image
         g = composite_backward_arrays(rec, bins, w, h, trans, last, g_image, no_grad, no_grad, len(index))
         g_proj = np.ascontiguousarray(g[:, [0, 1, 2, 3, 4, 9, 5]])  # mean2d, conic, depth, opacity
@@ -120,6 +121,8 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         for (name, lr), grad in zip(_rates(cfg), (g_colors, g_logits, g_scales)):
             _adam_step(params[name], grad, *moments[name], lr, iters)
         np.clip(params["colors"], 0.0, 1.0, out=params["colors"])
+        if quality >= cfg.psnr_target or iters >= cfg.max_iters:
+            break
     fitted = {name: torch.from_numpy(params[name]).to(getattr(cloud, name).dtype) for name in FITTED}
     return GaussianCloud(cloud.means, cloud.quats, fitted["log_scales"], fitted["opacity_logits"],
                          fitted["colors"]), iters, quality
