@@ -559,7 +559,7 @@ class Tracker:
             for r, p in zip(window[1:], res.poses[1:]):
                 r.pose = p
             if self.smoother is not None:
-                moved = 0.0  # the factor solve's largest image motion of a window pose, pixels
+                solve_px = 0.0  # the factor solve's largest image motion of a window pose, pixels
                 with self._timed("graph"):
                     self.smoother.set_window(s, {s + j: p.numpy() for j, p in enumerate(res.poses)},
                                              self.cfg.graph.refine_sigmas)
@@ -567,9 +567,9 @@ class Tracker:
                         if s <= i <= k:
                             solved = torch.from_numpy(p)
                             step = se3_log(solved @ invert(self.records[i].pose))
-                            moved = max(moved, step_pixels(step, focal, self.local.median_depth))
+                            solve_px = max(solve_px, step_pixels(step, focal, self.local.median_depth))
                             self.records[i].pose = solved
-                if moved < tol_px:  # the alternation has settled: a photometric round would stop at its first step
+                if solve_px < tol_px:  # the alternation has settled: a photometric round would stop at its first step
                     break
         if self.cfg.mapping.follow_refined:
             for i, r in enumerate(window[1:], start=s + 1):

@@ -35,11 +35,13 @@ def _pose_errors(poses, gt):
     return [float(se3_log(torch.linalg.inv(g) @ p).norm()) for p, g in zip(poses, gt)]
 
 
-@pytest.mark.parametrize("solver", ["gn", "adam"])
+@pytest.mark.parametrize("solver", ["gn", "gn-two-levels", "adam"])
 def test_refinement_moves_poses_only_and_towards_the_truth(window, solver):
     cam, model, images, depths, gt, noisy, measured, cfg = window
     if solver == "adam":
         cfg = load_config("paper-tanks", ["window.adam_iters=40", "window.lr=0.002"])
+    if solver == "gn-two-levels":  # the levels hand each pose's final render on
+        cfg = load_config("default", ["window.pyramid=[2,1]", "window.gn_iters=[5,5]"])
     before = {k: v.clone() for k, v in model.tensors().items()}
     res = refine_window(model, cam, images, depths, noisy, measured, [1.0, 0.9, 0.8], cfg.window, cfg.tracking,
                         median_depth=float(depths[0].median()))

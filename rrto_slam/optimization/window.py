@@ -215,11 +215,13 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     iters = 0
     before = None
     total = 0.0
-    for factor, cap in zip(cfg.pyramid, cfg.gn_iters):
+    kept = None  # each free pose's render at the level's final point, handed to the next level
+    schedule = list(zip(cfg.pyramid, cfg.gn_iters))
+    for li, (factor, cap) in enumerate(schedule):
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
-        probes = [lvl.probe(poses[i + 1], steps) for i, lvl in enumerate(levels)]
+        probes = kept or [lvl.probe(poses[i + 1], steps) for i, lvl in enumerate(levels)]
         if paper is None and lam_cons > 0:  # at the poses the window came with, from the first level's renders
             paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking))
         first = _linearize(levels, poses, steps, n, probes)
@@ -248,8 +250,8 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         before = start.cost if before is None else before
         small = level_tolerance(tracking, camera, factor, median_depth)  # on the stacked step: its largest pose
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
-                                  diag_floor=1e-12, first=start)
-        poses, total = res.x, res.cost
+                                  diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1)
+        poses, total, kept = res.x, res.cost, res.kept
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)
 

@@ -286,18 +286,22 @@ def _gather_records(means2d, conics, opacities, colors, depths, ids):
     return rec
 
 
-def composite_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int):
+def composite_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int, tangents: np.ndarray | None = None):
     """The forward pass on packed records (:func:`pack_records`): rgb (H, W, 3), accumulated depth (H, W), final
     transmittance (H, W) and the last drawn entry per pixel (H, W), all numpy; the last two are what
-    :func:`composite_backward_arrays` needs."""
+    :func:`composite_backward_arrays` needs. With ``tangents`` (E, 12) per entry (d mean2d / d xi: the six x
+    rows, then the six y rows), also the colour's Jacobian (H, W, 3, 6), returned fifth."""
     rgb = np.empty((height, width, 3), np.float64)
     depth = np.empty((height, width), np.float64)
     trans = np.empty((height, width), np.float64)
     last = np.empty((height, width), np.int64)
-    _forward_kernel(rec, _NO_TANGENTS, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans,
-                    last, _NO_JAC)
+    jac = _NO_JAC if tangents is None else np.empty((height, width, 3, tangents.shape[1] // 2))
+    _forward_kernel(rec, _NO_TANGENTS if tangents is None else tangents, bins.ranges, width, height, bins.tile_size,
+                    bins.tiles_x, rgb, depth, trans, last, jac)
     restore_torch_threads()
-    return rgb, depth, trans, last
+    if tangents is None:
+        return rgb, depth, trans, last
+    return rgb, depth, trans, last, jac
 
 
 def composite_backward_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int, trans: np.ndarray,
@@ -377,12 +381,5 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
     """
     rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
     tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()  # (M, [dx_0..5, dy_0..5])
-    tan = np.ascontiguousarray(tan[bins.ids])
-    rgb = np.empty((height, width, 3))
-    depth = np.empty((height, width))
-    trans = np.empty((height, width))
-    last = np.empty((height, width), np.int64)
-    jac = np.empty((height, width, 3, 6))
-    _forward_kernel(rec, tan, bins.ranges, width, height, bins.tile_size, bins.tiles_x, rgb, depth, trans, last, jac)
-    restore_torch_threads()
+    rgb, depth, trans, _, jac = composite_arrays(rec, bins, width, height, np.ascontiguousarray(tan[bins.ids]))
     return torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)

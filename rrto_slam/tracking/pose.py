@@ -166,7 +166,8 @@ class AlignmentLevel:
 
     A linearisation's masks are ``(covered pixels, depth splats, compositing order)``; the order is the one of the
     :class:`Probe` it was taken from, and its trial steps render under the same order, so the cost is a smooth
-    function of the pose around it. A trial's probe becomes the next linearisation when the step is accepted."""
+    function of the pose around it. A trial's probe becomes the next linearisation when the step is accepted, so
+    a solve keeps the order of its first render throughout."""
 
     def __init__(self, model, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, factor: int,
                  cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None):
@@ -482,7 +483,7 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
         delta, kept = res.x, res.kept
         total_iters += res.iters
         converged &= res.converged
-    if kept is not None and kept.delta is delta:  # the final trial's render: the reported loss needs no other
+    if kept is not None:  # the render at the final pose (the last trial's): the reported loss needs no other
         covered = kept.alpha > cfg.min_alpha
         loss = float(photometric_loss(kept.rgb, rgb.double(), 0.0, covered))
     else:
