@@ -23,7 +23,7 @@ import numpy as np
 
 from rrto_slam.data import FrameSource
 from rrto_slam.errors import InputError
-from rrto_slam.file_interface import colmap_camera_from_intrinsics, write_rgb_image
+from rrto_slam.file_interface import ColmapCamera, write_rgb_image
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def colmap_source(source: FrameSource, width: int | None = None) -> FrameSource:
 def run_colmap(source: FrameSource, workdir: Path, width: int | None = None) -> ColmapResult:
     """COLMAP's poses for each frame of ``source`` (see the module). ``workdir`` keeps the images, the database
     and the sparse model (``sparse/0``, the largest reconstruction) for the user to open."""
-    import pycolmap
+    from rrto_slam.file_interface import pycolmap
 
     if not log.isEnabledFor(logging.DEBUG):  # COLMAP's own progress lines only with --debug
         pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
@@ -94,7 +94,7 @@ def run_colmap(source: FrameSource, workdir: Path, width: int | None = None) -> 
 def colmap_options(intrinsics=None):
     """pycolmap's reader, extraction and mapping options: ``intrinsics`` (at the size COLMAP sees) as one fixed
     PINHOLE camera, or ``None`` for COLMAP's own camera (SIMPLE_RADIAL from the image size, refined)."""
-    import pycolmap
+    from rrto_slam.file_interface import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
     extraction = pycolmap.FeatureExtractionOptions()
@@ -104,7 +104,7 @@ def colmap_options(intrinsics=None):
     pipeline.random_seed = 0
     if intrinsics is not None:
         reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(f"{v:.10g}" for v in colmap_camera_from_intrinsics(1, intrinsics).params)
+        reader.camera_params = ",".join(f"{v:.10g}" for v in ColmapCamera.pinhole(1, intrinsics).params)
         pipeline.ba_refine_focal_length = False
         pipeline.ba_refine_principal_point = False
         pipeline.ba_refine_extra_params = False

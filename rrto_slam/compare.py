@@ -47,8 +47,6 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     _check_out(out, configs, overwrite)
     if with_open3d and not source.has_depth:
         raise InputError(f"{source.path}: the Open3D RGB-D odometry row needs depth")
-    if with_colmap:
-        _check_pycolmap()
     if reference is not None:
         ref = _reference_for(source, *reference, max_diff)
     elif not source.has_poses:
@@ -116,13 +114,6 @@ def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
     return row
 
 
-def _check_pycolmap() -> None:
-    try:
-        import pycolmap  # noqa: F401
-    except ImportError as exc:
-        raise InputError(f"--with-colmap needs pycolmap ({exc}); pip install pycolmap") from None
-
-
 def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None) -> tuple[dict, list]:
     """COLMAP's row, scored on the frames it registered that have a reference (the others are missing), and its
     pose per frame (None where it registered none)."""
@@ -170,7 +161,7 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
 
 
 def _pycolmap_version() -> str:
-    import pycolmap
+    from rrto_slam.file_interface import pycolmap
 
     return pycolmap.__version__
 

@@ -11,11 +11,11 @@ import numpy as np
 from rrto_slam.camera import Intrinsics
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
+    ColmapCamera,
     ColmapImage,
     ColmapModel,
-    colmap_camera_from_intrinsics,
     read_gaussian_ply,
-    write_colmap_text,
+    write_colmap_model,
     write_nerfstudio,
     write_rgb_image,
 )
@@ -66,12 +66,12 @@ def export_run(run: str | Path, fmt: str, out: str | Path, images: bool = True) 
     elif fmt == "colmap":
         names = _image_names(len(ts))
         imgs = [ColmapImage(k + 1, names[k], 1, np.linalg.inv(poses_c2w[k])) for k in range(len(ts))]
-        model = ColmapModel({1: colmap_camera_from_intrinsics(1, intr)}, imgs)
+        model = ColmapModel({1: ColmapCamera.pinhole(1, intr)}, imgs)
         if folder.file(GAUSSIANS).is_file():
             cloud = read_gaussian_ply(folder.file(GAUSSIANS))
             model.points_xyz = cloud.means.numpy().astype(np.float64)
             model.points_rgb = (cloud.colors.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-        write_colmap_text(out / "sparse" / "0", model)
+        write_colmap_model(out / "sparse" / "0", model)
         if images:
             _write_images(folder, out / "images", names)
     else:  # nerfstudio

@@ -3,10 +3,10 @@
 Pose conventions at this boundary:
 - TUM files hold camera-to-world poses ``timestamp tx ty tz qx qy qz qw``; functions here take and return
   camera-to-world 4x4 float64 arrays.
-- COLMAP ``images.txt`` / ``images.bin`` hold world-to-camera poses ``qw qx qy qz tx ty tz``; the reader returns
-  them as world-to-camera 4x4 (named ``world_to_camera``).
-- COLMAP puts the centre of the top-left pixel at (0.5, 0.5); rrto-slam (OpenCV) puts it at (0, 0). The reader
-  subtracts 0.5 from the principal point and the writer adds it back.
+- COLMAP models are read and written by pycolmap; they hold world-to-camera poses, returned here as
+  world-to-camera 4x4 (named ``world_to_camera``).
+- COLMAP puts the centre of the top-left pixel at (0.5, 0.5); rrto-slam (OpenCV) puts it at (0, 0):
+  :func:`opencv_principal_point` is the one function that shifts between them.
 
 Malformed files raise :class:`~rrto_slam.errors.InputError` naming the file and line.
 """
@@ -16,7 +16,11 @@ from __future__ import annotations
 import errno
 import os
 import re
+import shutil
+import signal
 import struct
+import tempfile
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +31,21 @@ import torch
 from rrto_slam import geometry
 from rrto_slam.camera import Intrinsics
 from rrto_slam.errors import DiskFullError, InputError
+
+
+def _import_pycolmap():
+    """pycolmap with the process's SIGTERM handler kept: on import its glog installs a failure-signal handler that
+    turns SIGTERM into an abort with a stack trace, and a run stopped by SIGTERM would not say ``interrupted``.
+    Imported here once, in the main thread, for every module that uses it."""
+    previous = signal.getsignal(signal.SIGTERM)
+    import pycolmap as module
+
+    if threading.current_thread() is threading.main_thread() and previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+    return module
+
+
+pycolmap = _import_pycolmap()
 
 # -- TUM trajectories ---------------------------------------------------------------------------------------
 
@@ -204,30 +223,40 @@ def write_intrinsics(path: str | Path, intr: Intrinsics, distortion: tuple[float
 
 
 # -- COLMAP models -----------------------------------------------------------------------------------------------
+#
+# pycolmap reads and writes the files (text and binary, COLMAP 3 and 4 layouts, every camera model); the
+# dataclasses below are the project's side of the boundary: world-to-camera 4x4 poses and, through
+# :func:`opencv_principal_point`, OpenCV pixel centres.
 
-# model id -> (name, number of parameters); the order of COLMAP's src/colmap/sensor/models.h
-COLMAP_CAMERA_MODELS = {
-    0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5), 4: ("OPENCV", 8),
-    5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
-    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
-}
-_MODEL_BY_NAME = {name: (mid, n) for mid, (name, n) in COLMAP_CAMERA_MODELS.items()}
-_SINGLE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"}
+
+def opencv_principal_point(cx: float, cy: float, *, to_colmap: bool = False) -> tuple[float, float]:
+    """COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV (and rrto-slam) at (0, 0): the one place
+    the half-pixel shift between the two is made. ``to_colmap`` goes the other way."""
+    shift = 0.5 if to_colmap else -0.5
+    return float(cx) + shift, float(cy) + shift
+
+
+def _pycolmap_camera(model: str, width: int, height: int, params) -> pycolmap.Camera:
+    try:
+        return pycolmap.Camera(model=model, width=int(width), height=int(height), params=np.asarray(params, float))
+    except (ValueError, RuntimeError, TypeError) as exc:
+        raise InputError(f"COLMAP camera {model} {width}x{height} {list(params)}: {exc}") from None
 
 
 @dataclass
 class ColmapCamera:
     camera_id: int
-    model: str
+    model: str  # COLMAP's model name (``PINHOLE``, ``OPENCV``, ...)
     width: int
     height: int
-    params: np.ndarray
+    params: np.ndarray  # COLMAP's parameters, in COLMAP's pixel convention
 
     def intrinsics(self) -> Intrinsics:
-        """Pinhole part of the model, converted to the OpenCV pixel-centre convention (distortion dropped)."""
-        p = self.params
-        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if self.model in _SINGLE_FOCAL else (p[0], p[1], p[2], p[3])
-        return Intrinsics(float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5, self.width, self.height)
+        """Pinhole part of the model in the OpenCV pixel-centre convention (the distortion is
+        :meth:`opencv_distortion`)."""
+        cam = _pycolmap_camera(self.model, self.width, self.height, self.params)
+        cx, cy = opencv_principal_point(cam.principal_point_x, cam.principal_point_y)
+        return Intrinsics(float(cam.focal_length_x), float(cam.focal_length_y), cx, cy, self.width, self.height)
 
     def opencv_distortion(self) -> tuple[float, ...] | None:
         """The model's distortion as OpenCV coefficients (k1, k2, p1, p2[, k3, k4, k5, k6]); ``None`` for a pinhole
@@ -242,8 +271,14 @@ class ColmapCamera:
 
     @property
     def has_distortion(self) -> bool:
-        n_pinhole = 3 if self.model in _SINGLE_FOCAL else 4
-        return bool(np.any(self.params[n_pinhole:] != 0))
+        cam = _pycolmap_camera(self.model, self.width, self.height, self.params)
+        return bool(np.any(np.asarray(self.params)[list(cam.extra_params_idxs())] != 0))
+
+    @classmethod
+    def pinhole(cls, camera_id: int, intr: Intrinsics) -> ColmapCamera:
+        """A PINHOLE camera for ``intr``."""
+        cx, cy = opencv_principal_point(intr.cx, intr.cy, to_colmap=True)
+        return cls(camera_id, "PINHOLE", intr.width, intr.height, np.array([intr.fx, intr.fy, cx, cy]))
 
 
 @dataclass
@@ -257,17 +292,9 @@ class ColmapImage:
 @dataclass
 class ColmapModel:
     cameras: dict[int, ColmapCamera]
-    images: list[ColmapImage]
+    images: list[ColmapImage]  # the posed images, in natural name order
     points_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     points_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
-
-
-def _pose_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray, where: str) -> np.ndarray:
-    q = check_quaternion(np.asarray(qvec_wxyz, dtype=np.float64), where)
-    pose = np.eye(4)
-    pose[:3, :3] = geometry.quat_to_rotmat(torch.from_numpy(np.r_[q[1:4], q[0]])).numpy()
-    pose[:3, 3] = tvec
-    return pose
 
 
 def find_colmap_model(root: str | Path) -> Path | None:
@@ -281,159 +308,183 @@ def find_colmap_model(root: str | Path) -> Path | None:
 
 
 def read_colmap_model(model_dir: str | Path) -> ColmapModel:
-    """Read a COLMAP sparse model folder, binary (``*.bin``) or text (``*.txt``); points3D is optional."""
+    """Read a COLMAP sparse model folder, binary (``*.bin``) or text (``*.txt``), through pycolmap. Images without
+    a pose are left out; quaternions obey the rule of every pose file (:func:`check_quaternion`)."""
     d = Path(model_dir)
-    if (d / "cameras.bin").is_file() and (d / "images.bin").is_file():
-        model = ColmapModel(_read_cameras_bin(d / "cameras.bin"), _read_images_bin(d / "images.bin"))
-        if (d / "points3D.bin").is_file():
-            model.points_xyz, model.points_rgb = _read_points_bin(d / "points3D.bin")
-    elif (d / "cameras.txt").is_file() and (d / "images.txt").is_file():
-        model = ColmapModel(_read_cameras_txt(d / "cameras.txt"), _read_images_txt(d / "images.txt"))
-        if (d / "points3D.txt").is_file():
-            model.points_xyz, model.points_rgb = _read_points_txt(d / "points3D.txt")
-    else:
+    if find_colmap_model(d) != d:
         raise InputError(f"{d}: no COLMAP model (cameras.bin/images.bin or cameras.txt/images.txt)")
-    for img in model.images:
-        if img.camera_id not in model.cameras:
-            raise InputError(f"{d}: image {img.name!r} refers to camera {img.camera_id}, which is not defined")
-    model.images.sort(key=lambda im: natural_key(im.name))
-    return model
-
-
-def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
-    cams = {}
-    for lineno, parts in _numeric_rows(path, 5):
-        name = parts[1]
-        if name not in _MODEL_BY_NAME:
-            raise InputError(f"{path}:{lineno}: unknown camera model {name!r}")
-        n = _MODEL_BY_NAME[name][1]
-        if len(parts) < 4 + n:
-            raise InputError(f"{path}:{lineno}: camera model {name} needs {n} parameters, found {len(parts) - 4}")
-        vals = _floats(path, lineno, [parts[0], *parts[2 : 4 + n]])
-        cams[int(vals[0])] = ColmapCamera(int(vals[0]), name, int(vals[1]), int(vals[2]), vals[3:])
-    return cams
-
-
-def _read_images_txt(path: Path) -> list[ColmapImage]:
+    binary = (d / "cameras.bin").is_file() and (d / "images.bin").is_file()
+    ext = ".bin" if binary else ".txt"
+    if binary:
+        _check_binary_lengths(d)
+    else:
+        _check_images_txt(d / "images.txt", d / "cameras.txt")
+    rec = pycolmap.Reconstruction()
+    with tempfile.TemporaryDirectory(prefix="rrto-colmap-") as stage:
+        src = d
+        if not (d / f"points3D{ext}").is_file():  # optional here, required by pycolmap: stage an empty one
+            src = Path(stage)
+            for f in d.glob(f"*{ext}"):
+                (src / f.name).symlink_to(f.resolve())
+            (src / f"points3D{ext}").write_bytes(b"\0" * 8 if binary else b"")
+        try:
+            (rec.read_binary if binary else rec.read_text)(src)
+        except (ValueError, RuntimeError, IndexError, MemoryError) as exc:
+            what = "a binary file is truncated or corrupt" if binary else "a malformed file"
+            raise InputError(f"{d}: COLMAP could not read the model: {what} ({_first_line(exc)})") from None
+    cameras = {int(cid): ColmapCamera(int(cid), cam.model.name, int(cam.width), int(cam.height),
+                                      np.array(cam.params, dtype=np.float64))
+               for cid, cam in rec.cameras.items()}
     images = []
-    rows = _numeric_rows_keep_empty(path)
-    # images.txt alternates a pose line and a 2D-points line (which may be empty).
-    i = 0
-    while i < len(rows):
-        lineno, parts = rows[i]
+    for img in rec.images.values():
+        if not img.has_pose:
+            continue
+        rigid = img.cam_from_world()
+        xyzw = np.asarray(rigid.rotation.quat, dtype=np.float64)
+        where = f"{d / ('images' + ext)} image {img.name!r}"
+        if not np.all(np.isfinite(rigid.translation)):
+            raise InputError(f"{where}: NaN or infinite value")
+        q = check_quaternion(xyzw, where)
+        pose = np.eye(4)
+        pose[:3, :3] = geometry.quat_to_rotmat(torch.from_numpy(q)).numpy()
+        pose[:3, 3] = rigid.translation
+        images.append(ColmapImage(int(img.image_id), img.name, int(img.camera_id), pose))
+    images.sort(key=lambda im: natural_key(im.name))
+    points = [rec.points3D[pid] for pid in sorted(rec.points3D.keys())]  # in the order of their ids
+    xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
+    rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
+    return ColmapModel(cameras, images, xyz, rgb)
+
+
+def _check_images_txt(path: Path, cameras: Path) -> None:
+    """A text model's pose lines checked field by field, so that a malformed one is reported with its number
+    (COLMAP's reader names only the field). ``images.txt`` alternates a pose line and a 2D-points line (which may
+    be empty); only the pose lines are split."""
+    camera_ids = {parts[0] for _, parts in _numeric_rows(cameras, 1)}
+    try:
+        lines = [(n, line) for n, line in enumerate(path.read_text().splitlines(), start=1)
+                 if not line.startswith("#")]
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file") from None
+    for lineno, line in lines[::2]:
+        parts = line.split()
         if len(parts) < 10:
             raise InputError(f"{path}:{lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
         vals = _floats(path, lineno, parts[:9])
-        pose = _pose_from_colmap(vals[1:5], vals[5:8], f"{path}:{lineno}")
-        images.append(ColmapImage(int(vals[0]), " ".join(parts[9:]), int(vals[8]), pose))
-        i += 2
-    return images
+        check_quaternion(vals[1:5], f"{path}:{lineno}")
+        if parts[8] not in camera_ids:
+            raise InputError(f"{path}:{lineno}: image {' '.join(parts[9:])!r} refers to camera {parts[8]}, which "
+                             f"{cameras.name} does not define")
 
 
-def _numeric_rows_keep_empty(path: Path) -> list[tuple[int, list[str]]]:
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text file") from None
-    return [(n, line.split()) for n, line in enumerate(text.splitlines(), start=1) if not line.startswith("#")]
+class _Cursor:
+    """Walks a COLMAP binary file's records by their declared lengths (nothing is kept)."""
 
-
-def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    rows = _numeric_rows(path, 7)
-    if not rows:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    vals = np.stack([_floats(path, n, p[1:7]) for n, p in rows])
-    return vals[:, :3], vals[:, 3:6].astype(np.uint8)
-
-
-class _Reader:
     def __init__(self, path: Path):
-        self.path = path
-        self.buf = path.read_bytes()
-        self.pos = 0
+        self.path, self.buf, self.pos = path, path.read_bytes(), 0
 
-    def read(self, fmt: str) -> tuple:
+    def take(self, fmt: str) -> tuple:
         size = struct.calcsize("<" + fmt)
         if self.pos + size > len(self.buf):
-            raise InputError(f"{self.path}: truncated COLMAP binary file")
+            raise InputError(f"{self.path}: truncated COLMAP binary file (a record runs past byte {len(self.buf)})")
         out = struct.unpack_from("<" + fmt, self.buf, self.pos)
         self.pos += size
         return out
 
-    def read_cstring(self) -> str:
+    def skip(self, count: int, fmt: str) -> None:
+        self.take(f"{count * struct.calcsize('<' + fmt)}x")
+
+    def cstring(self) -> None:
         end = self.buf.find(b"\0", self.pos)
         if end < 0:
-            raise InputError(f"{self.path}: truncated COLMAP binary file")
-        s = self.buf[self.pos : end].decode("utf-8")
+            raise InputError(f"{self.path}: truncated COLMAP binary file (an image name has no end)")
         self.pos = end + 1
-        return s
 
 
-def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
-    r = _Reader(path)
-    cams = {}
-    for _ in range(r.read("Q")[0]):
-        cam_id, model_id, w, h = r.read("iiQQ")
-        if model_id not in COLMAP_CAMERA_MODELS:
-            raise InputError(f"{path}: unknown camera model id {model_id}")
-        name, n = COLMAP_CAMERA_MODELS[model_id]
-        cams[cam_id] = ColmapCamera(cam_id, name, int(w), int(h), np.array(r.read("d" * n)))
-    return cams
+def _check_binary_lengths(d: Path) -> None:
+    """Each binary file's records fit in the file. COLMAP's reader does not check: on a truncated images.bin it
+    loops forever reading an image name past the end, on a truncated cameras.bin it returns zero parameters."""
+    def records(name: str):
+        f = d / name
+        if f.is_file():
+            cur = _Cursor(f)
+            for _ in range(cur.take("Q")[0]):
+                yield cur
+
+    for cur in records("rigs.bin"):
+        _, n_sensors = cur.take("II")
+        if n_sensors:
+            cur.take("iI")
+        for _ in range(max(n_sensors - 1, 0)):
+            if cur.take("iIB")[2]:
+                cur.skip(7, "d")
+    for cur in records("cameras.bin"):
+        _, model_id, _, _ = cur.take("IiQQ")
+        try:
+            n_params = len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+        except (ValueError, RuntimeError, TypeError):
+            raise InputError(f"{cur.path}: unknown camera model id {model_id}") from None
+        cur.skip(n_params, "d")
+    for cur in records("frames.bin"):
+        cur.take("II7d")
+        cur.skip(cur.take("I")[0], "iIQ")
+    for cur in records("images.bin"):
+        cur.take("I7dI")
+        cur.cstring()
+        cur.skip(cur.take("Q")[0], "ddQ")
+    for cur in records("points3D.bin"):
+        cur.take("Q3d3Bd")
+        cur.skip(cur.take("Q")[0], "II")
 
 
-def _read_images_bin(path: Path) -> list[ColmapImage]:
-    r = _Reader(path)
-    images = []
-    for _ in range(r.read("Q")[0]):
-        vals = r.read("idddddddi")
-        name = r.read_cstring()
-        n_pts = r.read("Q")[0]
-        r.pos += n_pts * struct.calcsize("<ddq")
-        pose = _pose_from_colmap(np.array(vals[1:5]), np.array(vals[5:8]), f"{path} image {name!r}")
-        images.append(ColmapImage(vals[0], name, vals[8], pose))
-    return images
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
 
 
-def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    r = _Reader(path)
-    xyz, rgb = [], []
-    for _ in range(r.read("Q")[0]):
-        vals = r.read("QdddBBBd")
-        xyz.append(vals[1:4])
-        rgb.append(vals[4:7])
-        track_len = r.read("Q")[0]
-        r.pos += track_len * struct.calcsize("<ii")
-    return np.array(xyz, dtype=np.float64).reshape(-1, 3), np.array(rgb, dtype=np.uint8).reshape(-1, 3)
-
-
-def write_colmap_text(model_dir: str | Path, model: ColmapModel) -> None:
-    """Write ``cameras.txt``, ``images.txt`` (no 2D points) and ``points3D.txt`` (empty tracks)."""
+def write_colmap_model(model_dir: str | Path, model: ColmapModel, *, binary: bool = False) -> None:
+    """Write ``model`` through pycolmap as text (``cameras.txt``, ``images.txt`` with no 2D points,
+    ``points3D.txt`` with empty tracks; plus COLMAP 4's ``rigs`` and ``frames``) or binary. Each file appears
+    complete or not at all: pycolmap writes into a temporary folder beside ``model_dir`` and the files are renamed
+    in; a full disk raises :class:`~rrto_slam.errors.DiskFullError`."""
     d = Path(model_dir)
     d.mkdir(parents=True, exist_ok=True)
-    cam_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    rec = pycolmap.Reconstruction()
     for cam in model.cameras.values():
-        params = " ".join(f"{p:.10g}" for p in cam.params)
-        cam_lines.append(f"{cam.camera_id} {cam.model} {cam.width} {cam.height} {params}")
-    img_lines = ["# Image list with two lines of data per image:",
-                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+        pc = _pycolmap_camera(cam.model, cam.width, cam.height, cam.params)
+        pc.camera_id = cam.camera_id
+        rec.add_camera_with_trivial_rig(pc)
     for img in model.images:
-        q = geometry.rotmat_to_quat(torch.from_numpy(img.world_to_camera[:3, :3].copy())).numpy()
-        t = img.world_to_camera[:3, 3]
-        img_lines.append(f"{img.image_id} {q[3]:.12g} {q[0]:.12g} {q[1]:.12g} {q[2]:.12g} "
-                         f"{t[0]:.12g} {t[1]:.12g} {t[2]:.12g} {img.camera_id} {img.name}")
-        img_lines.append("")
-    pt_lines = ["# 3D point list with one line of data per point:", "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]"]
-    for i, (p, c) in enumerate(zip(model.points_xyz, model.points_rgb), start=1):
-        pt_lines.append(f"{i} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {int(c[0])} {int(c[1])} {int(c[2])} 0")
-    write_text_atomic(d / "cameras.txt", "\n".join(cam_lines) + "\n")
-    write_text_atomic(d / "images.txt", "\n".join(img_lines) + "\n")
-    write_text_atomic(d / "points3D.txt", "\n".join(pt_lines) + "\n")
-
-
-def colmap_camera_from_intrinsics(camera_id: int, intr: Intrinsics) -> ColmapCamera:
-    """A PINHOLE camera for ``intr`` (COLMAP's pixel-centre convention)."""
-    return ColmapCamera(camera_id, "PINHOLE", intr.width, intr.height,
-                        np.array([intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5]))
+        w2c = np.asarray(img.world_to_camera, dtype=np.float64)
+        rotation = pycolmap.Rotation3d(geometry.rotmat_to_quat(torch.from_numpy(w2c[:3, :3].copy())).numpy())
+        image = pycolmap.Image(name=img.name, camera_id=img.camera_id, image_id=img.image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(rotation, w2c[:3, 3]))
+    for xyz, rgb in zip(model.points_xyz, model.points_rgb):
+        rec.add_point3D(np.asarray(xyz, np.float64), pycolmap.Track(), np.asarray(rgb, np.uint8))
+    tmp = Path(tempfile.mkdtemp(prefix=".colmap-", dir=d))
+    try:
+        try:
+            (rec.write_binary if binary else rec.write_text)(tmp)
+            back = pycolmap.Reconstruction(tmp)  # COLMAP's writer does not check its streams: read the files back
+            complete = (back.num_images(), back.num_points3D()) == (rec.num_images(), rec.num_points3D())
+        except (ValueError, RuntimeError, IndexError) as exc:
+            complete, reason = False, _first_line(exc)
+        else:
+            reason = "the files read back incomplete"
+        if not complete:
+            if shutil.disk_usage(d).free < 1 << 20:
+                raise DiskFullError(d)
+            raise OSError(f"{d}: pycolmap could not write the model ({reason})")
+        for f in sorted(tmp.iterdir()):
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(f, d / f.name)
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(d) from None
+        raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # -- helpers -----------------------------------------------------------------------------------------------------

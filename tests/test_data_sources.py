@@ -20,11 +20,11 @@ from rrto_slam.data import (
 )
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
+    ColmapCamera,
     ColmapImage,
     ColmapModel,
-    colmap_camera_from_intrinsics,
     read_tum_trajectory,
-    write_colmap_text,
+    write_colmap_model,
 )
 
 
@@ -147,7 +147,7 @@ def _write_colmap_scene(root, synth_smooth, n=5):
     for k in range(n):
         shutil.copy(synth_smooth / "rgb" / f"{k:06d}.png", root / "images" / f"frame{k}.png")
         images.append(ColmapImage(k + 1, f"frame{k}.png", 1, np.linalg.inv(gt[k])))
-    write_colmap_text(root / "sparse" / "0", ColmapModel({1: colmap_camera_from_intrinsics(1, cam)}, images))
+    write_colmap_model(root / "sparse" / "0", ColmapModel({1: ColmapCamera.pinhole(1, cam)}, images))
     return gt, cam
 
 

@@ -8,12 +8,13 @@ from rrto_slam import geometry
 from rrto_slam.camera import Intrinsics
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import (
+    ColmapCamera,
     ColmapImage,
     ColmapModel,
-    colmap_camera_from_intrinsics,
+    opencv_principal_point,
     read_colmap_model,
     read_tum_trajectory,
-    write_colmap_text,
+    write_colmap_model,
     write_tum_trajectory,
 )
 from rrto_slam.trajectory import associate
@@ -60,7 +61,7 @@ def test_associate_nearest_within_max_difference():
 
 
 def _colmap_model():
-    cam = colmap_camera_from_intrinsics(1, Intrinsics(300, 310, 159.5, 119.5, 320, 240))
+    cam = ColmapCamera.pinhole(1, Intrinsics(300, 310, 159.5, 119.5, 320, 240))
     poses = _random_poses(4, seed=1)
     images = [ColmapImage(i + 1, f"img{i * 5}.png", 1, poses[i]) for i in range(4)]
     pts = np.random.default_rng(0).normal(size=(10, 3))
@@ -69,7 +70,7 @@ def _colmap_model():
 
 def test_colmap_text_round_trip(tmp_path):
     model = _colmap_model()
-    write_colmap_text(tmp_path, model)
+    write_colmap_model(tmp_path, model)
     back = read_colmap_model(tmp_path)
     intr = back.cameras[1].intrinsics()
     assert (intr.fx, intr.fy, intr.cx, intr.cy) == pytest.approx((300, 310, 159.5, 119.5))
@@ -106,12 +107,20 @@ def test_colmap_binary_reader(tmp_path):
         assert np.abs(a.world_to_camera - b.world_to_camera).max() < 1e-12
 
 
-def test_truncated_colmap_binary(tmp_path):
-    write_colmap_binary(tmp_path, _colmap_model())
-    data = (tmp_path / "images.bin").read_bytes()
-    (tmp_path / "images.bin").write_bytes(data[:40])
-    with pytest.raises(InputError, match="truncated"):
-        read_colmap_model(tmp_path)
+@pytest.mark.parametrize("layout", ["colmap4", "colmap3"])
+def test_truncated_colmap_binary(tmp_path, layout):
+    """Cut anywhere, every file of a binary model is refused as truncated (COLMAP's own reader loops forever on an
+    images.bin cut inside a name and reads a cut cameras.bin as zero parameters)."""
+    model = _colmap_model()
+    write_colmap_model(tmp_path, model, binary=True) if layout == "colmap4" else write_colmap_binary(tmp_path, model)
+    for f in sorted(tmp_path.iterdir()):
+        full = f.read_bytes()
+        for cut in range(0, len(full), 5):
+            f.write_bytes(full[:cut])
+            with pytest.raises(InputError, match=rf"{f.name}: truncated COLMAP binary file"):
+                read_colmap_model(tmp_path)
+        f.write_bytes(full)
+    assert len(read_colmap_model(tmp_path).images) == 4
 
 
 def test_colmap_models_agree_with_pycolmap(tmp_path):
@@ -120,7 +129,7 @@ def test_colmap_models_agree_with_pycolmap(tmp_path):
     import pycolmap
 
     model = _colmap_model()
-    write_colmap_text(tmp_path / "ours", model)
+    write_colmap_model(tmp_path / "ours", model)
     rec = pycolmap.Reconstruction(tmp_path / "ours")
     assert rec.num_reg_images() == 4 and rec.num_points3D() == 10
     assert rec.cameras[1].model.name == "PINHOLE" and np.allclose(rec.cameras[1].params, model.cameras[1].params)
@@ -136,3 +145,68 @@ def test_colmap_models_agree_with_pycolmap(tmp_path):
     for a, b in zip(model.images, back.images):
         assert np.abs(a.world_to_camera - b.world_to_camera).max() < 1e-9
     assert np.allclose(back.points_xyz, model.points_xyz, atol=1e-6)
+
+
+@pytest.mark.parametrize("model, params, focal, centre, distortion", [
+    ("SIMPLE_PINHOLE", [300, 160, 120], (300, 300), (159.5, 119.5), None),
+    ("PINHOLE", [300, 310, 160, 120], (300, 310), (159.5, 119.5), None),
+    ("SIMPLE_RADIAL", [300, 160, 121, -0.1], (300, 300), (159.5, 120.5), (-0.1, 0.0, 0.0, 0.0)),
+    ("RADIAL", [300, 160, 120, -0.1, 0.02], (300, 300), (159.5, 119.5), (-0.1, 0.02, 0.0, 0.0)),
+    ("OPENCV", [300, 310, 161, 120, -0.1, 0.02, 1e-3, 2e-3], (300, 310), (160.5, 119.5),
+     (-0.1, 0.02, 1e-3, 2e-3)),
+    ("FULL_OPENCV", [300, 310, 160, 120, -0.1, 0.02, 1e-3, 2e-3, 0.01, -0.05, 0.01, 2e-3], (300, 310),
+     (159.5, 119.5), (-0.1, 0.02, 1e-3, 2e-3, 0.01, -0.05, 0.01, 2e-3)),
+    ("OPENCV_FISHEYE", [300, 310, 160, 120, 0.1, 0, 0, 0], (300, 310), (159.5, 119.5), None),
+    ("FOV", [300, 310, 160, 120, 0.9], (300, 310), (159.5, 119.5), None),
+    ("THIN_PRISM_FISHEYE", [300, 310, 160, 120] + [0.01] * 8, (300, 310), (159.5, 119.5), None),
+])
+@pytest.mark.parametrize("binary", [False, True])
+def test_colmap_camera_models_round_trip_with_their_distortion(tmp_path, model, params, focal, centre,
+                                                               distortion, binary):
+    """Every camera model goes through the writer and reader with all its parameters (distortion kept), its
+    pinhole part in the OpenCV pixel convention and its radial-tangential part as OpenCV coefficients."""
+    base = _colmap_model()
+    cam = ColmapCamera(3, model, 320, 240, np.array(params, np.float64))
+    images = [ColmapImage(im.image_id, im.name, 3, im.world_to_camera) for im in base.images]
+    write_colmap_model(tmp_path, ColmapModel({3: cam}, images, base.points_xyz, base.points_rgb), binary=binary)
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted(
+        f"{n}{'.bin' if binary else '.txt'}" for n in ("cameras", "images", "points3D", "rigs", "frames"))
+    back = read_colmap_model(tmp_path)
+    got = back.cameras[3]
+    assert got.model == model and np.array_equal(got.params, cam.params)
+    intr = got.intrinsics()
+    assert (intr.fx, intr.fy) == focal and (intr.cx, intr.cy) == centre and (intr.width, intr.height) == (320, 240)
+    assert got.opencv_distortion() == distortion
+    assert got.has_distortion == (model not in ("SIMPLE_PINHOLE", "PINHOLE"))
+    for a, b in zip(images, back.images):
+        assert b.camera_id == 3 and np.abs(a.world_to_camera - b.world_to_camera).max() < 1e-12
+    assert np.array_equal(back.points_rgb, base.points_rgb) and np.abs(back.points_xyz - base.points_xyz).max() < 1e-9
+
+
+def test_the_half_pixel_shift_is_one_function():
+    assert opencv_principal_point(160.0, 120.0) == (159.5, 119.5)
+    assert opencv_principal_point(*opencv_principal_point(160.0, 120.0), to_colmap=True) == (160.0, 120.0)
+    cam = ColmapCamera.pinhole(1, Intrinsics(300, 310, 159.5, 119.5, 320, 240))
+    assert cam.model == "PINHOLE" and cam.params.tolist() == [300, 310, 160, 120]
+
+
+def test_colmap_text_image_with_an_undefined_camera(tmp_path):
+    write_colmap_model(tmp_path, _colmap_model())
+    images = tmp_path / "images.txt"
+    rows = images.read_text().splitlines()
+    first = next(i for i, r in enumerate(rows) if not r.startswith("#"))
+    parts = rows[first].split()
+    rows[first] = " ".join(parts[:8] + ["7"] + parts[9:])
+    images.write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputError, match=rf"images\.txt:{first + 1}: image 'img0.png' refers to camera 7"):
+        read_colmap_model(tmp_path)
+
+
+def test_a_colmap_model_without_points(tmp_path):
+    """points3D is optional (pycolmap wants it: an empty one is staged elsewhere, nothing written here)."""
+    write_colmap_model(tmp_path, _colmap_model())
+    (tmp_path / "points3D.txt").unlink()
+    before = sorted(f.name for f in tmp_path.iterdir())
+    back = read_colmap_model(tmp_path)
+    assert len(back.images) == 4 and back.points_xyz.shape == (0, 3)
+    assert sorted(f.name for f in tmp_path.iterdir()) == before

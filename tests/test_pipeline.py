@@ -84,6 +84,13 @@ def test_exports_round_trip(tiny_run, tmp_path):
     model = read_colmap_model(tmp_path / "colmap" / "sparse" / "0")
     c2w = np.stack([np.linalg.inv(im.world_to_camera) for im in model.images])
     assert np.abs(c2w - poses).max() < 1e-6
+    import pycolmap  # and as COLMAP itself loads it
+
+    rec = pycolmap.Reconstruction(tmp_path / "colmap" / "sparse" / "0")
+    assert rec.num_reg_images() == len(poses) and rec.cameras[1].model.name == "PINHOLE"
+    for im, pose in zip(model.images, poses):
+        w2c = np.vstack([rec.find_image_with_name(im.name).cam_from_world().matrix(), [0, 0, 0, 1]])
+        assert np.abs(np.linalg.inv(w2c) - pose).max() < 1e-6
     assert len(model.points_xyz) > 0 and (tmp_path / "colmap" / "images" / "frame_000005.png").is_file()
     export_run(out, "nerfstudio", tmp_path / "ns", images=False)
     intr, files, ns_poses = read_nerfstudio(tmp_path / "ns" / "transforms.json")

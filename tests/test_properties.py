@@ -8,12 +8,12 @@ from hypothesis.extra.numpy import arrays
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.file_interface import (
+    ColmapCamera,
     ColmapImage,
     ColmapModel,
-    colmap_camera_from_intrinsics,
     read_colmap_model,
     read_tum_trajectory,
-    write_colmap_text,
+    write_colmap_model,
     write_tum_trajectory,
 )
 from rrto_slam.geometry import se3_exp, se3_log, so3_exp, umeyama
@@ -59,9 +59,9 @@ def test_colmap_text_round_trip(tmp_path_factory, xis, focal, offset):
     intr = Intrinsics(focal, focal * 1.01, 319.5 + offset, 239.5 - offset, 640, 480)
     images = [ColmapImage(i + 1, f"frame_{i:04d}.png", 1, se3_exp(torch.from_numpy(x)).numpy())
               for i, x in enumerate(xis)]
-    model = ColmapModel({1: colmap_camera_from_intrinsics(1, intr)}, images)
+    model = ColmapModel({1: ColmapCamera.pinhole(1, intr)}, images)
     d = tmp_path_factory.mktemp("colmap")
-    write_colmap_text(d, model)
+    write_colmap_model(d, model)
     back = read_colmap_model(d)
     cam = back.cameras[1].intrinsics()
     assert np.allclose([cam.fx, cam.fy, cam.cx, cam.cy], [intr.fx, intr.fy, intr.cx, intr.cy], rtol=1e-9)

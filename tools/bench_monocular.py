@@ -144,11 +144,10 @@ def cmd_bundle(args) -> int:
 
 
 def cmd_colmap_model(args) -> int:
-    import pycolmap
-
     from rrto_slam.camera import Intrinsics
     from rrto_slam.config import BundleConfig
     from rrto_slam.evaluation import ate_rmse
+    from rrto_slam.file_interface import pycolmap
     from rrto_slam.optimization import bundle as B
     from rrto_slam.report import load_reference
     from rrto_slam.trajectory import Trajectory

@@ -99,10 +99,8 @@ def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
     the OpenCV pixel convention."""
     import tempfile
 
-    import pycolmap
-
     from rrto_slam.colmap_baseline import colmap_options
-    from rrto_slam.file_interface import write_rgb_image
+    from rrto_slam.file_interface import pycolmap, write_rgb_image
 
     if not log.isEnabledFor(logging.DEBUG):  # COLMAP's own progress lines only with --debug
         pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
