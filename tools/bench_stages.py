@@ -71,8 +71,7 @@ def main(argv=None):
         emit("depth order", "reference", timed(lambda: np.argsort(z, kind="stable"), args.runs))
         emit("depth order", "compiled", timed(lambda: depth_order(z.astype(np.float32)), args.runs))
         emit("bin", "compiled", timed(lambda: bin_splats(m2, radii, z, cam.width, cam.height, 16), args.runs))
-        bins = bin_splats(m2, radii, z, cam.width, cam.height, 16)
-        emit("pack", "compiled", timed(lambda: _pack(s.means2d, s.conics, s.opacities, s.colors, s.depths, bins.ids),
+        emit("pack", "compiled", timed(lambda: _pack(s.means2d, s.conics, s.opacities, s.colors, s.depths),
                                        args.runs))
     grad_cloud = cloud.clone().requires_grad_(True, names=("colors", "opacity_logits", "log_scales"))
 

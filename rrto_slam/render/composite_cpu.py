@@ -23,7 +23,7 @@ from rrto_slam.render.composite import ALPHA_MAX, ALPHA_MIN, T_MIN, TileBins
 
 Tensor = torch.Tensor
 
-# Per-entry packed splat record: the kernels read one contiguous row per splat.
+# Packed splat record, one contiguous row per splat; a tile's entries index the rows.
 _MX, _MY, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _PMIN = range(11)
 _N_GRAD = 10  # gradient columns: every record field but _PMIN
 # Below power = log(ALPHA_MIN / opacity) a splat is too faint to draw; the kernels skip exp() there. The margin
@@ -89,13 +89,15 @@ def _alpha_at(mx, ca, cb, cc, op, pmin, px, dy):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=_FASTMATH, nogil=True)
-def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last,
+def _forward_kernel(rec, tan, ids, ranges, width, height, tile_size, tiles_x, out_rgb, out_depth, out_t, out_last,
                     out_jac):
     """Front-to-back compositing. Splat-major inside a tile: each splat visits only the pixels of its footprint,
     each pixel keeps its own transmittance and stops (``done``) at the first splat that would push it below T_MIN.
 
-    With ``tan`` (E, 2 n) holding d mean2d x / d xi_j then d mean2d y / d xi_j for n directions, it also carries
-    d rgb / d xi_j forward (forward-mode, into ``out_jac`` (H, W, 3, n)); n = 0 is the plain forward pass.
+    ``rec`` holds one record per splat and ``ids`` the splat of each (tile, splat) entry. With ``tan`` (M, 2 n)
+    holding d mean2d x / d xi_j then d mean2d y / d xi_j per splat for n directions, it also carries d rgb / d xi_j
+    forward (forward-mode, into ``out_jac`` (H, W, 3, n)); n = 0 is the plain forward pass. ``out_last`` holds
+    entries.
     """
     n_dir = tan.shape[1] // 2
     n_tiles = ranges.shape[0] - 1
@@ -113,9 +115,10 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
         for k in range(ranges[t], ranges[t + 1]):
             if active == 0:
                 break
-            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
-            mx, my, ca, cb, cc = rec[k, _MX], rec[k, _MY], rec[k, _CA], rec[k, _CB], rec[k, _CC]
-            op, pmin, cr, cg, cbl, cz = rec[k, _OP], rec[k, _PMIN], rec[k, _R], rec[k, _G], rec[k, _B], rec[k, _Z]
+            s = ids[k]
+            bx0, bx1, by0, by1 = _footprint(rec, s, x0, x1, y0, y1)
+            mx, my, ca, cb, cc = rec[s, _MX], rec[s, _MY], rec[s, _CA], rec[s, _CB], rec[s, _CC]
+            op, pmin, cr, cg, cbl, cz = rec[s, _OP], rec[s, _PMIN], rec[s, _R], rec[s, _G], rec[s, _B], rec[s, _Z]
             for py in range(by0, by1 + 1):
                 dy = my - py
                 for px in range(bx0, bx1 + 1):
@@ -136,7 +139,7 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
                         gx = -(ca * dx + cb * dy)  # d power / d mean2d
                         gy = -(cb * dx + cc * dy)
                         for j in range(n_dir):
-                            d_alpha = raw * (gx * tan[k, j] + gy * tan[k, n_dir + j]) if raw <= ALPHA_MAX else 0.0
+                            d_alpha = raw * (gx * tan[s, j] + gy * tan[s, n_dir + j]) if raw <= ALPHA_MAX else 0.0
                             d_w = d_alpha * tp + alpha * d_trans[p, j]
                             d_acc[p, 0, j] += d_w * cr
                             d_acc[p, 1, j] += d_w * cg
@@ -161,9 +164,10 @@ def _forward_kernel(rec, tan, ranges, width, height, tile_size, tiles_x, out_rgb
 
 
 @numba.njit(parallel=True, cache=True, fastmath=_FASTMATH, nogil=True)
-def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_last,
+def _backward_kernel(rec, ids, ranges, width, height, tile_size, tiles_x, out_t, out_last,
                      g_rgb, g_depth, g_alpha, grad):
-    """grad (E, _N_GRAD) receives dL/d(rec) per entry: mean2d (2), conic (3), opacity, rgb (3), depth.
+    """grad (E, _N_GRAD) receives dL/d(rec) per entry: mean2d (2), conic (3), opacity, rgb (3), depth (``rec`` per
+    splat, ``ids`` the splat of each entry, as in the forward kernel).
 
     Walks each tile's splats back to front from the last drawn one; per pixel it keeps the transmittance
     (recovered by division) and the colour/depth of everything behind the current splat.
@@ -190,9 +194,10 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
                 g_pix[p, 3] = g_depth[py, px]
                 g_pix[p, 4] = g_alpha[py, px] * out_t[py, px]  # dL/dA * T_final, reused per splat
         for k in range(k_max, ranges[t] - 1, -1):
-            bx0, bx1, by0, by1 = _footprint(rec, k, x0, x1, y0, y1)
-            mx, my, ca, cb, cc = rec[k, _MX], rec[k, _MY], rec[k, _CA], rec[k, _CB], rec[k, _CC]
-            op, pmin, cr, cg, cbl, cz = rec[k, _OP], rec[k, _PMIN], rec[k, _R], rec[k, _G], rec[k, _B], rec[k, _Z]
+            s = ids[k]
+            bx0, bx1, by0, by1 = _footprint(rec, s, x0, x1, y0, y1)
+            mx, my, ca, cb, cc = rec[s, _MX], rec[s, _MY], rec[s, _CA], rec[s, _CB], rec[s, _CC]
+            op, pmin, cr, cg, cbl, cz = rec[s, _OP], rec[s, _PMIN], rec[s, _R], rec[s, _G], rec[s, _B], rec[s, _Z]
             g_mx = 0.0
             g_my = 0.0
             g_ca = 0.0
@@ -249,28 +254,29 @@ def _backward_kernel(rec, ranges, width, height, tile_size, tiles_x, out_t, out_
             grad[k, _Z] = g_z
 
 
-def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor,
-          ids: np.ndarray) -> np.ndarray:
-    return pack_records(_as_f64(means2d), _as_f64(conics), _as_f64(opacities), _as_f64(colors), _as_f64(depths), ids)
+def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, depths: Tensor) -> np.ndarray:
+    return pack_records(_as_f64(means2d), _as_f64(conics), _as_f64(opacities), _as_f64(colors), _as_f64(depths))
 
 
 def pack_records(means2d: np.ndarray, conics: np.ndarray, opacities: np.ndarray, colors: np.ndarray,
-                 depths: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """One contiguous float64 record per (tile, splat) entry ``ids``, the layout the kernels read."""
-    rec = _gather_records(means2d, conics, opacities, colors, depths, ids)
+                 depths: np.ndarray) -> np.ndarray:
+    """One contiguous float64 record per splat, the layout the kernels read (each tile's entries index it)."""
+    rec = _gather_records(means2d, conics, opacities, colors, depths)
     restore_torch_threads()
     return rec
 
 
 def _as_f64(t: Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().to(torch.float64).cpu().numpy())
+    """A float64 view where the tensor is one (strided views of the projection's rows included: the packing kernel
+    reads them in place)."""
+    return t.detach().to(torch.float64).cpu().numpy()
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def _gather_records(means2d, conics, opacities, colors, depths, ids):
-    rec = np.empty((ids.shape[0], _PMIN + 1))
-    for k in numba.prange(ids.shape[0]):
-        g = ids[k]
+def _gather_records(means2d, conics, opacities, colors, depths):
+    rec = np.empty((means2d.shape[0], _PMIN + 1))
+    for k in numba.prange(means2d.shape[0]):
+        g = k
         rec[k, _MX] = means2d[g, 0]
         rec[k, _MY] = means2d[g, 1]
         rec[k, _CA] = conics[g, 0]
@@ -289,15 +295,15 @@ def _gather_records(means2d, conics, opacities, colors, depths, ids):
 def composite_arrays(rec: np.ndarray, bins: TileBins, width: int, height: int, tangents: np.ndarray | None = None):
     """The forward pass on packed records (:func:`pack_records`): rgb (H, W, 3), accumulated depth (H, W), final
     transmittance (H, W) and the last drawn entry per pixel (H, W), all numpy; the last two are what
-    :func:`composite_backward_arrays` needs. With ``tangents`` (E, 12) per entry (d mean2d / d xi: the six x
+    :func:`composite_backward_arrays` needs. With ``tangents`` (M, 12) per splat (d mean2d / d xi: the six x
     rows, then the six y rows), also the colour's Jacobian (H, W, 3, 6), returned fifth."""
     rgb = np.empty((height, width, 3), np.float64)
     depth = np.empty((height, width), np.float64)
     trans = np.empty((height, width), np.float64)
     last = np.empty((height, width), np.int64)
     jac = _NO_JAC if tangents is None else np.empty((height, width, 3, tangents.shape[1] // 2))
-    _forward_kernel(rec, _NO_TANGENTS if tangents is None else tangents, bins.ranges, width, height, bins.tile_size,
-                    bins.tiles_x, rgb, depth, trans, last, jac)
+    _forward_kernel(rec, _NO_TANGENTS if tangents is None else tangents, bins.ids, bins.ranges, width, height,
+                    bins.tile_size, bins.tiles_x, rgb, depth, trans, last, jac)
     restore_torch_threads()
     if tangents is None:
         return rgb, depth, trans, last
@@ -310,8 +316,8 @@ def composite_backward_arrays(rec: np.ndarray, bins: TileBins, width: int, heigh
     """dL / d(record fields) summed per splat, (n, 10): mean2d (2), conic (3), opacity, rgb (3), depth, from the
     loss's gradients w.r.t. the forward pass's rgb, depth and alpha (float64 numpy, contiguous)."""
     grad = np.zeros((len(bins.ids), _N_GRAD), np.float64)
-    _backward_kernel(rec, bins.ranges, width, height, bins.tile_size, bins.tiles_x, trans, last, g_rgb, g_depth,
-                     g_alpha, grad)
+    _backward_kernel(rec, bins.ids, bins.ranges, width, height, bins.tile_size, bins.tiles_x, trans, last, g_rgb,
+                     g_depth, g_alpha, grad)
     restore_torch_threads()
     return _sum_per_splat(grad, bins.ids, n)
 
@@ -319,7 +325,7 @@ def composite_backward_arrays(rec: np.ndarray, bins: TileBins, width: int, heigh
 class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, depths, bins: TileBins, width: int, height: int):
-        rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
+        rec = _pack(means2d, conics, opacities, colors, depths)
         rgb, depth, trans, last = composite_arrays(rec, bins, width, height)
         ctx.bins, ctx.size, ctx.n = bins, (width, height), means2d.shape[0]
         ctx.rec, ctx.trans, ctx.last = rec, trans, last
@@ -363,12 +369,13 @@ def warm_up() -> float:
     rec = np.zeros((1, _PMIN + 1))
     rec[0, [_CA, _CC, _OP, _PMIN]] = (1.0, 1.0, 0.5, -5.0)
     ranges = np.array([0, 1], np.int64)
+    ids = np.zeros(1, np.int64)
     img = np.zeros((2, 2, 3))
     d = np.zeros((2, 2))
     tr = np.zeros((2, 2))
     last = np.zeros((2, 2), np.int64)
-    _forward_kernel(rec, _NO_TANGENTS, ranges, 2, 2, 16, 1, img, d, tr, last, _NO_JAC)
-    _backward_kernel(rec, ranges, 2, 2, 16, 1, tr, last, img, d, d, np.zeros((1, _N_GRAD)))
+    _forward_kernel(rec, _NO_TANGENTS, ids, ranges, 2, 2, 16, 1, img, d, tr, last, _NO_JAC)
+    _backward_kernel(rec, ids, ranges, 2, 2, 16, 1, tr, last, img, d, d, np.zeros((1, _N_GRAD)))
     return time.perf_counter() - t0
 
 
@@ -379,7 +386,7 @@ def composite_cpu_pose_jvp(means2d: Tensor, conics: Tensor, opacities: Tensor, c
     ``tangents`` (M, 2, 6): d mean2d / d xi for each splat. Returns rgb (H, W, 3), depth (H, W, accumulated),
     alpha (H, W) and jac (H, W, 3, 6), all float64 tensors (no autograd).
     """
-    rec = _pack(means2d, conics, opacities, colors, depths, bins.ids)
+    rec = _pack(means2d, conics, opacities, colors, depths)
     tan = tangents.detach().to(torch.float64).reshape(-1, 12).cpu().numpy()  # (M, [dx_0..5, dy_0..5])
-    rgb, depth, trans, _, jac = composite_arrays(rec, bins, width, height, np.ascontiguousarray(tan[bins.ids]))
+    rgb, depth, trans, _, jac = composite_arrays(rec, bins, width, height, np.ascontiguousarray(tan))
     return torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(1.0 - trans), torch.from_numpy(jac)

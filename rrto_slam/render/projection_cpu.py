@@ -274,7 +274,7 @@ class _ProjectCPU(torch.autograd.Function):
         ctx.saved = (arrays, w2c_np, camera, index, dtypes)
         index_t = torch.from_numpy(index)
         ctx.mark_non_differentiable(index_t)
-        return index_t, torch.from_numpy(out[index])
+        return index_t, torch.from_numpy(out if len(index) == len(out) else out[index])  # no copy when all are kept
 
     @staticmethod
     def backward(ctx, _g_index, g_sel):
@@ -291,7 +291,7 @@ def project_cpu(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tenso
     as constants (a render that trains means with SH colours takes the PyTorch projection)."""
     index, sel = _ProjectCPU.apply(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits,
                                    world_to_camera.detach(), camera, near)
-    colors = cloud.colors[index].to(torch.float64)
+    colors = (cloud.colors if len(index) == len(cloud.colors) else cloud.colors[index]).to(torch.float64)
     if cloud.sh_rest is not None:
         w2c = world_to_camera.detach().to(torch.float64)
         dirs = cloud.means.detach()[index].to(torch.float64) + w2c[:3, :3].T @ w2c[:3, 3]

@@ -105,7 +105,7 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         means2d, conics = np.ascontiguousarray(sel[:, 0:2]), np.ascontiguousarray(sel[:, 2:5])
         depths, opacities = np.ascontiguousarray(sel[:, 5]), np.ascontiguousarray(sel[:, 7])
         bins = bin_splats(means2d, sel[:, 6], depths, w, h, DEFAULT_TILE_SIZE["cpu"])
-        rec = pack_records(means2d, conics, opacities, params["colors"][index], depths, bins.ids)
+        rec = pack_records(means2d, conics, opacities, params["colors"][index], depths)
         image, _, trans, last = composite_arrays(rec, bins, w, h)
         quality = _psnr(image, target)  # of the render before this step, as in the autograd loop
         if iters == 0 and (cfg.max_iters <= 0 or quality >= cfg.psnr_target):
