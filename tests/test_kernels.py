@@ -1,5 +1,7 @@
 """The compiled kernels against their PyTorch references, and the solver settings that cut iterations."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -184,6 +186,36 @@ def test_warped_turn_fits_match_rendered_ones(synth_smooth):
     assert int(torch.argmin(exact)) in torch.argsort(warped)[:SEARCH_RESCORE].tolist()
 
 
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+def test_compiled_turned_fits_match_the_pytorch_ones(synth_smooth, factor):
+    """The gaze search's warped fits in one compiled pass: grid_sample's bilinear samples (zero outside the image
+    and behind the camera), the pooling and the covered-pixel fit of the PyTorch code, to 1e-12; turns up to 100
+    degrees, so that part of a view falls outside the render and part behind the camera."""
+    from rrto_slam.geometry import so3_exp
+    from rrto_slam.tracking.pose import _pool, turned_fits
+
+    src = open_source(synth_smooth)
+    f0, f1 = src[0], src[1]
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics,
+                           load_config("default").local)
+    with torch.no_grad():
+        at = render(lm.cloud, src.intrinsics, torch.eye(4), backend="cpu")
+    axes = torch.tensor([[0, 1, 0], [1, 0, 0], [0.3, 1, 0.2], [0, 0, 1], [1, 1, 0]], dtype=torch.float64)
+    turns = torch.stack([so3_exp(torch.nn.functional.normalize(a, dim=0) * math.radians(deg))
+                         for a in axes for deg in (-8, 3, 30, 100)])
+    target = _pool(torch.from_numpy(f1.rgb), factor)
+    fits = {}
+    for on in (False, True):
+        set_compiled_kernels(on)
+        try:
+            fits[on] = turned_fits(at, src.intrinsics, target, turns, factor, 0.5)
+        finally:
+            set_compiled_kernels(True)
+    assert torch.isfinite(fits[False]).sum() >= len(turns) // 2 and torch.isinf(fits[False]).any()
+    assert torch.equal(torch.isinf(fits[True]), torch.isinf(fits[False]))
+    finite = torch.isfinite(fits[False])
+    assert (fits[True][finite] - fits[False][finite]).abs().max() < 1e-12
 
 def test_compiled_pose_tangents_match_the_pytorch_ones():
     from rrto_slam.render import _pose_tangents_reference

@@ -68,3 +68,67 @@ def depth_residuals(means: np.ndarray, poses: np.ndarray, depth: np.ndarray, val
                           float(camera.cy), out_res, out_ok)
     restore_torch_threads()
     return out_res, out_ok
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def turned_fit_kernel(image, homographies, target, factor, min_alpha, out):
+    """For each homography b (B, 3, 3), mapping a pixel of the turned view to the rendered view, the colour fit of
+    ``image`` (H, W, 4: rgb and alpha) resampled through it against ``target`` (H // factor, W // factor, 3):
+    bilinear samples as ``grid_sample(align_corners=True, padding_mode='zeros')`` takes them (zero where the ray
+    points behind the camera), both pooled by ``factor`` as ``avg_pool2d``, the mean absolute colour error over the
+    pooled pixels whose every pixel is covered (alpha > ``min_alpha``); inf where none is."""
+    height, width = image.shape[0], image.shape[1]
+    ph, pw = target.shape[0], target.shape[1]
+    inv_area = 1.0 / (factor * factor)
+    for b in numba.prange(homographies.shape[0]):
+        hm = homographies[b]
+        err = 0.0
+        n = 0
+        for qy in range(ph):
+            for qx in range(pw):
+                acc0 = acc1 = acc2 = 0.0
+                n_cov = 0
+                for sy in range(qy * factor, qy * factor + factor):
+                    for sx in range(qx * factor, qx * factor + factor):
+                        z = hm[2, 0] * sx + hm[2, 1] * sy + hm[2, 2]
+                        s0 = s1 = s2 = s3 = 0.0
+                        if z > 1e-6:
+                            u = (hm[0, 0] * sx + hm[0, 1] * sy + hm[0, 2]) / z
+                            v = (hm[1, 0] * sx + hm[1, 1] * sy + hm[1, 2]) / z
+                            if -1.0 < u < width and -1.0 < v < height:
+                                x0 = int(math.floor(u))
+                                y0 = int(math.floor(v))
+                                fx = u - x0
+                                fy = v - y0
+                                for dy in range(2):
+                                    yy = y0 + dy
+                                    if yy < 0 or yy >= height:
+                                        continue
+                                    wy = fy if dy else 1.0 - fy
+                                    for dx in range(2):
+                                        xx = x0 + dx
+                                        if xx < 0 or xx >= width:
+                                            continue
+                                        wgt = wy * (fx if dx else 1.0 - fx)
+                                        s0 += wgt * image[yy, xx, 0]
+                                        s1 += wgt * image[yy, xx, 1]
+                                        s2 += wgt * image[yy, xx, 2]
+                                        s3 += wgt * image[yy, xx, 3]
+                        acc0 += s0
+                        acc1 += s1
+                        acc2 += s2
+                        if s3 > min_alpha:
+                            n_cov += 1
+                if n_cov * inv_area > 0.999:
+                    err += (abs(acc0 * inv_area - target[qy, qx, 0]) + abs(acc1 * inv_area - target[qy, qx, 1])
+                            + abs(acc2 * inv_area - target[qy, qx, 2])) / 3.0
+                    n += 1
+        out[b] = err / n if n > 0 else np.inf
+
+
+def turned_fits_compiled(image: np.ndarray, homographies: np.ndarray, target: np.ndarray, factor: int,
+                         min_alpha: float) -> np.ndarray:
+    out = np.empty(homographies.shape[0])
+    turned_fit_kernel(image, homographies, target, factor, min_alpha, out)
+    restore_torch_threads()
+    return out

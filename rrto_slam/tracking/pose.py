@@ -28,7 +28,7 @@ from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
-from rrto_slam.tracking.kernels import depth_residuals
+from rrto_slam.tracking.kernels import depth_residuals, turned_fits_compiled
 from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
 Tensor = torch.Tensor
@@ -444,11 +444,17 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
     the turned pose."""
     h, w = camera.height, camera.width
     k = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=torch.float64)
+    homographies = k @ turns.to(torch.float64).transpose(1, 2) @ torch.linalg.inv(k)
+    if compiled_kernels():  # the same samples, pooling and fit in one compiled pass (the code below is its reference)
+        image = torch.cat([out.rgb, out.alpha[..., None]], -1).to(torch.float64)
+        return torch.from_numpy(turned_fits_compiled(np.ascontiguousarray(image.numpy()), homographies.numpy(),
+                                                     np.ascontiguousarray(target.to(torch.float64).numpy()), factor,
+                                                     float(min_alpha)))
     ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
                             indexing="ij")
     pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)  # (HW, 3) pixel centres of the turned view
     # a pixel of the turned view looks along R^T K^-1 x' in the rendered view's camera
-    src = pix @ (k @ turns.transpose(1, 2) @ torch.linalg.inv(k)).transpose(1, 2)  # (B, HW, 3)
+    src = pix @ homographies.transpose(1, 2)  # (B, HW, 3)
     z = src[..., 2]
     ahead = z > 1e-6
     uv = src[..., :2] / torch.where(ahead, z, torch.ones_like(z))[..., None]
