@@ -103,6 +103,40 @@ def test_compiled_depth_lookups_match_grid_sample(synth_smooth):
     assert (jac_c[n_col:] - jac_t[n_col:]).abs().max() <= 1e-6 * jac_t[n_col:].abs().max()
 
 
+@pytest.mark.parametrize("factor, lambda_depth", [(1, 10.0), (2, 10.0), (4, 0.0)])
+def test_fused_normal_equations_match_the_pytorch_ones(synth_smooth, factor, lambda_depth):
+    """The robust Gauss-Newton system and the trial cost in one compiled pass: the cost, J^T W r and J^T W J that
+    ``linearize`` and ``cost`` build with PyTorch from the same render, at every pyramid factor, with and without
+    the depth term; off the frame's pose, so that residuals fall in the Huber and the cut-off ranges."""
+    import dataclasses
+
+    from rrto_slam.tracking.pose import AlignmentLevel, fd_steps
+
+    src = open_source(synth_smooth)
+    f0, f1 = src[0], src[1]
+    cfg = dataclasses.replace(load_config("default").tracking, lambda_depth=lambda_depth)
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics,
+                           load_config("default").local)
+    level = AlignmentLevel(lm.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), factor,
+                           cfg, "cpu")
+    delta = se3_exp(torch.tensor([0.04, -0.05, 0.02, 0.06, 0.03, -0.05], dtype=torch.float64)) @ torch.from_numpy(
+        np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w)
+    steps = fd_steps(cfg, lm.median_depth)
+    fused = level.normal_equations(delta, steps)
+    r, mask, jac = level.linearize(delta, steps, level.probe(delta, steps))
+    cost, w = level.cost(r, mask)
+    n_col = mask[0].numel() * 3
+    weights = w[:n_col][r[:n_col] != 0]
+    assert ((weights > 0) & (weights < 1)).any() and (weights == 0).any()  # Huber and cut-off ranges both met
+    assert abs(fused.cost - cost) <= 1e-12 * cost
+    assert (fused.grad - (jac * w[:, None]).T @ r).abs().max() <= 1e-10 * fused.grad.abs().max()
+    ref_hess = jac.T @ (jac * w[:, None])
+    assert (fused.hess - ref_hess).abs().max() <= 1e-10 * ref_hess.abs().max()
+    moved = se3_exp(torch.tensor([0.0, 0.01, 0.0, 0.0, 0.0, 0.01], dtype=torch.float64)) @ delta
+    trial, probe = level.trial(moved, fused.aux)
+    ref_trial = level.cost(level.residuals_at(probe, fused.aux), fused.aux)[0]
+    assert abs(trial - ref_trial) <= 1e-12 * ref_trial
+
 def test_reference_kernels_switch(reference_kernels):
     assert not compiled_kernels()
     cloud = random_cloud(100, 1)

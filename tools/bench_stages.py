@@ -33,7 +33,7 @@ from rrto_slam.render.composite import depth_order  # noqa: E402
 from rrto_slam.render.composite_cpu import _pack  # noqa: E402
 from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
 from rrto_slam.render.projection_cpu import project_cpu  # noqa: E402
-from rrto_slam.tracking.pose import AlignmentLevel, fd_steps  # noqa: E402
+from rrto_slam.tracking.pose import AlignmentLevel, _pool, fd_steps, turned_fits, turned_starts  # noqa: E402
 
 
 def timed(fn, runs):
@@ -83,6 +83,10 @@ def main(argv=None):
     level = AlignmentLevel(cloud, cam, rgb, torch.from_numpy(depth), 1, cfg, "cpu")
     steps = fd_steps(cfg, float(torch.from_numpy(depth)[torch.from_numpy(depth) > 0].median()))
     delta = se3_exp(torch.tensor([0.005, -0.003, 0.002, 0.01, 0.0, -0.01], dtype=torch.float64))
+    with torch.no_grad():  # the gaze search's pre-selection: the default's 24 turns, at its coarsest level
+        at_pose = render(cloud, cam, pose, backend="cpu")
+    turns = torch.stack([c[:3, :3] for c in turned_starts(pose.double(), cfg.start_search_deg)])
+    coarse_target = _pool(rgb, 4)
     for kernels in ("reference", "compiled"):
         set_compiled_kernels(kernels == "compiled")
         with torch.no_grad():
@@ -93,6 +97,8 @@ def main(argv=None):
                  timed(lambda: level.linearize(delta, steps), args.runs))
             emit("depth residuals at 13 poses", kernels,
                  timed(lambda: level._depth_residuals(torch.stack([delta] * 13)), args.runs))
+            emit("gaze search: 24 warped turns", kernels,
+                 timed(lambda: turned_fits(at_pose, cam, coarse_target, turns, 4, cfg.min_alpha), args.runs))
     set_compiled_kernels(True)
     n = 4
     poses = se3_exp(0.05 * torch.randn(n + 1, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))

@@ -265,12 +265,10 @@ def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor,
     ``kept``: each pose's probe from the accepted trial step, where there is one."""
     out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
     for i, lvl in enumerate(levels):
-        r, mask, jac = lvl.linearize(poses[i + 1], steps, kept[i] if kept is not None else None)
-        cost, wts = lvl.cost(r, mask)
-        n_col = mask[0].numel() * 3
-        jw = jac * wts[:, None]
-        out["photo"] += cost / (n + 1)
-        out["grad"].append(jw.T @ r / (n_col * (n + 1)))
-        out["hess"].append(jac.T @ jw / (n_col * (n + 1)))
-        out["mask"].append(mask)
+        lin = lvl.normal_equations(poses[i + 1], steps, kept[i] if kept is not None else None)
+        n_col = lin.aux[0].numel() * 3
+        out["photo"] += lin.cost / (n + 1)
+        out["grad"].append(lin.grad / (n_col * (n + 1)))
+        out["hess"].append(lin.hess / (n_col * (n + 1)))
+        out["mask"].append(lin.aux)
     return out

@@ -132,3 +132,88 @@ def turned_fits_compiled(image: np.ndarray, homographies: np.ndarray, target: np
     turned_fit_kernel(image, homographies, target, factor, min_alpha, out)
     restore_torch_threads()
     return out
+
+
+@numba.njit(cache=True, inline="always")
+def _huber(r, k, cutoff):
+    """Truncated Huber cost and IRLS weight of one residual, as ``pose._huber_cost`` / ``pose._huber_weights``."""
+    a = abs(r)
+    c = min(a, cutoff)
+    cost = 0.5 * c * c if c <= k else k * (c - 0.5 * k)
+    if a <= k:
+        return cost, 1.0
+    if a <= cutoff:
+        return cost, k / max(a, 1e-12)
+    return cost, 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def normal_equations_kernel(rgb, target, covered, jac, factor, k_photo, cut_photo, depth_rows, depth_ok, steps,
+                            depth_scale, k_depth, cut_depth, grad, hess):
+    """One pass over a level's residuals: the robust cost (summed, unnormalised), and with ``jac`` (H, W, 3, 6, or
+    empty for a cost alone) ``J^T W r`` into ``grad`` (6,) and ``J^T W J`` into ``hess`` (6, 6), as
+    ``AlignmentLevel.linearize`` / ``cost`` build them with PyTorch (which is the reference).
+
+    Colour: the render ``rgb`` (H, W, 3) and ``jac`` pooled by ``factor`` over the pooled pixels ``covered``
+    (h, w) against ``target`` (h, w, 3). Depth (``depth_rows`` (R, N), R = 13 with a Jacobian, else 1): per splat
+    with ``depth_ok``, the residual in row 0 and its Jacobian by central differences from rows 1-6 and 7-12
+    (``steps``), the cost and weights scaled by ``depth_scale``.
+    """
+    with_jac = jac.shape[0] > 0
+    h, w = covered.shape
+    inv_area = 1.0 / (factor * factor)
+    cost = 0.0
+    j = np.empty(6)
+    for qy in range(h):
+        for qx in range(w):
+            if not covered[qy, qx]:
+                continue
+            for c in range(3):
+                s = 0.0
+                for y in range(qy * factor, qy * factor + factor):
+                    for x in range(qx * factor, qx * factor + factor):
+                        s += rgb[y, x, c]
+                r = s * inv_area - target[qy, qx, c]
+                cst, wt = _huber(r, k_photo, cut_photo)
+                cost += cst
+                if not with_jac:
+                    continue
+                for d in range(6):
+                    s = 0.0
+                    for y in range(qy * factor, qy * factor + factor):
+                        for x in range(qx * factor, qx * factor + factor):
+                            s += jac[y, x, c, d]
+                    j[d] = s * inv_area
+                for a in range(6):
+                    wa = wt * j[a]
+                    grad[a] += wa * r
+                    for b in range(a, 6):
+                        hess[a, b] += wa * j[b]
+    depth_cost = 0.0
+    for i in range(depth_rows.shape[1]):
+        if not depth_ok[i]:
+            continue
+        r = depth_rows[0, i]
+        cst, wt = _huber(r, k_depth, cut_depth)
+        depth_cost += cst
+        if not with_jac:
+            continue
+        wt *= depth_scale
+        for d in range(6):
+            j[d] = (depth_rows[1 + d, i] - depth_rows[7 + d, i]) / (2.0 * steps[d])
+        for a in range(6):
+            wa = wt * j[a]
+            grad[a] += wa * r
+            for b in range(a, 6):
+                hess[a, b] += wa * j[b]
+    for a in range(6):
+        for b in range(a):
+            hess[a, b] = hess[b, a]
+    return cost + depth_scale * depth_cost
+
+
+def normal_equations(rgb, target, covered, jac, factor, k_photo, cut_photo, depth_rows, depth_ok, steps, depth_scale,
+                     k_depth, cut_depth, grad, hess) -> float:
+    """:func:`normal_equations_kernel` (serial: its sums come out the same on every run)."""
+    return float(normal_equations_kernel(rgb, target, covered, jac, factor, k_photo, cut_photo, depth_rows, depth_ok,
+                                         steps, depth_scale, k_depth, cut_depth, grad, hess))

@@ -28,10 +28,13 @@ from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
-from rrto_slam.tracking.kernels import depth_residuals, turned_fits_compiled
+from rrto_slam.tracking.kernels import depth_residuals, normal_equations, turned_fits_compiled
 from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
 Tensor = torch.Tensor
+_NO_JAC = np.zeros((0, 0, 3, 6))
+_NO_DEPTH_ROWS = np.zeros((1, 0))
+_NO_DEPTH_OK = np.zeros(0, np.bool_)
 
 
 @dataclass
@@ -285,7 +288,14 @@ class AlignmentLevel:
 
     def normal_equations(self, delta: Tensor, steps: Tensor, probe: Probe | None = None) -> Linearization:
         """The robust Gauss-Newton system at ``delta``: cost, ``J^T W r`` and ``J^T W J`` (unnormalised sums, as the
-        cost is a mean: the step is the same), with the masks for :meth:`trial`."""
+        cost is a mean: the step is the same), with the masks for :meth:`trial`. With the compiled kernels and a
+        forward-mode Jacobian, in one pass over the residuals (:func:`~rrto_slam.tracking.kernels.normal_equations`:
+        :meth:`linearize` and :meth:`cost` are its reference)."""
+        if probe is None or probe.steps is None:
+            probe = self.probe(delta, steps)
+        if probe.jac is not None and compiled_kernels():
+            mask = self.masks(probe)
+            return Linearization(*self._fused(probe, mask, with_jac=True), mask)
         r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
@@ -296,7 +306,28 @@ class AlignmentLevel:
         (taken with ``steps``: what the linearisation there needs, should the step be accepted and the solve go
         on)."""
         probe = self.probe(delta, steps, mask[2])
+        if compiled_kernels():
+            return self._fused(probe, mask, with_jac=False)[0], probe
         return self.cost(self.residuals_at(probe, mask), mask)[0], probe
+
+    def _fused(self, probe: Probe, mask, with_jac: bool) -> tuple[float, Tensor, Tensor]:
+        """:meth:`cost` of ``probe`` under ``mask`` (and, ``with_jac``, the normal equations) in one compiled pass."""
+        covered, ok, _ = mask
+        cfg = self.cfg
+        n_col = covered.numel() * 3
+        grad, hess = np.zeros(6), np.zeros((6, 6))
+        jac = np.ascontiguousarray(probe.jac.reshape(*probe.jac.shape[:2], 3, 6).numpy()) if with_jac else _NO_JAC
+        if self.use_depth:
+            rows, ok_np = np.ascontiguousarray(probe.depth.numpy()), np.ascontiguousarray(ok.numpy())
+            scale = cfg.lambda_depth * n_col / (3 * max(ok.numel(), 1))
+            steps = probe.steps.double().numpy() if with_jac else np.ones(6)
+        else:
+            rows, ok_np, scale, steps = _NO_DEPTH_ROWS, _NO_DEPTH_OK, 0.0, np.ones(6)
+        cost = normal_equations(np.ascontiguousarray(probe.rgb.numpy()), np.ascontiguousarray(self.rgb.numpy()),
+                                np.ascontiguousarray(covered.numpy()), jac, self.factor, cfg.huber_photo,
+                                cfg.cutoff_photo, rows, ok_np, steps, scale, cfg.huber_depth, cfg.cutoff_depth,
+                                grad, hess)
+        return cost / n_col, torch.from_numpy(grad), torch.from_numpy(hess)
 
     def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
         """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
