@@ -127,6 +127,13 @@ def test_tile_binning_orders_front_to_back():
         tx, ty = min(int(m[g, 0] // 8), 7), min(int(m[g, 1] // 8), 5)
         t = ty * bins.tiles_x + tx
         assert g in bins.ids[bins.ranges[t]:bins.ranges[t + 1]]
+    # and each tile holds exactly the splats whose square touches it, front to back, ties by index
+    lo, hi = np.clip(np.floor((m - 3) / 8), 0, [7, 5]), np.clip(np.floor((m + 3) / 8), 0, [7, 5])
+    order = np.argsort(depths.astype(np.float32), kind="stable")
+    for t in range(bins.tiles_x * bins.tiles_y):
+        tx, ty = t % bins.tiles_x, t // bins.tiles_x
+        touch = [g for g in order if lo[g, 0] <= tx <= hi[g, 0] and lo[g, 1] <= ty <= hi[g, 1]]
+        assert bins.ids[bins.ranges[t]:bins.ranges[t + 1]].tolist() == touch
 
 
 def test_tile_size_does_not_change_the_image():

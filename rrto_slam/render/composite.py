@@ -102,10 +102,13 @@ def _tile_rect(mx, my, r, tile_size, tiles_x, tiles_y):
 @numba.njit(cache=True, nogil=True)
 def _bin_kernel(means2d, radii, order, tile_size, tiles_x, tiles_y):
     # Counting sort by tile over splats visited front to back: each tile's list comes out depth-sorted.
+    # The counts need no order: the first pass runs over the splats as stored and keeps each one's tile rectangle.
     n_tiles = tiles_x * tiles_y
     counts = np.zeros(n_tiles, np.int64)
-    for g in order:
+    rects = np.empty((means2d.shape[0], 4), np.int32)
+    for g in range(means2d.shape[0]):
         x0, x1, y0, y1 = _tile_rect(means2d[g, 0], means2d[g, 1], radii[g], tile_size, tiles_x, tiles_y)
+        rects[g, 0], rects[g, 1], rects[g, 2], rects[g, 3] = x0, x1, y0, y1
         for ty in range(y0, y1 + 1):
             for tx in range(x0, x1 + 1):
                 counts[ty * tiles_x + tx] += 1
@@ -115,9 +118,8 @@ def _bin_kernel(means2d, radii, order, tile_size, tiles_x, tiles_y):
     cursor = ranges[:-1].copy()
     ids = np.empty(ranges[n_tiles], np.int64)
     for g in order:
-        x0, x1, y0, y1 = _tile_rect(means2d[g, 0], means2d[g, 1], radii[g], tile_size, tiles_x, tiles_y)
-        for ty in range(y0, y1 + 1):
-            for tx in range(x0, x1 + 1):
+        for ty in range(rects[g, 2], rects[g, 3] + 1):
+            for tx in range(rects[g, 0], rects[g, 1] + 1):
                 t = ty * tiles_x + tx
                 ids[cursor[t]] = g
                 cursor[t] += 1
