@@ -445,8 +445,8 @@ def _first_line(exc: BaseException) -> str:
 def write_colmap_model(model_dir: str | Path, model: ColmapModel, *, binary: bool = False) -> None:
     """Write ``model`` through pycolmap as text (``cameras.txt``, ``images.txt`` with no 2D points,
     ``points3D.txt`` with empty tracks; plus COLMAP 4's ``rigs`` and ``frames``) or binary. Each file appears
-    complete or not at all: pycolmap writes into a temporary folder beside ``model_dir`` and the files are renamed
-    in; a full disk raises :class:`~rrto_slam.errors.DiskFullError`."""
+    complete or not at all: pycolmap writes into a temporary folder inside ``model_dir``, the files are read back
+    and renamed into place; a full disk raises :class:`~rrto_slam.errors.DiskFullError`."""
     d = Path(model_dir)
     d.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.Reconstruction()
@@ -465,9 +465,11 @@ def write_colmap_model(model_dir: str | Path, model: ColmapModel, *, binary: boo
     try:
         try:
             (rec.write_binary if binary else rec.write_text)(tmp)
+            if binary:
+                _check_binary_lengths(tmp)  # a cut file would make pycolmap's reader loop forever
             back = pycolmap.Reconstruction(tmp)  # COLMAP's writer does not check its streams: read the files back
             complete = (back.num_images(), back.num_points3D()) == (rec.num_images(), rec.num_points3D())
-        except (ValueError, RuntimeError, IndexError) as exc:
+        except (ValueError, RuntimeError, IndexError, InputError) as exc:
             complete, reason = False, _first_line(exc)
         else:
             reason = "the files read back incomplete"

@@ -1,4 +1,5 @@
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -210,3 +211,35 @@ def test_a_colmap_model_without_points(tmp_path):
     back = read_colmap_model(tmp_path)
     assert len(back.images) == 4 and back.points_xyz.shape == (0, 3)
     assert sorted(f.name for f in tmp_path.iterdir()) == before
+
+
+def test_a_colmap_model_written_cut_short_is_refused_and_leaves_nothing(tmp_path, monkeypatch):
+    """COLMAP's writer does not check its streams (a full disk cuts a file silently): the files are read back, a
+    cut one is refused before pycolmap's reader could loop on it, and nothing is left in the folder."""
+    import rrto_slam.file_interface as fi
+
+    real = fi.pycolmap
+
+    class CutWriter:
+        def __init__(self, *args):
+            self._rec = real.Reconstruction(*args)
+
+        def __getattr__(self, name):
+            return getattr(self._rec, name)
+
+        def write_binary(self, path):
+            self._rec.write_binary(path)
+            images = Path(path) / "images.bin"
+            images.write_bytes(images.read_bytes()[:-7])
+
+    class Module:
+        Reconstruction = CutWriter
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    monkeypatch.setattr(fi, "pycolmap", Module())
+    out = tmp_path / "model"
+    with pytest.raises(OSError, match="could not write the model .*truncated COLMAP binary file"):
+        write_colmap_model(out, _colmap_model(), binary=True)
+    assert list(out.iterdir()) == []
