@@ -101,11 +101,12 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
     while True:
         out = project_arrays(means, quats, params["log_scales"], params["opacity_logits"], eye, camera)
         index = np.flatnonzero(out[:, 8] > 0.5)
-        sel = out[index]
-        means2d, conics = np.ascontiguousarray(sel[:, 0:2]), np.ascontiguousarray(sel[:, 2:5])
-        depths, opacities = np.ascontiguousarray(sel[:, 5]), np.ascontiguousarray(sel[:, 7])
+        every = len(index) == len(out)  # as a local model's Gaussians always are: no copies then
+        sel = out if every else out[index]
+        means2d, depths = sel[:, 0:2], sel[:, 5]
         bins = bin_splats(means2d, sel[:, 6], depths, w, h, DEFAULT_TILE_SIZE["cpu"])
-        rec = pack_records(means2d, conics, opacities, params["colors"][index], depths)
+        rec = pack_records(means2d, sel[:, 2:5], sel[:, 7], params["colors"] if every else params["colors"][index],
+                           depths)
         image, _, trans, last = composite_arrays(rec, bins, w, h)
         quality = _psnr(image, target)  # of the render before this step, as in the autograd loop
         if iters == 0 and (cfg.max_iters <= 0 or quality >= cfg.psnr_target):
