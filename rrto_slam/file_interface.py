@@ -384,15 +384,16 @@ class _Cursor:
         self.path, self.buf, self.pos = path, path.read_bytes(), 0
 
     def take(self, fmt: str) -> tuple:
-        size = struct.calcsize("<" + fmt)
-        if self.pos + size > len(self.buf):
-            raise InputError(f"{self.path}: truncated COLMAP binary file (a record runs past byte {len(self.buf)})")
-        out = struct.unpack_from("<" + fmt, self.buf, self.pos)
-        self.pos += size
-        return out
+        return struct.unpack_from("<" + fmt, self.buf, self._advance(struct.calcsize("<" + fmt)))
 
     def skip(self, count: int, fmt: str) -> None:
-        self.take(f"{count * struct.calcsize('<' + fmt)}x")
+        self._advance(count * struct.calcsize("<" + fmt))  # a corrupt count of any size ends here, not in struct
+
+    def _advance(self, size: int) -> int:
+        if self.pos + size > len(self.buf):
+            raise InputError(f"{self.path}: truncated COLMAP binary file (a record runs past byte {len(self.buf)})")
+        start, self.pos = self.pos, self.pos + size
+        return start
 
     def cstring(self) -> None:
         end = self.buf.find(b"\0", self.pos)

@@ -124,6 +124,17 @@ def test_truncated_colmap_binary(tmp_path, layout):
     assert len(read_colmap_model(tmp_path).images) == 4
 
 
+def test_a_corrupt_count_in_a_colmap_binary_is_refused(tmp_path):
+    """A count no file could hold (a flipped bit in an image's number of 2D points) is refused as the file's end
+    being passed, however large."""
+    write_colmap_model(tmp_path, _colmap_model(), binary=True)
+    data = bytearray((tmp_path / "images.bin").read_bytes())
+    at = 8 + struct.calcsize("<I7dI") + len(b"img0.png") + 1  # the first image's number of 2D points
+    data[at:at + 8] = struct.pack("<Q", 1 << 62)
+    (tmp_path / "images.bin").write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"images\.bin: truncated COLMAP binary file"):
+        read_colmap_model(tmp_path)
+
 def test_colmap_models_agree_with_pycolmap(tmp_path):
     """What export writes loads in COLMAP (pycolmap) with the same poses and camera, and a model COLMAP writes
     (binary, COLMAP 4's layout with rigs and frames) reads back here the same."""

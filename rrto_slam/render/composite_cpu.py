@@ -276,18 +276,17 @@ def _as_f64(t: Tensor) -> np.ndarray:
 def _gather_records(means2d, conics, opacities, colors, depths):
     rec = np.empty((means2d.shape[0], _PMIN + 1))
     for k in numba.prange(means2d.shape[0]):
-        g = k
-        rec[k, _MX] = means2d[g, 0]
-        rec[k, _MY] = means2d[g, 1]
-        rec[k, _CA] = conics[g, 0]
-        rec[k, _CB] = conics[g, 1]
-        rec[k, _CC] = conics[g, 2]
-        op = opacities[g]
+        rec[k, _MX] = means2d[k, 0]
+        rec[k, _MY] = means2d[k, 1]
+        rec[k, _CA] = conics[k, 0]
+        rec[k, _CB] = conics[k, 1]
+        rec[k, _CC] = conics[k, 2]
+        op = opacities[k]
         rec[k, _OP] = op
-        rec[k, _R] = colors[g, 0]
-        rec[k, _G] = colors[g, 1]
-        rec[k, _B] = colors[g, 2]
-        rec[k, _Z] = depths[g]
+        rec[k, _R] = colors[k, 0]
+        rec[k, _G] = colors[k, 1]
+        rec[k, _B] = colors[k, 2]
+        rec[k, _Z] = depths[k]
         rec[k, _PMIN] = math.log(ALPHA_MIN / op) - _PMIN_MARGIN if op > 0 else -np.inf
     return rec
 

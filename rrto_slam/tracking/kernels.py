@@ -152,7 +152,8 @@ def normal_equations_kernel(rgb, target, covered, jac, factor, k_photo, cut_phot
                             depth_scale, k_depth, cut_depth, grad, hess):
     """One pass over a level's residuals: the robust cost (summed, unnormalised), and with ``jac`` (H, W, 3, 6, or
     empty for a cost alone) ``J^T W r`` into ``grad`` (6,) and ``J^T W J`` into ``hess`` (6, 6), as
-    ``AlignmentLevel.linearize`` / ``cost`` build them with PyTorch (which is the reference).
+    ``AlignmentLevel.linearize`` / ``cost`` build them with PyTorch (which is the reference). Serial, so its sums
+    come out the same on every run.
 
     Colour: the render ``rgb`` (H, W, 3) and ``jac`` pooled by ``factor`` over the pooled pixels ``covered``
     (h, w) against ``target`` (h, w, 3). Depth (``depth_rows`` (R, N), R = 13 with a Jacobian, else 1): per splat
@@ -210,10 +211,3 @@ def normal_equations_kernel(rgb, target, covered, jac, factor, k_photo, cut_phot
         for b in range(a):
             hess[a, b] = hess[b, a]
     return cost + depth_scale * depth_cost
-
-
-def normal_equations(rgb, target, covered, jac, factor, k_photo, cut_photo, depth_rows, depth_ok, steps, depth_scale,
-                     k_depth, cut_depth, grad, hess) -> float:
-    """:func:`normal_equations_kernel` (serial: its sums come out the same on every run)."""
-    return float(normal_equations_kernel(rgb, target, covered, jac, factor, k_photo, cut_photo, depth_rows, depth_ok,
-                                         steps, depth_scale, k_depth, cut_depth, grad, hess))

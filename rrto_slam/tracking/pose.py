@@ -28,7 +28,7 @@ from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
-from rrto_slam.tracking.kernels import depth_residuals, normal_equations, turned_fits_compiled
+from rrto_slam.tracking.kernels import depth_residuals, normal_equations_kernel, turned_fits_compiled
 from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
 Tensor = torch.Tensor
@@ -289,8 +289,9 @@ class AlignmentLevel:
     def normal_equations(self, delta: Tensor, steps: Tensor, probe: Probe | None = None) -> Linearization:
         """The robust Gauss-Newton system at ``delta``: cost, ``J^T W r`` and ``J^T W J`` (unnormalised sums, as the
         cost is a mean: the step is the same), with the masks for :meth:`trial`. With the compiled kernels and a
-        forward-mode Jacobian, in one pass over the residuals (:func:`~rrto_slam.tracking.kernels.normal_equations`:
-        :meth:`linearize` and :meth:`cost` are its reference)."""
+        forward-mode Jacobian, in one pass over the residuals
+        (:func:`~rrto_slam.tracking.kernels.normal_equations_kernel`: :meth:`linearize` and :meth:`cost` are its
+        reference)."""
         if probe is None or probe.steps is None:
             probe = self.probe(delta, steps)
         if probe.jac is not None and compiled_kernels():
@@ -323,11 +324,11 @@ class AlignmentLevel:
             steps = probe.steps.double().numpy() if with_jac else np.ones(6)
         else:
             rows, ok_np, scale, steps = _NO_DEPTH_ROWS, _NO_DEPTH_OK, 0.0, np.ones(6)
-        cost = normal_equations(np.ascontiguousarray(probe.rgb.numpy()), np.ascontiguousarray(self.rgb.numpy()),
-                                np.ascontiguousarray(covered.numpy()), jac, self.factor, cfg.huber_photo,
-                                cfg.cutoff_photo, rows, ok_np, steps, scale, cfg.huber_depth, cfg.cutoff_depth,
-                                grad, hess)
-        return cost / n_col, torch.from_numpy(grad), torch.from_numpy(hess)
+        cost = normal_equations_kernel(np.ascontiguousarray(probe.rgb.numpy()), np.ascontiguousarray(self.rgb.numpy()),
+                                       np.ascontiguousarray(covered.numpy()), jac, self.factor, cfg.huber_photo,
+                                       cfg.cutoff_photo, rows, ok_np, steps, scale, cfg.huber_depth, cfg.cutoff_depth,
+                                       grad, hess)
+        return float(cost) / n_col, torch.from_numpy(grad), torch.from_numpy(hess)
 
     def cost(self, r: Tensor, mask) -> tuple[float, Tensor]:
         """Mean robust cost of ``r`` (masked entries are zero) and its IRLS weights.
