@@ -98,7 +98,8 @@ def _track_config(args: argparse.Namespace, variant: str | None):
     for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
                      ("depth", args.depth), ("device", args.device), ("seed", args.seed),
                      ("eval_views", True if args.eval_views else None),
-                     ("checkpoint_every", getattr(args, "checkpoint_every", None))):
+                     ("checkpoint_every", getattr(args, "checkpoint_every", None)),
+                     ("refine.iters", getattr(args, "refine_iters", None))):
         if val is not None:
             overrides.append(f"{key}={val}")
     cfg = load_config(args.config or "default", overrides, variant=variant)
@@ -138,6 +139,12 @@ def _cmd_track(args: argparse.Namespace) -> int:
                                     on_frame=viewer)
             out = args.out
         _print_track_summary(result, out)
+        settings = _run_refine_settings(out)
+        if result.summary.get("status") == "complete" and settings.iters > 0:  # track --refine-iters N
+            from rrto_slam.refine import refine_run
+
+            doc = refine_run(out, out / "refined", settings, progress=not args.no_progress, overwrite=True)
+            _print_refine_summary(doc, out / "refined")
         if viewer is not None:
             from rrto_slam.viewer import serve_until_interrupted
 
@@ -147,6 +154,55 @@ def _cmd_track(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
     return 0
+
+
+def _refine_settings(args: argparse.Namespace, base=None):
+    """The refine section from ``--set refine.KEY=VALUE`` and refine's own options, over ``base`` (a run's)."""
+    from rrto_slam.config import load_config
+    from rrto_slam.refine import DEFAULT_ITERS
+
+    overrides = [item for item in (args.set or []) if item.split("=", 1)[0].strip().startswith("refine.")]
+    others = [item for item in (args.set or []) if item not in overrides]
+    if others:
+        from rrto_slam.errors import InputError
+
+        raise InputError(f"refine: --set takes refine.KEY=VALUE only (the run keeps its own settings), got "
+                         f"{others[0]!r}")
+    for key, val in (("iters", args.iters), ("resolution", args.resolution), ("poses", args.poses),
+                     ("sh_degree", args.sh_degree), ("poses_from", args.poses_from),
+                     ("checkpoint_every", args.checkpoint_every)):
+        if val is not None:
+            overrides.append(f"refine.{key}={val}")
+    cfg = load_config(None, [f"refine.iters={DEFAULT_ITERS}", *overrides])
+    return cfg.refine
+
+
+def _cmd_refine(args: argparse.Namespace) -> int:
+    from rrto_slam.errors import InputError
+    from rrto_slam.refine import refine_run, resume_refine
+
+    if args.resume is not None:
+        if args.run is not None or args.out is not None:
+            raise InputError("--resume RUN2 continues that refinement with its own settings; give it alone")
+        doc = resume_refine(args.resume, progress=not args.no_progress)
+        out = args.resume
+    else:
+        if args.run is None:
+            raise InputError("refine needs a run folder (or --resume RUN2)")
+        out = args.out if args.out is not None else args.run / "refined"
+        doc = refine_run(args.run, out, _refine_settings(args), progress=not args.no_progress,
+                         overwrite=args.overwrite, device=args.device)
+    _print_refine_summary(doc, out)
+    return 0
+
+
+def _print_refine_summary(doc: dict, out: Path) -> None:
+    r = doc["refine"]
+    print(f"refined {doc['gaussians']:,} Gaussians at {r['width']}x{r['height']} over {r['iterations_done']} "
+          f"iterations in {r['seconds']:.0f} s ({r['seconds_per_iteration']:.2f} s/iteration); outputs in {out}/")
+    nv = doc.get("novel_views")
+    if nv:
+        print(f"held-out views: PSNR {nv['psnr']:.2f} dB, SSIM {nv['ssim']:.3f} over {len(nv['views'])} views")
 
 
 def _print_track_summary(result, out: Path) -> None:
@@ -165,6 +221,14 @@ def _print_track_summary(result, out: Path) -> None:
 def evaluated_on(metrics: dict) -> str:
     """'evaluated on N of M frames' (the frames that have a reference pose)."""
     return f"evaluated on {metrics['evaluated_frames']} of {metrics['frames']} frames"
+
+
+def _run_refine_settings(run: Path):
+    """A run's own refine settings (from its run.json)."""
+    from rrto_slam.config import config_from_dict
+    from rrto_slam.run_folder import RunFolder
+
+    return config_from_dict(RunFolder(run).meta()["config"]).refine
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -292,6 +356,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_track_options(p)
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser("refine", help="train the run's Gaussians at native (or another) resolution on its tracked "
+                       "frames with 3DGS's schedule; held-out views scored as --eval-views does")
+    p.add_argument("run", type=Path, nargs="?", help="a finished run folder")
+    p.add_argument("--out", type=Path, default=None, help="run folder to write (default RUN/refined)")
+    p.add_argument("--resume", type=Path, metavar="RUN2", help="continue the refinement in RUN2 from its checkpoint")
+    p.add_argument("--resolution", default=None, help="native (default) or WxH")
+    p.add_argument("--iters", type=int, default=None, help="Adam iterations (default 3000)")
+    p.add_argument("--poses", choices=("frozen", "joint"), default=None, help="joint: refine the training poses too")
+    p.add_argument("--sh-degree", type=int, default=None, choices=range(4), help="spherical-harmonic degree (0-3, "
+                   "default 0), raised one band every refine.sh_every iterations")
+    p.add_argument("--poses-from", choices=("tracked", "reference"), default=None, help="reference: train from the "
+                   "input's reference poses instead (to measure what pose error costs the scene)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N", help="checkpoint every N iterations "
+                   "(default 500; 0: never)")
+    p.add_argument("--set", action="append", metavar="refine.KEY=VALUE", help="override a refine setting "
+                   "(repeatable)")
+    p.add_argument("--device", default=None, help="cpu or cuda")
+    p.add_argument("--overwrite", action="store_true", help="replace a refined run already in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_refine)
+
     p = sub.add_parser("view", help="a run in the browser: splats, cameras coloured by c_k, the reference, a time "
                        "slider (viser)")
     p.add_argument("run", type=Path, help="a run folder")
@@ -355,6 +440,8 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--eval-views", action="store_true", help="hold out every 8th frame (4, 12, ...) and score "
                    "novel views (PSNR, SSIM, LPIPS) after tracking")
+    p.add_argument("--refine-iters", type=int, default=None, metavar="N", help="after tracking, `refine` the run "
+                   "for N iterations into RUN/refined (settings: --set refine.KEY=VALUE)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--overwrite", action="store_true", help="replace a run already in the output folder (kept "
                    "until the new run has tracked frames)")

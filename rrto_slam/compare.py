@@ -62,7 +62,13 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     for name, cfg in configs.items():
         res = track_sequence(source, cfg, out / name, progress=progress, overwrite=overwrite)
         results[name] = res
-        rows.append(_row(name, res.poses_c2w, ref, res.summary))
+        summary = res.summary
+        if cfg.refine.iters > 0:  # --refine-iters: the scene scores are the refined run's
+            from rrto_slam.refine import refine_run
+
+            doc = refine_run(out / name, out / name / "refined", cfg.refine, progress=progress, overwrite=True)
+            summary = {**summary, "novel_views": doc.get("novel_views"), "refined": doc["refine"]}
+        rows.append(_row(name, res.poses_c2w, ref, summary))
     estimates = {name: res.poses_c2w for name, res in results.items()}
     if with_open3d:
         poses, spf = open3d_odometry(source)
@@ -111,6 +117,9 @@ def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
     nv = summary.get("novel_views")
     for k in ("psnr", "ssim", "lpips"):
         row[k] = nv.get(k) if nv else None
+    if "refined" in summary:
+        r = summary["refined"]
+        row["refined"] = f"{r['width']}x{r['height']}, {r['iterations_done']} iterations"
     return row
 
 
@@ -147,6 +156,10 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
     for r in rows:
         cells = ["–" if r.get(k) is None else fmt.format(r[k]) for k, _, fmt in cols]
         lines.append("| " + " | ".join(cells) + " |")
+    refined = [f"{r['variant']} ({r['refined']})" for r in rows if r.get("refined")]
+    if refined:
+        lines += ["", "PSNR, SSIM and LPIPS of the held-out views after `rrto-slam refine`: " + ", ".join(refined)
+                  + "."]
     for r in rows:
         if "colmap" in r:
             c = r["colmap"]

@@ -223,6 +223,40 @@ class GeometricDepthConfig:
 
 
 @dataclass
+class RefineConfig:
+    """``rrto-slam refine`` / ``track --refine-iters``: the Gaussians trained on the tracked frames at another
+    resolution with 3DGS's schedule (learning rates, densification, opacity reset, SH degree raised over time)."""
+
+    iters: int = 0  # track --refine-iters: Adam steps after tracking (0: none); refine --iters: default 3000
+    resolution: str = "native"  # "native" (the input's own size) or "WxH"
+    poses: str = "frozen"  # "joint": the training frames' poses are refined too (the first stays, the gauge)
+    poses_from: str = "tracked"  # "reference": the source's reference poses instead (for measuring only)
+    sh_degree: int = 0  # the highest spherical-harmonic degree, raised by one every `sh_every` iterations (3DGS)
+    sh_every: int = 1000
+    # means: 3DGS's 1.6e-4 of the scene extent, decayed exponentially to a hundredth over the run
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_color: float = 0.0025  # the base colour (rgb); the SH coefficients learn at a twentieth of it (3DGS)
+    lr_opacity: float = 0.05
+    lr_scale: float = 0.005
+    lr_quat: float = 0.001
+    lr_pose: float = 1e-4  # --poses joint: each pose's se(3) update
+    lambda_ssim: float = 0.2
+    densify_from: int = 500  # densify / prune every `densify_every` iterations from this one ...
+    densify_until: float = 0.5  # ... until this fraction of the run (3DGS: 15,000 of 30,000)
+    densify_every: int = 100
+    densify_grad: float = 2e-4  # mean screen-space gradient (NDC units, 3DGS) above which a Gaussian is cloned / split
+    prune_opacity: float = 0.005
+    opacity_reset_every: int = 3000  # opacities capped at 0.01 this often while densifying (0: never)
+    max_gaussians: int = 1_500_000
+    # the starting model of an input with depth: one Gaussian per `lift_stride` pixels lifted from each frame where
+    # the model so far does not explain it (the tracking map's insertion rule); 0 picks the smallest stride whose
+    # estimate stays within max_gaussians. Input without depth starts from the tracking map.
+    lift_stride: int = 0
+    checkpoint_every: int = 500  # iterations between checkpoints (0: none)
+
+
+@dataclass
 class NetworkDepthConfig:
     """``--depth network:NAME`` (:mod:`rrto_slam.depth.network`); disparity-to-depth constants as CF-3DGS."""
 
@@ -258,6 +292,7 @@ class Config:
     bundle: BundleConfig = field(default_factory=BundleConfig)
     geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
     network: NetworkDepthConfig = field(default_factory=NetworkDepthConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -327,6 +362,15 @@ def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
     if isinstance(current, str):
         return str(value)
     raise InputError(f"{where}: {key!r} expects a {type(current).__name__}, got {value!r}")
+
+
+def config_from_dict(data: dict[str, Any], where: str = "run.json") -> Config:
+    """The :class:`Config` a run recorded (``run.json``'s ``config``); keys added since keep their defaults."""
+    cfg = Config()
+    for k, v in data.items():
+        _apply(cfg, k, v, where)
+    validate(cfg)
+    return cfg
 
 
 def preset_path(name_or_path: str | Path) -> Path:
@@ -410,6 +454,13 @@ RULES: dict[str, tuple | str] = {
     "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
     "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
     "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
+    "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),
+    "refine.sh_degree": "[0, 3]", "refine.sh_every": ">= 1", "refine.lr_means": ">= 0", "refine.lr_means_final": ">= 0",
+    "refine.lr_color": ">= 0", "refine.lr_opacity": ">= 0", "refine.lr_scale": ">= 0", "refine.lr_quat": ">= 0",
+    "refine.lr_pose": "> 0", "refine.lambda_ssim": "[0, 1]", "refine.densify_from": ">= 0",
+    "refine.densify_until": "[0, 1]", "refine.densify_every": ">= 1", "refine.densify_grad": "> 0",
+    "refine.prune_opacity": "[0, 1)", "refine.opacity_reset_every": ">= 0", "refine.max_gaussians": ">= 1",
+    "refine.lift_stride": ">= 0", "refine.checkpoint_every": ">= 0",
 }
 
 
@@ -435,6 +486,10 @@ def validate(cfg: Config) -> None:
 
         parse_resolution(str(cfg.resolution))
     parse_depth(cfg.depth)
+    if cfg.refine.resolution != "native":
+        from rrto_slam.data.sources import parse_resolution
+
+        parse_resolution(str(cfg.refine.resolution))
     if not (cfg.device in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", cfg.device)):
         raise InputError(f"device: {cfg.device!r} is not one of cpu, cuda, cuda:N")
 

@@ -15,7 +15,6 @@ import dataclasses
 import json
 import logging
 import platform
-import resource
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from rrto_slam.optimization.bundle import bundle_adjust
 from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
 from rrto_slam.optimization.window import refine_window
+from rrto_slam.progress import peak_rss_mb, progress_bar
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
@@ -99,10 +99,6 @@ def depth_mode(source: FrameSource, cfg: Config) -> str:
     if mode == "sensor" and not source.has_depth:
         raise InputError(f"{source.path}: --depth sensor, but the input has no depth; {DEPTH_HELP}")
     return cfg.depth
-
-
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _package_versions() -> dict:
@@ -205,7 +201,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     """The loop over the source's frames: ``("complete", None, None)``, or the status, the exception that ended it
     and what run.json says of it."""
     cfg = tracker.cfg
-    bar = _progress(len(source), progress, initial=loop.next_position)
+    bar = progress_bar(len(source), progress, initial=loop.next_position)
     current = None
     every = cfg.checkpoint_every if folder is not None else 0
     ahead: dict[int, object] = {}  # frames read ahead (the monocular initialisation), used once in order
@@ -260,7 +256,7 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
         "status": status, "error": error, "variant": cfg.variant, "frames_total": len(source),
         "frames_tracked": n, "frames_failed": len(source) - len(held) - n,
         "seconds_per_frame": elapsed / max(n, 1), "seconds_total": elapsed,
-        "stage_seconds": tracker.timings, "peak_rss_mb": _peak_rss_mb(),
+        "stage_seconds": tracker.timings, "peak_rss_mb": peak_rss_mb(),
         "gaussians": len(tracker.gmap) if tracker.gmap is not None else 0,
         "transitions": tracker.transition_counts(), "held_out": len(held), "held_out_positions": list(held),
         "depth": tracker.depth,
@@ -694,22 +690,3 @@ def _fmt(v) -> str:
 def read_frames_csv(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def set_postfix(self, **kw):
-        pass
-
-    def close(self):
-        pass
-
-
-def _progress(total: int, enabled: bool, initial: int = 0):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, unit="frame", desc="tracking", dynamic_ncols=True)

@@ -468,13 +468,9 @@ def _stop(ray, out: Path, pending: dict, records: dict, timeout: float = 120.0) 
 
 
 def _bar(total: int, enabled: bool):
-    from rrto_slam.pipeline import _NoBar
+    from rrto_slam.progress import progress_bar
 
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="run", desc="sweep", dynamic_ncols=True)
+    return progress_bar(total, enabled, unit="run", desc="sweep")
 
 
 def _read_json(path: Path) -> dict:

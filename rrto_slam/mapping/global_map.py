@@ -24,7 +24,7 @@ from rrto_slam.render.projection import quat_wxyz_to_rotmat
 
 Tensor = torch.Tensor
 
-_PARAMS = ("means", "quats", "log_scales", "opacity_logits", "colors")
+_PARAMS = ("means", "quats", "log_scales", "opacity_logits", "colors", "sh_rest")
 
 
 @dataclass
@@ -35,6 +35,8 @@ class DensifyStrategy:
     prune_opacity: float
     max_gaussians: int
     split_scale: float  # a Gaussian larger than this (world units) is split rather than cloned
+    # the screen-space gradient's units: 1 per pixel (the tracking map), or (W / 2, H / 2) for 3DGS's NDC units
+    grad_scale: tuple[float, float] = (1.0, 1.0)
     grad_sum: Tensor = field(default_factory=lambda: torch.zeros(0))
     count: Tensor = field(default_factory=lambda: torch.zeros(0))
 
@@ -45,7 +47,8 @@ class DensifyStrategy:
     def accumulate(self, index: Tensor, means2d_grad: Tensor | None) -> None:
         if means2d_grad is None:
             return
-        self.grad_sum.index_add_(0, index, means2d_grad.norm(dim=-1).to(self.grad_sum.dtype))
+        g = means2d_grad * means2d_grad.new_tensor(self.grad_scale)
+        self.grad_sum.index_add_(0, index, g.norm(dim=-1).to(self.grad_sum.dtype))
         self.count.index_add_(0, index, torch.ones(len(index)))
 
     def step(self, cloud: GaussianCloud, gen: torch.Generator) -> tuple[Tensor, GaussianCloud]:
@@ -131,8 +134,15 @@ class GlobalMap:
             self.replay(self.cfg.replay_iters, frames)
         return inserted
 
-    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor, local: GaussianCloud | None, frame: int) -> int:
+    def _insert(self, rgb: Tensor, depth: Tensor, w2c: Tensor, local: GaussianCloud | None, frame: int,
+                stride: int = 1) -> int:
+        """Lift the pixels the map does not explain; with ``stride`` > 1 only every stride-th pixel of each row and
+        column, each Gaussian ``stride`` times as wide (refinement's starting model at a fine resolution)."""
         valid = depth > 0
+        if stride > 1:
+            grid = torch.zeros_like(valid)
+            grid[stride // 2::stride, stride // 2::stride] = True
+            valid &= grid
         if self.cloud is None:
             new_mask = valid
             self.extent = float(depth[valid].median()) if valid.any() else 1.0
@@ -149,41 +159,85 @@ class GlobalMap:
         if local is not None and len(local) == new_mask.numel():
             new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
         else:
-            new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask)
+            new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask, scale_factor=stride)
         self._append(new, torch.full((n,), frame, dtype=torch.long))
         return n
+
+    def insert(self, rgb: Tensor, depth: Tensor, world_to_camera: Tensor, frame: int, stride: int = 1) -> int:
+        """Add the Gaussians a frame's depth gives where the map does not explain it (the rule of
+        :meth:`add_frame`), without training; returns how many."""
+        return self._insert(rgb, depth, world_to_camera.to(rgb.dtype), None, frame, stride)
+
+    def start_from(self, cloud: GaussianCloud, born: Tensor) -> None:
+        """Replace the model by ``cloud`` (``born``: each Gaussian's frame), with a fresh optimiser."""
+        self.cloud, self.opt, self.born = None, None, born[:0]
+        self._append(cloud, born)
 
     def _append(self, new: GaussianCloud, born: Tensor, keep: Tensor | None = None) -> None:
         """Add Gaussians (``born``: the frame each came from) and optionally drop some, carrying Adam's moments for
         the ones that stay."""
         old = self.cloud
         self.born = torch.cat([self.born if keep is None else self.born[keep], born])
-        state = {}
-        if old is not None and self.opt is not None:
-            for name, p in zip(_PARAMS, (getattr(old, k) for k in _PARAMS)):
-                st = self.opt.state.get(p, {})
-                if st:
-                    state[name] = st
         if old is None:
-            merged = new.detach()
-        else:
-            kept = old.detach() if keep is None else old.detach().select(keep)
-            merged = GaussianCloud.cat([kept, new.detach().to(kept.means.dtype)])
-        self.cloud = merged.map(lambda t: t.clone().requires_grad_(True))
+            self._set_cloud(new.detach(), {})
+            return
+        kept = old.detach() if keep is None else old.detach().select(keep)
+        n_new = len(new)
+
+        def carry(prev: Tensor) -> Tensor:
+            prev = prev if keep is None else prev[keep]
+            return torch.cat([prev, torch.zeros(n_new, *prev.shape[1:], dtype=prev.dtype)])
+
+        self._set_cloud(GaussianCloud.cat([kept, new.detach().to(kept.means.dtype)]), self._moments(old, carry))
+
+    def set_sh_degree(self, degree: int) -> None:
+        """Raise every Gaussian's spherical-harmonic degree (the new coefficients start at zero, so the image does
+        not change until they learn); the other parameters keep their Adam moments."""
+        old = self.cloud
+        if degree <= old.sh_degree:
+            return
+        k = (degree + 1) ** 2 - 1
+
+        def pad(t: Tensor) -> Tensor:
+            out = torch.zeros(len(t), k, 3, dtype=t.dtype)
+            out[:, : t.shape[1]] = t
+            return out
+
+        moments = self._moments(old, lambda t: t)
+        if "sh_rest" in moments:
+            moments["sh_rest"] = {**moments["sh_rest"], "exp_avg": pad(moments["sh_rest"]["exp_avg"]),
+                                  "exp_avg_sq": pad(moments["sh_rest"]["exp_avg_sq"])}
+        rest = pad(old.sh_rest.detach()) if old.sh_rest is not None else torch.zeros(len(old), k, 3,
+                                                                                      dtype=old.means.dtype)
+        self._set_cloud(GaussianCloud(**{**old.detach().tensors(), "sh_rest": rest}), moments)
+
+    def _moments(self, cloud: GaussianCloud, fn) -> dict[str, dict]:
+        """Adam's state of each parameter of ``cloud`` with ``fn`` applied to its moments."""
+        out = {}
+        for name in self._params(cloud):
+            st = self.opt.state.get(getattr(cloud, name), {}) if self.opt is not None else {}
+            if st:
+                out[name] = {"exp_avg": fn(st["exp_avg"]), "exp_avg_sq": fn(st["exp_avg_sq"]), "step": st["step"]}
+        return out
+
+    def _set_cloud(self, cloud: GaussianCloud, moments: dict[str, dict]) -> None:
+        """Make ``cloud`` the trained model: a fresh Adam over its tensors with the current learning rates and the
+        given moments (per parameter name)."""
+        self.cloud = cloud.map(lambda t: t.clone().requires_grad_(True))
         lr = {"means": self.cfg.lr_means * self.extent, "quats": self.cfg.lr_quat, "log_scales": self.cfg.lr_scale,
-              "opacity_logits": self.cfg.lr_opacity, "colors": self.cfg.lr_color}
-        self.opt = torch.optim.Adam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k} for k in _PARAMS],
-                                    eps=1e-15)
-        for name, st in state.items():
-            p = getattr(self.cloud, name)
-            n_new = len(self.cloud) - (len(old) if keep is None else int(keep.sum()))
-            carried = {}
-            for key in ("exp_avg", "exp_avg_sq"):
-                prev = st[key] if keep is None else st[key][keep]
-                carried[key] = torch.cat([prev, torch.zeros(n_new, *prev.shape[1:], dtype=prev.dtype)])
-            carried["step"] = st["step"]
-            self.opt.state[p] = carried
+              "opacity_logits": self.cfg.lr_opacity, "colors": self.cfg.lr_color,
+              "sh_rest": self.cfg.lr_color / 20}  # 3DGS: the higher SH bands at a twentieth of the base colour's
+        if self.opt is not None:  # a schedule may have moved the rates since (refinement's decaying means)
+            lr.update({g["name"]: g["lr"] for g in self.opt.param_groups})
+        self.opt = torch.optim.Adam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k}
+                                     for k in self._params(self.cloud)], eps=1e-15)
+        for name, st in moments.items():
+            self.opt.state[getattr(self.cloud, name)] = st
         self.strategy.reset(len(self.cloud))
+
+    @staticmethod
+    def _params(cloud: GaussianCloud) -> list[str]:
+        return [k for k in _PARAMS if getattr(cloud, k) is not None]
 
     def render_depth(self, world_to_camera: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """The model's expected depth and alpha (H, W) at a pose, as arrays."""
@@ -232,18 +286,42 @@ class GlobalMap:
         loss_value = float("nan")
         for _ in range(iters):
             rgb, w2c = frames[self._sample_frame(len(frames))]
-            self.opt.zero_grad(set_to_none=True)
-            out = render(self.cloud, self.camera, w2c, backend=self.backend)
-            if out.splats is not None:
-                out.splats.means2d.retain_grad()
-            loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim)
-            loss.backward()
-            self.opt.step()
-            loss_value = float(loss.detach())
-            if out.splats is not None:
-                self.strategy.accumulate(out.splats.index, out.splats.means2d.grad)
-            self.steps += 1
+            loss_value, _ = self.train_step(rgb, w2c)
             if self.cfg.densify_every > 0 and self.steps % self.cfg.densify_every == 0:
-                keep, new, sources = self.strategy.step(self.cloud.detach(), self.gen)
-                self._append(new, self.born[sources], keep)
+                self.densify()
         return loss_value
+
+    def train_step(self, rgb: Tensor, world_to_camera: Tensor, extra=None) -> tuple[float, Tensor]:
+        """One Adam step on the Gaussians towards ``rgb`` seen from ``world_to_camera`` (L1 + SSIM), accumulating
+        the densification statistics. ``extra``: another optimiser stepped with it (refinement's poses, whose
+        gradient reaches ``world_to_camera``). Returns the loss and the render (detached)."""
+        self.opt.zero_grad(set_to_none=True)
+        if extra is not None:
+            extra.zero_grad(set_to_none=True)
+        out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
+        if out.splats is not None:
+            out.splats.means2d.retain_grad()
+        loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim)
+        loss.backward()
+        self.opt.step()
+        if extra is not None:
+            extra.step()
+        if out.splats is not None:
+            self.strategy.accumulate(out.splats.index, out.splats.means2d.grad)
+        self.steps += 1
+        return float(loss.detach()), out.rgb.detach()
+
+    def densify(self) -> None:
+        """Clone / split the Gaussians whose screen-space gradient was large since the last call, prune faint ones."""
+        keep, new, sources = self.strategy.step(self.cloud.detach(), self.gen)
+        self._append(new, self.born[sources], keep)
+
+    def reset_opacity(self, ceiling: float = 0.01) -> None:
+        """3DGS's opacity reset: every opacity capped at ``ceiling``, its Adam moments cleared."""
+        with torch.no_grad():
+            cap = math.log(ceiling / (1 - ceiling))
+            self.cloud.opacity_logits.clamp_(max=cap)
+        st = self.opt.state.get(self.cloud.opacity_logits)
+        if st:
+            st["exp_avg"].zero_()
+            st["exp_avg_sq"].zero_()
