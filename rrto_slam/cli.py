@@ -191,7 +191,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             raise InputError("refine needs a run folder (or --resume RUN2)")
         out = args.out if args.out is not None else args.run / "refined"
         doc = refine_run(args.run, out, _refine_settings(args), progress=not args.no_progress,
-                         overwrite=args.overwrite, device=args.device)
+                         overwrite=args.overwrite)
     _print_refine_summary(doc, out)
     return 0
 
@@ -372,7 +372,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default 500; 0: never)")
     p.add_argument("--set", action="append", metavar="refine.KEY=VALUE", help="override a refine setting "
                    "(repeatable)")
-    p.add_argument("--device", default=None, help="cpu or cuda")
     p.add_argument("--overwrite", action="store_true", help="replace a refined run already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_refine)

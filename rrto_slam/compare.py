@@ -58,7 +58,8 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         raise InputError(f"{source.path}: only {n_ref} of {len(ref)} frames have a reference pose; at least 3 are "
                          "needed to score the variants")
     out.mkdir(parents=True, exist_ok=True)
-    rows, results = [], {}
+    rows, results, estimates = [], {}, {}
+    ref_tracked = ref
     for name, cfg in configs.items():
         res = track_sequence(source, cfg, out / name, progress=progress, overwrite=overwrite)
         results[name] = res
@@ -68,8 +69,8 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
 
             doc = refine_run(out / name, out / name / "refined", cfg.refine, progress=progress, overwrite=True)
             summary = {**summary, "novel_views": doc.get("novel_views"), "refined": doc["refine"]}
-        rows.append(_row(name, res.poses_c2w, ref, summary))
-    estimates = {name: res.poses_c2w for name, res in results.items()}
+        estimates[name], ref_tracked = _per_frame(source, res, ref)
+        rows.append(_row(name, res.poses_c2w, ref_tracked, summary))
     if with_open3d:
         poses, spf = open3d_odometry(source)
         (out / "open3d").mkdir(exist_ok=True)
@@ -84,8 +85,19 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
     plot_trajectories(out / "trajectories.png", ref, estimates)
     with_c = {n: r for n, r in results.items() if any(c is not None for c in r.confidences)}
     if with_c:
-        plot_confidence(out / "confidence.png", with_c, ref)
+        plot_confidence(out / "confidence.png", with_c, ref_tracked)
     return rows
+
+
+def _per_frame(source: FrameSource, res: RunResult, ref: list) -> tuple[list, list]:
+    """A run's pose per source frame (``None`` where a frame was held out, ``--eval-views``) and the reference of
+    each tracked frame."""
+    position = {source.source_index(k): k for k in range(len(source))}
+    tracked = [position[int(row["index"])] for row in res.rows]
+    poses: list = [None] * len(source)
+    for k, pose in zip(tracked, res.poses_c2w):
+        poses[k] = pose
+    return poses, [ref[k] for k in tracked]
 
 
 def _check_out(out: Path, configs: dict[str, Config], overwrite: bool) -> None:

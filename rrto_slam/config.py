@@ -236,9 +236,13 @@ class RefineConfig:
     # means: 3DGS's 1.6e-4 of the scene extent, decayed exponentially to a hundredth over the run
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
-    lr_color: float = 0.0025  # the base colour (rgb); the SH coefficients learn at a twentieth of it (3DGS)
-    lr_opacity: float = 0.05
-    lr_scale: float = 0.005
+    # large steps: on this machine a refinement has a thousand steps where 3DGS has thirty thousand. Opacity and scale
+    # at four times 3DGS's rates, colour 0.01 in rgb (the tracking map's 0.0025 times four; 3DGS's 0.0025 on f_dc is
+    # 0.0007 in rgb). 7-Scenes dev at 160x120: held-out PSNR 24.5 dB after 300 steps against 23.4 at a quarter of
+    # these, 26.5 against 25.6 after 1000 (README, "Refining the scene"). The SH bands learn at a twentieth of colour.
+    lr_color: float = 0.01
+    lr_opacity: float = 0.2
+    lr_scale: float = 0.02
     lr_quat: float = 0.001
     lr_pose: float = 1e-4  # --poses joint: each pose's se(3) update
     lambda_ssim: float = 0.2
@@ -254,6 +258,7 @@ class RefineConfig:
     # estimate stays within max_gaussians. Input without depth starts from the tracking map.
     lift_stride: int = 0
     checkpoint_every: int = 500  # iterations between checkpoints (0: none)
+    score_views: bool = True  # score the source run's held-out views at the end (tools/bench_refine.py: off)
 
 
 @dataclass

@@ -82,6 +82,7 @@ class RefineState:
     rng: dict | None = None  # the frame-order generator's state
     order: list[int] = field(default_factory=list)  # training-frame indices left in the current pass
     pose_opt: dict | None = None  # --poses joint: the pose optimiser's state
+    start: dict = field(default_factory=dict)  # the starting model: how it was made, its size, the seconds it took
 
 
 @dataclass
@@ -109,7 +110,7 @@ def parse_refine_resolution(text: str) -> tuple[int, int] | None:
 
 
 def refine_run(run_dir: str | Path, out_dir: str | Path, settings: RefineConfig | None = None, progress: bool = True,
-               overwrite: bool = False, device: str | None = None) -> dict:
+               overwrite: bool = False) -> dict:
     """Refine the finished run in ``run_dir`` into the run folder ``out_dir``; returns its run.json document."""
     settings = settings or RefineConfig(iters=DEFAULT_ITERS)
     run_dir, out_dir = Path(run_dir), Path(out_dir)
@@ -117,10 +118,12 @@ def refine_run(run_dir: str | Path, out_dir: str | Path, settings: RefineConfig 
         raise InputError(f"{out_dir}: refine writes a run folder of its own; give --out another folder")
     folder = RunFolder(out_dir)
     folder.check_new(overwrite)
-    setup = _prepare(run_dir, settings, device)
-    gmap, pose_deltas = _starting_model(setup)
+    setup = _prepare(run_dir, settings)
+    t0 = time.perf_counter()
+    gmap, pose_deltas, start = _starting_model(setup)
+    start.update(gaussians=len(gmap), seconds=round(time.perf_counter() - t0, 2))
     folder.claim_new(overwrite)
-    return _train(setup, gmap, pose_deltas, RefineState(), folder, progress)
+    return _train(setup, gmap, pose_deltas, RefineState(start=start), folder, progress)
 
 
 def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
@@ -141,7 +144,7 @@ def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
         if state.get("format") != CHECKPOINT_FORMAT or state.get("version") != __version__:
             raise InputError(f"{path}: written by rrto-slam {state.get('version')} (format {state.get('format')}); "
                              f"this is {__version__}: refine again")
-        setup = _prepare(Path(state["run_dir"]), state["settings"], state.get("device"))
+        setup = _prepare(Path(state["run_dir"]), state["settings"])
     except BaseException:
         folder.release()
         raise
@@ -152,7 +155,7 @@ def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
 
 
 # -- set-up ---------------------------------------------------------------------------------------------------------
-def _prepare(run_dir: Path, settings: RefineConfig, device: str | None) -> _Setup:
+def _prepare(run_dir: Path, settings: RefineConfig) -> _Setup:
     run = RunFolder(run_dir)
     meta = run.meta()
     if meta["status"] != "complete":
@@ -161,8 +164,7 @@ def _prepare(run_dir: Path, settings: RefineConfig, device: str | None) -> _Setu
         raise InputError(f"{run_dir}: a refined run; refine the tracking run it came from ({meta.get('refined_from')})")
     cfg = config_from_dict(meta["config"])
     cfg.refine = settings
-    if device is not None:
-        cfg.device = device
+    cfg.device = "cpu"  # refinement trains on the CPU kernels (the tracking run may have named another device)
     validate(cfg)
     if settings.iters < 1:
         raise InputError("refine: --iters must be at least 1")
@@ -233,8 +235,8 @@ def _map_config(setup: _Setup) -> MappingConfig:
                    prune_opacity=s.prune_opacity, max_gaussians=s.max_gaussians, densify_every=0, replay_iters=0)
 
 
-def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor]:
-    """The model training starts from (see the module's docstring) and the pose updates (zero)."""
+def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor, dict]:
+    """The model training starts from (see the module's docstring), the pose updates (zero) and how it was made."""
     cam, s = setup.camera, setup.settings
     gmap = GlobalMap(cam, _map_config(setup), setup.cfg.backend, setup.cfg.seed)
     gmap.strategy.grad_scale = (cam.width / 2, cam.height / 2)  # 3DGS's threshold is in NDC units
@@ -254,6 +256,7 @@ def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor]:
             gmap.insert(torch.from_numpy(frame.rgb), depth, w2c.float(), k, stride)
         log.info("refine: %d Gaussians lifted from %d frames at %dx%d (one per %d pixels)", len(gmap),
                  len(setup.positions), cam.width, cam.height, stride**2)
+        start = {"from": "lifted depth", "lift_stride": stride}
     else:
         check_memory(len(run_map), setup)
         born = read_gaussian_frames(setup.run_dir / GAUSSIANS)
@@ -264,9 +267,10 @@ def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor]:
         means_cam = run_map.means @ setup.poses[0][:3, :3].T.float() + setup.poses[0][:3, 3].float()
         gmap.extent = float(means_cam[:, 2].median())
         gmap.strategy.split_scale = 0.01 * gmap.extent
+        start = {"from": "the run's map"}
     if s.sh_degree == 0 and gmap.cloud.sh_rest is not None:
         gmap.cloud.sh_rest = None
-    return gmap, torch.zeros(len(setup.positions), 6, dtype=torch.float64)
+    return gmap, torch.zeros(len(setup.positions), 6, dtype=torch.float64), start
 
 
 def _similarity_to_reference(cloud, setup: _Setup):
@@ -355,7 +359,7 @@ def _train(setup: _Setup, gmap: GlobalMap, pose_deltas: Tensor, state: RefineSta
         poses = [p if k == 0 or not joint else se3_exp(pose_deltas[k].detach()) @ p for k, p in enumerate(setup.poses)]
         status = "complete" if stop is None else "interrupted"
         doc = _summary(setup, gmap, poses, state, elapsed, status)
-        if stop is None and setup.held:
+        if stop is None and setup.held and s.score_views:
             tracked = dict(zip(setup.positions, poses))
             views = evaluate_views(gmap.cloud.detach(), setup.camera, [(p, setup.source[p]) for p in setup.held],
                                    tracked, setup.cfg, folder.path, gmap.extent)
@@ -376,21 +380,15 @@ def _summary(setup: _Setup, gmap: GlobalMap, poses: list[Tensor], state: RefineS
     done = max(state.iteration, 1)
     refine = {**asdict(s), "width": setup.camera.width, "height": setup.camera.height,
               "iterations_done": state.iteration, "seconds": elapsed, "seconds_per_iteration": elapsed / done,
-              "gaussians": len(gmap), "peak_rss_mb": peak_rss_mb(), "curve": state.curve}
+              "gaussians": len(gmap), "peak_rss_mb": peak_rss_mb(), "start": state.start, "curve": state.curve}
     doc = {"status": status, "error": None, "variant": meta.get("variant"), "refined_from": str(setup.run_dir),
            "refine": refine, "frames_total": meta.get("frames_total"), "frames_tracked": meta.get("frames_tracked"),
            "held_out": len(setup.held), "held_out_positions": setup.held, "depth": meta.get("depth"),
            "gaussians": len(gmap), "seconds_total": elapsed}
-    moved = s.poses == "joint" or setup.poses_note == "reference"
-    if not moved:  # the trajectory is the tracking run's: so are its metrics
-        doc.update({k: v for k, v in meta.items() if k.startswith(("ate", "rpe", "paper_", "evaluated_frames",
-                                                                  "frames", "reference_path", "confidence_"))
-                    and k not in doc})
-    else:
-        refs = setup.source.frame_references()
-        gt = [refs[p] for p in setup.positions]
-        if any(g is not None for g in gt):
-            doc.update(evaluate_frames(np.stack([invert(p).numpy() for p in poses]), gt))
+    refs = setup.source.frame_references()  # scored as the tracking run is: the trajectory may have moved
+    gt = [refs[p] for p in setup.positions]
+    if any(g is not None for g in gt):
+        doc.update(evaluate_frames(np.stack([invert(p).numpy() for p in poses]), gt))
     return doc
 
 
@@ -419,7 +417,7 @@ def _write_outputs(folder: RunFolder, setup: _Setup, gmap: GlobalMap, poses: lis
 
 def _save_checkpoint(out_dir: Path, setup: _Setup, gmap: GlobalMap, pose_deltas: Tensor, state: RefineState) -> None:
     payload = {"kind": "refine", "format": CHECKPOINT_FORMAT, "version": __version__, "run_dir": str(setup.run_dir),
-               "settings": setup.settings, "device": setup.cfg.device, "gmap": gmap, "pose_deltas": pose_deltas,
+               "settings": setup.settings, "gmap": gmap, "pose_deltas": pose_deltas,
                "state": state, "torch_rng": torch.get_rng_state()}
     with atomic_write(out_dir / CHECKPOINT, "wb") as f:
         torch.save(payload, f)

@@ -65,7 +65,7 @@ def test_refine_trains_at_native_size_and_scores_the_held_out_view(tracked, tmp_
     assert (tmp_path / "r" / "frames.csv").read_text() == (run / "frames.csv").read_text()
     assert not (tmp_path / "r" / "checkpoint.pt").exists()
     meta = json.loads((tmp_path / "r" / "run.json").read_text())
-    assert meta["ate_rmse"] == json.loads((run / "run.json").read_text())["ate_rmse"]
+    assert meta["ate_rmse"] == pytest.approx(json.loads((run / "run.json").read_text())["ate_rmse"], rel=1e-6)
 
 
 def test_refine_resumes_to_the_model_an_uninterrupted_run_ends_with(tracked, tmp_path, monkeypatch):
@@ -178,3 +178,15 @@ def test_opacity_reset_caps_opacities_and_clears_their_moments():
     gmap.reset_opacity(0.01)
     assert float(gmap.cloud.opacities.detach().max()) <= 0.01 + 1e-6
     assert float(st["exp_avg"].abs().max()) == 0 and float(st["exp_avg_sq"].abs().max()) == 0
+
+
+def test_compare_refine_iters_scores_the_refined_scenes(tracked, tmp_path):
+    seq, _ = tracked
+    out = tmp_path / "cmp"
+    assert main(["compare", str(seq), "--variants", "photometric", "--out", str(out), "--resolution", "40x30",
+                 "--max-frames", "6", "--eval-views", "--refine-iters", "3", *FAST]) == 0
+    row = json.loads((out / "compare.json").read_text())[0]
+    refined = json.loads((out / "photometric" / "refined" / "run.json").read_text())
+    assert row["refined"] == "80x60, 3 iterations"
+    assert row["psnr"] == pytest.approx(refined["novel_views"]["psnr"])
+    assert "after `rrto-slam refine`: photometric (80x60, 3 iterations)" in (out / "compare.md").read_text()

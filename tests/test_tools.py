@@ -147,3 +147,15 @@ def test_bench_tracking_refuses_an_out_folder_that_holds_a_run(tmp_path, synth_s
                           "fast,default", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "already hold a run" in res.stderr and res.stdout == ""
     assert not (tmp_path / "fast").exists()
+
+
+def test_bench_refine_times_each_resolution(synth_smooth, tmp_path):
+    from rrto_slam.cli import main
+
+    run = tmp_path / "run"
+    assert main(["track", str(synth_smooth), "--out", str(run), "--resolution", "40x30", "--max-frames", "4",
+                 "--config", "fast", "--no-progress", "--set", "local.max_iters=3"]) == 0
+    lines = _json_lines("bench_refine.py", run, "--resolutions", "40x30,80x60", "--iters", 3)
+    assert [d["resolution"] for d in lines] == ["40x30", "80x60"]
+    assert all(d["iterations"] == 3 and d["seconds_per_iteration"] > 0 and d["peak_rss_mb"] > 0 for d in lines)
+    assert lines[1]["gaussians"] > 2 * lines[0]["gaussians"]  # four times the pixels, lifted one per pixel
