@@ -188,5 +188,44 @@ def test_compare_refine_iters_scores_the_refined_scenes(tracked, tmp_path):
     row = json.loads((out / "compare.json").read_text())[0]
     refined = json.loads((out / "photometric" / "refined" / "run.json").read_text())
     assert row["refined"] == "80x60, 3 iterations"
+    # scored on the frames it tracked (the held-out one has no pose of its own), as the run scores itself
+    assert row["ate_rmse"] == pytest.approx(json.loads((out / "photometric" / "run.json").read_text())["ate_rmse"])
     assert row["psnr"] == pytest.approx(refined["novel_views"]["psnr"])
     assert "after `rrto-slam refine`: photometric (80x60, 3 iterations)" in (out / "compare.md").read_text()
+
+
+def test_holes_in_the_depth_are_filled_in_the_starting_model(tracked, tmp_path):
+    """Where the sensor measured nothing (0 in the depth image) the starting model still covers the image: a hole
+    would render black in every view that sees it."""
+    import shutil
+
+    from rrto_slam.data import open_source
+    from rrto_slam.render import render
+
+    seq, _ = tracked
+    holed = tmp_path / "seq"
+    shutil.copytree(seq, holed)
+    for png in sorted((holed / "depth").glob("*.png")):
+        depth = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        depth[20:40, 30:50] = 0  # the same 20x20 block unmeasured in every frame
+        cv2.imwrite(str(png), depth)
+    run = tmp_path / "run"
+    assert main(["track", str(holed), "--out", str(run), "--resolution", "40x30", "--max-frames", "4", *FAST]) == 0
+    refine_run(run, tmp_path / "r", replace(QUICK, iters=1), progress=False)
+    cloud = read_gaussian_ply(tmp_path / "r" / "gaussians.ply")
+    src = open_source(holed, max_frames=4)
+    _, c2w = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    with torch.no_grad():
+        alpha = render(cloud, src.intrinsics, torch.linalg.inv(torch.from_numpy(c2w[0])).float()).alpha
+    assert float(alpha[20:40, 30:50].min()) > 0.9
+
+
+def test_a_run_without_sensor_depth_starts_from_its_own_map(tracked, tmp_path):
+    seq, _ = tracked
+    run = tmp_path / "run"
+    assert main(["track", str(seq), "--out", str(run), "--resolution", "40x30", "--max-frames", "6", "--depth",
+                 "geometric", *FAST]) == 0
+    doc = refine_run(run, tmp_path / "r", replace(QUICK, iters=3), progress=False)
+    assert doc["refine"]["start"]["from"] == "the run's map"
+    assert doc["refine"]["start"]["gaussians"] == len(read_gaussian_ply(run / "gaussians.ply"))
+    assert (doc["refine"]["width"], doc["refine"]["height"]) == (80, 60)
