@@ -64,12 +64,14 @@ log = logging.getLogger(__name__)
 DEFAULT_ITERS = 3000
 CHECKPOINT_FORMAT = 1
 CURVE_EVERY = 10  # iterations between points of run.json's training curve
-# bytes a Gaussian and a pixel of the refined resolution take while training (parameters, gradients, Adam's
-# moments, the projection's and compositor's buffers; the render, its loss and their gradients per pixel), measured
-# on this project's development machine with tools/bench_refine.py and rounded up
-BYTES_PER_GAUSSIAN = 1500
+# memory a refinement needs: the process itself (PyTorch, Numba), each Gaussian (parameters, gradients, Adam's moments,
+# the projection's and compositor's buffers) and each pixel of the refined size (the render, its loss and their
+# gradients; the frames held in memory at 12 bytes a pixel). On 7-Scenes dev the peaks were 0.57 GB (41,603
+# Gaussians at 160x120) and 1.45 GB (808,925 at 640x480), which these fit with a margin of about 1.5
+BYTES_BASE = 600 * 2**20
+BYTES_PER_GAUSSIAN = 1000
 BYTES_PER_SH_COEFFICIENT = 4 * 3 * 4
-BYTES_PER_PIXEL = 3000
+BYTES_PER_PIXEL = 2000
 
 
 @dataclass
@@ -198,7 +200,7 @@ def estimate_memory(gaussians: int, width: int, height: int, sh_degree: int, fra
     """Bytes a refinement of ``gaussians`` Gaussians at ``width`` x ``height`` needs, roughly (see the constants)."""
     sh = (sh_degree + 1) ** 2 - 1
     per_gaussian = BYTES_PER_GAUSSIAN + sh * BYTES_PER_SH_COEFFICIENT
-    return gaussians * per_gaussian + width * height * (BYTES_PER_PIXEL + 12 * frames)
+    return BYTES_BASE + gaussians * per_gaussian + width * height * (BYTES_PER_PIXEL + 12 * frames)
 
 
 def available_memory() -> int:
