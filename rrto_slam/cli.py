@@ -141,10 +141,10 @@ def _cmd_track(args: argparse.Namespace) -> int:
         _print_track_summary(result, out)
         settings = _run_refine_settings(out)
         if result.summary.get("status") == "complete" and settings.iters > 0:  # track --refine-iters N
-            from rrto_slam.refine import refine_run
+            from rrto_slam.refine import REFINED, refine_after_tracking
 
-            doc = refine_run(out, out / "refined", settings, progress=not args.no_progress, overwrite=True)
-            _print_refine_summary(doc, out / "refined")
+            doc = refine_after_tracking(out, settings, progress=not args.no_progress)
+            _print_refine_summary(doc, out / REFINED)
         if viewer is not None:
             from rrto_slam.viewer import serve_until_interrupted
 
@@ -156,8 +156,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
-def _refine_settings(args: argparse.Namespace, base=None):
-    """The refine section from ``--set refine.KEY=VALUE`` and refine's own options, over ``base`` (a run's)."""
+def _refine_settings(args: argparse.Namespace):
+    """The refine section from ``--set refine.KEY=VALUE`` and refine's own options, over the defaults."""
     from rrto_slam.config import load_config
     from rrto_slam.refine import DEFAULT_ITERS
 
@@ -179,7 +179,7 @@ def _refine_settings(args: argparse.Namespace, base=None):
 
 def _cmd_refine(args: argparse.Namespace) -> int:
     from rrto_slam.errors import InputError
-    from rrto_slam.refine import refine_run, resume_refine
+    from rrto_slam.refine import REFINED, refine_run, resume_refine
 
     if args.resume is not None:
         if args.run is not None or args.out is not None:
@@ -189,7 +189,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     else:
         if args.run is None:
             raise InputError("refine needs a run folder (or --resume RUN2)")
-        out = args.out if args.out is not None else args.run / "refined"
+        out = args.out if args.out is not None else args.run / REFINED
         doc = refine_run(args.run, out, _refine_settings(args), progress=not args.no_progress,
                          overwrite=args.overwrite)
     _print_refine_summary(doc, out)

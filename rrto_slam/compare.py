@@ -65,9 +65,9 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         results[name] = res
         summary = res.summary
         if cfg.refine.iters > 0:  # --refine-iters: the scene scores are the refined run's
-            from rrto_slam.refine import refine_run
+            from rrto_slam.refine import refine_after_tracking
 
-            doc = refine_run(out / name, out / name / "refined", cfg.refine, progress=progress, overwrite=True)
+            doc = refine_after_tracking(out / name, cfg.refine, progress=progress)
             summary = {**summary, "novel_views": doc.get("novel_views"), "refined": doc["refine"]}
         estimates[name], ref_tracked = _per_frame(source, res, ref)
         rows.append(_row(name, res.poses_c2w, ref_tracked, summary))

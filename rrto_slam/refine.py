@@ -32,7 +32,7 @@ from rrto_slam import __version__
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config, MappingConfig, RefineConfig, config_from_dict, validate
 from rrto_slam.depth import fill_invalid, valid_mask
-from rrto_slam.errors import DiskFullError, InputError
+from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import align_trajectory, evaluate_frames
 from rrto_slam.file_interface import (
     atomic_write,
@@ -62,6 +62,7 @@ Tensor = torch.Tensor
 log = logging.getLogger(__name__)
 
 DEFAULT_ITERS = 3000
+REFINED = "refined"  # the folder, inside a tracking run, that `refine` writes by default
 CHECKPOINT_FORMAT = 1
 CURVE_EVERY = 10  # iterations between points of run.json's training curve
 # memory a refinement needs: the process itself (PyTorch, Numba), each Gaussian (parameters, gradients, Adam's moments,
@@ -122,10 +123,18 @@ def refine_run(run_dir: str | Path, out_dir: str | Path, settings: RefineConfig 
     folder.check_new(overwrite)
     setup = _prepare(run_dir, settings)
     t0 = time.perf_counter()
-    gmap, pose_deltas, start = _starting_model(setup)
+    frames = [setup.source[p] for p in setup.positions]  # read once: a frame that fails to load touches nothing
+    gmap, pose_deltas, start = _starting_model(setup, frames)
     start.update(gaussians=len(gmap), seconds=round(time.perf_counter() - t0, 2))
     folder.claim_new(overwrite)
-    return _train(setup, gmap, pose_deltas, RefineState(start=start), folder, progress)
+    images = [torch.from_numpy(f.rgb) for f in frames]
+    del frames  # the depth maps are not needed any more
+    return _train(setup, gmap, pose_deltas, RefineState(start=start), folder, progress, images)
+
+
+def refine_after_tracking(run_dir: str | Path, settings: RefineConfig, progress: bool = True) -> dict:
+    """``track`` / ``compare --refine-iters``: refine a run just tracked into ``RUN/refined`` (replaced if there)."""
+    return refine_run(run_dir, Path(run_dir) / REFINED, settings, progress=progress, overwrite=True)
 
 
 def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
@@ -237,19 +246,19 @@ def _map_config(setup: _Setup) -> MappingConfig:
                    prune_opacity=s.prune_opacity, max_gaussians=s.max_gaussians, densify_every=0, replay_iters=0)
 
 
-def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor, dict]:
-    """The model training starts from (see the module's docstring), the pose updates (zero) and how it was made."""
+def _starting_model(setup: _Setup, frames: list) -> tuple[GlobalMap, Tensor, dict]:
+    """The model training starts from (see the module's docstring), the pose updates (zero) and how it was made;
+    ``frames``: the training frames, in order."""
     cam, s = setup.camera, setup.settings
     gmap = GlobalMap(cam, _map_config(setup), setup.cfg.backend, setup.cfg.seed)
     gmap.strategy.grad_scale = (cam.width / 2, cam.height / 2)  # 3DGS's threshold is in NDC units
     run_map = read_gaussian_ply(setup.run_dir / GAUSSIANS)
-    tracked_cam = Intrinsics(*setup.meta["source"]["intrinsics"], *setup.meta["source"]["resolution"])
     if setup.source.has_depth and setup.meta.get("depth") == "sensor":
-        ratio = (cam.width * cam.height) / (tracked_cam.width * tracked_cam.height)
-        stride = s.lift_stride or next(k for k in range(1, 64) if len(run_map) * ratio / k**2 <= s.max_gaussians)
-        check_memory(int(len(run_map) * ratio / stride**2), setup)
-        for k, (pos, w2c) in enumerate(zip(setup.positions, setup.poses)):
-            frame = setup.source[pos]
+        tracked_w, tracked_h = setup.meta["source"]["resolution"]
+        expected = len(run_map) * (cam.width * cam.height) / (tracked_w * tracked_h)  # at one Gaussian per pixel
+        stride = s.lift_stride or max(1, math.ceil(math.sqrt(expected / s.max_gaussians)))
+        check_memory(int(expected / stride**2), setup)
+        for k, (frame, w2c) in enumerate(zip(frames, setup.poses)):
             if not valid_mask(frame.depth).any():
                 continue
             # holes in the sensor's depth (black, shiny or distant surfaces) take their nearest measured depth: the
@@ -270,8 +279,6 @@ def _starting_model(setup: _Setup) -> tuple[GlobalMap, Tensor, dict]:
         gmap.extent = float(means_cam[:, 2].median())
         gmap.strategy.split_scale = 0.01 * gmap.extent
         start = {"from": "the run's map"}
-    if s.sh_degree == 0 and gmap.cloud.sh_rest is not None:
-        gmap.cloud.sh_rest = None
     return gmap, torch.zeros(len(setup.positions), 6, dtype=torch.float64), start
 
 
@@ -301,12 +308,14 @@ def _means_lr(settings: RefineConfig, iteration: int, extent: float) -> float:
 
 
 def _train(setup: _Setup, gmap: GlobalMap, pose_deltas: Tensor, state: RefineState, folder: RunFolder,
-           progress: bool) -> dict:
+           progress: bool, frames: list[Tensor] | None = None) -> dict:
+    """The training loop from ``state`` on; ``frames``: the training images (read here when not given)."""
     s = setup.settings
     complete = False
     try:
         _write_running(folder, setup)
-        frames = [torch.from_numpy(setup.source[p].rgb) for p in setup.positions]
+        if frames is None:
+            frames = [torch.from_numpy(setup.source[p].rgb) for p in setup.positions]
         rng = np.random.default_rng(setup.cfg.seed)
         if state.rng is not None:
             rng.bit_generator.state = state.rng
@@ -355,18 +364,29 @@ def _train(setup: _Setup, gmap: GlobalMap, pose_deltas: Tensor, state: RefineSta
                     _save_checkpoint(folder.path, setup, gmap, pose_deltas.detach(), state)
         except KeyboardInterrupt as exc:
             stop = exc
+        except (RrtoError, RuntimeError, ValueError) as exc:  # e.g. out of memory: the scene so far is kept
+            stop = exc
         finally:
             bar.close()
         elapsed = time.perf_counter() - t0
         poses = [p if k == 0 or not joint else se3_exp(pose_deltas[k].detach()) @ p for k, p in enumerate(setup.poses)]
-        status = "complete" if stop is None else "interrupted"
+        if stop is None:
+            status = "complete"
+        else:
+            status = "interrupted" if isinstance(stop, KeyboardInterrupt) else "failed"
         doc = _summary(setup, gmap, poses, state, elapsed, status)
+        if status == "failed":
+            doc["error"] = f"at iteration {state.iteration + 1}: {type(stop).__name__}: {stop}"
         if stop is None and setup.held and s.score_views:
             tracked = dict(zip(setup.positions, poses))
             views = evaluate_views(gmap.cloud.detach(), setup.camera, [(p, setup.source[p]) for p in setup.held],
                                    tracked, setup.cfg, folder.path, gmap.extent)
             doc["novel_views"] = views
         _write_outputs(folder, setup, gmap, poses, doc)
+        if status == "failed":
+            kept = (f"; continue from its last checkpoint with `rrto-slam refine --resume {folder.path}`"
+                    if (folder.path / CHECKPOINT).is_file() else "")
+            raise RrtoError(f"refinement stopped {doc['error']}; the scene so far is in {folder.path}{kept}")
         if stop is not None:
             raise stop
         (folder.path / CHECKPOINT).unlink(missing_ok=True)

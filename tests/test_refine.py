@@ -229,3 +229,29 @@ def test_a_run_without_sensor_depth_starts_from_its_own_map(tracked, tmp_path):
     assert doc["refine"]["start"]["from"] == "the run's map"
     assert doc["refine"]["start"]["gaussians"] == len(read_gaussian_ply(run / "gaussians.ply"))
     assert (doc["refine"]["width"], doc["refine"]["height"]) == (80, 60)
+
+
+def test_a_failure_mid_run_keeps_the_scene_so_far_and_the_checkpoint(tracked, tmp_path, monkeypatch):
+    from rrto_slam.errors import RrtoError
+
+    _, run = tracked
+    step = GlobalMap.train_step
+    calls = {"n": 0}
+
+    def failing(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 15:
+            raise RuntimeError("not enough memory")
+        return step(self, *a, **kw)
+
+    monkeypatch.setattr(GlobalMap, "train_step", failing)
+    out = tmp_path / "r"
+    with pytest.raises(RrtoError, match=r"refinement stopped at iteration 15: RuntimeError: not enough memory; the "
+                                        r"scene so far is in .*; continue from its last checkpoint with `rrto-slam "
+                                        r"refine --resume"):
+        refine_run(run, out, replace(QUICK, checkpoint_every=10), progress=False)
+    monkeypatch.setattr(GlobalMap, "train_step", step)
+    meta = RunFolder(out).read_meta()
+    assert meta["status"] == "failed" and meta["refine"]["iterations_done"] == 14
+    assert len(read_gaussian_ply(out / "gaussians.ply")) > 0 and (out / "checkpoint.pt").is_file()
+    assert resume_refine(out, progress=False)["refine"]["iterations_done"] == 30
