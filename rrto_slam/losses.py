@@ -20,8 +20,21 @@ def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
 def ssim_map(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Per-pixel SSIM (H, W) of two (H, W, C) images: Gaussian window 11x11, sigma 1.5 (Wang et al. 2004).
 
-    Borders use zero padding, as the 3DGS training loss does.
+    Borders use zero padding, as the 3DGS training loss does. On the CPU with the compiled kernels on (and no
+    gradient wanted for ``b``) the compiled map of :mod:`rrto_slam.losses_cpu`, else :func:`ssim_map_torch`.
     """
+    from rrto_slam.render import compiled_kernels  # noqa: I001  (here: rrto_slam.render imports nothing from this)
+
+    from rrto_slam.losses_cpu import TAPS, ssim_map_cpu
+
+    if (a.device.type == "cpu" and compiled_kernels() and window == TAPS
+            and not (torch.is_grad_enabled() and b.requires_grad)):
+        return ssim_map_cpu(a, b, window, sigma)
+    return ssim_map_torch(a, b, window, sigma)
+
+
+def ssim_map_torch(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """:func:`ssim_map` in PyTorch's convolutions (any device, autograd to both images): the reference."""
     c = a.shape[-1]
     x = a.permute(2, 0, 1)[None]
     y = b.permute(2, 0, 1)[None]

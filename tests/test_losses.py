@@ -1,6 +1,9 @@
+import pytest
 import torch
 
-from rrto_slam.losses import photometric_loss, psnr, ssim
+from rrto_slam.losses import photometric_loss, psnr, ssim, ssim_map_torch
+from rrto_slam.losses_cpu import ssim_map_cpu
+from rrto_slam.render import set_compiled_kernels
 
 
 def test_ssim_identity_and_degradation():
@@ -24,3 +27,43 @@ def test_photometric_loss_mixes_l1_and_ssim():
 def test_psnr():
     a = torch.zeros(4, 4, 3)
     assert abs(psnr(a, a + 0.1) - 20.0) < 1e-4
+
+
+@pytest.mark.parametrize("size, dtype", [((7, 9), torch.float64), ((48, 64), torch.float64), ((30, 41), torch.float32)])
+def test_compiled_ssim_matches_the_pytorch_reference(size, dtype):
+    """The compiled map and its hand-written backward against the convolutions and autograd (images smaller than
+    the window included: every tap then reaches the zero padding)."""
+    gen = torch.Generator().manual_seed(size[0])
+    a = torch.rand(*size, 3, generator=gen, dtype=dtype, requires_grad=True)
+    b = torch.rand(*size, 3, generator=gen, dtype=dtype)
+    weights = torch.rand(*size, generator=gen, dtype=dtype)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    grads = []
+    for fn in (ssim_map_torch, ssim_map_cpu):
+        out = fn(a, b)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), a.grad.clone()))
+        a.grad = None
+    (ref, g_ref), (got, g_got) = grads
+    assert got.dtype == dtype and g_got.dtype == dtype
+    assert (ref - got).abs().max() <= tol
+    assert (g_ref - g_got).norm() <= tol * g_ref.norm()
+
+
+def test_ssim_takes_the_compiled_map_on_the_cpu(monkeypatch):
+    """ssim_map dispatches: compiled on the CPU, the reference with the compiled kernels off or a gradient wanted
+    for the second image."""
+    import rrto_slam.losses_cpu as compiled
+
+    calls = []
+    monkeypatch.setattr(compiled, "ssim_map_cpu", lambda *args: calls.append(1) or ssim_map_torch(*args))
+    a, b = torch.rand(20, 20, 3), torch.rand(20, 20, 3)
+    ssim(a, b)
+    assert calls == [1]
+    ssim(a, b.requires_grad_(True))
+    try:
+        set_compiled_kernels(False)
+        ssim(a, b.detach())
+    finally:
+        set_compiled_kernels(True)
+    assert calls == [1]
