@@ -5,9 +5,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 
+from rrto_slam import restore_torch_threads
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import LocalModelConfig
 from rrto_slam.losses import psnr
@@ -132,11 +134,20 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
 def _adam_step(param: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray, lr: float, step: int) -> None:
     """``torch.optim.Adam``'s update (default betas and eps, no weight decay), in place."""
     b1, b2 = _ADAM_BETAS
-    m += (1 - b1) * (grad - m)
-    v *= b2
-    v += (1 - b2) * grad * grad
-    denom = np.sqrt(v) / np.sqrt(1 - b2 ** step) + _ADAM_EPS
-    param -= lr / (1 - b1 ** step) * m / denom
+    _adam_kernel(param.reshape(-1), grad.reshape(-1), m.reshape(-1), v.reshape(-1), lr / (1 - b1**step),
+                 math.sqrt(1 - b2**step), b1, b2, _ADAM_EPS)
+    restore_torch_threads()
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _adam_kernel(param, grad, m, v, step_size, bias2_sqrt, b1, b2, eps):
+    """One pass of Adam over flat arrays, each element's operations in the order PyTorch's (and numpy's) code
+    applies them, so the result is theirs to the bit."""
+    for i in numba.prange(param.shape[0]):
+        g = grad[i]
+        m[i] += (1 - b1) * (g - m[i])
+        v[i] = v[i] * b2 + (1 - b2) * g * g
+        param[i] -= step_size * m[i] / (math.sqrt(v[i]) / bias2_sqrt + eps)
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
