@@ -176,6 +176,7 @@ class AlignmentLevel:
                  cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None):
         self.factor = factor
         self.camera, self.model, self.cfg, self.backend = camera, model, cfg, backend
+        self._fd = None  # (steps, their perturbations)
         self.rgb = _pool(rgb, factor).double()
         self.use_depth = depth is not None and cfg.lambda_depth > 0
         self.forward_mode = resolve_backend(backend, model.means.device) == "cpu"
@@ -187,6 +188,14 @@ class AlignmentLevel:
             if depth_splats is not None:
                 means = means[depth_splats]
             self.means = np.ascontiguousarray(means.numpy())
+
+    def _perturbations(self, steps: Tensor) -> Tensor:
+        """exp(+-steps_i e_i), the twelve central-difference perturbations (12, 4, 4): the same for every probe of a
+        solve, so computed once per level and steps."""
+        if self._fd is None or not torch.equal(self._fd[0], steps):
+            e = torch.diag(steps)
+            self._fd = (steps.clone(), se3_exp(torch.cat([e, -e])))
+        return self._fd[1]
 
     def order_at(self, delta: Tensor) -> Tensor:
         """The compositing order at ``delta``: the camera depth of every splat centre."""
@@ -209,8 +218,7 @@ class AlignmentLevel:
         if self.use_depth:
             poses = delta.double()[None]
             if steps is not None:  # the residual at delta and at the twelve central-difference poses, one look-up
-                e = torch.diag(steps)
-                poses = torch.cat([poses, se3_exp(torch.cat([e, -e])) @ delta.double()])
+                poses = torch.cat([poses, self._perturbations(steps) @ delta.double()])
             probe.depth, probe.depth_ok = self._depth_residuals(poses)
         return probe
 
