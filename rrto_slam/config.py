@@ -149,9 +149,6 @@ class WindowConfig:
     # by the tracker, and a coarse level, where colour outweighs depth, pulls them back along colour's bias
     pyramid: list[int] = field(default_factory=lambda: [1])
     gn_iters: list[int] = field(default_factory=lambda: [5])
-    # gn: a pose whose accepted step moves its image by less than this (pixels of the level) is held for the rest of
-    # the solve and not rendered again (0: every pose is re-rendered at every trial)
-    freeze_px: float = 0.0
     # align the window to the Gaussians inserted up to its anchor only: a frame's own insertion (placed at its
     # committed pose, and what replay fitted to it there) would pull it back to where it was committed
     older_geometry: bool = True
@@ -448,7 +445,7 @@ RULES: dict[str, tuple | str] = {
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
     "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.tau_c": "[0, 1]",
     "window.size": ">= 2", "window.lambda_cons": ">= 0", "window.adam_iters": ">= 0", "window.lr": "> 0",
-    "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0", "window.freeze_px": ">= 0",
+    "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0",
     "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",

@@ -35,16 +35,13 @@ def _pose_errors(poses, gt):
     return [float(se3_log(torch.linalg.inv(g) @ p).norm()) for p, g in zip(poses, gt)]
 
 
-@pytest.mark.parametrize("solver", ["gn", "gn-two-levels", "gn-freeze", "gn-two-levels-freeze", "adam"])
+@pytest.mark.parametrize("solver", ["gn", "gn-two-levels", "adam"])
 def test_refinement_moves_poses_only_and_towards_the_truth(window, solver):
     cam, model, images, depths, gt, noisy, measured, cfg = window
     if solver == "adam":
         cfg = load_config("paper-tanks", ["window.adam_iters=40", "window.lr=0.002"])
-    freeze = ["window.freeze_px=0.05"] if solver.endswith("freeze") else []
-    if solver.startswith("gn-two-levels"):  # the levels hand each pose's final render on (a frozen one's too)
-        cfg = load_config("default", ["window.pyramid=[2,1]", "window.gn_iters=[5,5]", *freeze])
-    elif freeze:
-        cfg = load_config("default", freeze)
+    if solver == "gn-two-levels":  # the levels hand each pose's final render on
+        cfg = load_config("default", ["window.pyramid=[2,1]", "window.gn_iters=[5,5]"])
     before = {k: v.clone() for k, v in model.tensors().items()}
     res = refine_window(model, cam, images, depths, noisy, measured, [1.0, 0.9, 0.8], cfg.window, cfg.tracking,
                         median_depth=float(depths[0].median()))
@@ -131,28 +128,3 @@ def test_gn_weighs_the_consistency_term_against_the_photometric_one_as_the_paper
     err_photo, err_paper, err_heavy = (sum(_pose_errors(r.poses[1:], gt[1:])) for r in (photo, paper, heavy))
     assert err_paper < 1.5 * err_photo + 1e-3
     assert err_heavy > 2 * err_paper
-
-
-def test_settled_poses_are_held_and_not_rendered_again(window, monkeypatch):
-    """window.freeze_px: poses that start at the truth settle within a step or two and are not rendered again; the
-    one that starts off still moves towards the truth, and the solve ends within 5 % of the unfrozen one's cost."""
-    from rrto_slam.tracking import AlignmentLevel
-
-    cam, model, images, depths, gt, noisy, measured, _ = window
-    start = gt[:3] + [noisy[3]]
-    renders = []
-    trial = AlignmentLevel.trial
-    monkeypatch.setattr(AlignmentLevel, "trial", lambda self, *a, **k: renders.append(self) or trial(self, *a, **k))
-    runs = {}
-    for freeze_px in (0.0, 0.05):
-        cfg = load_config("default", [f"window.freeze_px={freeze_px}", "tracking.tol_px=0.001"])
-        renders.clear()
-        res = refine_window(model, cam, images, depths, start, measured, [1.0, 1.0, 1.0], cfg.window, cfg.tracking,
-                            median_depth=float(depths[0].median()))
-        per_pose = [sum(r is lvl for r in renders) for lvl in dict.fromkeys(renders)]
-        runs[freeze_px] = res, per_pose
-    (plain, plain_renders), (frozen, frozen_renders) = runs[0.0], runs[0.05]
-    assert plain.iters > 1 and len(set(plain_renders)) == 1  # without freezing, every pose at every trial
-    assert frozen_renders[0] < plain_renders[0] and frozen_renders[1] < plain_renders[1]  # settled early
-    assert _pose_errors(frozen.poses[3:], gt[3:])[0] < 0.5 * _pose_errors(noisy[3:], gt[3:])[0]
-    assert frozen.loss_after < plain.loss_before and frozen.loss_after < 1.05 * plain.loss_after

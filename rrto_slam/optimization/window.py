@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig, WindowConfig
-from rrto_slam.geometry import hat, invert, se3_exp, se3_log
+from rrto_slam.geometry import hat, invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, RenderOutput, render
 from rrto_slam.tracking import (
@@ -37,7 +37,6 @@ from rrto_slam.tracking import (
     level_config,
     level_tolerance,
     levenberg_marquardt,
-    step_pixels,
 )
 
 Tensor = torch.Tensor
@@ -218,38 +217,34 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     total = 0.0
     kept = None  # each free pose's render at the level's final point, handed to the next level
     schedule = list(zip(cfg.pyramid, cfg.gn_iters))
-    focal = max(camera.fx, camera.fy)
     for li, (factor, cap) in enumerate(schedule):
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
-        probes = [k if k is not None else lvl.probe(poses[i + 1], steps)
-                  for i, (lvl, k) in enumerate(zip(levels, kept or [None] * n))]
+        probes = kept or [lvl.probe(poses[i + 1], steps) for i, lvl in enumerate(levels)]
         if paper is None and lam_cons > 0:  # at the poses the window came with, from the first level's renders
             paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking))
-        blocks = _Blocks(levels, steps, n, cfg.freeze_px * factor, focal, median_depth)
-        first = blocks.linearize(poses, probes)
+        first = _linearize(levels, poses, steps, n, probes)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
         # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
         ratio = first["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
 
-        def linearize(ps, kept, blocks=blocks, cons=cons, lin=None):
-            lin = blocks.linearize(ps, kept) if lin is None else lin
+        def linearize(ps, kept, levels=levels, cons=cons, lin=None):
+            lin = _linearize(levels, ps, steps, n, kept) if lin is None else lin
             g_c, h_c = cons.derivatives(ps)
-            return Linearization(lin["photo"] + cons.value(ps), *blocks.free(torch.cat(lin["grad"]) + g_c,
-                                                                              torch.block_diag(*lin["hess"]) + h_c),
-                                 lin["mask"])
+            return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
+                                 torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
 
-        def evaluate(cand, lin, full, blocks=blocks, cons=cons):
-            photo, renders = blocks.trial(cand, lin.aux, full)
-            return photo + cons.value(cand), renders
+        def evaluate(cand, lin, full, levels=levels, cons=cons):
+            trials = [lvl.trial(cand[i + 1], lin.aux[i], steps if full else None)
+                      for i, lvl in enumerate(levels)]
+            return sum(t[0] for t in trials) / (n + 1) + cons.value(cand), [t[1] for t in trials]
 
-        def retract(ps, step, blocks=blocks):
+        def retract(ps, step):
             step = step.reshape(n, 6)
-            return [ps[0]] + [ps[i] if blocks.frozen[i - 1] else se3_exp(step[i - 1]) @ ps[i]
-                              for i in range(1, n + 1)]
+            return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
 
         start = linearize(poses, None, lin=first)
         before = start.cost if before is None else before
@@ -261,75 +256,19 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     return WindowResult(poses, iters, before if before is not None else total, total)
 
 
-class _Blocks:
-    """The per-pose photometric blocks of one level's window solve, and which poses are frozen.
-
-    A pose whose accepted step moved its image by less than ``freeze_px`` pixels is settled: it stays where it is
-    for the rest of the solve (its rows of the normal equations are taken out, so the solve moves the others with it
-    held fixed, as the anchor is) and is not rendered again; its photometric cost is the one at its last render. The
-    solve's later iterations then render only the poses that still move (usually the newest), the way a fixed-lag
-    smoother relinearises only the variables whose update exceeds a threshold. ``freeze_px`` 0: none is frozen."""
-
-    def __init__(self, levels: list[AlignmentLevel], steps: Tensor, n: int, freeze_px: float, focal: float,
-                 median_depth: float):
-        self.levels, self.steps, self.n = levels, steps, n
-        self.freeze_px, self.focal, self.median_depth = freeze_px, focal, median_depth
-        self.frozen = [False] * n
-        self.at: list[Tensor | None] = [None] * n  # each pose at its last linearisation
-        self.lins: list = [None] * n
-
-    def linearize(self, poses: list[Tensor], kept) -> dict:
-        """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks;
-        ``kept``: each pose's probe from the accepted trial step, where there is one. A pose frozen here or before
-        keeps its last linearisation."""
-        out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
-        for i, lvl in enumerate(self.levels):
-            pose = poses[i + 1]
-            if not self.frozen[i]:
-                lin = lvl.normal_equations(pose, self.steps, kept[i] if kept is not None else None)
-                n_col = lin.aux[0].numel() * 3
-                self.lins[i] = (lin.cost, lin.grad / (n_col * (self.n + 1)), lin.hess / (n_col * (self.n + 1)),
-                                lin.aux)
-                if self.at[i] is not None and self.freeze_px > 0:  # settled: held here from now on
-                    moved = step_pixels(se3_log(pose @ invert(self.at[i])), self.focal, self.median_depth)
-                    self.frozen[i] = moved < self.freeze_px
-                self.at[i] = pose
-            cost, grad, hess, mask = self.lins[i]
-            out["photo"] += cost / (self.n + 1)
-            out["grad"].append(grad)
-            out["hess"].append(hess)
-            out["mask"].append(mask)
-        return out
-
-    def free(self, grad: Tensor, hess: Tensor) -> tuple[Tensor, Tensor]:
-        """The normal equations with the frozen poses' rows and columns taken out (identity blocks, zero gradient:
-        their step is exactly zero)."""
-        if not any(self.frozen):
-            return grad, hess
-        grad, hess = grad.clone(), hess.clone()
-        for i, f in enumerate(self.frozen):
-            if f:
-                sl = slice(6 * i, 6 * i + 6)
-                grad[sl] = 0.0
-                hess[sl, :] = 0.0
-                hess[:, sl] = 0.0
-                hess[sl, sl] = torch.eye(6, dtype=hess.dtype)
-        return grad, hess
-
-    def trial(self, cand: list[Tensor], masks, full: bool) -> tuple[float, list]:
-        """The photometric cost at trial poses under the linearisation's masks (frozen poses: their last cost, no
-        render), and each trial's probe (None for a frozen pose)."""
-        costs, renders = [], []
-        for i, lvl in enumerate(self.levels):
-            if self.frozen[i]:
-                costs.append(self.lins[i][0])
-                renders.append(None)
-                continue
-            cost, probe = lvl.trial(cand[i + 1], masks[i], self.steps if full else None)
-            costs.append(cost)
-            renders.append(probe)
-        return sum(costs) / (self.n + 1), renders
-
-
 def _as_render(probe) -> RenderOutput:
     return RenderOutput(probe.rgb, probe.rendered_depth, probe.alpha)
+
+
+def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None) -> dict:
+    """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks;
+    ``kept``: each pose's probe from the accepted trial step, where there is one."""
+    out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
+    for i, lvl in enumerate(levels):
+        lin = lvl.normal_equations(poses[i + 1], steps, kept[i] if kept is not None else None)
+        n_col = lin.aux[0].numel() * 3
+        out["photo"] += lin.cost / (n + 1)
+        out["grad"].append(lin.grad / (n_col * (n + 1)))
+        out["hess"].append(lin.hess / (n_col * (n + 1)))
+        out["mask"].append(lin.aux)
+    return out

@@ -7,7 +7,7 @@ the sparse-feature start (``feature_delta``), and the pieces the window refineme
 """
 
 from rrto_slam.tracking.features import FeatureEstimate, feature_delta
-from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
+from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
 from rrto_slam.tracking.local_model import LocalModel, build_local_model
 from rrto_slam.tracking.pose import (
     AlignmentLevel,
@@ -21,4 +21,4 @@ from rrto_slam.tracking.pose import (
 
 __all__ = ["AlignmentLevel", "FeatureEstimate", "Linearization", "LocalModel", "TrackResult", "build_local_model",
            "fd_steps", "feature_delta", "level_config", "level_tolerance", "levenberg_marquardt", "photometric_fit",
-           "step_pixels", "track_pose"]
+           "track_pose"]
