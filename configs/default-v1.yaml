@@ -1,9 +1,10 @@
 # The default preset as of rrto-slam 0.1.0, kept to measure speed-ups against (tools/bench_tracking.py
 # --presets default-v1,default): the same tracking settings as `default` but every level refined until its step
 # is below 1e-5 in tangent norm, the local model's learning rates and target of 0.1.0, and the PyTorch reference code for
-# projection and depth look-ups.
+# projection and depth look-ups, one stage after the other.
 base: default
 compiled_kernels: false
+overlap_stages: false
 tracking:
   tol_px: 0.0
 local:

@@ -16,6 +16,7 @@ import json
 import logging
 import platform
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,7 @@ from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
 from rrto_slam.tracking import (
     FeatureEstimate,
+    LocalModel,
     TrackResult,
     build_local_model,
     feature_delta,
@@ -304,6 +306,7 @@ class Tracker:
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
                         "window": 0.0, "graph": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
+        self._pool: ThreadPoolExecutor | None = None  # the second thread of ``overlap_stages``, started on first use
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -319,6 +322,7 @@ class Tracker:
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state[key])
         tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **tracker.counts}  # a count newer than the checkpoint
+        tracker._pool = None
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
@@ -332,6 +336,10 @@ class Tracker:
         rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
                           torch.eye(4, dtype=torch.float64), torch.eye(4), rgb, depth, gt_c2w=frame.pose_c2w)
         init = features = None
+        need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
+        # with a sensor, frame k's local model depends on frame k alone: fitted beside its tracking
+        local_job = self._beside(self._fit_local, rgb, depth.numpy()) if (
+            need_local and k > 0 and self.depth_source is None and depth is not None) else None
         if k == 0:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
         else:
@@ -349,15 +357,17 @@ class Tracker:
             self.counts["turned_starts"] += res.turned_deg > 0
         prev = self.records[-1] if self.records else None
         lift_depth = self._lift_depth(frame, rec, lookahead)
-        need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         if need_local:  # the last frame's local model is only needed for its backward tracking
-            self._build_local(rgb, lift_depth, rec)
+            self._set_local(local_job.result() if local_job is not None else self._fit_local(rgb, lift_depth), rec)
+        confidence_job = None
         if k > 0 and rec.failed:
             rec.update(confidence=0.0, c=0.0)  # unreliable: no between factor, no warm start, no window weight
-        elif k > 0 and self.variant.needs_confidence:
-            rec.confidence = self._confidence(rec.delta, init, prev, rec, features)
+        elif k > 0 and self.variant.needs_confidence:  # the backward solve reads nothing the map's update writes
+            confidence_job = self._beside(self._confidence, rec.delta, init, prev, rec, features)
         rec.map_pose = rec.pose.float()
         self._commit(rec, lift_depth, need_local)
+        if confidence_job is not None:
+            rec.confidence = confidence_job.result()
         if self.smoother is not None:
             self._add_to_graph(rec)
         if k > 0 and self.variant.window and self.gmap is not None:
@@ -381,14 +391,28 @@ class Tracker:
             return self._monocular_depth(frame.rgb, rec, lookahead)
         return rec.depth.numpy() if rec.depth is not None else self._map_depth(rec.pose, frame)
 
-    def _build_local(self, rgb: Tensor, lift_depth: np.ndarray, rec: FrameRecord) -> None:
+    def _fit_local(self, rgb: Tensor, lift_depth: np.ndarray) -> LocalModel:
         with self._timed("local_model"):
             measured = valid_mask(lift_depth)
             filled = torch.from_numpy(fill_invalid(lift_depth, measured))
-            self.local = build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
-                                           torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only
-                                           else None)
-        rec.update(local_fit_iters=self.local.iters, local_psnr=self.local.psnr)
+            return build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
+                                     torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only else None)
+
+    def _set_local(self, local: LocalModel, rec: FrameRecord) -> None:
+        self.local = local
+        rec.update(local_fit_iters=local.iters, local_psnr=local.psnr)
+
+    def _beside(self, fn, *args) -> Future:
+        """``fn(*args)`` on the second thread (``overlap_stages``), else here and now; ``.result()`` either way.
+        What runs there reads only what the caller's thread leaves alone until it asks for the result, and the
+        kernels are deterministic, so the results do not depend on which thread runs what, or when."""
+        if not self.cfg.overlap_stages:
+            done = Future()
+            done.set_result(fn(*args))
+            return done
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-beside")
+        return self._pool.submit(fn, *args)
 
     def _commit(self, rec: FrameRecord, lift_depth: np.ndarray, need_local: bool) -> None:
         """DESIGN step 5: append the record (older frames' depth is dropped: the window no longer reaches them) and

@@ -189,3 +189,37 @@ def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["pairs"] == 5 and metrics["psnr"] == pytest.approx(nv["psnr"]) and metrics["lpips"] == nv["lpips"]
 
+
+
+def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
+    """overlap_stages: the local model fitted beside tracking and the backward solve beside mapping give the run
+    one after the other gives, to the bit."""
+    import threading
+
+    from rrto_slam.pipeline import Tracker
+
+    where = []
+
+    def spy(name):
+        fn = getattr(Tracker, name)
+
+        def call(self, *args):
+            where.append((name, threading.current_thread() is threading.main_thread()))
+            return fn(self, *args)
+        return call
+
+    for name in ("_fit_local", "_confidence"):
+        monkeypatch.setattr(Tracker, name, spy(name))
+    src = open_source(synth_smooth, max_frames=5)
+    runs = []
+    for on in ("true", "false"):
+        where.clear()
+        runs.append(track_sequence(src, load_config("default", [f"overlap_stages={on}"]), progress=False))
+        # frame 0's local model is fitted on the main thread (nothing to overlap), every other one beside
+        assert sorted(set(where)) == ([("_confidence", False), ("_fit_local", False), ("_fit_local", True)]
+                                      if on == "true" else [("_confidence", True), ("_fit_local", True)])
+    (a, b) = runs
+    assert np.array_equal(a.poses_c2w, b.poses_c2w)
+    assert [c for c in a.confidences] == [c for c in b.confidences] and a.confidences[1] is not None
+    for row_a, row_b in zip(a.rows, b.rows):
+        assert {k: v for k, v in row_a.items() if k != "ms"} == {k: v for k, v in row_b.items() if k != "ms"}

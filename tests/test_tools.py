@@ -104,7 +104,7 @@ def test_bench_stages_times_each_part_compiled_and_reference():
     lines = _json_lines("bench_stages.py", "--width", 48, "--height", 36, "--runs", 2)
     parts = {(d["part"], d["kernels"]) for d in lines}
     for part in ("render", "linearise (colour JVP + depth differences)", "depth residuals at 13 poses", "depth order",
-                 "gaze search: 24 warped turns"):
+                 "gaze search: 24 warped turns", "L1 + SSIM loss, forward + backward"):
         assert {(part, "reference"), (part, "compiled")} <= parts
     assert {("window consistency gradient + Hessian", k) for k in ("autograd", "closed form")} <= parts
     assert all(d["ms"] > 0 for d in lines)

@@ -28,6 +28,7 @@ from rrto_slam.optimization.window import _Consistency, consistency_loss  # noqa
 from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402
+from rrto_slam.losses import photometric_loss  # noqa: E402
 from rrto_slam.render import bin_splats, project, render, set_compiled_kernels  # noqa: E402
 from rrto_slam.render.composite import depth_order  # noqa: E402
 from rrto_slam.render.composite_cpu import _pack  # noqa: E402
@@ -79,6 +80,10 @@ def main(argv=None):
         out = render(grad_cloud, cam, pose, backend="cpu")
         (out.rgb - rgb).abs().mean().backward()
 
+    with torch.no_grad():  # the mapping's replay loss, on a render against the frame
+        image = render(cloud, cam, se3_exp(torch.tensor([0.01, 0.0, 0.0, 0.0, 0.01, 0.0])), backend="cpu").rgb
+    image.requires_grad_(True)
+
     # linearised a small step away from the frame's own pose, against the frame itself
     level = AlignmentLevel(cloud, cam, rgb, torch.from_numpy(depth), 1, cfg, "cpu")
     steps = fd_steps(cfg, float(torch.from_numpy(depth)[torch.from_numpy(depth) > 0].median()))
@@ -92,6 +97,8 @@ def main(argv=None):
         with torch.no_grad():
             emit("render", kernels, timed(lambda: render(cloud, cam, pose, backend="cpu"), args.runs))
         emit("render + backward (local fit step)", kernels, timed(fit_step, args.runs))
+        emit("L1 + SSIM loss, forward + backward", kernels,
+             timed(lambda: photometric_loss(image, rgb, 0.2).backward(), args.runs))
         with torch.no_grad():
             emit("linearise (colour JVP + depth differences)", kernels,
                  timed(lambda: level.linearize(delta, steps), args.runs))
