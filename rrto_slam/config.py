@@ -287,8 +287,9 @@ class Config:
     # and the depth term's look-ups run compiled; false runs the PyTorch reference code (same results to float
     # rounding, slower), which configs/default-v1.yaml keeps to measure speed-ups against
     compiled_kernels: bool = True
-    # a second thread fits frame k's local model while frame k is tracked, and runs the backward solve while the map
-    # takes the frame in (the kernels release the GIL): the same results as one after the other (false), faster
+    # a second thread fits frame k's local model while frame k is tracked, runs the backward solve while the map
+    # takes the frame in, and takes half the window's poses (the kernels release the GIL): the same results as one
+    # after the other (false), faster
     overlap_stages: bool = True
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

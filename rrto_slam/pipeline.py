@@ -406,13 +406,20 @@ class Tracker:
         """``fn(*args)`` on the second thread (``overlap_stages``), else here and now; ``.result()`` either way.
         What runs there reads only what the caller's thread leaves alone until it asks for the result, and the
         kernels are deterministic, so the results do not depend on which thread runs what, or when."""
-        if not self.cfg.overlap_stages:
+        pool = self._second_thread()
+        if pool is None:
             done = Future()
             done.set_result(fn(*args))
             return done
+        return pool.submit(fn, *args)
+
+    def _second_thread(self) -> ThreadPoolExecutor | None:
+        """The executor of ``overlap_stages`` (one thread, started on first use); None with it off."""
+        if not self.cfg.overlap_stages:
+            return None
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-beside")
-        return self._pool.submit(fn, *args)
+        return self._pool
 
     def _commit(self, rec: FrameRecord, lift_depth: np.ndarray, need_local: bool) -> None:
         """DESIGN step 5: append the record (older frames' depth is dropped: the window no longer reaches them) and
@@ -573,7 +580,7 @@ class Tracker:
                 res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],
                                     [r.pose for r in window], [r.delta for r in window[1:]], weights,
                                     self.cfg.window, self.cfg.tracking, self.backend, self.local.median_depth,
-                                    self.cfg.reliability.eps)
+                                    self.cfg.reliability.eps, self._second_thread())
             iters += res.iters
             done += 1
             for r, p in zip(window[1:], res.poses[1:]):

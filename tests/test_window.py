@@ -128,3 +128,18 @@ def test_gn_weighs_the_consistency_term_against_the_photometric_one_as_the_paper
     err_photo, err_paper, err_heavy = (sum(_pose_errors(r.poses[1:], gt[1:])) for r in (photo, paper, heavy))
     assert err_paper < 1.5 * err_photo + 1e-3
     assert err_heavy > 2 * err_paper
+
+
+def test_a_second_thread_shares_the_poses_and_changes_nothing(window):
+    """beside: every other pose's renders and systems on a second thread; the solve is the one-thread solve."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    runs = []
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        for beside in (None, pool):
+            runs.append(refine_window(model, cam, images, depths, noisy, measured, [1.0, 0.9, 0.8], cfg.window,
+                                      cfg.tracking, median_depth=float(depths[0].median()), beside=beside))
+    (one, two) = runs
+    assert one.iters == two.iters > 0 and one.loss_after == two.loss_after
+    assert all(torch.equal(a, b) for a, b in zip(one.poses, two.poses))

@@ -20,6 +20,7 @@ two at the start of each pyramid level.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import torch
@@ -73,7 +74,7 @@ def consistency_loss(poses: Tensor, measured: Tensor, weights: Tensor, eps: floa
 def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor], depths: list[Tensor | None],
                   poses: list[Tensor], measured: list[Tensor], weights: list[float] | None, cfg: WindowConfig,
                   tracking: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
-                  eps: float = 1e-3) -> WindowResult:
+                  eps: float = 1e-3, beside: Executor | None = None) -> WindowResult:
     """Refine ``poses[1:]`` of a window against the frozen ``cloud``; ``poses[0]`` is the anchor.
 
     Args:
@@ -81,6 +82,8 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
         poses: world-to-camera (4, 4) poses, anchor first.
         measured: the tracked ``Delta_hat_{i-1->i}`` for i = 1..n (len(poses) - 1 of them).
         weights: c_i for the consistency loss, or ``None`` for the photometric-only variant (no consistency term).
+        beside: a second thread (``gn``): the poses' renders and systems, independent of each other, are shared
+            between it and this one (the same results; ``overlap_stages`` in the pipeline).
     """
     n = len(poses) - 1
     poses = [p.detach().double() for p in poses]
@@ -94,7 +97,7 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
         return _refine_adam(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend, eps)
     if tracking.solver == "gn":
         return _refine_gn(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend,
-                          median_depth, eps)
+                          median_depth, eps, beside)
     raise ValueError(f"unknown tracking solver {tracking.solver!r} (choose 'gn' or 'adam')")
 
 
@@ -208,7 +211,7 @@ class _Consistency:
 
 
 def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend,
-               median_depth, eps):
+               median_depth, eps, beside=None):
     n = len(poses) - 1
     steps = fd_steps(tracking, median_depth)
     paper = None
@@ -221,10 +224,11 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         level_cfg = level_config(tracking, factor)
         levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
                   for i in range(1, n + 1)]
-        probes = kept or [lvl.probe(poses[i + 1], steps) for i, lvl in enumerate(levels)]
+        probes = kept or _shared(AlignmentLevel.probe, [(lvl, poses[i + 1], steps) for i, lvl in enumerate(levels)],
+                                 beside)
         if paper is None and lam_cons > 0:  # at the poses the window came with, from the first level's renders
             paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking))
-        first = _linearize(levels, poses, steps, n, probes)
+        first = _linearize(levels, poses, steps, n, probes, beside)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
         # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the
         # weight follows their ratio at the level's start and the two terms trade off as in the paper's loss
@@ -232,14 +236,14 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
 
         def linearize(ps, kept, levels=levels, cons=cons, lin=None):
-            lin = _linearize(levels, ps, steps, n, kept) if lin is None else lin
+            lin = _linearize(levels, ps, steps, n, kept, beside) if lin is None else lin
             g_c, h_c = cons.derivatives(ps)
             return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
                                  torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
 
         def evaluate(cand, lin, full, levels=levels, cons=cons):
-            trials = [lvl.trial(cand[i + 1], lin.aux[i], steps if full else None)
-                      for i, lvl in enumerate(levels)]
+            trials = _shared(AlignmentLevel.trial, [(lvl, cand[i + 1], lin.aux[i], steps if full else None)
+                                                    for i, lvl in enumerate(levels)], beside)
             return sum(t[0] for t in trials) / (n + 1) + cons.value(cand), [t[1] for t in trials]
 
         def retract(ps, step):
@@ -260,12 +264,25 @@ def _as_render(probe) -> RenderOutput:
     return RenderOutput(probe.rgb, probe.rendered_depth, probe.alpha)
 
 
-def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None) -> dict:
+def _shared(fn, calls: list[tuple], beside: Executor | None) -> list:
+    """``[fn(*args) for args in calls]``, every other call on ``beside`` (a second thread) where given: each
+    pose's work reads only its own level and the frozen model, so the results are the same."""
+    if beside is None:
+        return [fn(*args) for args in calls]
+    there = {i: beside.submit(fn, *args) for i, args in enumerate(calls) if i % 2}
+    here = {i: fn(*args) for i, args in enumerate(calls) if not i % 2}
+    return [here[i] if i in here else there[i].result() for i in range(len(calls))]
+
+
+def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None,
+               beside: Executor | None = None) -> dict:
     """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks;
     ``kept``: each pose's probe from the accepted trial step, where there is one."""
     out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
-    for i, lvl in enumerate(levels):
-        lin = lvl.normal_equations(poses[i + 1], steps, kept[i] if kept is not None else None)
+    lins = _shared(AlignmentLevel.normal_equations,
+                   [(lvl, poses[i + 1], steps, kept[i] if kept is not None else None) for i, lvl in enumerate(levels)],
+                   beside)
+    for lin in lins:
         n_col = lin.aux[0].numel() * 3
         out["photo"] += lin.cost / (n + 1)
         out["grad"].append(lin.grad / (n_col * (n + 1)))
