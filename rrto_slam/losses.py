@@ -7,6 +7,9 @@ import math
 import torch
 import torch.nn.functional as F
 
+from rrto_slam.losses_cpu import TAPS, ssim_map_cpu
+from rrto_slam.render import compiled_kernels
+
 Tensor = torch.Tensor
 
 
@@ -23,10 +26,6 @@ def ssim_map(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tens
     Borders use zero padding, as the 3DGS training loss does. On the CPU with the compiled kernels on (and no
     gradient wanted for ``b``) the compiled map of :mod:`rrto_slam.losses_cpu`, else :func:`ssim_map_torch`.
     """
-    from rrto_slam.render import compiled_kernels  # noqa: I001  (here: rrto_slam.render imports nothing from this)
-
-    from rrto_slam.losses_cpu import TAPS, ssim_map_cpu
-
     if (a.device.type == "cpu" and compiled_kernels() and window == TAPS
             and not (torch.is_grad_enabled() and b.requires_grad)):
         return ssim_map_cpu(a, b, window, sigma)

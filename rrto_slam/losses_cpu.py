@@ -22,12 +22,6 @@ C1, C2 = 0.01**2, 0.03**2
 TAPS = 11  # the window the kernels are compiled for; another size takes the PyTorch path
 
 
-def gaussian_window(size: int = TAPS, sigma: float = 1.5) -> np.ndarray:
-    x = np.arange(size, dtype=np.float64) - (size - 1) / 2
-    g = np.exp(-(x**2) / (2 * sigma**2))
-    return g / g.sum()
-
-
 @numba.njit(parallel=True, cache=True, nogil=True, fastmath=True)
 def _blur(src, g, out):
     """Separable zero-padded blur of the planes ``src`` (P, H, W) by the ``TAPS`` symmetric taps ``g`` into
@@ -141,7 +135,9 @@ def _planes(t: Tensor) -> np.ndarray:
 class _SSIMMap(torch.autograd.Function):
     @staticmethod
     def forward(ctx, a, b, window: int, sigma: float):
-        g = gaussian_window(window, sigma)
+        from rrto_slam.losses import _gaussian_window  # the reference's taps (this module is imported by that one)
+
+        g = _gaussian_window(window, sigma, torch.float64, "cpu").numpy()
         x, y = _planes(a), _planes(b)
         moments = _moments(x, y)
         blurred = np.empty_like(moments)

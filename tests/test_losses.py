@@ -53,10 +53,10 @@ def test_compiled_ssim_matches_the_pytorch_reference(size, dtype):
 def test_ssim_takes_the_compiled_map_on_the_cpu(monkeypatch):
     """ssim_map dispatches: compiled on the CPU, the reference with the compiled kernels off or a gradient wanted
     for the second image."""
-    import rrto_slam.losses_cpu as compiled
+    import rrto_slam.losses as losses
 
     calls = []
-    monkeypatch.setattr(compiled, "ssim_map_cpu", lambda *args: calls.append(1) or ssim_map_torch(*args))
+    monkeypatch.setattr(losses, "ssim_map_cpu", lambda *args: calls.append(1) or ssim_map_torch(*args))
     a, b = torch.rand(20, 20, 3), torch.rand(20, 20, 3)
     ssim(a, b)
     assert calls == [1]
