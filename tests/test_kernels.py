@@ -283,3 +283,67 @@ def test_compiled_local_fit_takes_the_autograd_steps(synth_smooth):
         for name in ("colors", "opacity_logits", "log_scales"):
             assert (getattr(out, name) - getattr(ref, name)).abs().max() < 1e-5, name
             assert getattr(out, name).dtype == getattr(ref, name).dtype
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_frozen_geometry_projection_is_the_projection_to_the_bit(seed):
+    """The local fit's projection with centres, rotations and pose computed once: the same rows as the full
+    projection and the same scale and opacity gradients, bit for bit, at the identity and at a pose."""
+    from rrto_slam.render.projection_cpu import (
+        _f64,
+        frozen_geometry,
+        project_arrays,
+        project_backward_arrays,
+        project_frozen,
+        project_frozen_backward,
+    )
+
+    cloud = random_cloud(400, seed)
+    arrays = [_f64(cloud.means), _f64(cloud.quats), _f64(cloud.log_scales), _f64(cloud.opacity_logits)]
+    for pose in (np.eye(4), _f64(POSE)):
+        ref = project_arrays(*arrays, pose, CAM)
+        geo = frozen_geometry(arrays[0], arrays[1], pose, CAM)
+        out = project_frozen(geo, arrays[2], arrays[3], CAM)
+        kept = ref[:, 8] > 0.5
+        assert 300 < kept.sum() < len(kept)  # some Gaussians fall outside: the selection is compared too
+        assert np.array_equal(ref[:, 8], out[:, 8]) and np.array_equal(ref[kept], out[kept])
+        index = np.flatnonzero(kept)
+        g = np.random.default_rng(seed).standard_normal((len(index), 7))
+        _, _, g_scales, g_logits = project_backward_arrays(*arrays, pose, CAM, index, g)
+        f_scales, f_logits = project_frozen_backward(geo, arrays[2], arrays[3], index, g)
+        assert np.array_equal(g_scales, f_scales) and np.array_equal(g_logits, f_logits)
+
+
+@pytest.mark.parametrize("margin", [None, 1.0])
+def test_local_fit_reuses_its_bins_and_changes_nothing(synth_smooth, monkeypatch, margin):
+    """Binned once with a margin, the local fit gives the parameters of binning at every step, to the bit; with no
+    margin, splats outgrow their bins during the fit, which must bin them again."""
+    import dataclasses
+
+    from rrto_slam.render.gaussians import lift_rgbd
+    from rrto_slam.tracking import local_model
+
+    src = open_source(synth_smooth)
+    frame, cam = src[0], src.intrinsics
+    rgb, depth = torch.from_numpy(frame.rgb), torch.from_numpy(frame.depth)
+    cfg = load_config("default").local
+    if margin is not None:  # no margin, and scales fitted fast enough for footprints to grow past their bins
+        monkeypatch.setattr(local_model, "BIN_MARGIN", margin)
+        cfg = dataclasses.replace(cfg, lr_scale=0.1, psnr_target=99.0, max_iters=12)
+    binnings = []
+    bin_splats = local_model.bin_splats
+    monkeypatch.setattr(local_model, "bin_splats", lambda *a: binnings.append(1) or bin_splats(*a))
+
+    def fit():
+        binnings.clear()
+        cloud = lift_rgbd(rgb, depth, cam, opacity=cfg.opacity, scale_factor=cfg.scale_factor)
+        return local_model._fit_compiled(cloud, rgb, cam, cfg), len(binnings)
+
+    (reused, iters, quality), n_reused = fit()
+    monkeypatch.setattr(local_model, "_stale_bins", lambda *a: True)
+    (fresh, fresh_iters, fresh_quality), n_fresh = fit()
+    assert iters > 5 and n_fresh == iters  # one render per step
+    assert n_reused < n_fresh / 2 if margin is None else 1 < n_reused < n_fresh
+    assert iters == fresh_iters and quality == fresh_quality
+    for name in local_model.FITTED:
+        assert torch.equal(getattr(reused, name), getattr(fresh, name)), name

@@ -228,6 +228,203 @@ def _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, fx, 
             g_logits[i] = g[k, 6] * op * (1.0 - op)
 
 
+# Columns of a frozen geometry row (:func:`frozen_geometry`): what the projection computes from the centre, the
+# rotation and the pose alone. The EWA covariance is then (a r diag(s)) (a r diag(s))^T, a = J W (2 x 3).
+_G_U, _G_V, _G_Z, _G_FRONT, _G_AR, _G_A, _G_R = 0, 1, 2, 3, 4, 10, 16
+_G_COLS = 25
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _frozen_geometry_kernel(means, quats, w2c, fx, fy, cx, cy, near, lim_x, lim_y, geo):
+    """Per Gaussian: u, v, z, in front of the near plane (1.0 / 0.0), (a r) (2 x 3, the forward's t without the
+    scales), a (2 x 3) and r (3 x 3), each by the same operations as :func:`_project_kernel` and
+    :func:`_project_backward_kernel`, so the projections built on them are theirs to the bit."""
+    for i in numba.prange(means.shape[0]):
+        x, y, z = _to_camera(w2c, means, i)
+        geo[i, _G_FRONT] = 1.0 if z > near else 0.0
+        if not z > near:
+            continue
+        inv_z = 1.0 / z
+        geo[i, _G_U] = fx * x * inv_z + cx
+        geo[i, _G_V] = fy * y * inv_z + cy
+        geo[i, _G_Z] = z
+        tx = min(max(x * inv_z, -lim_x), lim_x) * z
+        ty = min(max(y * inv_z, -lim_y), lim_y) * z
+        j00 = fx * inv_z
+        j02 = -fx * tx * inv_z * inv_z
+        j11 = fy * inv_z
+        j12 = -fy * ty * inv_z * inv_z
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qn = max(qn, 1e-12)
+        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        r00 = 1 - 2 * (qy * qy + qz * qz)
+        r01 = 2 * (qx * qy - qz * qw)
+        r02 = 2 * (qx * qz + qy * qw)
+        r10 = 2 * (qx * qy + qz * qw)
+        r11 = 1 - 2 * (qx * qx + qz * qz)
+        r12 = 2 * (qy * qz - qx * qw)
+        r20 = 2 * (qx * qz - qy * qw)
+        r21 = 2 * (qy * qz + qx * qw)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        a00 = j00 * w2c[0, 0] + j02 * w2c[2, 0]
+        a01 = j00 * w2c[0, 1] + j02 * w2c[2, 1]
+        a02 = j00 * w2c[0, 2] + j02 * w2c[2, 2]
+        a10 = j11 * w2c[1, 0] + j12 * w2c[2, 0]
+        a11 = j11 * w2c[1, 1] + j12 * w2c[2, 1]
+        a12 = j11 * w2c[1, 2] + j12 * w2c[2, 2]
+        geo[i, _G_AR + 0] = a00 * r00 + a01 * r10 + a02 * r20
+        geo[i, _G_AR + 1] = a00 * r01 + a01 * r11 + a02 * r21
+        geo[i, _G_AR + 2] = a00 * r02 + a01 * r12 + a02 * r22
+        geo[i, _G_AR + 3] = a10 * r00 + a11 * r10 + a12 * r20
+        geo[i, _G_AR + 4] = a10 * r01 + a11 * r11 + a12 * r21
+        geo[i, _G_AR + 5] = a10 * r02 + a11 * r12 + a12 * r22
+        # the backward kernel's a: J's clamped entries as it computes them
+        clx = min(max(x * inv_z, -lim_x), lim_x)
+        cly = min(max(y * inv_z, -lim_y), lim_y)
+        b02 = -fx * clx * inv_z
+        b12 = -fy * cly * inv_z
+        for c in range(3):
+            geo[i, _G_A + c] = j00 * w2c[0, c] + b02 * w2c[2, c]
+            geo[i, _G_A + 3 + c] = j11 * w2c[1, c] + b12 * w2c[2, c]
+        # the backward kernel's r, from the unit quaternion as it normalises it
+        w_, x_, y_, z_ = quats[i, 0] / qn, quats[i, 1] / qn, quats[i, 2] / qn, quats[i, 3] / qn
+        geo[i, _G_R + 0] = 1 - 2 * (y_ * y_ + z_ * z_)
+        geo[i, _G_R + 1] = 2 * (x_ * y_ - z_ * w_)
+        geo[i, _G_R + 2] = 2 * (x_ * z_ + y_ * w_)
+        geo[i, _G_R + 3] = 2 * (x_ * y_ + z_ * w_)
+        geo[i, _G_R + 4] = 1 - 2 * (x_ * x_ + z_ * z_)
+        geo[i, _G_R + 5] = 2 * (y_ * z_ - x_ * w_)
+        geo[i, _G_R + 6] = 2 * (x_ * z_ - y_ * w_)
+        geo[i, _G_R + 7] = 2 * (y_ * z_ + x_ * w_)
+        geo[i, _G_R + 8] = 1 - 2 * (x_ * x_ + y_ * y_)
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _frozen_project_kernel(geo, log_scales, opacity_logits, width, height, out):
+    """:func:`_project_kernel` with the centres, rotations and pose of ``geo`` fixed: the same rows."""
+    for i in numba.prange(geo.shape[0]):
+        out[i, 8] = 0.0
+        if geo[i, _G_FRONT] == 0.0:
+            continue
+        s0 = math.exp(log_scales[i, 0])
+        s1 = math.exp(log_scales[i, 1])
+        s2 = math.exp(log_scales[i, 2])
+        t00 = geo[i, _G_AR + 0] * s0
+        t01 = geo[i, _G_AR + 1] * s1
+        t02 = geo[i, _G_AR + 2] * s2
+        t10 = geo[i, _G_AR + 3] * s0
+        t11 = geo[i, _G_AR + 4] * s1
+        t12 = geo[i, _G_AR + 5] * s2
+        ca = t00 * t00 + t01 * t01 + t02 * t02 + EPS_2D
+        cb = t00 * t10 + t01 * t11 + t02 * t12
+        cc = t10 * t10 + t11 * t11 + t12 * t12 + EPS_2D
+        det = ca * cc - cb * cb
+        mid = 0.5 * (ca + cc)
+        lam = mid + math.sqrt(max(mid * mid - det, 0.1))
+        op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
+        extent = math.sqrt(2.0 * math.log(max(op / ALPHA_MIN, 1.0)))
+        radius = math.ceil(extent * math.sqrt(lam))
+        u, v = geo[i, _G_U], geo[i, _G_V]
+        if not (det > 0 and radius > 0 and u + radius >= -0.5 and u - radius <= width - 0.5
+                and v + radius >= -0.5 and v - radius <= height - 0.5):
+            continue
+        out[i, 0] = u
+        out[i, 1] = v
+        out[i, 2] = cc / det
+        out[i, 3] = -cb / det
+        out[i, 4] = ca / det
+        out[i, 5] = geo[i, _G_Z]
+        out[i, 6] = radius
+        out[i, 7] = op
+        out[i, 8] = 1.0
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _frozen_backward_kernel(geo, log_scales, opacity_logits, index, g, g_log_scales, g_logits):
+    """The scale and opacity part of :func:`_project_backward_kernel` (centres, rotations and pose fixed), by the
+    same operations: the same gradients to the bit."""
+    n = index.shape[0]
+    for chunk in numba.prange((n + _CHUNK - 1) // _CHUNK):
+        sc = np.empty(3)
+        a = np.empty((2, 3))
+        m = np.empty((3, 3))
+        t = np.empty((2, 3))
+        g_t = np.empty((2, 3))
+        g_m = np.empty((3, 3))
+        for k in range(chunk * _CHUNK, min(n, (chunk + 1) * _CHUNK)):
+            i = index[k]
+            for b in range(3):
+                sc[b] = math.exp(log_scales[i, b])
+            for c in range(3):
+                a[0, c] = geo[i, _G_A + c]
+                a[1, c] = geo[i, _G_A + 3 + c]
+            for r in range(3):
+                for b in range(3):
+                    m[r, b] = geo[i, _G_R + 3 * r + b] * sc[b]
+            t[:, :] = 0.0
+            for r in range(2):
+                for b in range(3):
+                    for c in range(3):
+                        t[r, b] += a[r, c] * m[c, b]
+            ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
+            cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
+            cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
+            det = ca * cc - cb * cb
+            d2 = det * det
+            g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
+            g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
+            g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
+            g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
+            for b in range(3):
+                g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
+                g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
+            g_m[:, :] = 0.0
+            for r in range(2):
+                for c in range(3):
+                    for b in range(3):
+                        g_m[c, b] += a[r, c] * g_t[r, b]
+            for b in range(3):
+                g_s = 0.0
+                for r in range(3):
+                    g_s += g_m[r, b] * geo[i, _G_R + 3 * r + b]
+                g_log_scales[i, b] = g_s * sc[b]
+            op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
+            g_logits[i] = g[k, 6] * op * (1.0 - op)
+
+
+def frozen_geometry(means: np.ndarray, quats: np.ndarray, w2c: np.ndarray, camera: Intrinsics,
+                    near: float = 0.01) -> np.ndarray:
+    """What :func:`project_arrays` computes from the centres, rotations and pose alone, once, for a fit that
+    moves only scales and opacities (the local model's): (N, 25) rows for :func:`project_frozen` and
+    :func:`project_frozen_backward`, which then give :func:`project_arrays` and the scale and opacity gradients of
+    :func:`project_backward_arrays` to the bit, at a fraction of the work."""
+    lim_x, lim_y = _frustum_limits(camera)
+    geo = np.zeros((means.shape[0], _G_COLS))
+    _frozen_geometry_kernel(means, quats, w2c, float(camera.fx), float(camera.fy), float(camera.cx),
+                            float(camera.cy), near, lim_x, lim_y, geo)
+    restore_torch_threads()
+    return geo
+
+
+def project_frozen(geo: np.ndarray, log_scales: np.ndarray, opacity_logits: np.ndarray,
+                   camera: Intrinsics) -> np.ndarray:
+    """:func:`project_arrays` over frozen geometry (:func:`frozen_geometry`): the same (N, 9) rows."""
+    out = np.empty((geo.shape[0], 9))
+    _frozen_project_kernel(geo, log_scales, opacity_logits, camera.width, camera.height, out)
+    restore_torch_threads()
+    return out
+
+
+def project_frozen_backward(geo: np.ndarray, log_scales: np.ndarray, opacity_logits: np.ndarray, index: np.ndarray,
+                            g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """dL/d(log_scales, opacity_logits) as :func:`project_backward_arrays` gives them, over frozen geometry."""
+    g_scales, g_logits = np.zeros_like(log_scales), np.zeros_like(opacity_logits)
+    _frozen_backward_kernel(geo, log_scales, opacity_logits, index, g, g_scales, g_logits)
+    restore_torch_threads()
+    return g_scales, g_logits
+
+
 def _f64(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to(torch.float64).cpu().numpy())
 

@@ -16,7 +16,7 @@ from rrto_slam.losses import psnr
 from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, compiled_kernels, render, resolve_backend
 from rrto_slam.render.composite_cpu import composite_arrays, composite_backward_arrays, pack_records
 from rrto_slam.render.gaussians import lift_rgbd
-from rrto_slam.render.projection_cpu import project_arrays, project_backward_arrays
+from rrto_slam.render.projection_cpu import frozen_geometry, project_frozen, project_frozen_backward
 
 Tensor = torch.Tensor
 
@@ -87,26 +87,33 @@ def _rates(cfg: LocalModelConfig) -> list[tuple[str, float]]:
 
 def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig):
     """:func:`_fit_autograd` on the ``cpu`` backend's kernels without autograd: per step the projection at the
-    identity, binning, the compositor forward and backward of the L1 loss, the projection's chain rule to the fitted
+    identity, the compositor forward and backward of the L1 loss, the projection's chain rule to the fitted
     parameters, and Adam's update as PyTorch writes it (in float64). The same steps and stop (the step after the
     render that reaches the target is taken, as there), without autograd's per-operation overhead; the render
-    before the first step is the one that measures the start."""
+    before the first step is the one that measures the start.
+
+    Centres and rotations stay put, so what the projection computes from them is computed once
+    (:func:`~rrto_slam.render.projection_cpu.frozen_geometry`), and so is the depth order: the tiles are binned
+    once with footprints :data:`BIN_MARGIN` times as wide and binned again only when a splat outgrows its margin.
+    A tile's extra entries draw nothing, so images and gradients are those of binning every step, to the bit."""
     f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
-    means, quats = f64(cloud.means), f64(cloud.quats)
     params = {name: f64(getattr(cloud, name)) for name in FITTED}
     moments = {name: (np.zeros_like(p), np.zeros_like(p)) for name, p in params.items()}
     target = f64(rgb)
-    eye = np.eye(4)
+    geo = frozen_geometry(f64(cloud.means), f64(cloud.quats), np.eye(4), camera)
     h, w = camera.height, camera.width
     no_grad = np.zeros((h, w))
     iters, quality = 0, float("nan")
+    bins, binned_index, binned_radii = None, None, None
     while True:
-        out = project_arrays(means, quats, params["log_scales"], params["opacity_logits"], eye, camera)
+        out = project_frozen(geo, params["log_scales"], params["opacity_logits"], camera)
         index = np.flatnonzero(out[:, 8] > 0.5)
         every = len(index) == len(out)  # as a local model's Gaussians always are: no copies then
         sel = out if every else out[index]
-        means2d, depths = sel[:, 0:2], sel[:, 5]
-        bins = bin_splats(means2d, sel[:, 6], depths, w, h, DEFAULT_TILE_SIZE["cpu"])
+        means2d, depths, radii = sel[:, 0:2], sel[:, 5], sel[:, 6]
+        if _stale_bins(bins, index, radii, binned_index, binned_radii):
+            binned_index, binned_radii = index, np.ceil(radii * BIN_MARGIN)
+            bins = bin_splats(means2d, binned_radii, depths, w, h, DEFAULT_TILE_SIZE["cpu"])
         rec = pack_records(means2d, sel[:, 2:5], sel[:, 7], params["colors"] if every else params["colors"][index],
                            depths)
         image, _, trans, last = composite_arrays(rec, bins, w, h)
@@ -116,8 +123,8 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         g_image = np.sign(image - target) / image.size  # d mean|image - target| / d image
         g = composite_backward_arrays(rec, bins, w, h, trans, last, g_image, no_grad, no_grad, len(index))
         g_proj = np.ascontiguousarray(g[:, [0, 1, 2, 3, 4, 9, 5]])  # mean2d, conic, depth, opacity
-        _, _, g_scales, g_logits = project_backward_arrays(means, quats, params["log_scales"],
-                                                           params["opacity_logits"], eye, camera, index, g_proj)
+        g_scales, g_logits = project_frozen_backward(geo, params["log_scales"], params["opacity_logits"], index,
+                                                     g_proj)
         g_colors = np.zeros_like(params["colors"])
         g_colors[index] = g[:, 6:9]
         iters += 1
@@ -129,6 +136,17 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
     fitted = {name: torch.from_numpy(params[name]).to(getattr(cloud, name).dtype) for name in FITTED}
     return GaussianCloud(cloud.means, cloud.quats, fitted["log_scales"], fitted["opacity_logits"],
                          fitted["colors"]), iters, quality
+
+
+# How much wider than its footprint a splat is binned for the local fit (which then reuses the bins while the
+# scales grow within it); timed in docs/speed.md.
+BIN_MARGIN = 1.25
+
+
+def _stale_bins(bins, index: np.ndarray, radii: np.ndarray, binned_index, binned_radii) -> bool:
+    """Whether the local fit must bin again: no bins yet, another set of splats kept, or a splat whose footprint
+    has outgrown the radius it was binned with."""
+    return bins is None or not np.array_equal(index, binned_index) or bool(np.any(radii > binned_radii))
 
 
 def _adam_step(param: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray, lr: float, step: int) -> None:
