@@ -314,10 +314,10 @@ def test_frozen_geometry_projection_is_the_projection_to_the_bit(seed):
         assert np.array_equal(g_scales, f_scales) and np.array_equal(g_logits, f_logits)
 
 
-@pytest.mark.parametrize("margin", [None, 1.0])
-def test_local_fit_reuses_its_bins_and_changes_nothing(synth_smooth, monkeypatch, margin):
-    """Binned once with a margin, the local fit gives the parameters of binning at every step, to the bit; with no
-    margin, splats outgrow their bins during the fit, which must bin them again."""
+@pytest.mark.parametrize("fast_scales", [False, True])
+def test_local_fit_reuses_its_bins_and_changes_nothing(synth_smooth, monkeypatch, fast_scales):
+    """Binned once, the local fit gives the parameters of binning at every step, to the bit; with scales fitted fast,
+    splats outgrow their bins during the fit, which must bin them again."""
     import dataclasses
 
     from rrto_slam.render.gaussians import lift_rgbd
@@ -327,8 +327,7 @@ def test_local_fit_reuses_its_bins_and_changes_nothing(synth_smooth, monkeypatch
     frame, cam = src[0], src.intrinsics
     rgb, depth = torch.from_numpy(frame.rgb), torch.from_numpy(frame.depth)
     cfg = load_config("default").local
-    if margin is not None:  # no margin, and scales fitted fast enough for footprints to grow past their bins
-        monkeypatch.setattr(local_model, "BIN_MARGIN", margin)
+    if fast_scales:  # footprints grow past their bins
         cfg = dataclasses.replace(cfg, lr_scale=0.1, psnr_target=99.0, max_iters=12)
     binnings = []
     bin_splats = local_model.bin_splats
@@ -343,7 +342,7 @@ def test_local_fit_reuses_its_bins_and_changes_nothing(synth_smooth, monkeypatch
     monkeypatch.setattr(local_model, "_stale_bins", lambda *a: True)
     (fresh, fresh_iters, fresh_quality), n_fresh = fit()
     assert iters > 5 and n_fresh == iters  # one render per step
-    assert n_reused < n_fresh / 2 if margin is None else 1 < n_reused < n_fresh
+    assert 1 < n_reused < n_fresh if fast_scales else n_reused < n_fresh / 2
     assert iters == fresh_iters and quality == fresh_quality
     for name in local_model.FITTED:
         assert torch.equal(getattr(reused, name), getattr(fresh, name)), name

@@ -35,6 +35,7 @@ from rrto_slam.render.composite_cpu import _pack  # noqa: E402
 from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
 from rrto_slam.render.projection_cpu import project_cpu  # noqa: E402
 from rrto_slam.tracking.pose import AlignmentLevel, _pool, fd_steps, turned_fits, turned_starts  # noqa: E402
+from rrto_slam.tracking.local_model import build_local_model  # noqa: E402
 
 
 def timed(fn, runs):
@@ -61,8 +62,8 @@ def main(argv=None):
     cfg = load_config("default").tracking
     base = {"scene": scene, "width": args.width, "height": args.height, "gaussians": len(cloud)}
 
-    def emit(part, kernels, ms):
-        print(json.dumps({"part": part, "kernels": kernels, "ms": ms, **base}), flush=True)
+    def emit(part, kernels, ms, **extra):
+        print(json.dumps({"part": part, "kernels": kernels, "ms": ms, **extra, **base}), flush=True)
 
     with torch.no_grad():
         emit("project", "reference", timed(lambda: project(cloud, cam, pose), args.runs))
@@ -107,6 +108,12 @@ def main(argv=None):
             emit("gaze search: 24 warped turns", kernels,
                  timed(lambda: turned_fits(at_pose, cam, coarse_target, turns, 4, cfg.min_alpha), args.runs))
     set_compiled_kernels(True)
+    local_cfg = load_config("default").local
+    filled = torch.from_numpy(fill_invalid(depth, valid_mask(depth)))
+    model = build_local_model(rgb, filled, cam, local_cfg, backend="cpu")  # warm-up, and the steps it takes
+    emit("local model fit, per step (the default's fit of the frame)", "compiled",
+         round(timed(lambda: build_local_model(rgb, filled, cam, local_cfg, backend="cpu"), max(args.runs // 4, 3))
+               / model.iters, 3), steps=model.iters)
     n = 4
     poses = se3_exp(0.05 * torch.randn(n + 1, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))
     meas = poses[1:] @ torch.linalg.inv(poses[:-1])

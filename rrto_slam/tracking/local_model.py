@@ -94,8 +94,9 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
 
     Centres and rotations stay put, so what the projection computes from them is computed once
     (:func:`~rrto_slam.render.projection_cpu.frozen_geometry`), and so is the depth order: the tiles are binned
-    once with footprints :data:`BIN_MARGIN` times as wide and binned again only when a splat outgrows its margin.
-    A tile's extra entries draw nothing, so images and gradients are those of binning every step, to the bit."""
+    once and binned again only when a splat's footprint outgrows the radius it was binned with. A tile's entries
+    whose splat has shrunk away from it draw nothing, so images and gradients are those of binning every step, to
+    the bit."""
     f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
     params = {name: f64(getattr(cloud, name)) for name in FITTED}
     moments = {name: (np.zeros_like(p), np.zeros_like(p)) for name, p in params.items()}
@@ -112,7 +113,7 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         sel = out if every else out[index]
         means2d, depths, radii = sel[:, 0:2], sel[:, 5], sel[:, 6]
         if _stale_bins(bins, index, radii, binned_index, binned_radii):
-            binned_index, binned_radii = index, np.ceil(radii * BIN_MARGIN)
+            binned_index, binned_radii = index, radii
             bins = bin_splats(means2d, binned_radii, depths, w, h, DEFAULT_TILE_SIZE["cpu"])
         rec = pack_records(means2d, sel[:, 2:5], sel[:, 7], params["colors"] if every else params["colors"][index],
                            depths)
@@ -136,11 +137,6 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
     fitted = {name: torch.from_numpy(params[name]).to(getattr(cloud, name).dtype) for name in FITTED}
     return GaussianCloud(cloud.means, cloud.quats, fitted["log_scales"], fitted["opacity_logits"],
                          fitted["colors"]), iters, quality
-
-
-# How much wider than its footprint a splat is binned for the local fit (which then reuses the bins while the
-# scales grow within it); timed in docs/speed.md.
-BIN_MARGIN = 1.25
 
 
 def _stale_bins(bins, index: np.ndarray, radii: np.ndarray, binned_index, binned_radii) -> bool:
