@@ -195,8 +195,9 @@ class BundleConfig:
     rotation_sigma: float = 0.005  # rad; a tracked transition's rotation sigma is this / sqrt(c_k)
     min_confidence: float = 0.05  # c_k below this counts as this
     translation_sigma: float = 1.0  # scene units: loose, the tracks place the frames
-    # the camera in the solve: "fixed" (as given), "focal" (the focal length refined), "radial" (also k1, k2)
-    intrinsics: str = "fixed"
+    # the camera in the solve: "fixed" (as given), "focal" (the focal length refined), "radial" (also k1, k2);
+    # null: "focal" where the input's intrinsics are a field-of-view guess, "fixed" where they were given or found
+    intrinsics: str | None = None
     focal_sigma: float = 0.2  # the focal length's prior sigma, a fraction of it
     radial_sigma: float = 0.5  # k1, k2's prior sigma
     iterations: int = 100  # Levenberg-Marquardt iterations per solve
@@ -453,7 +454,7 @@ RULES: dict[str, tuple | str] = {
     "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",
-    "bundle.enabled": (None, True, False), "bundle.intrinsics": ("fixed", "focal", "radial"),
+    "bundle.enabled": (None, True, False), "bundle.intrinsics": (None, "fixed", "focal", "radial"),
     "bundle.features": ("colmap", "opencv"),
     "bundle.width": ">= 16 or null", "bundle.max_features": ">= 8", "bundle.contrast_threshold": "> 0",
     "bundle.ratio": "(0, 1]", "bundle.span": ">= 1", "bundle.min_matches": ">= 8", "bundle.verify_px": "> 0",

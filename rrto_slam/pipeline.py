@@ -620,7 +620,8 @@ class Tracker:
             images = (src[r.position].rgb for r in self.records)
             try:
                 res = bundle_adjust(images, [r.pose.numpy() for r in self.records], src.intrinsics,
-                                    [r.confidence for r in self.records[1:]], self.cfg.bundle)
+                                    [r.confidence for r in self.records[1:]], self.cfg.bundle,
+                                    camera_guessed=source.intrinsics_guessed)
             except (RuntimeError, ValueError, OSError) as exc:  # a solve GTSAM cannot factor, COLMAP's own errors:
                 # the run's tracking stands, and keeps its outputs
                 log.warning("bundle adjustment failed (%s: %s); the tracked poses stand", type(exc).__name__, exc)

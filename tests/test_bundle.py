@@ -57,6 +57,28 @@ def test_bundle_adjustment_leaves_an_exact_trajectory_alone(fast_pass):
     assert np.allclose(res.depth_scales, 1.0, atol=0.01)
 
 
+def test_a_guessed_focal_length_is_refined_and_a_given_one_held(fast_pass):
+    """With ``bundle.intrinsics`` null the solve refines a field-of-view guess's focal length (here 15 % off) and
+    holds a given camera as it is; the refined camera is the true one to a few per cent, and so is the trajectory."""
+    import dataclasses
+
+    src, images, ref = fast_pass
+    true = src.intrinsics
+    guess = dataclasses.replace(true, fx=1.15 * true.fx, fy=1.15 * true.fy)
+    est = [np.linalg.inv(p) for p in drifted(ref, shrink=0.02, noise=0.002)]
+    conf = [0.9] * (len(ref) - 1)
+    refined = bundle_adjust(images, est, guess, conf, BundleConfig(), camera_guessed=True)
+    held = bundle_adjust(images, est, guess, conf, BundleConfig(), camera_guessed=False)
+    assert refined.intrinsics == "focal" and held.intrinsics == "fixed" and held.camera["fx"] == guess.fx
+    assert refined.camera["fx"] == pytest.approx(true.fx, rel=0.03)
+    ate = {name: ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) for name, res in
+           (("refined", refined), ("held", held))}
+    assert ate["refined"] < 0.5 * ate["held"]
+    # a setting decides over the guess
+    forced = bundle_adjust(images, est, guess, conf, BundleConfig(intrinsics="fixed"), camera_guessed=True)
+    assert forced.intrinsics == "fixed" and forced.camera["fx"] == guess.fx
+
+
 def test_the_variant_decides_unless_the_setting_does(synth_smooth):
     """rrto-graph adjusts monocular runs, the paper's variants do not (photometric stays CF-3DGS), sensor depth
     never; ``bundle.enabled`` forces it either way."""

@@ -125,7 +125,7 @@ def cmd_bundle(args) -> int:
     if args.focal is not None:  # the adjustment's camera only: the tracked poses stay as they were tracked
         cam = dataclasses.replace(cam, fx=args.focal, fy=args.focal)
     res = bundle_adjust((native[p].rgb for p in positions), [np.linalg.inv(p) for p in traj.poses], cam, conf,
-                        cfg.bundle)
+                        cfg.bundle, camera_guessed=src.intrinsics_guessed and args.focal is None)
     seconds = time.perf_counter() - t0
     after = traj if res is None else Trajectory(traj.timestamps, np.stack([np.linalg.inv(p) for p in res.poses]))
     if args.write:

@@ -18,7 +18,7 @@ Sim(3) is still the only scale it needs. Too few tracks, or a frame that sees to
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -45,9 +45,10 @@ class BundleResult:
     rmse_px_after: float
     seconds: float
     camera: dict  # the camera the solution holds: fx, fy, cx, cy, k1, k2 (refined with ``bundle.intrinsics``)
+    intrinsics: str = "fixed"  # what the solve did with the camera (``bundle.intrinsics`` resolved)
 
     def summary(self) -> dict:
-        return {"tracks": self.tracks, "observations": self.observations,
+        return {"tracks": self.tracks, "observations": self.observations, "intrinsics": self.intrinsics,
                 "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
                 "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
@@ -216,16 +217,19 @@ def _parallax_deg(point: np.ndarray, poses: list[np.ndarray]) -> float:
 
 
 def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidences: list[float | None],
-                  cfg: BundleConfig) -> BundleResult | None:
+                  cfg: BundleConfig, camera_guessed: bool = False) -> BundleResult | None:
     """Refine world-to-camera ``poses`` (one per image of the iterable ``images``, at ``camera``'s size) with
     feature tracks.
 
     ``confidences[k]``: c_k of the transition into pose k+1 (``None`` where it was not measured). Returns
     ``None`` where too few tracks survive to constrain the trajectory (the tracked poses then stand).
+    ``camera_guessed``: ``camera`` is a field-of-view guess, not a calibration; with ``cfg.intrinsics`` null the
+    solve then refines its focal length (as COLMAP does for an uncalibrated camera), else holds it.
     """
     import time
 
     t0 = time.perf_counter()
+    cfg = replace(cfg, intrinsics=camera_mode(cfg, camera_guessed))
     n = len(poses)
     if n < 3:
         return None
@@ -252,10 +256,20 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
     out = BundleResult(refined, _depth_scales(kept, points, poses, camera, refined), len(kept),
                        sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0,
-                       dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))))
+                       dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))), cfg.intrinsics)
     log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
              out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, out.seconds)
     return out
+
+
+def camera_mode(cfg: BundleConfig, camera_guessed: bool) -> str:
+    """``cfg.intrinsics`` resolved: as set, or where null ``focal`` for a guessed camera and ``fixed`` for a given
+    one. A focal length is refined where it is a guess: a video's features fix it to a few per cent, where a
+    field-of-view guess can be off by a third; a calibration is held, since one video's features can pull it off
+    (forward motion leaves focal length and depth nearly interchangeable; docs/measurements.md)."""
+    if cfg.intrinsics is not None:
+        return cfg.intrinsics
+    return "focal" if camera_guessed else "fixed"
 
 
 def _usable(tracks, keypoints, poses, lens, cfg: BundleConfig) -> list:
@@ -278,7 +292,9 @@ def _usable(tracks, keypoints, poses, lens, cfg: BundleConfig) -> list:
 def solve_rounds(kept, c2w, lens: np.ndarray, confidences, cfg: BundleConfig):
     """``cfg.rounds`` solves from the tracks' points (``kept``: (observations, pixels, point)) and camera-to-world
     ``c2w``; before each but the first, the observations the last solution cannot explain leave (COLMAP's rule).
-    Returns the tracks kept, the poses, the points and the lens parameters."""
+    Returns the tracks kept, the poses, the points and the lens parameters. A null ``cfg.intrinsics`` holds the
+    camera (resolve it with :func:`camera_mode` for a guessed one)."""
+    cfg = replace(cfg, intrinsics=camera_mode(cfg, camera_guessed=False))
     points = [x for _, _, x in kept]
     for round_ in range(cfg.rounds):
         c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
