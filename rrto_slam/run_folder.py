@@ -52,6 +52,8 @@ def source_spec(source) -> dict:
         c = source.input_intrinsics
         spec["distorted_camera"] = {"intrinsics": [c.fx, c.fy, c.cx, c.cy], "size": [c.width, c.height],
                                     "distortion": list(source.distortion)}
+    if source.intrinsics_guessed:  # "intrinsics" is a field-of-view guess: the bundle adjustment refines it
+        spec["intrinsics_guessed"] = True
     return spec
 
 
@@ -72,6 +74,7 @@ def reopen_source(spec: dict):
     if "frames" in spec and len(src) != spec["frames"]:
         raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the run tracked from "
                          f"{spec['frames']}; it changed since")
+    src.intrinsics_guessed = bool(spec.get("intrinsics_guessed", False))  # given back, it was still a guess
     return src
 
 

@@ -79,6 +79,24 @@ def test_a_guessed_focal_length_is_refined_and_a_given_one_held(fast_pass):
     assert forced.intrinsics == "fixed" and forced.camera["fx"] == guess.fx
 
 
+def test_a_guessed_camera_stays_a_guess_when_the_run_is_reopened(synth_smooth, tmp_path, caplog):
+    """A bare video's field-of-view guess is recorded in the run's source description, so a resumed run's (or
+    ``tools/bench_monocular.py bundle``'s) adjustment refines it as the first run's did; a given camera is not."""
+    import json
+    import shutil
+
+    from rrto_slam.run_folder import reopen_source, source_spec
+
+    bare = tmp_path / "bare.mp4"
+    shutil.copy(synth_smooth / "video.mp4", bare)  # without the intrinsics file beside the original
+    guessed = open_source(bare)
+    assert guessed.intrinsics_guessed and "guessing a 79 degree" in caplog.text
+    spec = json.loads(json.dumps(source_spec(guessed)))
+    assert spec["intrinsics_guessed"] and reopen_source(spec).intrinsics_guessed
+    given = source_spec(open_source(synth_smooth / "video.mp4"))
+    assert "intrinsics_guessed" not in given and not reopen_source(given).intrinsics_guessed
+
+
 def test_the_variant_decides_unless_the_setting_does(synth_smooth):
     """rrto-graph adjusts monocular runs, the paper's variants do not (photometric stays CF-3DGS), sensor depth
     never; ``bundle.enabled`` forces it either way."""
