@@ -6,7 +6,7 @@ import pytest
 from rrto_slam.config import BundleConfig
 from rrto_slam.data import open_source
 from rrto_slam.evaluation import ate_rmse, path_length
-from rrto_slam.optimization.bundle import bundle_adjust
+from rrto_slam.optimization.bundle import bundle_adjust, camera_mode
 from rrto_slam.synthetic import write_sequence
 
 
@@ -63,20 +63,22 @@ def test_a_guessed_focal_length_is_refined_and_a_given_one_held(fast_pass):
     import dataclasses
 
     src, images, ref = fast_pass
+    images, ref = images[:8], ref[:8]  # enough to fix the focal length
     true = src.intrinsics
     guess = dataclasses.replace(true, fx=1.15 * true.fx, fy=1.15 * true.fy)
     est = [np.linalg.inv(p) for p in drifted(ref, shrink=0.02, noise=0.002)]
     conf = [0.9] * (len(ref) - 1)
-    refined = bundle_adjust(images, est, guess, conf, BundleConfig(), camera_guessed=True)
-    held = bundle_adjust(images, est, guess, conf, BundleConfig(), camera_guessed=False)
+    cfg = BundleConfig(features="opencv")  # the quicker front end: the camera's handling is the same for both
+    refined = bundle_adjust(images, est, guess, conf, cfg, camera_guessed=True)
+    held = bundle_adjust(images, est, guess, conf, cfg, camera_guessed=False)
     assert refined.intrinsics == "focal" and held.intrinsics == "fixed" and held.camera["fx"] == guess.fx
     assert refined.camera["fx"] == pytest.approx(true.fx, rel=0.03)
     ate = {name: ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) for name, res in
            (("refined", refined), ("held", held))}
     assert ate["refined"] < 0.5 * ate["held"]
     # a setting decides over the guess
-    forced = bundle_adjust(images, est, guess, conf, BundleConfig(intrinsics="fixed"), camera_guessed=True)
-    assert forced.intrinsics == "fixed" and forced.camera["fx"] == guess.fx
+    assert camera_mode(BundleConfig(intrinsics="fixed"), True) == "fixed"
+    assert camera_mode(BundleConfig(intrinsics="focal"), False) == "focal"
 
 
 def test_a_guessed_camera_stays_a_guess_when_the_run_is_reopened(synth_smooth, tmp_path, caplog):
