@@ -35,6 +35,56 @@ def _to_camera(w2c, means, i):
             w2c[2, 0] * mx + w2c[2, 1] * my + w2c[2, 2] * mz + w2c[2, 3])
 
 
+@numba.njit(cache=True, inline="always")
+def _ewa_jacobian(x, y, z, fx, fy, lim_x, lim_y):
+    """1 / z and the non-zero entries j00, j02, j11, j12 of the projection's Jacobian at camera point (x, y, z),
+    its off-centre terms clamped to the frustum slack (as 3DGS does)."""
+    inv_z = 1.0 / z
+    tx = min(max(x * inv_z, -lim_x), lim_x) * z
+    ty = min(max(y * inv_z, -lim_y), lim_y) * z
+    return inv_z, fx * inv_z, -fx * tx * inv_z * inv_z, fy * inv_z, -fy * ty * inv_z * inv_z
+
+
+@numba.njit(cache=True, inline="always")
+def _rotation(quats, i):
+    """Rotation matrix (row-major, 9 values) of Gaussian i's (w, x, y, z) quaternion, any norm."""
+    qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qn = max(qn, 1e-12)
+    qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+    return (1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw),
+            2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw),
+            2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy))
+
+
+@numba.njit(cache=True, inline="always")
+def _write_splat(out, i, u, v, z, t00, t01, t02, t10, t11, t12, logit, width, height):
+    """Row i of the projection from the splat centre (u, v), depth z, ``T`` = J W R diag(s) and the opacity logit:
+    conic, footprint radius and opacity, and keep = 1.0 where the splat can touch the image (else the row stays
+    unkept)."""
+    ca = t00 * t00 + t01 * t01 + t02 * t02 + EPS_2D
+    cb = t00 * t10 + t01 * t11 + t02 * t12
+    cc = t10 * t10 + t11 * t11 + t12 * t12 + EPS_2D
+    det = ca * cc - cb * cb
+    mid = 0.5 * (ca + cc)
+    lam = mid + math.sqrt(max(mid * mid - det, 0.1))
+    op = 1.0 / (1.0 + math.exp(-logit))
+    extent = math.sqrt(2.0 * math.log(max(op / ALPHA_MIN, 1.0)))
+    radius = math.ceil(extent * math.sqrt(lam))
+    if not (det > 0 and radius > 0 and u + radius >= -0.5 and u - radius <= width - 0.5
+            and v + radius >= -0.5 and v - radius <= height - 0.5):
+        return
+    out[i, 0] = u
+    out[i, 1] = v
+    out[i, 2] = cc / det
+    out[i, 3] = -cb / det
+    out[i, 4] = ca / det
+    out[i, 5] = z
+    out[i, 6] = radius
+    out[i, 7] = op
+    out[i, 8] = 1.0
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, cy, width, height, near,
                     lim_x, lim_y, out):
@@ -45,29 +95,10 @@ def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, c
         x, y, z = _to_camera(w2c, means, i)
         if not z > near:
             continue
-        inv_z = 1.0 / z
+        inv_z, j00, j02, j11, j12 = _ewa_jacobian(x, y, z, fx, fy, lim_x, lim_y)
         u = fx * x * inv_z + cx
         v = fy * y * inv_z + cy
-        tx = min(max(x * inv_z, -lim_x), lim_x) * z
-        ty = min(max(y * inv_z, -lim_y), lim_y) * z
-        j00 = fx * inv_z
-        j02 = -fx * tx * inv_z * inv_z
-        j11 = fy * inv_z
-        j12 = -fy * ty * inv_z * inv_z
-        # rotation of the Gaussian from its (w, x, y, z) quaternion, any norm
-        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        qn = max(qn, 1e-12)
-        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        r00 = 1 - 2 * (qy * qy + qz * qz)
-        r01 = 2 * (qx * qy - qz * qw)
-        r02 = 2 * (qx * qz + qy * qw)
-        r10 = 2 * (qx * qy + qz * qw)
-        r11 = 1 - 2 * (qx * qx + qz * qz)
-        r12 = 2 * (qy * qz - qx * qw)
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(quats, i)
         s0 = math.exp(log_scales[i, 0])
         s1 = math.exp(log_scales[i, 1])
         s2 = math.exp(log_scales[i, 2])
@@ -84,27 +115,35 @@ def _project_kernel(means, quats, log_scales, opacity_logits, w2c, fx, fy, cx, c
         t10 = (a10 * r00 + a11 * r10 + a12 * r20) * s0
         t11 = (a10 * r01 + a11 * r11 + a12 * r21) * s1
         t12 = (a10 * r02 + a11 * r12 + a12 * r22) * s2
-        ca = t00 * t00 + t01 * t01 + t02 * t02 + EPS_2D
-        cb = t00 * t10 + t01 * t11 + t02 * t12
-        cc = t10 * t10 + t11 * t11 + t12 * t12 + EPS_2D
-        det = ca * cc - cb * cb
-        mid = 0.5 * (ca + cc)
-        lam = mid + math.sqrt(max(mid * mid - det, 0.1))
-        op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
-        extent = math.sqrt(2.0 * math.log(max(op / ALPHA_MIN, 1.0)))
-        radius = math.ceil(extent * math.sqrt(lam))
-        if not (det > 0 and radius > 0 and u + radius >= -0.5 and u - radius <= width - 0.5
-                and v + radius >= -0.5 and v - radius <= height - 0.5):
-            continue
-        out[i, 0] = u
-        out[i, 1] = v
-        out[i, 2] = cc / det
-        out[i, 3] = -cb / det
-        out[i, 4] = ca / det
-        out[i, 5] = z
-        out[i, 6] = radius
-        out[i, 7] = op
-        out[i, 8] = 1.0
+        _write_splat(out, i, u, v, z, t00, t01, t02, t10, t11, t12, opacity_logits[i], width, height)
+
+
+@numba.njit(cache=True, inline="always")
+def _covariance_backward(a, m, g0, g1, g2, t, g_t, g_m):
+    """The EWA covariance ``T T^T + eps I`` (``T = A M``) of one Gaussian and its conic ``(c, -b, a) / det``, walked
+    back: from dL/d(conic a, b, c) = ``g0, g1, g2`` it fills ``t`` (2, 3) = T, ``g_t`` = dL/dT and ``g_m`` (3, 3) =
+    dL/dM; dL/dA is ``g_t M^T``, left to the caller."""
+    t[:, :] = 0.0
+    for r in range(2):
+        for b in range(3):
+            for c in range(3):
+                t[r, b] += a[r, c] * m[c, b]
+    ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
+    cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
+    cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
+    det = ca * cc - cb * cb
+    d2 = det * det
+    g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
+    g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
+    g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
+    for b in range(3):
+        g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
+        g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
+    g_m[:, :] = 0.0
+    for r in range(2):
+        for c in range(3):
+            for b in range(3):
+                g_m[c, b] += a[r, c] * g_t[r, b]
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -157,32 +196,13 @@ def _project_backward_kernel(means, quats, log_scales, opacity_logits, w2c, fx, 
             for r in range(3):
                 for b in range(3):
                     m[r, b] = rg[r, b] * sc[b]
-            t[:, :] = 0.0
-            for r in range(2):
-                for b in range(3):
-                    for c in range(3):
-                        t[r, b] += a[r, c] * m[c, b]
-            ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
-            cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
-            cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
-            det = ca * cc - cb * cb
-            d2 = det * det
-            # conic = (c, -b, a) / det
-            g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
-            g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
-            g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
-            g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
-            for b in range(3):
-                g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
-                g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
+            _covariance_backward(a, m, g[k, 2], g[k, 3], g[k, 4], t, g_t, g_m)
             # T = A M
             g_a[:, :] = 0.0
-            g_m[:, :] = 0.0
             for r in range(2):
                 for c in range(3):
                     for b in range(3):
                         g_a[r, c] += g_t[r, b] * m[c, b]
-                        g_m[c, b] += a[r, c] * g_t[r, b]
             # M = R_g diag(s)
             for b in range(3):
                 g_s = 0.0
@@ -244,29 +264,11 @@ def _frozen_geometry_kernel(means, quats, w2c, fx, fy, cx, cy, near, lim_x, lim_
         geo[i, _G_FRONT] = 1.0 if z > near else 0.0
         if not z > near:
             continue
-        inv_z = 1.0 / z
+        inv_z, j00, j02, j11, j12 = _ewa_jacobian(x, y, z, fx, fy, lim_x, lim_y)
         geo[i, _G_U] = fx * x * inv_z + cx
         geo[i, _G_V] = fy * y * inv_z + cy
         geo[i, _G_Z] = z
-        tx = min(max(x * inv_z, -lim_x), lim_x) * z
-        ty = min(max(y * inv_z, -lim_y), lim_y) * z
-        j00 = fx * inv_z
-        j02 = -fx * tx * inv_z * inv_z
-        j11 = fy * inv_z
-        j12 = -fy * ty * inv_z * inv_z
-        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        qn = max(qn, 1e-12)
-        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        r00 = 1 - 2 * (qy * qy + qz * qz)
-        r01 = 2 * (qx * qy - qz * qw)
-        r02 = 2 * (qx * qz + qy * qw)
-        r10 = 2 * (qx * qy + qz * qw)
-        r11 = 1 - 2 * (qx * qx + qz * qz)
-        r12 = 2 * (qy * qz - qx * qw)
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(quats, i)
         a00 = j00 * w2c[0, 0] + j02 * w2c[2, 0]
         a01 = j00 * w2c[0, 1] + j02 * w2c[2, 1]
         a02 = j00 * w2c[0, 2] + j02 * w2c[2, 2]
@@ -287,17 +289,9 @@ def _frozen_geometry_kernel(means, quats, w2c, fx, fy, cx, cy, near, lim_x, lim_
         for c in range(3):
             geo[i, _G_A + c] = j00 * w2c[0, c] + b02 * w2c[2, c]
             geo[i, _G_A + 3 + c] = j11 * w2c[1, c] + b12 * w2c[2, c]
-        # the backward kernel's r, from the unit quaternion as it normalises it
-        w_, x_, y_, z_ = quats[i, 0] / qn, quats[i, 1] / qn, quats[i, 2] / qn, quats[i, 3] / qn
-        geo[i, _G_R + 0] = 1 - 2 * (y_ * y_ + z_ * z_)
-        geo[i, _G_R + 1] = 2 * (x_ * y_ - z_ * w_)
-        geo[i, _G_R + 2] = 2 * (x_ * z_ + y_ * w_)
-        geo[i, _G_R + 3] = 2 * (x_ * y_ + z_ * w_)
-        geo[i, _G_R + 4] = 1 - 2 * (x_ * x_ + z_ * z_)
-        geo[i, _G_R + 5] = 2 * (y_ * z_ - x_ * w_)
-        geo[i, _G_R + 6] = 2 * (x_ * z_ - y_ * w_)
-        geo[i, _G_R + 7] = 2 * (y_ * z_ + x_ * w_)
-        geo[i, _G_R + 8] = 1 - 2 * (x_ * x_ + y_ * y_)
+        # the backward kernel's r: the same expressions of the same normalised quaternion
+        for c, r in enumerate((r00, r01, r02, r10, r11, r12, r20, r21, r22)):
+            geo[i, _G_R + c] = r
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -316,28 +310,8 @@ def _frozen_project_kernel(geo, log_scales, opacity_logits, width, height, out):
         t10 = geo[i, _G_AR + 3] * s0
         t11 = geo[i, _G_AR + 4] * s1
         t12 = geo[i, _G_AR + 5] * s2
-        ca = t00 * t00 + t01 * t01 + t02 * t02 + EPS_2D
-        cb = t00 * t10 + t01 * t11 + t02 * t12
-        cc = t10 * t10 + t11 * t11 + t12 * t12 + EPS_2D
-        det = ca * cc - cb * cb
-        mid = 0.5 * (ca + cc)
-        lam = mid + math.sqrt(max(mid * mid - det, 0.1))
-        op = 1.0 / (1.0 + math.exp(-opacity_logits[i]))
-        extent = math.sqrt(2.0 * math.log(max(op / ALPHA_MIN, 1.0)))
-        radius = math.ceil(extent * math.sqrt(lam))
-        u, v = geo[i, _G_U], geo[i, _G_V]
-        if not (det > 0 and radius > 0 and u + radius >= -0.5 and u - radius <= width - 0.5
-                and v + radius >= -0.5 and v - radius <= height - 0.5):
-            continue
-        out[i, 0] = u
-        out[i, 1] = v
-        out[i, 2] = cc / det
-        out[i, 3] = -cb / det
-        out[i, 4] = ca / det
-        out[i, 5] = geo[i, _G_Z]
-        out[i, 6] = radius
-        out[i, 7] = op
-        out[i, 8] = 1.0
+        _write_splat(out, i, geo[i, _G_U], geo[i, _G_V], geo[i, _G_Z], t00, t01, t02, t10, t11, t12,
+                     opacity_logits[i], width, height)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -362,28 +336,7 @@ def _frozen_backward_kernel(geo, log_scales, opacity_logits, index, g, g_log_sca
             for r in range(3):
                 for b in range(3):
                     m[r, b] = geo[i, _G_R + 3 * r + b] * sc[b]
-            t[:, :] = 0.0
-            for r in range(2):
-                for b in range(3):
-                    for c in range(3):
-                        t[r, b] += a[r, c] * m[c, b]
-            ca = t[0, 0] * t[0, 0] + t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + EPS_2D
-            cb = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2]
-            cc = t[1, 0] * t[1, 0] + t[1, 1] * t[1, 1] + t[1, 2] * t[1, 2] + EPS_2D
-            det = ca * cc - cb * cb
-            d2 = det * det
-            g0, g1, g2 = g[k, 2], g[k, 3], g[k, 4]
-            g_ca = (-g0 * cc * cc + g1 * cb * cc - g2 * cb * cb) / d2
-            g_cb = (2 * g0 * cb * cc - g1 * (det + 2 * cb * cb) + 2 * g2 * ca * cb) / d2
-            g_cc = (-g0 * cb * cb + g1 * cb * ca - g2 * ca * ca) / d2
-            for b in range(3):
-                g_t[0, b] = 2 * g_ca * t[0, b] + g_cb * t[1, b]
-                g_t[1, b] = 2 * g_cc * t[1, b] + g_cb * t[0, b]
-            g_m[:, :] = 0.0
-            for r in range(2):
-                for c in range(3):
-                    for b in range(3):
-                        g_m[c, b] += a[r, c] * g_t[r, b]
+            _covariance_backward(a, m, g[k, 2], g[k, 3], g[k, 4], t, g_t, g_m)
             for b in range(3):
                 g_s = 0.0
                 for r in range(3):
