@@ -294,7 +294,6 @@ def solve_rounds(kept, c2w, lens: np.ndarray, confidences, cfg: BundleConfig):
     ``c2w``; before each but the first, the observations the last solution cannot explain leave (COLMAP's rule).
     Returns the tracks kept, the poses, the points and the lens parameters. A null ``cfg.intrinsics`` holds the
     camera (resolve it with :func:`camera_mode` for a guessed one)."""
-    cfg = replace(cfg, intrinsics=camera_mode(cfg, camera_guessed=False))
     points = [x for _, _, x in kept]
     for round_ in range(cfg.rounds):
         c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
@@ -334,7 +333,8 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
                                          gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
     fx, fy, cx, cy, k1, k2 = lens
     key = gtsam.symbol("K", 0)
-    if cfg.intrinsics == "fixed":
+    refine = cfg.intrinsics not in (None, "fixed")  # null: a camera nobody resolved is held
+    if not refine:
         cal = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
         factor = lambda p, f, j: gtsam.GenericProjectionFactorCal3_S2(p, pix, _x(f), _l(j), cal)  # noqa: E731
     else:
@@ -353,7 +353,7 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.iterations)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    if cfg.intrinsics != "fixed":
+    if refine:
         k = result.atCal3Bundler(key)
         lens = np.array([k.fx(), k.fx(), cx, cy, k.k1(), k.k2()])
     return ([result.atPose3(_x(k)).matrix() for k in range(n)],
