@@ -16,6 +16,7 @@ from pathlib import Path
 
 from rrto_slam import __version__
 from rrto_slam.errors import RrtoError
+from rrto_slam.stopping import Terminated
 from rrto_slam.variants import VARIANTS
 
 log = logging.getLogger("rrto_slam")
@@ -444,10 +445,6 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--overwrite", action="store_true", help="replace a run already in the output folder (kept "
                    "until the new run has tracked frames)")
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled as Ctrl-C is: the run stops, keeps its checkpoint and says ``interrupted``."""
 
 
 def _terminate(signum, frame):

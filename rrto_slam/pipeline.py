@@ -52,6 +52,7 @@ from rrto_slam.progress import peak_rss_mb, progress_bar
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
+from rrto_slam.stopping import deferred_stops, stop_point
 from rrto_slam.tracking import (
     FeatureEstimate,
     LocalModel,
@@ -215,24 +216,26 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
         return [(p, ahead[p].rgb) for p in picks]
 
     try:
-        for position in range(loop.next_position, len(source)):
-            if cfg.eval_views and is_held_out(position):
-                loop.held.append(position)
+        with deferred_stops():  # Ctrl-C / SIGTERM stop the loop at its next step, not inside a kernel call
+            for position in range(loop.next_position, len(source)):
+                stop_point()
+                if cfg.eval_views and is_held_out(position):
+                    loop.held.append(position)
+                    bar.update(1)
+                    continue
+                current = source.source_index(position)  # set before loading: a frame that fails to load is named
+                frame = ahead.pop(position) if position in ahead else source[position]
+                rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
+                if on_frame is not None:
+                    on_frame(tracker, rec, frame)
                 bar.update(1)
-                continue
-            current = source.source_index(position)  # set before loading: a frame that fails to load is named
-            frame = ahead.pop(position) if position in ahead else source[position]
-            rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
-            if on_frame is not None:
-                on_frame(tracker, rec, frame)
-            bar.update(1)
-            postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
-            if rec.c is not None:
-                postfix["c"] = f"{rec.c:.2f}"
-            bar.set_postfix(**postfix)
-            if every and len(tracker.records) % every == 0 and position + 1 < len(source):
-                state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
-                save_checkpoint(folder.path, tracker, state, source)
+                postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
+                if rec.c is not None:
+                    postfix["c"] = f"{rec.c:.2f}"
+                bar.set_postfix(**postfix)
+                if every and len(tracker.records) % every == 0 and position + 1 < len(source):
+                    state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
+                    save_checkpoint(folder.path, tracker, state, source)
     except (RrtoError, ValueError, RuntimeError) as exc:
         where = f"at source frame {current}: " if current is not None else ""
         return "failed", exc, f"{where}{type(exc).__name__}: {exc}"

@@ -57,6 +57,7 @@ from rrto_slam.run_folder import (
     reopen_source,
     source_spec,
 )
+from rrto_slam.stopping import deferred_stops, stop_point
 
 Tensor = torch.Tensor
 log = logging.getLogger(__name__)
@@ -329,39 +330,41 @@ def _train(setup: _Setup, gmap: GlobalMap, pose_deltas: Tensor, state: RefineSta
         densify_until = int(s.densify_until * s.iters)
         stop = None
         try:
-            while state.iteration < s.iters:
-                it = state.iteration
-                if s.sh_degree:
-                    gmap.set_sh_degree(min(s.sh_degree, it // s.sh_every))
-                for g in gmap.opt.param_groups:
-                    if g["name"] == "means":
-                        g["lr"] = _means_lr(s, it, gmap.extent)
-                if not state.order:
-                    state.order = [int(k) for k in rng.permutation(len(frames))]
-                k = state.order.pop()
-                w2c = setup.poses[k].float()
-                if joint and k > 0:
-                    w2c = se3_exp(pose_deltas[k]).float() @ w2c
-                loss, image = gmap.train_step(frames[k], w2c, extra=pose_opt)
-                if joint:
-                    with torch.no_grad():
-                        pose_deltas[0] = 0.0  # the gauge
-                state.iteration = it = it + 1
-                if s.densify_from <= it < densify_until and it % s.densify_every == 0:
-                    gmap.densify()
-                if s.opacity_reset_every and it < densify_until and it % s.opacity_reset_every == 0:
-                    gmap.reset_opacity()
-                if it % CURVE_EVERY == 0 or it == s.iters:
-                    point = {"iteration": it, "loss": round(loss, 6),
-                             "psnr": round(psnr(image.clamp(0, 1), frames[k]), 3), "gaussians": len(gmap)}
-                    state.curve.append(point)
-                    bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{point['psnr']:.2f}", gaussians=len(gmap))
-                bar.update(1)
-                if s.checkpoint_every and it % s.checkpoint_every == 0 and it < s.iters:
-                    state.elapsed = time.perf_counter() - t0
-                    state.rng = rng.bit_generator.state
-                    state.pose_opt = pose_opt.state_dict() if pose_opt is not None else None
-                    _save_checkpoint(folder.path, setup, gmap, pose_deltas.detach(), state)
+            with deferred_stops():  # Ctrl-C / SIGTERM stop between two iterations
+                while state.iteration < s.iters:
+                    stop_point()
+                    it = state.iteration
+                    if s.sh_degree:
+                        gmap.set_sh_degree(min(s.sh_degree, it // s.sh_every))
+                    for g in gmap.opt.param_groups:
+                        if g["name"] == "means":
+                            g["lr"] = _means_lr(s, it, gmap.extent)
+                    if not state.order:
+                        state.order = [int(k) for k in rng.permutation(len(frames))]
+                    k = state.order.pop()
+                    w2c = setup.poses[k].float()
+                    if joint and k > 0:
+                        w2c = se3_exp(pose_deltas[k]).float() @ w2c
+                    loss, image = gmap.train_step(frames[k], w2c, extra=pose_opt)
+                    if joint:
+                        with torch.no_grad():
+                            pose_deltas[0] = 0.0  # the gauge
+                    state.iteration = it = it + 1
+                    if s.densify_from <= it < densify_until and it % s.densify_every == 0:
+                        gmap.densify()
+                    if s.opacity_reset_every and it < densify_until and it % s.opacity_reset_every == 0:
+                        gmap.reset_opacity()
+                    if it % CURVE_EVERY == 0 or it == s.iters:
+                        point = {"iteration": it, "loss": round(loss, 6),
+                                 "psnr": round(psnr(image.clamp(0, 1), frames[k]), 3), "gaussians": len(gmap)}
+                        state.curve.append(point)
+                        bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{point['psnr']:.2f}", gaussians=len(gmap))
+                    bar.update(1)
+                    if s.checkpoint_every and it % s.checkpoint_every == 0 and it < s.iters:
+                        state.elapsed = time.perf_counter() - t0
+                        state.rng = rng.bit_generator.state
+                        state.pose_opt = pose_opt.state_dict() if pose_opt is not None else None
+                        _save_checkpoint(folder.path, setup, gmap, pose_deltas.detach(), state)
         except KeyboardInterrupt as exc:
             stop = exc
         except (RrtoError, RuntimeError, ValueError) as exc:  # e.g. out of memory: the scene so far is kept

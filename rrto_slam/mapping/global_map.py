@@ -21,6 +21,7 @@ from rrto_slam.losses import photometric_loss
 from rrto_slam.render import GaussianCloud, render
 from rrto_slam.render.gaussians import lift_rgbd
 from rrto_slam.render.projection import quat_wxyz_to_rotmat
+from rrto_slam.stopping import stop_point
 
 Tensor = torch.Tensor
 
@@ -286,6 +287,7 @@ class GlobalMap:
         every committed frame; poses frozen). Returns the last loss."""
         loss_value = float("nan")
         for _ in range(iters):
+            stop_point()
             rgb, w2c = frames[self._sample_frame(len(frames))]
             loss_value, _ = self.train_step(rgb, w2c)
             if self.cfg.densify_every > 0 and self.steps % self.cfg.densify_every == 0:

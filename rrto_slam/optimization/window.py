@@ -31,6 +31,7 @@ from rrto_slam.config import TrackingConfig, WindowConfig
 from rrto_slam.geometry import hat, invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, RenderOutput, render
+from rrto_slam.stopping import stop_point
 from rrto_slam.tracking import (
     AlignmentLevel,
     Linearization,
@@ -138,6 +139,7 @@ def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: W
 
     before = None
     for _ in range(cfg.adam_iters):
+        stop_point()
         opt.zero_grad(set_to_none=True)
         loss = loss_at(xi)
         before = float(loss.detach()) if before is None else before

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from rrto_slam.stopping import stop_point
+
 Tensor = torch.Tensor
 
 
@@ -56,6 +58,7 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
     lin = first if first is not None else linearize(x, kept)
     iters = 0
     for _ in range(max_iters):
+        stop_point()
         iters += 1
         improved = False
         step = None

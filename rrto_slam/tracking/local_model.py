@@ -17,6 +17,7 @@ from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, compi
 from rrto_slam.render.composite_cpu import composite_arrays, composite_backward_arrays, pack_records
 from rrto_slam.render.gaussians import lift_rgbd
 from rrto_slam.render.projection_cpu import frozen_geometry, project_frozen, project_frozen_backward
+from rrto_slam.stopping import stop_point
 
 Tensor = torch.Tensor
 
@@ -62,6 +63,7 @@ def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
         cloud.requires_grad_(True, names=FITTED)
         opt = torch.optim.Adam([{"params": [getattr(cloud, name)], "lr": lr} for name, lr in _rates(cfg)])
         while iters < cfg.max_iters:
+            stop_point()
             opt.zero_grad(set_to_none=True)
             out = render(cloud, camera, eye, backend=backend)
             loss = (out.rgb - rgb).abs().mean()
@@ -107,6 +109,7 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
     iters, quality = 0, float("nan")
     bins, binned_index, binned_radii = None, None, None
     while True:
+        stop_point()
         out = project_frozen(geo, params["log_scales"], params["opacity_logits"], camera)
         index = np.flatnonzero(out[:, 8] > 0.5)
         every = len(index) == len(out)  # as a local model's Gaussians always are: no copies then

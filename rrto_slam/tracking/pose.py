@@ -28,6 +28,7 @@ from rrto_slam.config import TrackingConfig
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
+from rrto_slam.stopping import stop_point
 from rrto_slam.tracking.kernels import depth_residuals, normal_equations_kernel, turned_fits_compiled
 from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
@@ -107,6 +108,7 @@ def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -
     base = init.to(rgb.dtype)
     valid = depth > 0 if depth is not None else None
     for _ in range(cfg.iters):
+        stop_point()
         opt.zero_grad(set_to_none=True)
         out = render(model, camera, se3_exp(xi) @ base, backend=backend)
         loss = photometric_loss(out.rgb, rgb, cfg.lambda_ssim)
