@@ -7,6 +7,14 @@ import pytest
 from rrto_slam.stopping import Terminated, deferred_stops, stop_point
 
 
+@pytest.fixture(autouse=True)
+def ctrl_c_handled():
+    """Ctrl-C raising as in a shell's foreground process (a pytest-xdist worker starts with it ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def test_a_signal_waits_for_the_next_stop_point():
     steps = []
     with pytest.raises(Terminated):
