@@ -17,6 +17,7 @@ import torch
 from conftest import chain, relative
 
 from rrto_slam.checkpoint import checkpoint_path, load_checkpoint
+from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
 from rrto_slam.optimization.factor_graph import PoseSmoother
@@ -78,9 +79,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, 
     ref, run = tmp_path / "ref", tmp_path / "run"
     source = small_sequence / "video.mp4" if kind == "video" else small_sequence
     common = ["--no-progress", "--seed", "7", "--checkpoint-every", "1", "--config", "fast"]
-    done = subprocess.run(CLI + ["track", str(source), "--out", str(ref)] + common, capture_output=True,
-                          text=True, timeout=600)
-    assert done.returncode == 0, done.stderr
+    assert main(["track", str(source), "--out", str(ref)] + common) == 0  # in this process: one start-up less
     assert not checkpoint_path(ref).exists()  # a complete run leaves no checkpoint behind
 
     proc = subprocess.Popen(CLI + ["track", str(source), "--out", str(run)] + common,
@@ -94,9 +93,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_trajectory(small_sequence, 
     assert not (run / "trajectory.txt").exists()  # nothing that looks like a finished run
     assert load_checkpoint(run)["loop"].next_position >= 3  # a whole checkpoint (a .tmp beside it may be torn)
 
-    res = subprocess.run(CLI + ["track", "--resume", str(run), "--no-progress"], capture_output=True, text=True,
-                         timeout=600)
-    assert res.returncode == 0, res.stderr
+    assert main(["track", "--resume", str(run), "--no-progress"]) == 0  # another process than the killed one's
     t_ref, p_ref = read_tum_trajectory(ref / "trajectory.txt")
     t_run, p_run = read_tum_trajectory(run / "trajectory.txt")
     np.testing.assert_array_equal(t_ref, t_run)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.run_folder import RunFolder
 from rrto_slam.sweep import STOP_MARKER, RunSpec, Sequence, Suite, aggregate, load_suite, sweep
@@ -216,10 +217,8 @@ def test_the_table_is_eval_of_each_run_folder(two_by_two):
 def test_a_run_in_a_sweep_equals_the_same_run_alone(two_by_two, seqs, local_ray, tmp_path):
     out, _ = two_by_two
     alone = tmp_path / "alone"
-    res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(seqs / "b"), "--out", str(alone),
-                          "--config", "fast", "--variant", "mp-ungated", "--no-progress"], env=ENV,
-                         capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
+    assert main(["track", str(seqs / "b"), "--out", str(alone), "--config", "fast", "--variant", "mp-ungated",
+                 "--no-progress"]) == 0
     assert (alone / "trajectory.txt").read_text() == (out / "b" / "mp-ungated" / "trajectory.txt").read_text()
     # and the same run from another process that joins the running Ray instance as it would join a cluster
     suite = _suite(tmp_path, f"sequences: [{seqs / 'b'}]\nvariants: [mp-ungated]\nconfig: fast\n")
