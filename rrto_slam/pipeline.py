@@ -175,7 +175,10 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
         if folder is not None:
             _write_running(folder, source, tracker.cfg)
         status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start, on_frame)
-        result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder)
+        bundle = None
+        if status == "complete":
+            status, stop, error, bundle = _adjust(source, tracker, loop, folder, t_start)
+        result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder, bundle)
         if resumed_at:
             result.summary["resumed_at_position"] = resumed_at
         if folder is not None:
@@ -246,10 +249,28 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     return "complete", None, None
 
 
+def _adjust(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None, t_start: float):
+    """The bundle adjustment after the last frame, where it applies: ``(status, stop, error, what run.json
+    records)``. Every frame is checkpointed first, so a run stopped while the stage runs (Ctrl-C and SIGTERM at
+    the stage's next step, or SIGKILL) keeps its tracked poses, and ``track --resume`` runs only the stage."""
+    if not tracker.adjusts():
+        return "complete", None, None, None
+    if folder is not None and tracker.cfg.checkpoint_every:
+        state = LoopState(len(source), list(loop.held), time.perf_counter() - t_start)
+        save_checkpoint(folder.path, tracker, state, source)
+    try:
+        with deferred_stops():
+            return "complete", None, None, tracker.bundle_adjust(source)
+    except KeyboardInterrupt as exc:
+        log.warning("the bundle adjustment was stopped: the tracked poses are written unadjusted%s",
+                    f"; `rrto-slam track --resume {folder.path}` runs it again"
+                    if folder is not None and folder.file(CHECKPOINT_NAME).is_file() else "")
+        return "interrupted", exc, f"{type(exc).__name__} during the bundle adjustment", {"applied": False}
+
+
 def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: str, error: str | None,
-               elapsed: float, folder: RunFolder | None) -> RunResult:
+               elapsed: float, folder: RunFolder | None, bundle: dict | None = None) -> RunResult:
     cfg, held = tracker.cfg, loop.held
-    bundle = tracker.bundle_adjust(source) if status == "complete" else None
     result = tracker.result()
     n = len(result.timestamps)
     views = None
@@ -610,13 +631,18 @@ class Tracker:
         rec.update(window_rounds=done, window_iters=iters, window_loss=res.loss_after)
 
     # -- after the last frame -------------------------------------------------------------------------------------
+    def adjusts(self) -> bool:
+        """Whether :meth:`bundle_adjust` applies: monocular input, and a variant with ``bundle`` (or
+        ``bundle.enabled`` true)."""
+        enabled = self.cfg.bundle.enabled
+        return self.depth != "sensor" and bool(enabled or (enabled is None and self.variant.bundle))
+
     def bundle_adjust(self, source: FrameSource) -> dict | None:
         """After the last frame, on monocular input for the variants with ``bundle`` (or with ``bundle.enabled`` true):
         every committed pose refined by a global bundle adjustment over SIFT feature tracks found at
         ``bundle.width`` (native by default); the map's Gaussians follow their frames (pose and depth scale).
         Returns what run.json records, ``None`` where the stage does not apply."""
-        enabled = self.cfg.bundle.enabled
-        if self.depth == "sensor" or not (enabled or (enabled is None and self.variant.bundle)):
+        if not self.adjusts():
             return None
         with self._timed("bundle"):
             src = source.at_width(self.cfg.bundle.width)

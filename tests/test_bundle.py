@@ -151,6 +151,47 @@ def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
     assert ate_rmse(est, ref) < 0.03 * path_length(ref)
 
 
+def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tmp_path, monkeypatch):
+    """SIGTERM (or Ctrl-C) while the bundle adjustment runs: the stage stops at its next step, the tracked poses are
+    written unadjusted, run.json says ``interrupted``, and ``--resume`` runs only the stage."""
+    import json
+    import signal
+
+    import rrto_slam.optimization.bundle as bundle
+    from rrto_slam.checkpoint import load_checkpoint
+    from rrto_slam.cli import main
+    from rrto_slam.file_interface import read_tum_trajectory
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=10, width=160, height=120, seed=0, speed=2)
+    run = tmp_path / "run"
+    detect = bundle.detect
+
+    def terminated_while_detecting(images, cfg):
+        signal.raise_signal(signal.SIGTERM)  # recorded; raised at the stage's next stop point (the next image)
+        return detect(images, cfg)
+
+    monkeypatch.setattr(bundle, "detect", terminated_while_detecting)
+    argv = ["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--resolution", "80x60",
+            "--variant", "photometric", "--set", "bundle.enabled=true", "--set", "bundle.features=opencv"]
+    assert main(argv) == 143
+    doc = json.loads((run / "run.json").read_text())
+    assert doc["status"] == "interrupted" and doc["error"] == "Terminated during the bundle adjustment"
+    assert doc["bundle"] == {"applied": False} and doc["frames_tracked"] == 10
+    stamps, tracked = read_tum_trajectory(run / "trajectory.txt")
+    assert len(stamps) == 10
+    assert load_checkpoint(run)["loop"].next_position == 10  # every frame tracked: only the stage is left
+
+    monkeypatch.setattr(bundle, "detect", detect)
+    assert main(["track", "--resume", str(run), "--no-progress"]) == 0
+    doc = json.loads((run / "run.json").read_text())
+    assert doc["status"] == "complete" and doc["bundle"]["applied"] and doc["resumed_at_position"] == 10
+    _, adjusted = read_tum_trajectory(run / "trajectory.txt")
+    _, ref = read_tum_trajectory(seq / "groundtruth.txt")
+    assert ate_rmse(adjusted, ref) < 0.5 * ate_rmse(tracked, ref)  # the stage ran on the resumed run
+    assert not (run / "checkpoint.pt").exists()
+
+
 def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplog):
     """GTSAM refusing a singular system (or COLMAP failing) at the end of a long run must not lose the run."""
     import rrto_slam.pipeline as pipeline

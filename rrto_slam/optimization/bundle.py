@@ -29,6 +29,7 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import BundleConfig
 from rrto_slam.file_interface import gray_u8
 from rrto_slam.optimization.factor_graph import pose3
+from rrto_slam.stopping import stop_point
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,7 @@ def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
     out = []
     for rgb in images:
+        stop_point()
         kp, des = sift.detectAndCompute(gray_u8(rgb), None)
         uv = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
         out.append((uv, des if des is not None else np.zeros((0, 128), np.float32)))
@@ -67,6 +69,7 @@ def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
     """(M, 2) keypoint indices (in a, in b): ratio-test matches that an essential matrix keeps."""
+    stop_point()
     (uv_a, des_a), (uv_b, des_b) = a, b
     if len(uv_a) < 8 or len(uv_b) < 8:
         return np.zeros((0, 2), np.int64)
@@ -110,6 +113,7 @@ def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
         folder.mkdir()
         names = []
         for k, rgb in enumerate(images):
+            stop_point()
             names.append(f"{k:06d}.png")
             write_rgb_image(folder / names[-1], rgb)
         reader, extraction, _ = colmap_options(camera)
@@ -118,7 +122,9 @@ def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
                                   reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
         verification = pycolmap.TwoViewGeometryOptions()
         verification.ransac.random_seed = 0  # the same matches for the same frames (COLMAP seeds from time else)
+        stop_point()  # between COLMAP's calls: each is one call into C++, which no signal interrupts
         pycolmap.match_sequential(db_path, verification_options=verification, device=pycolmap.Device.cpu)
+        stop_point()
         db = pycolmap.Database.open(db_path)
         try:
             frame_of = {im.image_id: int(im.name.split(".")[0]) for im in db.read_all_images()}
@@ -296,6 +302,7 @@ def solve_rounds(kept, c2w, lens: np.ndarray, confidences, cfg: BundleConfig):
     camera (resolve it with :func:`camera_mode` for a guessed one)."""
     points = [x for _, _, x in kept]
     for round_ in range(cfg.rounds):
+        stop_point()
         c2w, points, lens = _solve(kept, c2w, points, lens, confidences, cfg)
         if round_ + 1 < cfg.rounds:
             kept, points = _drop_outliers(kept, points, c2w, lens, cfg)
