@@ -175,10 +175,12 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
         if folder is not None:
             _write_running(folder, source, tracker.cfg)
         status, stop, error = _track_frames(source, tracker, loop, folder, progress, t_start, on_frame)
-        bundle = None
+        finals: dict = {}
         if status == "complete":
-            status, stop, error, bundle = _adjust(source, tracker, loop, folder, t_start)
-        result = _summarise(source, tracker, loop, status, error, time.perf_counter() - t_start, folder, bundle)
+            status, stop, error, finals = _final_stages(source, tracker, loop, folder, t_start)
+        # the run's time: its frames and the bundle adjustment; the held-out views' scoring is timed apart
+        elapsed = time.perf_counter() - t_start - (finals.get("novel_views") or {}).get("seconds", 0.0)
+        result = _summarise(source, tracker, loop, status, error, elapsed, finals)
         if resumed_at:
             result.summary["resumed_at_position"] = resumed_at
         if folder is not None:
@@ -249,35 +251,46 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     return "complete", None, None
 
 
-def _adjust(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None, t_start: float):
-    """The bundle adjustment after the last frame, where it applies: ``(status, stop, error, what run.json
-    records)``. Every frame is checkpointed first, so a run stopped while the stage runs (Ctrl-C and SIGTERM at
-    the stage's next step, or SIGKILL) keeps its tracked poses, and ``track --resume`` runs only the stage."""
-    if not tracker.adjusts():
-        return "complete", None, None, None
+def _final_stages(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
+                  t_start: float) -> tuple[str, BaseException | None, str | None, dict]:
+    """The stages after the last frame, where they apply: the bundle adjustment (monocular input) and the scores
+    of the held-out views (``--eval-views``). Returns ``(status, stop, error, what run.json records of them)``.
+    Both can take minutes, so every frame is checkpointed first: a run stopped while they run (Ctrl-C and SIGTERM
+    at their next step, or SIGKILL) keeps its tracked poses, and ``track --resume`` runs only these stages."""
+    views_apply = bool(loop.held) and tracker.gmap is not None
+    if not (tracker.adjusts() or views_apply):
+        return "complete", None, None, {}
     if folder is not None and tracker.cfg.checkpoint_every:
         state = LoopState(len(source), list(loop.held), time.perf_counter() - t_start)
         save_checkpoint(folder.path, tracker, state, source)
+    finals, stage = {}, "the bundle adjustment"
     try:
         with deferred_stops():
-            return "complete", None, None, tracker.bundle_adjust(source)
+            finals["bundle"] = tracker.bundle_adjust(source)
+            if views_apply:
+                stage = "the held-out views' scoring"
+                tracked = {r.position: r.pose for r in tracker.records}
+                t0 = time.perf_counter()
+                finals["novel_views"] = evaluate_views(
+                    tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in loop.held], tracked,
+                    tracker.cfg, folder.path if folder is not None else None, tracker.gmap.extent)
+                finals["novel_views"]["seconds"] = time.perf_counter() - t0
     except KeyboardInterrupt as exc:
-        log.warning("the bundle adjustment was stopped: the tracked poses are written unadjusted%s",
-                    f"; `rrto-slam track --resume {folder.path}` runs it again"
-                    if folder is not None and folder.file(CHECKPOINT_NAME).is_file() else "")
-        return "interrupted", exc, f"{type(exc).__name__} during the bundle adjustment", {"applied": False}
+        resume = folder is not None and folder.file(CHECKPOINT_NAME).is_file()
+        log.warning("%s was stopped: the tracked poses are written%s", stage,
+                    f"; `rrto-slam track --resume {folder.path}` runs it again" if resume else "")
+        if finals.get("bundle") is None and tracker.adjusts():
+            finals["bundle"] = {"applied": False}
+        return "interrupted", exc, f"{type(exc).__name__} during {stage}", finals
+    return "complete", None, None, finals
 
 
 def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: str, error: str | None,
-               elapsed: float, folder: RunFolder | None, bundle: dict | None = None) -> RunResult:
+               elapsed: float, finals: dict) -> RunResult:
+    """The run's summary (run.json); ``finals``: what :func:`_final_stages` recorded."""
     cfg, held = tracker.cfg, loop.held
     result = tracker.result()
     n = len(result.timestamps)
-    views = None
-    if held and status == "complete" and tracker.gmap is not None:
-        tracked = {r.position: r.pose for r in tracker.records}
-        views = evaluate_views(tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in held],
-                               tracked, cfg, folder.path if folder is not None else None, tracker.gmap.extent)
     result.summary = {
         "status": status, "error": error, "variant": cfg.variant, "frames_total": len(source),
         "frames_tracked": n, "frames_failed": len(source) - len(held) - n,
@@ -289,10 +302,7 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
     }
     if getattr(tracker.depth_source, "init_pair", None) is not None:
         result.summary["initial_pair"] = tracker.depth_source.init_pair
-    if bundle is not None:
-        result.summary["bundle"] = bundle
-    if views is not None:
-        result.summary["novel_views"] = views
+    result.summary.update({key: value for key, value in finals.items() if value is not None})
     result.summary.update(evaluate_against_reference(result))
     return result
 

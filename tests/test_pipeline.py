@@ -191,6 +191,37 @@ def test_held_out_views_are_scored(synth_smooth, tmp_path, capsys):
 
 
 
+def test_a_run_stopped_while_its_views_are_scored_keeps_its_poses_and_resumes_there(synth_smooth, tmp_path,
+                                                                                     monkeypatch):
+    """SIGTERM while the held-out views are scored: the scoring stops at its next solver step, the tracked poses are
+    written, run.json says ``interrupted``; ``--resume`` scores the views and nothing else."""
+    import signal
+
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.checkpoint import load_checkpoint
+    from rrto_slam.stopping import Terminated
+
+    score = pipeline.evaluate_views
+
+    def terminated_while_scoring(*args, **kwargs):
+        signal.raise_signal(signal.SIGTERM)  # recorded; raised at the first solver iteration of the first view
+        return score(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "evaluate_views", terminated_while_scoring)
+    src = open_source(synth_smooth, max_frames=6)
+    with pytest.raises(Terminated):
+        track_sequence(src, load_config("fast", ["eval_views=true"], variant="photometric"), tmp_path, progress=False)
+    doc = json.loads((tmp_path / "run.json").read_text())
+    assert doc["status"] == "interrupted" and doc["error"] == "Terminated during the held-out views' scoring"
+    assert "novel_views" not in doc and doc["frames_tracked"] == 5
+    assert len(read_tum_trajectory(tmp_path / "trajectory.txt")[0]) == 5
+    assert load_checkpoint(tmp_path)["loop"].next_position == 6  # every frame done: only the scoring is left
+    monkeypatch.setattr(pipeline, "evaluate_views", score)
+    result = pipeline.resume_run(tmp_path, progress=False)
+    assert result.summary["status"] == "complete" and result.summary["novel_views"]["psnr"] > 25
+    assert result.summary["novel_views"]["seconds"] > 0 and not (tmp_path / "checkpoint.pt").exists()
+
+
 def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
     """overlap_stages: the local model fitted beside tracking and the backward solve beside mapping give the run
     one after the other gives, to the bit."""
