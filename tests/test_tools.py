@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,6 +92,14 @@ def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
     assert [r["frame"] for r in rows] == [1, 2, 3]
     assert summary["check"] == "transitions_summary" and -1 <= summary["spearman_c_step"] <= 1
     assert all(0 <= r["error_cm"] < 0.5 * r["step_cm"] + 0.5 and r["c"] is not None for r in rows)
+    assert all(0 <= r["error_deg"] < 1.0 for r in rows)  # a smooth synthetic path, tracked well
+    assert summary["median_error_deg"] == pytest.approx(np.median([r["error_deg"] for r in rows]))
+    assert summary["over_2_deg"] == 0 and summary["transitions"] == 3
+    # RGB-D input keeps its metric scale: the alignment's scale is near 1 and the paths about as long
+    assert summary["sim3_scale"] == pytest.approx(1.0, abs=0.1)
+    assert summary["path_m"] == pytest.approx(summary["reference_path_m"], rel=0.2)
+    *_, summary = _reference_tool("transitions", tmp_path / "r", "--over-deg", 0)
+    assert summary["over_0_deg"] == 3  # every transition is off by more than nothing
 
 
 def _json_lines(script, *argv, timeout=300):

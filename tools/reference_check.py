@@ -11,9 +11,10 @@ stride (from the ``--first``-th, 0-based, in strided frames), frame k is tracked
 (sensor depth, the default preset); the colour and depth residuals (mean absolute, over the same pixels and
 splats) and the robust cost the tracker's full-resolution level minimises are compared at the tracked relative
 pose and at the reference's: where the reference fits the images far worse, its transition is in doubt.
-``transitions``: the translational error of every committed transition of a run against its source's reference
-poses, with c_k beside it, then a summary (median error, Spearman of c_k with the error and with the reference
-step length). One JSON line each.
+``transitions``: the translational and rotational error of every committed transition of a run against its source's
+reference poses, with c_k beside it, then a summary (median errors, how many transitions are off by more than
+``--over-deg`` degrees, the scale of the Sim(3) alignment and both path lengths, Spearman of c_k with the error and
+with the reference step length). One JSON line each.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ import torch
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
-from rrto_slam.evaluation import spearman
+from rrto_slam.evaluation import path_length, spearman
+from rrto_slam.geometry import rotation_angle, umeyama
 from rrto_slam.run_folder import RunFolder
 from rrto_slam.tracking import AlignmentLevel, build_local_model, level_config, track_pose
 
@@ -82,7 +84,7 @@ def _mean_abs(r: torch.Tensor, mask) -> tuple[float, float]:
     return round(colour, 5), round(depth * 1000, 3)
 
 
-def transitions(run: Path) -> list[dict]:
+def transitions(run: Path, over_deg: float = 2.0) -> list[dict]:
     folder = RunFolder(run)
     _, ref = folder.reopen_source().reference_poses()
     _, est = folder.trajectory()
@@ -90,16 +92,26 @@ def transitions(run: Path) -> list[dict]:
     out = []
     for k in range(1, len(est)):
         d_est, d_ref = np.linalg.inv(est[k - 1]) @ est[k], np.linalg.inv(ref[k - 1]) @ ref[k]
-        err = np.linalg.norm((np.linalg.inv(d_ref) @ d_est)[:3, 3])
+        off = np.linalg.inv(d_ref) @ d_est
+        err = np.linalg.norm(off[:3, 3])
         c = rows[k].get("c", "")
         out.append({"check": "transition", "frame": int(rows[k]["index"]), "error_cm": round(100 * float(err), 2),
+                    "error_deg": round(float(np.degrees(rotation_angle(off[:3, :3]))), 3),
                     "step_cm": round(100 * float(np.linalg.norm(d_ref[:3, 3])), 2),
                     "c": round(float(c), 3) if c not in ("", None) else None})
+    err, step = [r["error_cm"] for r in out], [r["step_cm"] for r in out]
+    summary = {"check": "transitions_summary", "transitions": len(out),
+               "median_error_cm": round(float(np.median(err)), 2) if out else None,
+               "median_error_deg": round(float(np.median([r["error_deg"] for r in out])), 3) if out else None,
+               f"over_{over_deg:g}_deg": sum(r["error_deg"] > over_deg for r in out)}
+    if len(est) >= 3:
+        scale, _, _ = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale=True)
+        summary.update(sim3_scale=round(float(scale), 3), path_m=round(float(path_length(est)), 3),
+                       reference_path_m=round(float(path_length(ref)), 3))
     if any(r["c"] is not None for r in out):
         c = [np.nan if r["c"] is None else r["c"] for r in out]
-        err, step = [r["error_cm"] for r in out], [r["step_cm"] for r in out]
-        out.append({"check": "transitions_summary", "median_error_cm": round(float(np.median(err)), 2),
-                    "spearman_c_error": round(spearman(c, err), 3), "spearman_c_step": round(spearman(c, step), 3)})
+        summary.update(spearman_c_error=round(spearman(c, err), 3), spearman_c_step=round(spearman(c, step), 3))
+    out.append(summary)
     return out
 
 
@@ -116,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first", type=int, default=0, help="first transition (0-based, in strided frames)")
     p = sub.add_parser("transitions")
     p.add_argument("run", type=Path)
+    p.add_argument("--over-deg", type=float, default=2.0, help="count the transitions off by more than this")
     args = ap.parse_args(argv)
     if args.check == "smoothness":
         rows = [smoothness(args.input)]
@@ -123,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         w, h = (int(v) for v in args.resolution.lower().split("x"))
         rows = fit(args.input, args.stride, (w, h), args.transitions, args.first)
     else:
-        rows = transitions(args.run)
+        rows = transitions(args.run, args.over_deg)
     for row in rows:
         print(json.dumps(row))
     return 0
