@@ -102,6 +102,14 @@ def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
     assert summary["over_0_deg"] == 3  # every transition is off by more than nothing
 
 
+def test_reference_check_pnp_scores_the_feature_start_alone(synth_smooth):
+    *rows, summary = _reference_tool("pnp", synth_smooth, "--stride", 1, "--resolution", "80x60")
+    assert [r["frame"] for r in rows] == list(range(1, 12))
+    assert summary["check"] == "pnp_summary" and summary["estimated"] == summary["transitions"] == 11
+    assert summary["median_error_cm"] < summary["median_step_cm"]  # exact depth and poses: the motion is found
+    assert summary["median_error_deg"] < 0.5 and all(r["inliers"] >= 15 for r in rows)
+
+
 def _json_lines(script, *argv, timeout=300):
     res = subprocess.run([sys.executable, str(ROOT / "tools" / script), *map(str, argv)], capture_output=True,
                          text=True, timeout=timeout)

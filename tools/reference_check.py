@@ -4,6 +4,7 @@
     python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --stride 5 --transitions 10
     python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 22 --transitions 5
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
+    python tools/reference_check.py pnp ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --resolution 320x240
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
 acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for N transitions at the given
@@ -14,7 +15,10 @@ pose and at the reference's: where the reference fits the images far worse, its 
 ``transitions``: the translational and rotational error of every committed transition of a run against its source's
 reference poses, with c_k beside it, then a summary (median errors, how many transitions are off by more than
 ``--over-deg`` degrees, the scale of the Sim(3) alignment and both path lengths, Spearman of c_k with the error and
-with the reference step length). One JSON line each.
+with the reference step length). ``pnp``: every transition estimated by the tracker's sparse-feature start alone
+(ORB matches to frame k-1 lifted by its sensor depth, PnP-RANSAC; no photometric solve) at the given resolution (the
+ORB patch grows with it), against the reference: its translation and rotation error per transition, then their
+medians beside the median reference step. One JSON line each.
 """
 
 from __future__ import annotations
@@ -27,13 +31,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rrto_slam.config import load_config
+from rrto_slam.config import FeatureConfig, load_config
 from rrto_slam.data import open_source
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.evaluation import path_length, spearman
 from rrto_slam.geometry import rotation_angle, umeyama
 from rrto_slam.run_folder import RunFolder
-from rrto_slam.tracking import AlignmentLevel, build_local_model, level_config, track_pose
+from rrto_slam.tracking import AlignmentLevel, build_local_model, feature_delta, level_config, track_pose
 
 
 def smoothness(path: Path) -> dict:
@@ -115,6 +119,32 @@ def transitions(run: Path, over_deg: float = 2.0) -> list[dict]:
     return out
 
 
+def pnp(path: Path, stride: int, resolution: tuple[int, int]) -> list[dict]:
+    src = open_source(path, stride=stride, resolution=resolution)
+    cfg = FeatureConfig(patch=min(31, round(FeatureConfig.patch * resolution[0] / 160) | 1))
+    frames = [src[k] for k in range(len(src))]
+    rows = []
+    for a, b in zip(frames[:-1], frames[1:]):
+        if a.pose_c2w is None or b.pose_c2w is None or a.depth is None:
+            continue
+        reference = np.linalg.inv(b.pose_c2w) @ a.pose_c2w  # Delta_{a->b}, world-to-camera
+        est = feature_delta(a.rgb, a.depth, b.rgb, src.intrinsics, cfg)
+        row = {"check": "pnp", "frame": b.index, "step_cm": round(100 * float(np.linalg.norm(reference[:3, 3])), 2),
+               "inliers": est.inliers if est is not None else 0, "error_cm": None, "error_deg": None}
+        if est is not None:
+            off = np.linalg.inv(reference) @ est.delta
+            row.update(error_cm=round(100 * float(np.linalg.norm(off[:3, 3])), 2),
+                       error_deg=round(float(np.degrees(rotation_angle(off[:3, :3]))), 3))
+        rows.append(row)
+    found = [r for r in rows if r["error_cm"] is not None]
+    rows.append({"check": "pnp_summary", "resolution": f"{resolution[0]}x{resolution[1]}", "transitions": len(rows),
+                 "estimated": len(found),
+                 "median_error_cm": round(float(np.median([r["error_cm"] for r in found])), 2) if found else None,
+                 "median_error_deg": round(float(np.median([r["error_deg"] for r in found])), 3) if found else None,
+                 "median_step_cm": round(float(np.median([r["step_cm"] for r in rows])), 2) if rows else None})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="check", required=True)
@@ -129,12 +159,19 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("transitions")
     p.add_argument("run", type=Path)
     p.add_argument("--over-deg", type=float, default=2.0, help="count the transitions off by more than this")
+    p = sub.add_parser("pnp")
+    p.add_argument("input", type=Path)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--resolution", default="160x120")
     args = ap.parse_args(argv)
     if args.check == "smoothness":
         rows = [smoothness(args.input)]
     elif args.check == "fit":
         w, h = (int(v) for v in args.resolution.lower().split("x"))
         rows = fit(args.input, args.stride, (w, h), args.transitions, args.first)
+    elif args.check == "pnp":
+        w, h = (int(v) for v in args.resolution.lower().split("x"))
+        rows = pnp(args.input, args.stride, (w, h))
     else:
         rows = transitions(args.run, args.over_deg)
     for row in rows:
