@@ -277,7 +277,7 @@ def _final_stages(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 finals["novel_views"]["seconds"] = time.perf_counter() - t0
     except KeyboardInterrupt as exc:
         resume = folder is not None and folder.file(CHECKPOINT_NAME).is_file()
-        log.warning("%s was stopped: the tracked poses are written%s", stage,
+        log.warning("%s was stopped: the poses are written as they stand%s", stage,
                     f"; `rrto-slam track --resume {folder.path}` runs it again" if resume else "")
         if finals.get("bundle") is None and tracker.adjusts():
             finals["bundle"] = {"applied": False}
