@@ -59,6 +59,9 @@ class TrackingConfig:
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
     tol_px: float = 0.0  # ... or moves the image by less than this many pixels of the level (0: tangent norm only)
+    # ... pixels of an image this wide: at another width the stop is the same image motion as a fraction of the width
+    # (0.05 px at 160 is 0.2 px at 640), so a finer image is not refined to a finer angle (0: pixels as tracked)
+    tol_px_width: int = 0
     min_alpha: float = 0.5  # pixels the model covers less than this are not compared
     # gn depth term on the splats lifted from measured depth only (a hole-filled splat carries its neighbours'
     # depth, not geometry)
@@ -440,7 +443,7 @@ RULES: dict[str, tuple | str] = {
     "tracking.gn_iters": "list of >= 0", "tracking.huber_photo": "> 0", "tracking.cutoff_photo": "> 0",
     "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0", "tracking.fd_step_rot": "> 0",
     "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0", "tracking.tol_px": ">= 0",
-    "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
+    "tracking.tol_px_width": ">= 0", "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
     "reliability.feature_agree_deg": "> 0", "features.max_features": ">= 1", "features.patch": ">= 3",

@@ -198,6 +198,28 @@ def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):
     assert t_px <= 1.15 * t_full and r_px <= 1.15 * r_full, errors
 
 
+def test_the_pixel_tolerance_is_counted_at_its_width():
+    """``tracking.tol_px_width``: the default's stop is 0.05 pixels of a 160-pixel-wide image, the same image motion
+    as a fraction of the width at any resolution (0.2 pixels at 640, 0.025 at 80), at full resolution and times the
+    factor at a coarse level; without it, pixels of the image tracked."""
+    import dataclasses
+
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.tracking import level_tolerance, pixel_tolerance
+
+    cfg = load_config("default").tracking
+    assert (cfg.tol_px, cfg.tol_px_width) == (0.05, 160)
+    for width, tol in ((160, 0.05), (640, 0.2), (80, 0.025)):
+        cam = Intrinsics(0.9 * width, 0.9 * width, width / 2, 0.375 * width, width, width * 3 // 4)
+        assert pixel_tolerance(cfg, cam) == pytest.approx(tol)
+        turn = lambda px: torch.tensor([px / cam.fx, 0, 0, 0, 0, 0], dtype=torch.float64)  # noqa: E731
+        for factor in (1, 4):
+            small = level_tolerance(cfg, cam, factor, 2.0)
+            assert small(turn(0.9 * tol * factor)) and not small(turn(1.1 * tol * factor)), (width, factor)
+    cam = Intrinsics(576.0, 576.0, 320.0, 240.0, 640, 480)
+    assert pixel_tolerance(dataclasses.replace(cfg, tol_px_width=0), cam) == 0.05
+
+
 def test_warped_turn_fits_match_rendered_ones(synth_smooth):
     """The gaze search's pre-selection: the fit of a turned start from one warped render is the fit of its own render
     to within a few percent, so the ranking the re-scoring starts from is the right one."""

@@ -3,7 +3,7 @@
 What other packages may use is exported here: the solvers (``track_pose``, ``photometric_fit``), the local model,
 the sparse-feature start (``feature_delta``), and the pieces the window refinement
 (:mod:`rrto_slam.optimization.window`) solves with: the per-level alignment (``AlignmentLevel``, ``level_config``,
-``level_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
+``level_tolerance``, ``pixel_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
 """
 
 from rrto_slam.tracking.features import FeatureEstimate, feature_delta
@@ -16,9 +16,10 @@ from rrto_slam.tracking.pose import (
     level_config,
     level_tolerance,
     photometric_fit,
+    pixel_tolerance,
     track_pose,
 )
 
 __all__ = ["AlignmentLevel", "FeatureEstimate", "Linearization", "LocalModel", "TrackResult", "build_local_model",
            "fd_steps", "feature_delta", "level_config", "level_tolerance", "levenberg_marquardt", "photometric_fit",
-           "track_pose"]
+           "pixel_tolerance", "track_pose"]

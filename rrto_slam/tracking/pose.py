@@ -386,17 +386,24 @@ def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
     return cfg
 
 
+def pixel_tolerance(cfg: TrackingConfig, camera: Intrinsics) -> float:
+    """``tol_px`` in pixels of the image tracked: counted at ``tol_px_width`` where that is set, so the stop is the
+    same image motion as a fraction of the width at any resolution."""
+    return cfg.tol_px * camera.width / cfg.tol_px_width if cfg.tol_px_width else cfg.tol_px
+
+
 def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float):
     """When a pyramid level stops: the step's tangent norm is below ``tol``, or, with ``tol_px``, the image motion it
-    causes is below ``tol_px`` pixels of that level (``tol_px * factor`` at full resolution). A coarse level only has
-    to bring the pose into the next level's basin; refining it to a hundredth of a full-resolution pixel there is
-    work the next level repeats."""
+    causes is below :func:`pixel_tolerance` pixels of that level (times ``factor`` at full resolution). A coarse level
+    only has to bring the pose into the next level's basin; refining it to a hundredth of a full-resolution pixel
+    there is work the next level repeats."""
     focal = max(camera.fx, camera.fy)
+    tol_px = pixel_tolerance(cfg, camera)
 
     def small(step: Tensor) -> bool:
         if float(step.norm()) < cfg.tol:
             return True
-        return bool(cfg.tol_px) and step_pixels(step, focal, median_depth) < cfg.tol_px * factor
+        return bool(tol_px) and step_pixels(step, focal, median_depth) < tol_px * factor
 
     return small
 
