@@ -60,7 +60,6 @@ from rrto_slam.tracking import (
     build_local_model,
     feature_delta,
     photometric_fit,
-    pixel_tolerance,
     track_pose,
 )
 from rrto_slam.tracking.lm import step_pixels
@@ -609,7 +608,7 @@ class Tracker:
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1
         iters = done = 0
         cloud = self.gmap.geometry_before(s) if self.cfg.window.older_geometry else self.gmap.cloud
-        focal, tol_px = max(self.cam.fx, self.cam.fy), pixel_tolerance(self.cfg.tracking, self.cam)
+        focal, tol_px = max(self.cam.fx, self.cam.fy), self.cfg.tracking.tol_px
         while done < rounds:
             with self._timed("window"):
                 res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],

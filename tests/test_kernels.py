@@ -198,10 +198,15 @@ def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):
     assert t_px <= 1.15 * t_full and r_px <= 1.15 * r_full, errors
 
 
+def _turn(px: float, cam) -> torch.Tensor:
+    """A pose step turning the gaze by ``px`` pixels of ``cam``."""
+    return torch.tensor([px / cam.fx, 0, 0, 0, 0, 0], dtype=torch.float64)
+
+
 def test_the_pixel_tolerance_is_counted_at_its_width():
-    """``tracking.tol_px_width``: the default's stop is 0.05 pixels of a 160-pixel-wide image, the same image motion
+    """``tracking.tol_px_width``: the tracker's stop is 0.05 pixels of a 160-pixel-wide image, the same image motion
     as a fraction of the width at any resolution (0.2 pixels at 640, 0.025 at 80), at full resolution and times the
-    factor at a coarse level; without it, pixels of the image tracked."""
+    factor at a coarse level; without it, and in the window's stop, pixels of the image tracked."""
     import dataclasses
 
     from rrto_slam.camera import Intrinsics
@@ -212,10 +217,11 @@ def test_the_pixel_tolerance_is_counted_at_its_width():
     for width, tol in ((160, 0.05), (640, 0.2), (80, 0.025)):
         cam = Intrinsics(0.9 * width, 0.9 * width, width / 2, 0.375 * width, width, width * 3 // 4)
         assert pixel_tolerance(cfg, cam) == pytest.approx(tol)
-        turn = lambda px: torch.tensor([px / cam.fx, 0, 0, 0, 0, 0], dtype=torch.float64)  # noqa: E731
         for factor in (1, 4):
             small = level_tolerance(cfg, cam, factor, 2.0)
-            assert small(turn(0.9 * tol * factor)) and not small(turn(1.1 * tol * factor)), (width, factor)
+            assert small(_turn(0.9 * tol * factor, cam)) and not small(_turn(1.1 * tol * factor, cam)), (width, factor)
+        window_stop = level_tolerance(cfg, cam, 1, 2.0, tol_px=cfg.tol_px)  # the window's: pixels of the image
+        assert window_stop(_turn(0.9 * 0.05, cam)) and not window_stop(_turn(1.1 * 0.05, cam))
     cam = Intrinsics(576.0, 576.0, 320.0, 240.0, 640, 480)
     assert pixel_tolerance(dataclasses.replace(cfg, tol_px_width=0), cam) == 0.05
 

@@ -143,3 +143,23 @@ def test_a_second_thread_shares_the_poses_and_changes_nothing(window):
     (one, two) = runs
     assert one.iters == two.iters > 0 and one.loss_after == two.loss_after
     assert all(torch.equal(a, b) for a, b in zip(one.poses, two.poses))
+
+
+def test_the_window_stops_in_pixels_of_the_image(window, monkeypatch):
+    """The tracker counts ``tracking.tol_px`` at ``tracking.tol_px_width`` (0.025 pixels on this 80-pixel-wide
+    window); the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""
+    import rrto_slam.optimization.window as window_module
+    from rrto_slam.tracking import pixel_tolerance
+
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    assert pixel_tolerance(cfg.tracking, cam) == pytest.approx(0.05 * cam.width / 160)
+    stops, real = [], window_module.level_tolerance
+
+    def recorded(tracking, camera, factor, median_depth, tol_px=None):
+        stops.append(tol_px if tol_px is not None else pixel_tolerance(tracking, camera))
+        return real(tracking, camera, factor, median_depth, tol_px)
+
+    monkeypatch.setattr(window_module, "level_tolerance", recorded)
+    refine_window(model, cam, images, depths, noisy, measured, [1.0, 0.9, 0.8], cfg.window, cfg.tracking,
+                  median_depth=float(depths[0].median()))
+    assert stops == [cfg.tracking.tol_px] * len(cfg.window.pyramid)

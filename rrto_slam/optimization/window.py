@@ -254,7 +254,9 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
 
         start = linearize(poses, None, lin=first)
         before = start.cost if before is None else before
-        small = level_tolerance(tracking, camera, factor, median_depth)  # on the stacked step: its largest pose
+        # on the stacked step (its largest pose), in pixels of the image: the window is where a finer image pays, so
+        # its stop is not counted at ``tracking.tol_px_width`` as the tracker's is
+        small = level_tolerance(tracking, camera, factor, median_depth, tol_px=tracking.tol_px)
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
                                   diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1)
         poses, total, kept = res.x, res.cost, res.kept

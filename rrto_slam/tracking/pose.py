@@ -387,18 +387,22 @@ def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
 
 
 def pixel_tolerance(cfg: TrackingConfig, camera: Intrinsics) -> float:
-    """``tol_px`` in pixels of the image tracked: counted at ``tol_px_width`` where that is set, so the stop is the
-    same image motion as a fraction of the width at any resolution."""
+    """The tracker's stop, ``tol_px`` in pixels of the image tracked: counted at ``tol_px_width`` where that is set,
+    so the forward and backward solves stop at the same image motion as a fraction of the width at any resolution.
+    The window refinement keeps ``tol_px`` pixels of the image
+    (:func:`~rrto_slam.optimization.window.refine_window`)."""
     return cfg.tol_px * camera.width / cfg.tol_px_width if cfg.tol_px_width else cfg.tol_px
 
 
-def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float):
+def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float,
+                    tol_px: float | None = None):
     """When a pyramid level stops: the step's tangent norm is below ``tol``, or, with ``tol_px``, the image motion it
-    causes is below :func:`pixel_tolerance` pixels of that level (times ``factor`` at full resolution). A coarse level
-    only has to bring the pose into the next level's basin; refining it to a hundredth of a full-resolution pixel
-    there is work the next level repeats."""
+    causes is below ``tol_px`` pixels of that level (times ``factor`` at full resolution). A coarse level only has to
+    bring the pose into the next level's basin; refining it to a hundredth of a full-resolution pixel there is work
+    the next level repeats. ``tol_px``: pixels of the image tracked; by default the tracker's
+    (:func:`pixel_tolerance`)."""
     focal = max(camera.fx, camera.fy)
-    tol_px = pixel_tolerance(cfg, camera)
+    tol_px = pixel_tolerance(cfg, camera) if tol_px is None else tol_px
 
     def small(step: Tensor) -> bool:
         if float(step.norm()) < cfg.tol:
