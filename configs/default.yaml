@@ -8,9 +8,9 @@ tracking:
   # a level stops once a step moves the image by less than 0.05 of its pixels: a coarse level need only hand the
   # pose to the next one, and the full-resolution steps that follow are a hundredth of a pixel
   tol_px: 0.05
-  # the forward and backward solves count it in pixels of a 160-pixel-wide image: at 640x480 they stop below 0.2 of its
-  # pixels, the same image motion as a fraction of the width (at 0.05 of a 640-wide pixel they ran to their caps for
-  # no accuracy; the window keeps 0.05 of the image's pixels, where the finer stop does pay)
+  # on a wider image the forward and backward solves count it in pixels of a 160-pixel-wide one: at 640x480 they
+  # stop below 0.2 of its pixels, the same image motion as a fraction of the width (at 0.05 of a 640-wide pixel they
+  # ran to their caps for no accuracy; the window keeps 0.05 of the image's pixels, where the finer stop does pay)
   tol_px_width: 160
 local:
   max_iters: 100

@@ -59,7 +59,7 @@ class TrackingConfig:
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
     tol_px: float = 0.0  # ... or moves the image by less than this many pixels of the level (0: tangent norm only)
-    # the tracker's solves count ``tol_px`` in pixels of an image this wide: at another width they stop at the same
+    # on an image wider than this, the tracker's solves count ``tol_px`` in pixels of an image this wide: the same
     # image motion as a fraction of the width (0.05 px at 160 is 0.2 px at 640; 0: pixels of the image tracked).
     # The window refinement and its alternation with the factor solve keep ``tol_px`` pixels of the image.
     tol_px_width: int = 0

@@ -204,9 +204,10 @@ def _turn(px: float, cam) -> torch.Tensor:
 
 
 def test_the_pixel_tolerance_is_counted_at_its_width():
-    """``tracking.tol_px_width``: the tracker's stop is 0.05 pixels of a 160-pixel-wide image, the same image motion
-    as a fraction of the width at any resolution (0.2 pixels at 640, 0.025 at 80), at full resolution and times the
-    factor at a coarse level; without it, and in the window's stop, pixels of the image tracked."""
+    """``tracking.tol_px_width``: on a wider image the tracker's stop is 0.05 pixels of a 160-pixel-wide one, the same
+    image motion as a fraction of the width (0.2 pixels at 640), at full resolution and times the factor at a coarse
+    level; never finer than 0.05 of the image's own pixels (at 80 wide); without it, and in the window's stop,
+    pixels of the image tracked."""
     import dataclasses
 
     from rrto_slam.camera import Intrinsics
@@ -214,7 +215,7 @@ def test_the_pixel_tolerance_is_counted_at_its_width():
 
     cfg = load_config("default").tracking
     assert (cfg.tol_px, cfg.tol_px_width) == (0.05, 160)
-    for width, tol in ((160, 0.05), (640, 0.2), (80, 0.025)):
+    for width, tol in ((160, 0.05), (640, 0.2), (320, 0.1), (80, 0.05)):
         cam = Intrinsics(0.9 * width, 0.9 * width, width / 2, 0.375 * width, width, width * 3 // 4)
         assert pixel_tolerance(cfg, cam) == pytest.approx(tol)
         for factor in (1, 4):

@@ -146,13 +146,14 @@ def test_a_second_thread_shares_the_poses_and_changes_nothing(window):
 
 
 def test_the_window_stops_in_pixels_of_the_image(window, monkeypatch):
-    """The tracker counts ``tracking.tol_px`` at ``tracking.tol_px_width`` (0.025 pixels on this 80-pixel-wide
-    window); the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""
+    """On an image wider than ``tracking.tol_px_width`` the tracker counts ``tracking.tol_px`` in pixels of one that
+    wide; the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""
     import rrto_slam.optimization.window as window_module
     from rrto_slam.tracking import pixel_tolerance
 
     cam, model, images, depths, gt, noisy, measured, cfg = window
-    assert pixel_tolerance(cfg.tracking, cam) == pytest.approx(0.05 * cam.width / 160)
+    cfg = load_config("default", ["tracking.tol_px_width=40"])  # this 80-pixel-wide window as if it were a fine one
+    assert pixel_tolerance(cfg.tracking, cam) == pytest.approx(0.1)
     stops, real = [], window_module.level_tolerance
 
     def recorded(tracking, camera, factor, median_depth, tol_px=None):

@@ -387,11 +387,14 @@ def level_config(cfg: TrackingConfig, factor: int) -> TrackingConfig:
 
 
 def pixel_tolerance(cfg: TrackingConfig, camera: Intrinsics) -> float:
-    """The tracker's stop, ``tol_px`` in pixels of the image tracked: counted at ``tol_px_width`` where that is set,
-    so the forward and backward solves stop at the same image motion as a fraction of the width at any resolution.
-    The window refinement keeps ``tol_px`` pixels of the image
-    (:func:`~rrto_slam.optimization.window.refine_window`)."""
-    return cfg.tol_px * camera.width / cfg.tol_px_width if cfg.tol_px_width else cfg.tol_px
+    """The tracker's stop in pixels of the image tracked: ``tol_px``, and on an image wider than ``tol_px_width`` (where
+    that is set) ``tol_px`` pixels of an image that wide, so the forward and backward solves of a finer image stop at
+    the same image motion as a fraction of the width. Never finer than ``tol_px`` of the image's own pixels: on an
+    80-pixel-wide sequence a stop at 0.025 of them ran longer for no better pose. The window refinement keeps
+    ``tol_px`` pixels of the image (:func:`~rrto_slam.optimization.window.refine_window`)."""
+    if not cfg.tol_px_width:
+        return cfg.tol_px
+    return cfg.tol_px * max(1.0, camera.width / cfg.tol_px_width)
 
 
 def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float,
