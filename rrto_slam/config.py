@@ -375,7 +375,8 @@ def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
         return value
     if isinstance(current, str):
         return str(value)
-    raise InputError(f"{where}: {key!r} expects a {type(current).__name__}, got {value!r}")
+    kind = type(current).__name__
+    raise InputError(f"{where}: {key!r} expects {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {value!r}")
 
 
 def config_from_dict(data: dict[str, Any], where: str = "run.json") -> Config:

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from rrto_slam.config import FeatureConfig, load_config
-from rrto_slam.data import open_source
+from rrto_slam.data import open_source, parse_resolution
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.evaluation import path_length, spearman
 from rrto_slam.geometry import rotation_angle, umeyama
@@ -167,11 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.check == "smoothness":
         rows = [smoothness(args.input)]
     elif args.check == "fit":
-        w, h = (int(v) for v in args.resolution.lower().split("x"))
-        rows = fit(args.input, args.stride, (w, h), args.transitions, args.first)
+        rows = fit(args.input, args.stride, parse_resolution(args.resolution), args.transitions, args.first)
     elif args.check == "pnp":
-        w, h = (int(v) for v in args.resolution.lower().split("x"))
-        rows = pnp(args.input, args.stride, (w, h))
+        rows = pnp(args.input, args.stride, parse_resolution(args.resolution))
     else:
         rows = transitions(args.run, args.over_deg)
     for row in rows:
