@@ -63,7 +63,9 @@ def load_checkpoint(run_dir: Path) -> dict:
         why = f" (run.json says the run is {status})" if status else ""
         raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{why}")
     try:
-        state = torch.load(path, weights_only=False)
+        # a run tracked on a GPU resumes there; without one its tensors load to the host, and the run's device is
+        # refused where it is checked (:func:`rrto_slam.pipeline.resume_run`)
+        state = torch.load(path, weights_only=False, map_location=None if torch.cuda.is_available() else "cpu")
     except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is the same problem for the user
         raise InputError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or "format" not in state:

@@ -104,13 +104,9 @@ def _track_config(args: argparse.Namespace, variant: str | None):
         if val is not None:
             overrides.append(f"{key}={val}")
     cfg = load_config(args.config or "default", overrides, variant=variant)
-    if cfg.device != "cpu":
-        import torch
+    from rrto_slam.devices import check_device
 
-        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-            from rrto_slam.errors import InputError
-
-            raise InputError(f"--device {cfg.device}: no CUDA device is available")
+    check_device(cfg.device)
     return cfg
 
 

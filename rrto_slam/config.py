@@ -507,6 +507,8 @@ def validate(cfg: Config) -> None:
         parse_resolution(str(cfg.refine.resolution))
     if not (cfg.device in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", cfg.device)):
         raise InputError(f"device: {cfg.device!r} is not one of cpu, cuda, cuda:N")
+    if cfg.device != "cpu" and cfg.backend == "cpu":
+        raise InputError(f"backend: 'cpu' renders CPU tensors only; with device {cfg.device} use auto, gsplat or torch")
 
 
 def parse_depth(text: str) -> tuple[str, str | None]:

@@ -38,6 +38,7 @@ from rrto_slam.config import DEPTH_HELP, Config, complete, parse_depth
 from rrto_slam.data import FrameSource
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.depth.monocular import make_depth_source
+from rrto_slam.devices import check_device, identity_pose, to_host
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import evaluate_frames
 from rrto_slam.file_interface import format_timestamp, write_gaussian_ply, write_text_atomic, write_tum_trajectory
@@ -87,6 +88,7 @@ def check_input(source: FrameSource, cfg: Config) -> None:
     if len(source) < 2:
         raise InputError(f"{source.path}: {len(source)} frame(s) to track (after --stride / --max-frames); "
                          "tracking needs at least 2")
+    check_device(cfg.device)
     depth_mode(source, cfg)
     source.check_frames()  # every frame's files from their headers, not when the frame is reached
     if source.has_poses:
@@ -156,6 +158,11 @@ def resume_run(run_dir: Path, progress: bool = True, on_frame=None) -> RunResult
         folder.release()
         raise
     cfg = complete(state["config"])  # a checkpoint written before a key existed
+    try:
+        check_device(cfg.device, f"{run_dir}: the run was tracked on")
+    except InputError:
+        folder.release()
+        raise
     tracker = Tracker.restore(source.intrinsics, cfg, len(source), state["depth"], state["tracker"])
     restore_random_state(state)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
@@ -324,7 +331,7 @@ class Tracker:
         self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
         self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
         self.n_frames = n_frames
-        self.backend = cfg.backend
+        self.backend, self.device = cfg.backend, torch.device(cfg.device)  # :mod:`rrto_slam.devices`
         # the relative pose solvers (:func:`rrto_slam.tracking.track_pose`'s signature) of step 2 and step 3
         self.forward_solver = forward_solver or track_pose
         self.backward_solver = backward_solver or track_pose
@@ -351,7 +358,8 @@ class Tracker:
     def restore(cls, camera: Intrinsics, cfg: Config, n_frames: int | None, depth: str, state: dict) -> Tracker:
         tracker = cls.__new__(cls)
         tracker.cam, tracker.cfg, tracker.variant = camera, cfg, get_variant(cfg.variant)
-        tracker.depth, tracker.n_frames, tracker.backend = depth, n_frames, cfg.backend
+        tracker.depth, tracker.n_frames = depth, n_frames
+        tracker.backend, tracker.device = cfg.backend, torch.device(cfg.device)
         tracker.forward_solver = tracker.backward_solver = track_pose
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state[key])
@@ -365,14 +373,14 @@ class Tracker:
         (position, rgb) pairs of the sequence, which the monocular initialisation pairs frame 0 with."""
         t0 = time.perf_counter()
         k = len(self.records)
-        rgb = torch.from_numpy(frame.rgb)
+        rgb = torch.from_numpy(frame.rgb).to(self.device)
         depth = self._sensor_depth(frame)
         rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
-                          torch.eye(4, dtype=torch.float64), torch.eye(4), rgb, depth, gt_c2w=frame.pose_c2w)
+                          identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w)
         init = features = None
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         # with a sensor, frame k's local model depends on frame k alone: fitted beside its tracking
-        local_job = self._beside(self._fit_local, rgb, depth.numpy()) if (
+        local_job = self._beside(self._fit_local, rgb, to_host(depth)) if (
             need_local and k > 0 and self.depth_source is None and depth is not None) else None
         if k == 0:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
@@ -417,20 +425,21 @@ class Tracker:
             log.warning("%s: the depth frame has no valid pixel; frame %d is tracked on colour alone",
                         frame.depth_name or frame.name, frame.index)
             sensor = None
-        return torch.from_numpy(sensor) if sensor is not None else None
+        return torch.from_numpy(sensor).to(self.device) if sensor is not None else None
 
     def _lift_depth(self, frame, rec: FrameRecord, lookahead) -> np.ndarray:
         """The depth frame k's local model and map insertion lift from."""
         if self.depth_source is not None:
             return self._monocular_depth(frame.rgb, rec, lookahead)
-        return rec.depth.numpy() if rec.depth is not None else self._map_depth(rec.pose, frame)
+        return to_host(rec.depth) if rec.depth is not None else self._map_depth(rec.pose, frame)
 
     def _fit_local(self, rgb: Tensor, lift_depth: np.ndarray) -> LocalModel:
         with self._timed("local_model"):
             measured = valid_mask(lift_depth)
-            filled = torch.from_numpy(fill_invalid(lift_depth, measured))
+            filled = torch.from_numpy(fill_invalid(lift_depth, measured)).to(self.device)
             return build_local_model(rgb, filled, self.cam, self.cfg.local, self.backend,
-                                     torch.from_numpy(measured) if self.cfg.tracking.measured_depth_only else None)
+                                     torch.from_numpy(measured).to(self.device)
+                                     if self.cfg.tracking.measured_depth_only else None)
 
     def _set_local(self, local: LocalModel, rec: FrameRecord) -> None:
         self.local = local
@@ -466,7 +475,7 @@ class Tracker:
             rec.inserted = 0
             if self.gmap is not None:
                 local = self.local.cloud if need_local else None  # frame k's own fitted local model
-                depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float()
+                depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float().to(self.device)
                 rec.inserted = self.gmap.add_frame(self._map_frames(), depth, local)
 
     def _map_frames(self) -> list[tuple[Tensor, Tensor]]:
@@ -505,7 +514,7 @@ class Tracker:
         prev = self.records[-1]
         if not self.variant.features or prev.depth is None:
             return None
-        est = feature_delta(prev.rgb.numpy(), prev.depth.numpy(), rgb.numpy(), self.cam, self.cfg.features)
+        est = feature_delta(to_host(prev.rgb), to_host(prev.depth), to_host(rgb), self.cam, self.cfg.features)
         rec.feature_inliers = est.inliers if est is not None else 0
         return est
 
@@ -524,7 +533,7 @@ class Tracker:
         self.counts["retries"] += 1
         tc = self.cfg.tracking
         careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
-        eye = torch.eye(4, dtype=torch.float64)
+        eye = identity_pose()
         res = self.forward_solver(model, self.cam, rgb, depth, eye, careful, self.backend, median_depth, splats,
                                   candidates=candidates)
         if self._plausible(res, model, rgb, eye, median_depth):
@@ -550,7 +559,7 @@ class Tracker:
         """DESIGN step 4: the previous transition when the variant uses a prior (and, gated, it was reliable)."""
         prev = self.records[-1] if self.records else None
         if not self.variant.motion_prior or prev is None or prev.delta is None:
-            return torch.eye(4, dtype=torch.float64), "identity"
+            return identity_pose(), "identity"
         init, used = motion_prior(prev.delta.numpy(), prev.confidence, self.cfg.reliability.tau_c,
                                   gated=self.variant.gate)
         self.counts["warm_started" if used else "fell_back"] += 1
@@ -566,7 +575,7 @@ class Tracker:
         transition reprojects (:meth:`FeatureEstimate.agreement`): both solves can settle in one wrong minimum
         near a shared start, which closes the cycle but leaves the features unexplained."""
         rel = self.cfg.reliability
-        start = invert(init) if rel.backward_init == "inverse_init" else torch.eye(4, dtype=torch.float64)
+        start = invert(init) if rel.backward_init == "inverse_init" else identity_pose()
         candidates = [invert(torch.from_numpy(features.delta))] if features is not None else []
         with self._timed("backward_tracking"):
             back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
@@ -738,7 +747,7 @@ def write_run(folder: RunFolder, source: FrameSource, cfg: Config, result: RunRe
     if len(result.poses_c2w):
         write_tum_trajectory(folder.file(TRAJECTORY), result.timestamps, result.poses_c2w)
     if gmap is not None and gmap.cloud is not None:
-        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud, gmap.born.numpy())
+        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud, to_host(gmap.born))
     lines = [",".join(FRAME_COLUMNS)]
     for row in result.rows:
         lines.append(",".join(format_timestamp(row[c]) if c == "timestamp" else _fmt(row.get(c, ""))

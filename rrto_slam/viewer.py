@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rrto_slam.devices import to_host
 from rrto_slam.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -123,6 +124,7 @@ def _splats(cloud):
 
     from rrto_slam.geometry import quat_to_rotmat
 
+    cloud = cloud.detach().to("cpu")  # the viewer's arrays: on the host
     q = cloud.quats.double()
     q = q / q.norm(dim=-1, keepdim=True)
     rot = quat_to_rotmat(torch.cat([q[:, 1:], q[:, :1]], dim=-1)).numpy()  # stored (w, x, y, z)
@@ -342,11 +344,11 @@ class LiveViewer(RunViewer):
         if cloud is not None and (k % self.map_every == 0):
             self._map(cloud)
             if k == 0:
-                self._aim(poses[0], np.median(cloud.means.detach().numpy(), axis=0), 1.0)
+                self._aim(poses[0], np.median(to_host(cloud.means), axis=0), 1.0)
         if cloud is not None:
             with torch.no_grad():
                 out = render(cloud.detach(), cam, rec.pose.to(torch.float32), backend=tracker.backend)
-            side = _thumbnail(out.rgb.clamp(0, 1).numpy())
+            side = _thumbnail(to_host(out.rgb.clamp(0, 1)))
             if side.shape == self.thumbs[-1].shape:
                 self._show_frame(np.concatenate([self.thumbs[-1], side], axis=1))
         spent = sum(tracker.timings.values())

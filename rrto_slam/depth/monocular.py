@@ -23,6 +23,7 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config, parse_depth
 from rrto_slam.depth import valid_mask
 from rrto_slam.depth.geometric import complete_depth, initial_depth
+from rrto_slam.devices import to_host
 from rrto_slam.geometry import invert
 
 
@@ -55,7 +56,7 @@ class GeometricDepthSource:
             out, info = complete_depth(rendered, alpha, rgb, None, None, self.cam, g)
         else:
             earlier_rgb, earlier_pose = history[earlier]
-            out, info = complete_depth(rendered, alpha, rgb, earlier_rgb.numpy(),
+            out, info = complete_depth(rendered, alpha, rgb, to_host(earlier_rgb),
                                        (earlier_pose @ invert(pose)).numpy(), self.cam, g)
         if not valid_mask(out).any():  # nothing reliable at all: flat, at the scene's depth
             out = np.full_like(out, median_depth)

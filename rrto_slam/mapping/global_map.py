@@ -16,6 +16,7 @@ import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import MappingConfig
+from rrto_slam.devices import HOST, to_host
 from rrto_slam.geometry import invert, rotmat_to_quat
 from rrto_slam.losses import photometric_loss
 from rrto_slam.render import GaussianCloud, render
@@ -38,19 +39,19 @@ class DensifyStrategy:
     split_scale: float  # a Gaussian larger than this (world units) is split rather than cloned
     # the screen-space gradient's units: 1 per pixel (the tracking map), or (W / 2, H / 2) for 3DGS's NDC units
     grad_scale: tuple[float, float] = (1.0, 1.0)
-    grad_sum: Tensor = field(default_factory=lambda: torch.zeros(0))
-    count: Tensor = field(default_factory=lambda: torch.zeros(0))
+    grad_sum: Tensor = field(default_factory=lambda: torch.zeros(0, device=HOST))
+    count: Tensor = field(default_factory=lambda: torch.zeros(0, device=HOST))
 
-    def reset(self, n: int) -> None:
-        self.grad_sum = torch.zeros(n)
-        self.count = torch.zeros(n)
+    def reset(self, n: int, device: torch.device = HOST) -> None:
+        self.grad_sum = torch.zeros(n, device=device)
+        self.count = torch.zeros(n, device=device)
 
     def accumulate(self, index: Tensor, means2d_grad: Tensor | None) -> None:
         if means2d_grad is None:
             return
         g = means2d_grad * means2d_grad.new_tensor(self.grad_scale)
         self.grad_sum.index_add_(0, index, g.norm(dim=-1).to(self.grad_sum.dtype))
-        self.count.index_add_(0, index, torch.ones(len(index)))
+        self.count.index_add_(0, index, torch.ones(len(index), device=index.device))
 
     def step(self, cloud: GaussianCloud, gen: torch.Generator) -> tuple[Tensor, GaussianCloud]:
         """Returns ``keep`` (bool over the current Gaussians) and the new Gaussians to append."""
@@ -69,7 +70,9 @@ class DensifyStrategy:
             rot = quat_wxyz_to_rotmat(src.quats)
             halves = []
             for _ in range(2):
-                noise = torch.randn(len(src), 3, generator=gen, dtype=src.means.dtype) * src.scales
+                # drawn on the host: the generator's stream, so the map, is the same on every device
+                noise = torch.randn(len(src), 3, generator=gen, dtype=src.means.dtype, device=HOST).to(src.means)
+                noise = noise * src.scales
                 part = src.clone()
                 part.means = src.means + (rot @ noise[..., None])[..., 0]
                 part.log_scales = src.log_scales - np.log(1.6)
@@ -83,7 +86,7 @@ class DensifyStrategy:
 
 def to_world(cloud: GaussianCloud, camera_to_world: Tensor) -> GaussianCloud:
     """Gaussians given in a camera's coordinates, expressed in the world: means and orientations move."""
-    c2w = camera_to_world.to(cloud.means.dtype)
+    c2w = camera_to_world.to(cloud.means)
     out = cloud.detach().clone()
     out.means = cloud.means.detach() @ c2w[:3, :3].T + c2w[:3, 3]
     q_pose = rotmat_to_quat(c2w[:3, :3].double())  # TUM order (x, y, z, w)
@@ -105,8 +108,8 @@ class GlobalMap:
     def __init__(self, camera: Intrinsics, cfg: MappingConfig, backend: str = "auto", seed: int = 0):
         self.camera, self.cfg, self.backend = camera, cfg, backend
         self.cloud: GaussianCloud | None = None
-        self.born = torch.zeros(0, dtype=torch.long)  # per Gaussian: the committed frame that inserted it
-        self.gen = torch.Generator().manual_seed(seed)
+        self.born = torch.zeros(0, dtype=torch.long, device=HOST)  # per Gaussian: the frame that inserted it
+        self.gen = torch.Generator(HOST).manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.opt: torch.optim.Adam | None = None
         self.extent = 1.0
@@ -130,7 +133,7 @@ class GlobalMap:
         rgb, world_to_camera = frames[-1]
         inserted = 0
         if depth is not None:
-            inserted = self._insert(rgb, depth, world_to_camera.to(rgb.dtype), local, len(frames) - 1)
+            inserted = self._insert(rgb, depth, world_to_camera.to(rgb), local, len(frames) - 1)
         if self.cloud is not None and self.cfg.replay_iters > 0:
             self.replay(self.cfg.replay_iters, frames)
         return inserted
@@ -161,13 +164,13 @@ class GlobalMap:
             new = to_world(local.select(torch.nonzero(new_mask.reshape(-1)).squeeze(1)), invert(w2c))
         else:
             new = lift_rgbd(rgb, depth, self.camera, camera_to_world=invert(w2c), mask=new_mask, scale_factor=stride)
-        self._append(new, torch.full((n,), frame, dtype=torch.long))
+        self._append(new, torch.full((n,), frame, dtype=torch.long, device=new.means.device))
         return n
 
     def insert(self, rgb: Tensor, depth: Tensor, world_to_camera: Tensor, frame: int, stride: int = 1) -> int:
         """Add the Gaussians a frame's depth gives where the map does not explain it (the rule of
         :meth:`add_frame`), without training; returns how many."""
-        return self._insert(rgb, depth, world_to_camera.to(rgb.dtype), None, frame, stride)
+        return self._insert(rgb, depth, world_to_camera.to(rgb), None, frame, stride)
 
     def start_from(self, cloud: GaussianCloud, born: Tensor) -> None:
         """Replace the model by ``cloud`` (``born``: each Gaussian's frame), with a fresh optimiser."""
@@ -178,7 +181,7 @@ class GlobalMap:
         """Add Gaussians (``born``: the frame each came from) and optionally drop some, carrying Adam's moments for
         the ones that stay."""
         old = self.cloud
-        self.born = torch.cat([self.born if keep is None else self.born[keep], born])
+        self.born = torch.cat([self.born.to(born.device) if keep is None else self.born[keep], born])
         if old is None:
             self._set_cloud(new.detach(), {})
             return
@@ -187,7 +190,7 @@ class GlobalMap:
 
         def carry(prev: Tensor) -> Tensor:
             prev = prev if keep is None else prev[keep]
-            return torch.cat([prev, torch.zeros(n_new, *prev.shape[1:], dtype=prev.dtype)])
+            return torch.cat([prev, prev.new_zeros(n_new, *prev.shape[1:])])
 
         self._set_cloud(GaussianCloud.cat([kept, new.detach().to(kept.means.dtype)]), self._moments(old, carry))
 
@@ -200,7 +203,7 @@ class GlobalMap:
         k = (degree + 1) ** 2 - 1
 
         def pad(t: Tensor) -> Tensor:
-            out = torch.zeros(len(t), k, 3, dtype=t.dtype)
+            out = t.new_zeros(len(t), k, 3)
             out[:, : t.shape[1]] = t
             return out
 
@@ -208,8 +211,7 @@ class GlobalMap:
         if "sh_rest" in moments:
             moments["sh_rest"] = {**moments["sh_rest"], "exp_avg": pad(moments["sh_rest"]["exp_avg"]),
                                   "exp_avg_sq": pad(moments["sh_rest"]["exp_avg_sq"])}
-        rest = pad(old.sh_rest.detach()) if old.sh_rest is not None else torch.zeros(len(old), k, 3,
-                                                                                      dtype=old.means.dtype)
+        rest = pad(old.sh_rest.detach()) if old.sh_rest is not None else old.means.new_zeros(len(old), k, 3)
         self._set_cloud(GaussianCloud(**{**old.detach().tensors(), "sh_rest": rest}), moments)
 
     def _moments(self, cloud: GaussianCloud, fn) -> dict[str, dict]:
@@ -235,7 +237,7 @@ class GlobalMap:
                                      for k in self._params(self.cloud)], eps=1e-15, fused=True)
         for name, st in moments.items():
             self.opt.state[getattr(self.cloud, name)] = st
-        self.strategy.reset(len(self.cloud))
+        self.strategy.reset(len(self.cloud), self.cloud.means.device)
 
     @staticmethod
     def _params(cloud: GaussianCloud) -> list[str]:
@@ -245,7 +247,7 @@ class GlobalMap:
         """The model's expected depth and alpha (H, W) at a pose, as arrays."""
         with torch.no_grad():
             out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
-        return out.expected_depth().numpy(), out.alpha.numpy()
+        return to_host(out.expected_depth()), to_host(out.alpha)
 
     def geometry_before(self, frame: int) -> GaussianCloud:
         """The Gaussians inserted by committed frames up to and including ``frame`` (detached): what the window
@@ -260,14 +262,14 @@ class GlobalMap:
         sel = self.born == frame
         if not bool(sel.any()):
             return
-        dtype = self.cloud.means.dtype
+        like = self.cloud.means  # the cloud's dtype and device
         with torch.no_grad():
             if scale == 1.0:
-                moved = to_world(self.cloud.select(sel), (invert(new.double()) @ old.double()).to(dtype))
+                moved = to_world(self.cloud.select(sel), (invert(new.double()) @ old.double()).to(like))
             else:
-                in_camera = to_world(self.cloud.select(sel), old.double().to(dtype))
+                in_camera = to_world(self.cloud.select(sel), old.double().to(like))
                 in_camera.means = in_camera.means * scale
-                moved = to_world(in_camera, invert(new.double()).to(dtype))
+                moved = to_world(in_camera, invert(new.double()).to(like))
                 self.cloud.log_scales[sel] = self.cloud.log_scales[sel] + math.log(scale)
             self.cloud.means[sel] = moved.means
             self.cloud.quats[sel] = moved.quats

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig, WindowConfig
+from rrto_slam.devices import HOST
 from rrto_slam.geometry import hat, invert, se3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, RenderOutput, render
@@ -65,7 +66,7 @@ def consistency_loss(poses: Tensor, measured: Tensor, weights: Tensor, eps: floa
     rel = poses[1:] @ invert(poses[:-1])
     r_pred, t_pred = rel[:, :3, :3], rel[:, :3, 3]
     r_hat, t_hat = measured[:, :3, :3], measured[:, :3, 3]
-    eye = torch.eye(3, dtype=poses.dtype)
+    eye = torch.eye(3, dtype=poses.dtype, device=poses.device)
     l_r = ((r_pred @ r_hat.transpose(-1, -2) - eye) ** 2).mean((-1, -2))
     s = torch.linalg.norm(t_hat, dim=-1).clamp_min(eps)[:, None]
     l_t = F.smooth_l1_loss(t_pred / s, t_hat / s, reduction="none").mean(-1)
@@ -93,7 +94,7 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
     frozen = cloud.detach()
     meas = torch.stack([m.detach().double() for m in measured])
     lam_cons = cfg.lambda_cons if weights is not None else 0.0
-    w = torch.tensor(weights if weights is not None else [1.0] * n, dtype=torch.float64)
+    w = torch.tensor(weights if weights is not None else [1.0] * n, dtype=torch.float64, device=HOST)
     if tracking.solver == "adam":
         return _refine_adam(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend, eps)
     if tracking.solver == "gn":
@@ -127,7 +128,7 @@ def _paper_photo_of(renders: list[RenderOutput], images, depths, tracking: Track
 def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps):
     n = len(poses) - 1
     base = torch.stack(poses)
-    xi = torch.zeros(n, 6, dtype=torch.float64, requires_grad=True)
+    xi = torch.zeros(n, 6, dtype=torch.float64, device=HOST, requires_grad=True)
     opt = torch.optim.Adam([xi], lr=cfg.lr)
 
     def loss_at(xi_):
@@ -177,18 +178,19 @@ class _Consistency:
         n = len(poses) - 1
         dim = 6 * n
         if self.lam == 0:
-            return torch.zeros(dim, dtype=torch.float64), torch.zeros(dim, dim, dtype=torch.float64)
+            return (torch.zeros(dim, dtype=torch.float64, device=HOST),
+                    torch.zeros(dim, dim, dtype=torch.float64, device=HOST))
         p = torch.stack(poses)
         rel = p[1:] @ invert(p[:-1])
         rot, t = rel[:, :3, :3], rel[:, :3, 3]
         r_hat, t_hat = self.meas[:, :3, :3], self.meas[:, :3, 3]
-        eye = torch.eye(3, dtype=torch.float64)
+        eye = torch.eye(3, dtype=torch.float64, device=HOST)
         gen = hat(eye)  # (3, 3, 3): [e_k]x
         # d R and d t per transition (n, 12, ...): the first six columns move pose i, the last six pose i-1
-        d_rot = torch.zeros(n, 12, 3, 3, dtype=torch.float64)
+        d_rot = eye.new_zeros(n, 12, 3, 3)
         d_rot[:, :3] = gen[None] @ rot[:, None]
         d_rot[:, 6:9] = -rot[:, None] @ gen[None]
-        d_t = torch.zeros(n, 12, 3, dtype=torch.float64)
+        d_t = eye.new_zeros(n, 12, 3)
         d_t[:, :3] = torch.linalg.cross(eye[None], t[:, None], dim=-1)  # row k: e_k x t
         d_t[:, 3:6] = eye
         d_t[:, 9:] = -rot.transpose(1, 2)  # row j: -R e_j
@@ -203,10 +205,11 @@ class _Consistency:
         g_loc = scale[:, None] * ((2 / 9) * (j_m @ m[..., None])[..., 0] + (1 / 3) * (j_d @ slope[..., None])[..., 0])
         h_loc = scale[:, None, None] * ((2 / 9) * j_m @ j_m.transpose(1, 2)
                                         + (1 / 3) * (j_d * inside[:, None]) @ j_d.transpose(1, 2))
-        grad = torch.zeros(dim + 6, dtype=torch.float64)  # a leading block for the anchor, dropped below
-        hess = torch.zeros(dim + 6, dim + 6, dtype=torch.float64)
+        grad = eye.new_zeros(dim + 6)  # a leading block for the anchor, dropped below
+        hess = eye.new_zeros(dim + 6, dim + 6)
         for i in range(n):  # transition i + 1: pose i + 1 is block i + 1, pose i block i (0: the anchor)
-            idx = torch.cat([torch.arange(6 * (i + 1), 6 * (i + 2)), torch.arange(6 * i, 6 * (i + 1))])
+            idx = torch.cat([torch.arange(6 * (i + 1), 6 * (i + 2), device=HOST),
+                             torch.arange(6 * i, 6 * (i + 1), device=HOST)])
             grad[idx] += g_loc[i]
             hess[idx[:, None], idx[None, :]] += h_loc[i]
         return grad[6:], hess[6:, 6:]

@@ -77,8 +77,10 @@ def gsplat_available() -> bool:
 def resolve_backend(backend: str, device: torch.device) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    if backend == "auto":
-        return "gsplat" if device.type == "cuda" and gsplat_available() else "cpu"
+    if backend == "auto":  # on a device without gsplat: the PyTorch reference, which runs anywhere
+        if device.type == "cpu":
+            return "cpu"
+        return "gsplat" if device.type == "cuda" and gsplat_available() else "torch"
     if backend == "cpu" and device.type != "cpu":
         raise ValueError("the 'cpu' render backend needs CPU tensors; use 'gsplat' or 'torch' on CUDA")
     if backend == "gsplat" and not gsplat_available():
@@ -108,6 +110,7 @@ def render(
     which makes the image jump where the autograd derivative, taken at a fixed order, sees nothing.
     """
     name = resolve_backend(backend, cloud.means.device)
+    world_to_camera = world_to_camera.to(cloud.means.device)  # a host pose (:mod:`rrto_slam.devices`)
     if name == "gsplat":
         if sort_depths is not None:
             raise ValueError("the gsplat backend sorts by camera depth itself; sort_depths is not supported")

@@ -6,6 +6,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from rrto_slam.devices import HOST
+
 Tensor = torch.Tensor
 
 SH_C0 = 0.28209479177387814  # Y_0^0; 3DGS stores colour as f_dc with rgb = SH_C0 * f_dc + 0.5
@@ -55,8 +57,8 @@ class GaussianCloud:
         quats = torch.zeros(n, 4, dtype=dtype, device=dev)
         quats[:, 0] = 1
         log_scales = torch.log(scales.to(dtype)).reshape(n, 1).expand(n, 3).clone()
-        logit = torch.logit(torch.tensor(opacity, dtype=dtype))
-        return cls(points.clone(), quats, log_scales, torch.full((n,), float(logit), dtype=dtype, device=dev),
+        logit = float(torch.logit(torch.tensor(opacity, dtype=dtype, device=HOST)))
+        return cls(points.clone(), quats, log_scales, torch.full((n,), logit, dtype=dtype, device=dev),
                    colors.to(dtype).clone())
 
     # -- views ---------------------------------------------------------------------------------------------------
@@ -123,7 +125,7 @@ def lift_rgbd(rgb: Tensor, depth: Tensor, camera, camera_to_world: Tensor | None
     """
     pts = camera.backproject_depth(depth)
     if camera_to_world is not None:
-        c2w = camera_to_world.to(pts.dtype)
+        c2w = camera_to_world.to(pts)
         pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
     scales = scale_factor * depth / (0.5 * (camera.fx + camera.fy))
     sel = (depth > 0) if mask is None else (mask & (depth > 0))

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import TrackingConfig
+from rrto_slam.devices import HOST, identity_pose, is_host
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
@@ -103,7 +104,7 @@ def _render_fit(out, target: Tensor, min_alpha: float, factor: int) -> tuple[flo
 
 
 def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -> TrackResult:
-    xi = torch.zeros(6, dtype=rgb.dtype, requires_grad=True)
+    xi = torch.zeros(6, dtype=rgb.dtype, device=HOST, requires_grad=True)
     opt = torch.optim.Adam([xi], lr=cfg.lr)
     base = init.to(rgb.dtype)
     valid = depth > 0 if depth is not None else None
@@ -182,14 +183,16 @@ class AlignmentLevel:
         self.rgb = _pool(rgb, factor).double()
         self.use_depth = depth is not None and cfg.lambda_depth > 0
         self.forward_mode = resolve_backend(backend, model.means.device) == "cpu"
+        self.host_kernels = is_host(model.means) and compiled_kernels()  # the compiled cost and depth look-ups
         if self.use_depth:
-            # target depth and validity for bilinear look-ups at the splat centres
-            self.depth_np = np.ascontiguousarray(depth.to(torch.float64).numpy())
-            self.valid_np = (self.depth_np > 0).astype(np.float64)
+            # target depth and the splat centres, for bilinear look-ups of the one at the other
+            self.target_depth = depth.to(torch.float64)
             means = model.means.detach().to(torch.float64)
-            if depth_splats is not None:
-                means = means[depth_splats]
-            self.means = np.ascontiguousarray(means.numpy())
+            self.means = means[depth_splats] if depth_splats is not None else means
+            if self.host_kernels:
+                self.depth_np = np.ascontiguousarray(self.target_depth.numpy())
+                self.valid_np = (self.depth_np > 0).astype(np.float64)
+                self.means_np = np.ascontiguousarray(self.means.numpy())
 
     def _perturbations(self, steps: Tensor) -> Tensor:
         """exp(+-steps_i e_i), the twelve central-difference perturbations (12, 4, 4): the same for every probe of a
@@ -201,7 +204,7 @@ class AlignmentLevel:
 
     def order_at(self, delta: Tensor) -> Tensor:
         """The compositing order at ``delta``: the camera depth of every splat centre."""
-        d = delta.to(self.model.means.dtype)
+        d = delta.to(self.model.means)
         return (self.model.means.detach() @ d[2, :3] + d[2, 3]).detach()
 
     def probe(self, delta: Tensor, steps: Tensor | None = None, order: Tensor | None = None) -> Probe:
@@ -263,17 +266,17 @@ class AlignmentLevel:
             jac_c = (jac_c * covered[..., None, None]).reshape(-1, 6)
         else:
             n_col = covered.numel() * 3
-            jac_c = torch.empty(n_col, 6, dtype=torch.float64)
+            jac_c = torch.empty(n_col, 6, dtype=torch.float64, device=covered.device)
             for i in range(6):
                 # central differences: one-sided ones carry an h/2 curvature term that fine texture makes large
-                e = torch.zeros(6, dtype=torch.float64)
+                e = torch.zeros(6, dtype=torch.float64, device=HOST)
                 e[i] = steps[i]
                 r_plus = self.residuals(se3_exp(e) @ delta, mask)[0][:n_col]
                 r_minus = self.residuals(se3_exp(-e) @ delta, mask)[0][:n_col]
-                jac_c[:, i] = (r_plus - r_minus) / (2 * steps[i])
+                jac_c[:, i] = (r_plus - r_minus) / (2 * float(steps[i]))
         parts_j = [jac_c]
         if self.use_depth:
-            jac_d = ((probe.depth[1:7] - probe.depth[7:]) / (2 * probe.steps[:, None])).T
+            jac_d = ((probe.depth[1:7] - probe.depth[7:]) / (2 * probe.steps.to(probe.depth)[:, None])).T
             parts_j.append(jac_d * mask[1][:, None])
         return r, mask, torch.cat(parts_j)
 
@@ -285,13 +288,13 @@ class AlignmentLevel:
         ``delta`` (4, 4) or a batch (B, 4, 4). Returns residuals (N,) or (B, N) in metres and which splats have a
         valid look-up.
         """
-        poses = np.ascontiguousarray(delta.double().reshape(-1, 4, 4).numpy())
-        if compiled_kernels():
-            res, ok = depth_residuals(self.means, poses, self.depth_np, self.valid_np, self.camera)
+        poses = delta.double().reshape(-1, 4, 4)
+        if self.host_kernels:
+            res, ok = depth_residuals(self.means_np, np.ascontiguousarray(poses.numpy()), self.depth_np,
+                                      self.valid_np, self.camera)
             res, ok = torch.from_numpy(res), torch.from_numpy(ok)
         else:
-            res, ok = depth_residuals_reference(torch.from_numpy(self.means), torch.from_numpy(poses),
-                                                torch.from_numpy(self.depth_np), self.camera)
+            res, ok = depth_residuals_reference(self.means, poses.to(self.means), self.target_depth, self.camera)
         if delta.dim() == 2:
             return res[0], ok[0]
         return res, ok
@@ -310,14 +313,14 @@ class AlignmentLevel:
         r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
-        return Linearization(cost, jw.T @ r, jac.T @ jw, mask)
+        return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST), mask)  # the 6 x 6 system: host
 
     def trial(self, delta: Tensor, mask, steps: Tensor | None = None) -> tuple[float, Probe]:
         """The cost at a trial pose under a linearisation's masks and compositing order, and the trial's probe
         (taken with ``steps``: what the linearisation there needs, should the step be accepted and the solve go
         on)."""
         probe = self.probe(delta, steps, mask[2])
-        if compiled_kernels():
+        if self.host_kernels:
             return self._fused(probe, mask, with_jac=False)[0], probe
         return self.cost(self.residuals_at(probe, mask), mask)[0], probe
 
@@ -418,7 +421,7 @@ def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median
 def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
     """Finite-difference steps [omega x3, v x3] of the Jacobians; translation relative to the scene depth."""
     return torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
-                        dtype=torch.float64)
+                        dtype=torch.float64, device=HOST)
 
 
 def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
@@ -429,8 +432,8 @@ def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
     turns += [(0.0, 0.0, float(s) * r) for r in roll_deg for s in (1, -1)]
     starts = []
     for angles in turns:
-        turn = torch.eye(4, dtype=torch.float64)
-        turn[:3, :3] = so3_exp(torch.tensor(np.radians(angles), dtype=torch.float64))
+        turn = identity_pose()
+        turn[:3, :3] = so3_exp(torch.tensor(np.radians(angles), dtype=torch.float64, device=HOST))
         starts.append(turn @ init)
     return starts
 
@@ -499,15 +502,18 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
     ``K R^T K^-1``. Splat shapes change with a turn only to second order, so for a few degrees this is the render at
     the turned pose."""
     h, w = camera.height, camera.width
-    k = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=torch.float64)
+    k = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=torch.float64,
+                     device=HOST)
     homographies = k @ turns.to(torch.float64).transpose(1, 2) @ torch.linalg.inv(k)
-    if compiled_kernels():  # the same samples, pooling and fit in one compiled pass (the code below is its reference)
+    if compiled_kernels() and is_host(out.rgb):  # one compiled pass of the same samples, pooling and fit as below
         image = torch.cat([out.rgb, out.alpha[..., None]], -1).to(torch.float64)
         return torch.from_numpy(turned_fits_compiled(np.ascontiguousarray(image.numpy()), homographies.numpy(),
                                                      np.ascontiguousarray(target.to(torch.float64).numpy()), factor,
                                                      float(min_alpha)))
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
-                            indexing="ij")
+    dev = out.rgb.device
+    homographies = homographies.to(dev)
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=dev),
+                            torch.arange(w, dtype=torch.float64, device=dev), indexing="ij")
     pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)  # (HW, 3) pixel centres of the turned view
     # a pixel of the turned view looks along R^T K^-1 x' in the rendered view's camera
     src = pix @ homographies.transpose(1, 2)  # (B, HW, 3)
