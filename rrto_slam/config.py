@@ -50,6 +50,12 @@ class TrackingConfig:
     # gn
     pyramid: list[int] = field(default_factory=lambda: [4, 2, 1])  # downsampling factor of each level
     gn_iters: list[int] = field(default_factory=lambda: [12, 8, 5])  # iteration cap per level
+    # the full-resolution (last) level starts from a render of its own at the pose the coarser levels reached, in the
+    # compositing order there (true), or from their last trial render, whose order is the solve start's (false: one
+    # render less). null: fresh where the solve has no depth term (monocular input): colour alone depends on the
+    # order, and carried to the last level it took a monocular video from 0.055 to 0.096 m (docs/measurements.md);
+    # the depth term, which does not, kept RGB-D tracking the same either way
+    fresh_finest_order: bool | None = None
     huber_photo: float = 0.1  # Huber threshold of colour residuals (intensity units)
     cutoff_photo: float = 0.3  # colour residuals beyond this are outliers (weight 0)
     huber_depth: float = 0.02  # Huber threshold of depth residuals (metres)

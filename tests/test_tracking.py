@@ -201,3 +201,35 @@ def test_start_search_keeps_a_good_start(synth_smooth):
     lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
     start, turned, _, _ = search_start(lm.cloud, cam, torch.from_numpy(f1.rgb), gt, cfg.tracking, "auto")
     assert torch.equal(start, gt.double()) and turned == 0.0
+
+
+@pytest.mark.parametrize("depth_term", [False, True])
+def test_a_colour_only_solve_starts_its_finest_level_in_its_own_compositing_order(synth_smooth, monkeypatch,
+                                                                                 depth_term):
+    """Colour alone depends on the compositing order: without a depth term the full-resolution level, which sets
+    the pose, linearises first at a render in the order at the pose it starts from; the coarser levels, and every
+    level with a depth term (which does not depend on the order), carry the previous level's last trial render
+    over, in the order of the solve's start."""
+    from rrto_slam.tracking.pose import AlignmentLevel
+
+    # pair 1: its middle level ends on an accepted step (pair 0's ends on a failed one, whose render is not handed on)
+    cam, f0, f1, _ = _pair(synth_smooth, 1)
+    cfg = load_config("default", [] if depth_term else ["tracking.lambda_depth=0"])
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, cfg.local)
+    starts = []  # per level, at its first linearisation: (level, the order it used, the order at its pose)
+    linearise = AlignmentLevel.normal_equations
+
+    def spy(self, delta, steps, probe=None):
+        lin = linearise(self, delta, steps, probe)
+        if not any(level is self for level, _, _ in starts):
+            starts.append((self, lin.aux[2], self.order_at(delta)))
+        return lin
+
+    monkeypatch.setattr(AlignmentLevel, "normal_equations", spy)
+    track_pose(lm.cloud, cam, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), torch.eye(4), cfg.tracking,
+               median_depth=lm.median_depth)
+    assert len(starts) == len(cfg.tracking.pyramid)
+    own = [torch.equal(used, at_pose) for _, used, at_pose in starts]
+    assert own[0] and not own[1]  # the pose moved during the first level, the order did not follow it
+    assert torch.equal(starts[1][1], starts[0][1])
+    assert own[-1] != depth_term

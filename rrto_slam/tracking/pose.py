@@ -418,6 +418,16 @@ def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median
     return small
 
 
+def fresh_finest_order(cfg: TrackingConfig, depth: Tensor | None) -> bool:
+    """Whether the full-resolution (last) pyramid level starts from a render of its own, in the compositing order
+    at its starting pose (``cfg.fresh_finest_order``; by default where the solve has no depth term), rather than
+    from the coarser levels' last trial render, whose order is the solve start's. The coarse levels only bring the
+    pose into the basin; the last one sets it."""
+    if cfg.fresh_finest_order is not None:
+        return cfg.fresh_finest_order
+    return depth is None or cfg.lambda_depth <= 0
+
+
 def fd_steps(cfg: TrackingConfig, median_depth: float) -> Tensor:
     """Finite-difference steps [omega x3, v x3] of the Jacobians; translation relative to the scene depth."""
     return torch.tensor([cfg.fd_step_rot] * 3 + [cfg.fd_step_trans * max(median_depth, 1e-3)] * 3,
@@ -540,14 +550,16 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
-    kept = None  # the render at the current pose, handed from level to level
+    kept = None  # the render at the current pose, handed from level to level (but to a fresh finest level)
     levels = list(zip(cfg.pyramid, cfg.gn_iters))
+    fresh = fresh_finest_order(cfg, depth) and len(levels) > 1
     for i, (factor, cap) in enumerate(levels):
         level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats)
         res = levenberg_marquardt(delta, lambda d, probe, lvl=level: lvl.normal_equations(d, steps, probe),
                                   lambda d, lin, full, lvl=level: lvl.trial(d, lin.aux, steps if full else None),
                                   lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
-                                  cap, cfg.lm_lambda, kept=kept, full_last=i < len(levels) - 1)
+                                  cap, cfg.lm_lambda, kept=None if fresh and i == len(levels) - 1 else kept,
+                                  full_last=i < len(levels) - (2 if fresh else 1))
         delta, kept = res.x, res.kept
         total_iters += res.iters
         converged &= res.converged
