@@ -280,7 +280,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from rrto_slam.report import evaluate, format_table
 
-    metrics = evaluate(args.estimate, args.gt, args.align, args.delta, args.max_diff, raw_depth=args.raw_depth)
+    metrics = evaluate(args.estimate, args.gt, args.align, args.delta, args.max_diff, raw_depth=args.raw_depth,
+                       t_offset=args.t_offset)
     print(json.dumps(metrics) if args.json else format_table(metrics))
     return 0
 
@@ -404,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--align", choices=("se3", "sim3", "none"), default="sim3")
     p.add_argument("--delta", type=int, default=1, help="RPE frame distance")
     p.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
+    p.add_argument("--t-offset", type=float, default=0.0, metavar="S", help="seconds added to the estimate's "
+                   "timestamps before association with --gt (a camera clock offset against the reference's)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--raw-depth", action="store_true", help="with --gt a 7-Scenes folder: score against the depth "
                    "camera's poses (for a run tracked with --raw-depth; a run folder's own source knows)")

@@ -48,8 +48,14 @@ def load_reference(path: Path, stride: int = 1, max_frames: int | None = None,
 
 
 def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta: int = 1,
-             max_diff: float = 0.01, raw_depth: bool = False) -> dict:
-    """The JSON object ``rrto-slam eval --json`` prints."""
+             max_diff: float = 0.01, raw_depth: bool = False, t_offset: float = 0.0) -> dict:
+    """The JSON object ``rrto-slam eval --json`` prints. ``t_offset``: seconds added to the estimate's timestamps
+    before they are associated with the reference (evo's ``--t_offset``): a camera whose clock runs against the
+    motion capture's, as TUM's Kinect does by some milliseconds."""
+    if t_offset and (gt is None or Path(gt).is_dir()):
+        raise InputError("--t-offset re-associates the estimate with a reference trajectory at its own rate: give "
+                         "--gt the TUM file itself (e.g. DATASET/groundtruth.txt; a dataset folder's reference, "
+                         "like a run's own source, is paired with the frames already)")
     if delta < 1:
         raise InputError(f"--delta {delta}: the RPE frame distance must be at least 1")
     if not max_diff >= 0:
@@ -67,8 +73,9 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
         else:
             est_m, ref_m = Trajectory(ts, est).associate(Trajectory(ref_ts, ref), max_diff)
     else:
-        est_m, ref_m = Trajectory(ts, est).associate(Trajectory(*load_reference(gt, raw_depth=raw_depth)), max_diff)
-        _refuse_ambiguous(estimate, est_m.timestamps)
+        est_m, ref_m = Trajectory(ts + t_offset, est).associate(Trajectory(*load_reference(gt, raw_depth=raw_depth)),
+                                                                max_diff)
+        _refuse_ambiguous(estimate, est_m.timestamps - t_offset)
         _refuse_ambiguous(gt, ref_m.timestamps)
     if len(est_m) < 3:
         raise InputError(f"{estimate}: only {len(est_m)} poses match the reference within {max_diff} s "
@@ -77,7 +84,7 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
         raise InputError(f"--delta {delta}: the trajectory has {len(est_m)} matched poses, so the RPE frame "
                          f"distance can be at most {len(est_m) - 1}")
     out = evaluate_trajectory(est_m, ref_m, align=align, delta=delta).to_dict()
-    out.update(evaluated_frames=len(est_m), frames=len(ts))  # the estimated poses that have a reference
+    out.update(evaluated_frames=len(est_m), frames=len(ts), t_offset=t_offset)  # the poses that have a reference
     if meta is not None and "novel_views" in meta:
         out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})
     return out
@@ -101,6 +108,7 @@ def _refuse_ambiguous(path: Path, matched: np.ndarray) -> None:
 def format_table(metrics: dict) -> str:
     rows = [("evaluated on", f"{metrics['evaluated_frames']} of {metrics['frames']} frames"),
             ("alignment", metrics["align"]),
+            *([("timestamp offset (s)", f"{metrics['t_offset']:+.4f}")] if metrics.get("t_offset") else []),
             ("ATE RMSE (m)", f"{metrics['ate_rmse']:.4f}"),
             (f"RPE trans RMSE (m, delta {metrics['delta']})", f"{metrics['rpe_trans_rmse']:.4f}"),
             (f"RPE rot RMSE (deg, delta {metrics['delta']})", f"{metrics['rpe_rot_rmse_deg']:.3f}"),

@@ -125,3 +125,31 @@ def test_trajectory_associates_as_evo_and_feeds_the_metrics():
     assert not np.allclose(moved.aligned_to(ref, "se3").positions, ref.positions, atol=1e-3)
     m = evaluate_trajectory(ref, ref, "se3")
     assert m.ate_rmse < 1e-12 and m.reference_path_length == pytest.approx(0.4) and m.ate_percent_of_path == 0.0
+
+
+def test_a_clock_offset_of_the_estimate_is_removed_by_t_offset(tmp_path, capsys):
+    """``eval --t-offset``: an estimate stamped 0.1 s late against its reference (three frames at 30 Hz, as a camera
+    clock ahead of the motion capture's) is associated with the wrong poses; shifted back, it is the reference."""
+    import json
+
+    from conftest import chain
+
+    from rrto_slam.cli import main
+    from rrto_slam.file_interface import write_tum_trajectory
+
+    c2w = np.stack([np.linalg.inv(p) for p in chain(40, seed=2)])
+    ts = 100.0 + np.arange(40) / 30.0
+    write_tum_trajectory(tmp_path / "ref.txt", ts, c2w)
+    write_tum_trajectory(tmp_path / "est.txt", ts + 0.1, c2w)
+    runs = {}
+    for offset in ("0", "-0.1"):
+        assert main(["eval", str(tmp_path / "est.txt"), "--gt", str(tmp_path / "ref.txt"), "--align", "se3",
+                     "--t-offset", offset, "--json"]) == 0
+        runs[offset] = json.loads(capsys.readouterr().out)
+    assert runs["0"]["ate_rmse"] > 0.01 and runs["0"]["evaluated_frames"] == 37  # three frames stamped past the end
+    assert runs["-0.1"]["ate_rmse"] < 1e-6 and runs["-0.1"]["evaluated_frames"] == 40
+    assert runs["-0.1"]["t_offset"] == -0.1
+    # a run folder's own source, or a dataset folder, pairs its reference by frame: the offset needs the file
+    for gt in ([], ["--gt", str(tmp_path)]):
+        assert main(["eval", str(tmp_path / "est.txt"), *gt, "--t-offset", "0.01"]) == 2
+        assert "--t-offset re-associates" in capsys.readouterr().err
