@@ -84,7 +84,9 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
         raise InputError(f"--delta {delta}: the trajectory has {len(est_m)} matched poses, so the RPE frame "
                          f"distance can be at most {len(est_m) - 1}")
     out = evaluate_trajectory(est_m, ref_m, align=align, delta=delta).to_dict()
-    out.update(evaluated_frames=len(est_m), frames=len(ts), t_offset=t_offset)  # the poses that have a reference
+    out.update(evaluated_frames=len(est_m), frames=len(ts))  # the estimated poses that have a reference
+    if t_offset:
+        out["t_offset"] = t_offset
     if meta is not None and "novel_views" in meta:
         out.update({k: meta["novel_views"].get(k) for k in ("psnr", "ssim", "lpips")})
     return out

@@ -122,3 +122,41 @@ def test_a_device_is_checked_before_anything_runs(synth_smooth, tmp_path):
         track_sequence(open_source(synth_smooth, max_frames=2), load_config("default", ["device=cuda"]),
                        tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_solve_on_gsplat_keeps_its_compositing_order_on_the_reference(synth_smooth, monkeypatch):
+    """gsplat sorts by the camera depth of each render's own pose and takes no other order, and the tracker's solves
+    need theirs frozen (without it this pair's solve ends over ten times further off): on a gsplat run the
+    linearisations and trial steps render with the ``torch`` reference in the frozen order, the rest with gsplat.
+    Here the ``cpu`` backend stands in for gsplat's rasteriser, which needs a GPU."""
+    import rrto_slam.tracking.pose as pose
+    from rrto_slam.tracking import build_local_model, track_pose
+
+    src = open_source(synth_smooth, max_frames=2)
+    f0, f1 = src[0], src[1]
+    cfg = load_config("default")
+    local = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics, cfg.local)
+    calls, rasterise = [], pose.render
+
+    def on_gsplat(cloud, camera, world_to_camera, *, backend="auto", sort_depths=None, **kw):
+        calls.append((backend, sort_depths is not None))
+        if backend == "gsplat":
+            assert sort_depths is None, "gsplat takes no compositing order"
+            backend = "cpu"
+        return rasterise(cloud, camera, world_to_camera, backend=backend, sort_depths=sort_depths, **kw)
+
+    monkeypatch.setattr(pose, "resolve_backend", lambda backend, device: backend)
+    monkeypatch.setattr(pose, "render", on_gsplat)
+    res = track_pose(local.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth),
+                     torch.eye(4, dtype=torch.float64), cfg.tracking, "gsplat", local.median_depth)
+    assert ("torch", True) in calls and ("gsplat", False) in calls  # the solve's renders, the start's scoring
+    assert set(calls) == {("torch", True), ("gsplat", False)}
+    reference = np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w
+    frozen = np.abs(res.delta.numpy() - reference)[:3, 3].max()
+    # the same solve with each render in its own pose's order, as gsplat would composite them
+    monkeypatch.setattr(pose, "render", lambda cloud, camera, w2c, *, backend="auto", sort_depths=None, **kw:
+                        rasterise(cloud, camera, w2c, backend="cpu", **kw))
+    monkeypatch.setattr(pose, "resolve_backend", lambda backend, device: "torch")
+    unordered = track_pose(local.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth),
+                           torch.eye(4, dtype=torch.float64), cfg.tracking, "gsplat", local.median_depth).delta
+    assert frozen < 0.003 and np.abs(unordered.numpy() - reference)[:3, 3].max() > 10 * frozen

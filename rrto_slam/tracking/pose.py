@@ -182,7 +182,12 @@ class AlignmentLevel:
         self._fd = None  # (steps, their perturbations)
         self.rgb = _pool(rgb, factor).double()
         self.use_depth = depth is not None and cfg.lambda_depth > 0
-        self.forward_mode = resolve_backend(backend, model.means.device) == "cpu"
+        resolved = resolve_backend(backend, model.means.device)
+        self.forward_mode = resolved == "cpu"
+        # gsplat sorts by the camera depth of each render's own pose and takes no other order; without the frozen
+        # order a synthetic pair's solve ends over ten times further off (tests/test_device.py), so on gsplat the
+        # solves render with the PyTorch reference, on the same device (the other renders stay gsplat's)
+        self.render_backend = "torch" if resolved == "gsplat" else backend
         self.host_kernels = is_host(model.means) and compiled_kernels()  # the compiled cost and depth look-ups
         if self.use_depth:
             # target depth and the splat centres, for bilinear look-ups of the one at the other
@@ -217,7 +222,7 @@ class AlignmentLevel:
                 out, jac = render_pose_jacobian(self.model, self.camera, delta.to(self.model.means.dtype),
                                                 sort_depths=order)
             else:
-                out = render(self.model, self.camera, delta.to(self.model.means.dtype), backend=self.backend,
+                out = render(self.model, self.camera, delta.to(self.model.means.dtype), backend=self.render_backend,
                              sort_depths=order)
         probe = Probe(delta, order, out.rgb.double(), out.alpha, out.depth, steps, jac)
         if self.use_depth:
