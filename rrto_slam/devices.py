@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from rrto_slam.errors import InputError
+
 HOST = torch.device("cpu")
 
 
@@ -33,11 +35,7 @@ def check_device(name: str, what: str = "--device") -> None:
     """Refuse a device this machine does not have, before anything is tracked."""
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            from rrto_slam.errors import InputError
-
             raise InputError(f"{what} {name}: no CUDA device is available")
         index = torch.device(name).index
         if index is not None and index >= torch.cuda.device_count():
-            from rrto_slam.errors import InputError
-
             raise InputError(f"{what} {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")

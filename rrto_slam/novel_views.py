@@ -19,6 +19,7 @@ import torch
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import to_host
+from rrto_slam.file_interface import rgb_to_u8
 from rrto_slam.geometry import invert, se3_exp, se3_log
 from rrto_slam.losses import psnr, ssim
 from rrto_slam.render import GaussianCloud, render
@@ -96,7 +97,7 @@ def evaluate_views(cloud: GaussianCloud, camera: Intrinsics, held: list[tuple[in
         views.append(view)
         if folder is not None:
             for name, img in (("render", out), ("gt", rgb)):
-                bgr = cv2.cvtColor((to_host(img) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+                bgr = cv2.cvtColor(rgb_to_u8(to_host(img)), cv2.COLOR_RGB2BGR)
                 path = folder / f"{frame.index:06d}.{name}.png"
                 if not cv2.imwrite(str(path), bgr):  # OpenCV reports a failed write (a full disk) by returning False
                     log.warning("%s: could not write the image; the view's scores are in run.json", path)

@@ -373,21 +373,22 @@ class Tracker:
         (position, rgb) pairs of the sequence, which the monocular initialisation pairs frame 0 with."""
         t0 = time.perf_counter()
         k = len(self.records)
-        rgb = torch.from_numpy(frame.rgb).to(self.device)
-        depth = self._sensor_depth(frame)
+        rgb = torch.from_numpy(frame.rgb).to(self.device)  # the frame's one upload; the host keeps frame's arrays
+        sensor = self._sensor_depth(frame)
+        depth = torch.from_numpy(sensor).to(self.device) if sensor is not None else None
         rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
                           identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w)
         init = features = None
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         # with a sensor, frame k's local model depends on frame k alone: fitted beside its tracking
-        local_job = self._beside(self._fit_local, rgb, to_host(depth)) if (
+        local_job = self._beside(self._fit_local, rgb, sensor) if (
             need_local and k > 0 and self.depth_source is None and depth is not None) else None
         if k == 0:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
         else:
             init, rec.gate = self._warm_start()
             with self._timed("tracking"):
-                features = self._feature_estimate(rgb, rec)
+                features = self._feature_estimate(frame.rgb, rec)
                 candidates = [torch.from_numpy(features.delta)] if features is not None else []
                 res, retried, failed = self._track_checked(rgb, depth, init, candidates)
             rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
@@ -398,7 +399,7 @@ class Tracker:
                 self.counts["feature_starts"] += res.from_candidate
             self.counts["turned_starts"] += res.turned_deg > 0
         prev = self.records[-1] if self.records else None
-        lift_depth = self._lift_depth(frame, rec, lookahead)
+        lift_depth = self._lift_depth(frame, rec, lookahead, sensor)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             self._set_local(local_job.result() if local_job is not None else self._fit_local(rgb, lift_depth), rec)
         confidence_job = None
@@ -417,7 +418,7 @@ class Tracker:
         rec.update(gaussians=len(self.gmap) if self.gmap is not None else 0, ms=(time.perf_counter() - t0) * 1000)
         return rec
 
-    def _sensor_depth(self, frame) -> Tensor | None:
+    def _sensor_depth(self, frame) -> np.ndarray | None:
         """The frame's sensor depth for tracking; None on monocular input, and for a depth frame without a single
         valid pixel (then tracked on colour alone)."""
         sensor = frame.depth if self.depth == "sensor" else None
@@ -425,13 +426,13 @@ class Tracker:
             log.warning("%s: the depth frame has no valid pixel; frame %d is tracked on colour alone",
                         frame.depth_name or frame.name, frame.index)
             sensor = None
-        return torch.from_numpy(sensor).to(self.device) if sensor is not None else None
+        return sensor
 
-    def _lift_depth(self, frame, rec: FrameRecord, lookahead) -> np.ndarray:
-        """The depth frame k's local model and map insertion lift from."""
+    def _lift_depth(self, frame, rec: FrameRecord, lookahead, sensor: np.ndarray | None) -> np.ndarray:
+        """The depth frame k's local model and map insertion lift from (``sensor``: :meth:`_sensor_depth`'s)."""
         if self.depth_source is not None:
             return self._monocular_depth(frame.rgb, rec, lookahead)
-        return to_host(rec.depth) if rec.depth is not None else self._map_depth(rec.pose, frame)
+        return sensor if sensor is not None else self._map_depth(rec.pose, frame)
 
     def _fit_local(self, rgb: Tensor, lift_depth: np.ndarray) -> LocalModel:
         with self._timed("local_model"):
@@ -507,14 +508,14 @@ class Tracker:
         rec.update(**info)
         return out
 
-    def _feature_estimate(self, rgb: Tensor, rec: FrameRecord) -> FeatureEstimate | None:
+    def _feature_estimate(self, rgb: np.ndarray, rec: FrameRecord) -> FeatureEstimate | None:
         """The sparse-feature PnP estimate of ``Delta_{k-1->k}`` (variants with ``features``, on sensor depth: the
         reference frame's depth lifts its keypoints), a candidate start of both solves; ``None`` where there is
         none (``rec.feature_inliers`` says 0 where one was looked for)."""
         prev = self.records[-1]
         if not self.variant.features or prev.depth is None:
             return None
-        est = feature_delta(to_host(prev.rgb), to_host(prev.depth), to_host(rgb), self.cam, self.cfg.features)
+        est = feature_delta(to_host(prev.rgb), to_host(prev.depth), rgb, self.cam, self.cfg.features)
         rec.feature_inliers = est.inliers if est is not None else 0
         return est
 
