@@ -137,14 +137,21 @@ class ReliabilityConfig:
 
     theta0_deg: float = 5.0
     eps: float = 1e-3
+    # variants with the feature start: the floor of e_t's normaliser max(|t|, eps) is at least the translation that
+    # moves the image by this many pixels at the local model's median depth. A step the image does not resolve is
+    # mostly the tracker's own error, and dividing by it made c rise with that error on turns in place (0: the
+    # paper's eps alone, which its variants keep)
+    eps_px: float = 1.0
     tau_c: float = 0.85
     # where the backward solve starts: "identity" (it knows nothing of the forward solve) or "inverse_init" (the
     # inverse of the forward solve's warm start). A shared start lets both solves stay near it along directions
     # the images do not constrain, so the cycle would close there whatever the error.
     backward_init: str = "identity"
-    # variants with the feature start: c_k is the cycle term times the share of the PnP inliers that the tracked
-    # transition reprojects within this angle (a shared wrong minimum closes the cycle but misses the features)
-    feature_agree_deg: float = 1.5
+    # variants with the feature start: c_k is the cycle term times the feature agreement, the PnP inliers' mean
+    # reprojection score exp(-e^2 / (2 sigma^2)) under the tracked transition over the same under PnP's pose, with
+    # sigma in pixels of the image tracked (a shared wrong minimum closes the cycle but misses the features; a
+    # near miss keeps them a pixel off)
+    feature_sigma_px: float = 1.0
 
 
 @dataclass
@@ -454,12 +461,12 @@ RULES: dict[str, tuple | str] = {
     "tracking.tol_px_width": ">= 0", "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
-    "reliability.feature_agree_deg": "> 0", "features.max_features": ">= 1", "features.patch": ">= 3",
+    "reliability.feature_sigma_px": "> 0", "features.max_features": ">= 1", "features.patch": ">= 3",
     "features.fast_threshold": ">= 1", "features.ratio": "(0, 1]", "features.ransac_px": "> 0",
     "features.min_inliers": ">= 4",
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
-    "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.tau_c": "[0, 1]",
+    "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.eps_px": ">= 0", "reliability.tau_c": "[0, 1]",
     "window.size": ">= 2", "window.lambda_cons": ">= 0", "window.adam_iters": ">= 0", "window.lr": "> 0",
     "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0",
     "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",

@@ -47,7 +47,7 @@ from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.optimization.bundle import bundle_adjust
 from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
-from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
+from rrto_slam.optimization.reliability import cycle_confidence, motion_prior, normaliser_floor
 from rrto_slam.optimization.window import refine_window
 from rrto_slam.progress import peak_rss_mb, progress_bar
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
@@ -572,9 +572,9 @@ class Tracker:
         from identity (``reliability.backward_init``; or the inverse of the forward solve's start), never from the
         forward result; with a feature estimate, its inverse is the backward solve's candidate start too.
 
-        c_k is the paper's cycle term ``c``; with a feature estimate, times the share of its PnP inliers the forward
-        transition reprojects (:meth:`FeatureEstimate.agreement`): both solves can settle in one wrong minimum
-        near a shared start, which closes the cycle but leaves the features unexplained."""
+        c_k is the paper's cycle term ``c``; with a feature estimate, times how well the forward transition explains
+        its PnP inliers against PnP's own pose (:meth:`FeatureEstimate.agreement`): both solves can settle in one
+        wrong minimum near a shared start, which closes the cycle but leaves the features unexplained."""
         rel = self.cfg.reliability
         start = invert(init) if rel.backward_init == "inverse_init" else identity_pose()
         candidates = [invert(torch.from_numpy(features.delta))] if features is not None else []
@@ -582,11 +582,14 @@ class Tracker:
             back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
                                         self.backend, self.local.median_depth, self.local.measured,
                                         candidates=candidates)
-        cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, rel.eps)
+        # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
+        eps_px = rel.eps_px if self.variant.features else 0.0
+        eps = normaliser_floor(rel.eps, eps_px, self.local.median_depth, 0.5 * (self.cam.fx + self.cam.fy))
+        cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
         if features is not None:
-            rec.feature_agreement = features.agreement(delta.numpy(), self.cam, rel.feature_agree_deg)
+            rec.feature_agreement = features.agreement(delta.numpy(), self.cam, rel.feature_sigma_px)
             c *= rec.feature_agreement
         rec.update(confidence=c)
         return c

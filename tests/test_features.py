@@ -53,11 +53,27 @@ def test_agreement_tells_the_motion_from_a_wrong_minimum(big_turn):
     (the shared wrong minimum a cycle check cannot see) near 0."""
     cam, rgb0, depth0, rgb1, truth, _ = big_turn
     est = feature_delta(rgb0, depth0, rgb1, cam)
-    assert est.agreement(est.delta, cam, 1.5) > 0.95
-    assert est.agreement(truth, cam, 1.5) > 0.8
-    assert est.agreement(np.eye(4), cam, 1.5) < 0.05
+    assert est.agreement(est.delta, cam, 1.0) == 1.0  # PnP's own pose is the reference score
+    assert est.agreement(truth, cam, 1.0) > 0.8
+    assert est.agreement(np.eye(4), cam, 1.0) < 0.05
     half_turn = se3_exp(0.5 * se3_log(torch.from_numpy(truth))).numpy()  # half way: a solve that stopped short
-    assert est.agreement(half_turn, cam, 1.5) < 0.2
+    assert est.agreement(half_turn, cam, 1.0) < 0.05
+
+
+def test_agreement_grades_small_errors(big_turn):
+    """The term ranks transitions that are near the motion too: it falls steadily as a tracked transition turns away
+    from the true one by a fraction of a degree, or slides by a few centimetres at the room's 2 m; this is what
+    lets c_k rank a hand-held sequence's transitions by their error, where nearly every solve finds the turn."""
+    cam, rgb0, depth0, rgb1, truth, _ = big_turn
+    est = feature_delta(rgb0, depth0, rgb1, cam)
+    for axis, sizes in ((1, (0.0, 0.002, 0.004, 0.008, 0.016)), (3, (0.0, 0.005, 0.01, 0.02, 0.04))):  # yaw, sideways
+        scores = []  # the largest is about two pixels at the room's 2 m
+        for size in sizes:
+            xi = torch.zeros(6, dtype=torch.float64)
+            xi[axis] = size
+            scores.append(est.agreement(se3_exp(xi).numpy() @ truth, cam, 1.0))
+        assert all(a > b for a, b in zip(scores, scores[1:])), (axis, scores)
+        assert scores[0] > 0.8 and scores[-1] < 0.5 * scores[0], (axis, scores)
 
 
 def test_no_estimate_without_texture_or_depth(big_turn):

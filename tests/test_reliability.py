@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rrto_slam.geometry import se3_exp
-from rrto_slam.optimization.reliability import cycle_confidence, motion_prior
+from rrto_slam.optimization.reliability import cycle_confidence, motion_prior, normaliser_floor
 
 
 def pose(omega=(0, 0, 0), v=(0, 0, 0)):
@@ -27,6 +27,33 @@ def test_pure_rotation_uses_the_eps_floor():
     r = cycle_confidence(fwd, bwd)
     assert r.e_t == pytest.approx(2e-4) and r.e_t_norm == pytest.approx(2e-4 / 1e-3)
     assert r.c == pytest.approx(math.exp(-0.5 * 0.2), rel=1e-6)
+
+
+def test_the_floor_is_a_pixel_of_translation_at_the_median_depth():
+    assert normaliser_floor(1e-3, 1.0, 1.5, 150.0) == pytest.approx(0.01)
+    assert normaliser_floor(1e-3, 2.0, 1.5, 150.0) == pytest.approx(0.02)
+    assert normaliser_floor(1e-3, 0.0, 1.5, 150.0) == 1e-3  # the paper's eps alone
+    assert normaliser_floor(1e-3, 1.0, 0.01, 150.0) == 1e-3  # never below it
+
+
+def test_on_a_turn_in_place_the_floor_keeps_c_falling_with_the_error():
+    """A camera that only turns: every millimetre of tracked translation is error. Transition B's solves put 5 mm
+    of translation in (its backward solve 2 mm off closing the cycle), A's 1 mm (1 mm off): B is the worse. Divided
+    by the tracked translation alone, B's cycle error looks the smaller (0.4 of its step against 1) and B gets the
+    higher c; with the floor at a pixel's worth of translation (1 cm at 1.5 m and 150 px) B's is the lower."""
+    turn = (0.0, math.radians(3.0), 0.0)
+
+    def transition(t_fwd, e_t, eps):
+        fwd = pose(turn, (t_fwd, 0.0, 0.0))
+        err = np.eye(4)
+        err[:3, 3] = (e_t, 0.0, 0.0)
+        return cycle_confidence(fwd, err @ np.linalg.inv(fwd), eps=eps).c
+
+    paper = {"A": transition(1e-3, 1e-3, 1e-3), "B": transition(5e-3, 2e-3, 1e-3)}
+    floor = normaliser_floor(1e-3, 1.0, 1.5, 150.0)
+    floored = {"A": transition(1e-3, 1e-3, floor), "B": transition(5e-3, 2e-3, floor)}
+    assert paper["B"] > paper["A"]
+    assert floored["B"] < floored["A"]
 
 
 def test_known_residuals_give_the_closed_form():
@@ -96,3 +123,40 @@ def test_unknown_backward_start_is_an_input_error():
 
     with pytest.raises(InputError, match="backward_init"):
         load_config("default", ["reliability.backward_init=forward"])
+
+
+def test_the_pipeline_floors_the_normaliser_at_the_local_models_median_depth(synth_smooth, monkeypatch):
+    """With the feature start (rrto-graph), c_k is computed with the floor of ``reliability.eps_px`` pixels at frame
+    k's local model's median depth; the paper's variants (rrto) keep its eps."""
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.config import load_config
+    from rrto_slam.data import open_source
+
+    seen = []
+
+    def recording(fwd, bwd, theta0_deg, eps):
+        seen.append(eps)
+        return cycle_confidence(fwd, bwd, theta0_deg, eps)
+
+    monkeypatch.setattr(pipeline, "cycle_confidence", recording)
+    medians = []
+    real_set_local = pipeline.Tracker._set_local
+
+    def set_local(self, local, rec):
+        medians.append(local.median_depth)
+        real_set_local(self, local, rec)
+
+    monkeypatch.setattr(pipeline.Tracker, "_set_local", set_local)
+    src = open_source(synth_smooth, max_frames=4)
+    focal = 0.5 * (src.intrinsics.fx + src.intrinsics.fy)
+    for variant, eps_px in (("rrto-graph", 1.0), ("rrto-graph", 3.0), ("rrto", 1.0)):
+        seen.clear()
+        medians.clear()
+        cfg = load_config("fast", [f"reliability.eps_px={eps_px}"], variant=variant)
+        pipeline.track_sequence(src, cfg, None, progress=False)
+        assert len(seen) == 3
+        if variant == "rrto":
+            assert seen == [1e-3] * 3
+        else:
+            assert all(e > 1e-3 for e in seen)
+            assert seen == pytest.approx([eps_px * m / focal for m in medians[1:]], rel=1e-12)

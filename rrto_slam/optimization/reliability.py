@@ -49,6 +49,17 @@ def cycle_confidence(delta_fwd: np.ndarray, delta_bwd: np.ndarray, theta0_deg: f
     return CycleConfidence(c, e_t, e_t_norm, e_r)
 
 
+def normaliser_floor(eps: float, eps_px: float, median_depth: float, focal: float) -> float:
+    """The floor of ``e_t``'s normaliser ``max(|t(Delta_fwd)|, floor)``: the paper's ``eps`` (scene units), or the
+    translation that moves the image by ``eps_px`` pixels at ``median_depth`` (``focal`` in pixels), the larger.
+
+    A step the image does not resolve is mostly the tracker's own error: on a turn in place, dividing the cycle's
+    translation by it gives the transitions whose spurious translation is largest the highest confidence. In pixels
+    it is also the same floor at every scene scale (a monocular run's units are arbitrary; 1e-3 is not).
+    """
+    return max(eps, eps_px * median_depth / focal)
+
+
 def motion_prior(prev_delta: np.ndarray | None, prev_confidence: float | None, tau_c: float = TAU_C,
                  gated: bool = True) -> tuple[np.ndarray, bool]:
     """Warm start for the next transition: the previous one when it was reliable, else identity.

@@ -32,17 +32,25 @@ class FeatureEstimate:
     points: np.ndarray
     uv: np.ndarray
 
-    def agreement(self, delta: np.ndarray, camera: Intrinsics, angle_deg: float) -> float:
-        """The share of the inliers that ``delta`` (another estimate of the transition) reprojects onto their
-        keypoints within ``angle_deg`` of view (``f tan(angle)`` pixels): 1 where it explains the matches as PnP
-        does, near 0 for a solve that found another motion."""
-        p = self.points @ np.asarray(delta, np.float64)[:3, :3].T + np.asarray(delta, np.float64)[:3, 3]
+    def agreement(self, delta: np.ndarray, camera: Intrinsics, sigma_px: float) -> float:
+        """How well ``delta`` (another estimate of the transition) explains the matches, against how well the PnP
+        pose does: the inliers' mean score ``exp(-e^2 / (2 sigma^2))`` of their reprojection errors ``e`` (pixels)
+        under ``delta``, over the same under PnP's pose, at most 1. Near 1 where ``delta`` explains the matches as
+        PnP does; it falls as the errors outgrow the keypoints' own noise (``sigma_px``), so it grades sub-degree
+        and sub-centimetre errors too, and it is near 0 for a solve that found another motion."""
+        best = self._score(self.delta, camera, sigma_px)
+        return min(1.0, self._score(delta, camera, sigma_px) / best) if best > 0 else 0.0
+
+    def _score(self, delta: np.ndarray, camera: Intrinsics, sigma_px: float) -> float:
+        """Mean over the inliers of ``exp(-e^2 / (2 sigma^2))``, ``e`` the reprojection error under ``delta``; a
+        point that ``delta`` puts behind the camera scores 0."""
+        d = np.asarray(delta, np.float64)
+        p = self.points @ d[:3, :3].T + d[:3, 3]
         ahead = p[:, 2] > 1e-9
-        p[~ahead, 2] = 1.0  # behind the camera: counted as missed below, projected anywhere
+        p[~ahead, 2] = 1.0  # behind the camera: projected anywhere, scored 0 below
         uv = camera.project(torch.from_numpy(p)).numpy()
-        err = np.linalg.norm(uv - self.uv, axis=1)
-        tol = max(camera.fx, camera.fy) * np.tan(np.radians(angle_deg))
-        return float(np.mean(ahead & (err <= tol)))
+        err2 = np.sum((uv - self.uv) ** 2, axis=1)
+        return float(np.mean(np.where(ahead, np.exp(-0.5 * err2 / sigma_px**2), 0.0)))
 
 
 def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, camera: Intrinsics,
