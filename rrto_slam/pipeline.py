@@ -16,7 +16,7 @@ import json
 import logging
 import platform
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +52,7 @@ from rrto_slam.optimization.window import refine_window
 from rrto_slam.progress import peak_rss_mb, progress_bar
 from rrto_slam.records import FRAME_COLUMNS, FrameRecord
 from rrto_slam.render import set_compiled_kernels
+from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.run_folder import FRAMES_CSV, GAUSSIANS, RUN_JSON, TRAJECTORY, RunFolder, reopen_source, source_spec
 from rrto_slam.stopping import deferred_stops, stop_point
 from rrto_slam.tracking import (
@@ -239,6 +240,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 frame = ahead.pop(position) if position in ahead else source[position]
                 rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
                 if on_frame is not None:
+                    tracker.wait_for_map()  # the viewer shows the map with the frame in it
                     on_frame(tracker, rec, frame)
                 bar.update(1)
                 postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
@@ -248,12 +250,14 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 if every and len(tracker.records) % every == 0 and position + 1 < len(source):
                     state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
                     save_checkpoint(folder.path, tracker, state, source)
+            tracker.wait_for_map()
     except (RrtoError, ValueError, RuntimeError) as exc:
         where = f"at source frame {current}: " if current is not None else ""
         return "failed", exc, f"{where}{type(exc).__name__}: {exc}"
     except KeyboardInterrupt as exc:
         return "interrupted", exc, type(exc).__name__
     finally:
+        tracker.wait_for_map(raise_errors=False)  # what is written next reads the map
         bar.close()
     return "complete", None, None
 
@@ -348,10 +352,13 @@ class Tracker:
                         "window": 0.0, "graph": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
         self._pool: ThreadPoolExecutor | None = None  # the second thread of ``overlap_stages``, started on first use
+        self._map_pool: ThreadPoolExecutor | None = None  # the map's own thread (:meth:`_maps_beside`)
+        self._map_job: Future | None = None  # the frame the map is taking in there
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
         """What a checkpoint stores: the records, the models, the smoother and the bookkeeping."""
+        self.wait_for_map()
         return {key: getattr(self, key) for key in self.STATE_KEYS}
 
     @classmethod
@@ -364,7 +371,7 @@ class Tracker:
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state[key])
         tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **tracker.counts}  # a count newer than the checkpoint
-        tracker._pool = None
+        tracker._pool = tracker._map_pool = tracker._map_job = None
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
@@ -415,7 +422,7 @@ class Tracker:
             self._add_to_graph(rec)
         if k > 0 and self.variant.window and self.gmap is not None:
             self._refine(rec)
-        rec.update(gaussians=len(self.gmap) if self.gmap is not None else 0, ms=(time.perf_counter() - t0) * 1000)
+        rec.update(ms=(time.perf_counter() - t0) * 1000)
         return rec
 
     def _sensor_depth(self, frame) -> np.ndarray | None:
@@ -472,12 +479,43 @@ class Tracker:
         keep = max(self.cfg.window.size, 2)
         if len(self.records) > keep:
             self.records[-keep - 1].depth = None
+        if self.gmap is None:
+            rec.update(inserted=0, gaussians=0)
+            return
+        local = self.local.cloud if need_local else None  # frame k's own fitted local model
+        depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float().to(self.device)
+        job = (rec, self._map_frames(), depth, local)
+        if self._maps_beside():
+            self.wait_for_map()  # one frame in flight at most, taken in order
+            if self._map_pool is None:
+                self._map_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-map")
+            self._map_job = self._map_pool.submit(self._map_in, *job)
+        else:
+            self._map_in(*job)
+
+    def _map_in(self, rec: FrameRecord, frames: list[tuple[Tensor, Tensor]], depth: Tensor,
+                local: GaussianCloud | None) -> None:
         with self._timed("mapping"):
-            rec.inserted = 0
-            if self.gmap is not None:
-                local = self.local.cloud if need_local else None  # frame k's own fitted local model
-                depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float().to(self.device)
-                rec.inserted = self.gmap.add_frame(self._map_frames(), depth, local)
+            rec.inserted = self.gmap.add_frame(frames, depth, local)
+        rec.gaussians = len(self.gmap)
+
+    def _maps_beside(self) -> bool:
+        """Whether the map takes frame k in on a thread of its own while frame k+1 is tracked (``overlap_stages``):
+        where nothing before the next frame's own map update reads the map, i.e. without the window refinement
+        (which aligns to the map the frame has just updated) and with a depth sensor (monocular depth and a depth
+        frame without a valid pixel are taken from the map, and :meth:`_map_depth` waits for it)."""
+        return self.cfg.overlap_stages and not self.variant.window and self.depth_source is None
+
+    def wait_for_map(self, raise_errors: bool = True) -> None:
+        """Until the map has taken in every committed frame (:meth:`_maps_beside`); re-raises what stopped it
+        (``raise_errors`` false: a run already ending on another error only waits)."""
+        job, self._map_job = self._map_job, None
+        if job is None:
+            return
+        if raise_errors:
+            job.result()
+        else:
+            wait([job])
 
     def _map_frames(self) -> list[tuple[Tensor, Tensor]]:
         """What the global map replays: each committed frame's image at the pose the map holds it at."""
@@ -487,6 +525,7 @@ class Tracker:
         """Depth for the local model of a frame whose sensor depth is empty: the global model's, rendered at the
         frame's committed pose where it covers the image."""
         where = frame.depth_name or frame.name
+        self.wait_for_map()
         if self.gmap is None or self.gmap.cloud is None:
             raise InputError(f"{where}: the depth frame has no valid pixel, and there is no map yet to take depth "
                              "from (the first frame needs depth)")
@@ -704,6 +743,7 @@ class Tracker:
         return out
 
     def result(self) -> RunResult:
+        self.wait_for_map()  # the last frames' rows: what the map inserted, its size
         recs = self.records
         poses_c2w = np.stack([invert(r.pose).numpy() for r in recs]) if recs else np.zeros((0, 4, 4))
         return RunResult(np.array([r.timestamp for r in recs]), poses_c2w, [r.gt_c2w for r in recs],

@@ -254,3 +254,34 @@ def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
     assert [c for c in a.confidences] == [c for c in b.confidences] and a.confidences[1] is not None
     for row_a, row_b in zip(a.rows, b.rows):
         assert {k: v for k, v in row_a.items() if k != "ms"} == {k: v for k, v in row_b.items() if k != "ms"}
+
+
+def test_without_a_window_the_map_takes_a_frame_in_beside_the_next_one(synth_smooth, tmp_path, monkeypatch):
+    """overlap_stages, photometric: nothing reads the map between a frame's update and the next frame's own, so the
+    map takes frame k in on a thread of its own while frame k+1 is tracked; the run and the scene are the ones the
+    stages one after the other give, to the bit."""
+    import threading
+
+    from rrto_slam.pipeline import Tracker
+
+    where = []
+    real = Tracker._map_in
+
+    def spy(self, *args):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real(self, *args)
+
+    monkeypatch.setattr(Tracker, "_map_in", spy)
+    src = open_source(synth_smooth, max_frames=5)
+    runs = []
+    for on in ("true", "false"):
+        where.clear()
+        cfg = load_config("default", [f"overlap_stages={on}", "checkpoint_every=2"], variant="photometric")
+        runs.append(track_sequence(src, cfg, tmp_path / on, progress=False))
+        assert where == [on == "false"] * 5
+    (a, b) = runs
+    assert np.array_equal(a.poses_c2w, b.poses_c2w)
+    for row_a, row_b in zip(a.rows, b.rows):
+        assert {k: v for k, v in row_a.items() if k != "ms"} == {k: v for k, v in row_b.items() if k != "ms"}
+    assert a.rows[-1]["gaussians"] > a.rows[0]["gaussians"] > 0
+    assert (tmp_path / "true" / "gaussians.ply").read_bytes() == (tmp_path / "false" / "gaussians.ply").read_bytes()
