@@ -30,6 +30,9 @@ def seqs(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("sweep_data")
     write_sequence(root / "a", frames=7, width=64, height=48, seed=5, motion="smooth", video=False)
     write_sequence(root / "b", frames=5, width=64, height=48, seed=6, motion="smooth", video=False)
+    # long enough that the second of two runs is still tracking when a stop sent as it starts arrives (the stop
+    # marker is polled every half second; seven frames of `a` can be tracked within that on a fast machine)
+    write_sequence(root / "long", frames=30, width=64, height=48, seed=5, motion="smooth", video=False)
     return root
 
 
@@ -276,7 +279,7 @@ def test_resume_reuses_a_run_only_for_the_same_request(seqs, local_ray, tmp_path
 
 @pytest.mark.slow
 def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_ray, tmp_path):
-    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'a'}, checkpoint-every: 2}}]\n"
+    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'long'}, checkpoint-every: 2}}]\n"
                              "variants: [photometric, mp-ungated]\nconfig: fast\n")
     out = tmp_path / "out"
     # Ctrl-C as at a terminal: a process started in the background of a non-interactive shell (as a test run may
@@ -288,7 +291,7 @@ def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # runs go one at a time (2 CPUs each): interrupt once the first is complete and the second is tracking
-        _wait(lambda: sorted(map(str, (_status(out / "a" / "photometric"), _status(out / "a" / "mp-ungated"))))
+        _wait(lambda: sorted(map(str, (_status(out / "long" / "photometric"), _status(out / "long" / "mp-ungated"))))
               == ["complete", "running"], proc=proc)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
