@@ -61,7 +61,7 @@ class FrameRecord:
     e_t: float | None = None
     e_t_norm: float | None = None
     e_r_deg: float | None = None
-    feature_agreement: float | None = None  # the share of the PnP inliers the tracked transition explains
+    feature_agreement: float | None = None  # a_k: how well the tracked transition explains the PnP inliers
     factor: str | None = None  # "between" or "weak"
     # window refinement
     window_rounds: int | None = None
