@@ -285,3 +285,30 @@ def test_without_a_window_the_map_takes_a_frame_in_beside_the_next_one(synth_smo
         assert {k: v for k, v in row_a.items() if k != "ms"} == {k: v for k, v in row_b.items() if k != "ms"}
     assert a.rows[-1]["gaussians"] > a.rows[0]["gaussians"] > 0
     assert (tmp_path / "true" / "gaussians.ply").read_bytes() == (tmp_path / "false" / "gaussians.ply").read_bytes()
+
+
+def test_a_map_update_that_fails_beside_the_next_frame_fails_the_run(synth_smooth, tmp_path, monkeypatch):
+    """The map's own thread does not swallow an error: the run fails as it does with the stages one after the
+    other, and keeps what it had tracked."""
+    from rrto_slam.errors import RrtoError
+    from rrto_slam.mapping.global_map import GlobalMap
+
+    real = GlobalMap.add_frame
+    calls = []
+
+    def failing(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("out of Gaussians")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(GlobalMap, "add_frame", failing)
+    src = open_source(synth_smooth, max_frames=5)
+    for on in ("true", "false"):
+        calls.clear()
+        cfg = load_config("default", [f"overlap_stages={on}"], variant="photometric")
+        with pytest.raises(RrtoError, match="out of Gaussians"):
+            track_sequence(src, cfg, tmp_path / on, progress=False)
+        meta = json.loads((tmp_path / on / "run.json").read_text())
+        assert meta["status"] == "failed" and "out of Gaussians" in meta["error"]
+        assert meta["frames_tracked"] >= 3
