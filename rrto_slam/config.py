@@ -232,6 +232,10 @@ class GeometricDepthConfig:
     min_parallax_deg: float = 0.5  # a triangulated pixel needs at least this angle between its rays
     flow_check_px: float = 1.0  # forward-backward flow disagreement beyond this masks a pixel
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
+    # on an image wider than this, both thresholds above count pixels of an image this wide: the same angle of view
+    # at every size (at 320x240 one pixel of its own masked good flow and the run ended 5x further off; 0: the
+    # image's own pixels)
+    px_width: int = 160
     min_valid_fraction: float = 0.2  # the initial pair must triangulate at least this fraction of pixels
     coverage_alpha: float = 0.9  # rendered depth is used where the model's alpha reaches this
     baseline_frames: int = 4  # later frames triangulate against the farthest of this many previous frames ...
@@ -452,6 +456,7 @@ RULES: dict[str, tuple | str] = {
     "backend": RENDER_BACKENDS, "tracking.solver": SOLVERS,
     "reliability.backward_init": BACKWARD_STARTS,
     "seed": ">= 0", "stride": ">= 1", "max_frames": ">= 1 or null", "checkpoint_every": ">= 0",
+    "geometric.px_width": ">= 0",
     "local.max_iters": ">= 0", "local.opacity": "(0, 1)", "local.scale_factor": "> 0",
     "tracking.lambda_ssim": "[0, 1]", "tracking.lambda_depth": ">= 0", "tracking.lambda_depth_fine": ">= 0 or null",
     "tracking.iters": ">= 0", "tracking.lr": "> 0", "tracking.pyramid": "list of >= 1",

@@ -155,3 +155,36 @@ def test_monocular_video_with_a_still_stretch_and_a_turn_keeps_its_scale(tmp_pat
     # turn on the spot as sideways travel (the rotation / translation ambiguity of a narrow view)
     assert ate_rmse(est, ref, "sim3") < 0.10 * path_length(ref)
 
+
+
+@pytest.mark.parametrize("width, px_width, factor", [(320, 160, 2.0), (640, 160, 4.0), (96, 160, 1.0), (320, 0, 1.0)])
+def test_pixel_thresholds_count_pixels_of_a_160_wide_image(monkeypatch, width, px_width, factor):
+    """The flow check and the essential matrix's RANSAC threshold are the same angle of view at every image size
+    (at 320x240 one pixel of its own masked good flow: the 7-Scenes video ended at 0.19 m instead of 0.039 m),
+    never finer than the image's own pixels; ``px_width`` 0 keeps them in the image's own pixels."""
+    import rrto_slam.depth.geometric as geometric
+
+    seen = {"check": [], "ransac": []}
+    real_mask, real_pose = geometric.forward_backward_mask, geometric.essential_pose
+
+    def mask(fw, bw, px):
+        seen["check"].append(px)
+        return real_mask(fw, bw, px)
+
+    def pose(flow, m, cam, px, rng):
+        seen["ransac"].append(px)
+        return real_pose(flow, m, cam, px, rng)
+
+    monkeypatch.setattr(geometric, "forward_backward_mask", mask)
+    monkeypatch.setattr(geometric, "essential_pose", pose)
+    height = width * 3 // 4
+    cam = default_intrinsics(width, height)
+    sc = make_scene(0)
+    path = camera_path(8, 0, "smooth")
+    rgb0, _ = render_view(sc, cam, path[0])
+    rgb1, depth1 = render_view(sc, cam, path[6])
+    cfg = GeometricDepthConfig(flow_check_px=1.0, ransac_px=1.5, px_width=px_width, init_max_frames=1)
+    initial_depth(rgb0, [(1, rgb1)], cam, cfg)
+    complete_depth(None, None, rgb1, rgb0, _rel(path[6], path[0]), cam, cfg)
+    assert seen["check"] == [pytest.approx(1.0 * factor)] * 2
+    assert seen["ransac"] == [pytest.approx(1.5 * factor)]
