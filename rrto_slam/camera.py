@@ -84,6 +84,17 @@ class Intrinsics:
     def K(self) -> np.ndarray:  # noqa: N802 - the field's name for it
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
+    @property
+    def focal(self) -> float:
+        """The mean focal length (pixels): how many pixels one radian of view spans, on average over both axes."""
+        return 0.5 * (self.fx + self.fy)
+
+    def pixels_of_width(self, px: float, ref_width: int) -> float:
+        """``px`` pixels of an image ``ref_width`` wide, in pixels of this one: the same fraction of the width, and
+        never fewer than ``px`` of this image's own (``ref_width`` 0: ``px`` as given). Thresholds stated at the
+        tracking resolution keep their angle of view at finer ones."""
+        return px * max(1.0, self.width / ref_width) if ref_width > 0 else px
+
     def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera seen at another image size (pixel-centre convention, see module docstring)."""
         sx, sy = width / self.width, height / self.height

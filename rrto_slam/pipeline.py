@@ -623,7 +623,7 @@ class Tracker:
                                         candidates=candidates)
         # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
         eps_px = rel.eps_px if self.variant.features else 0.0
-        eps = normaliser_floor(rel.eps, eps_px, self.local.median_depth, 0.5 * (self.cam.fx + self.cam.fy))
+        eps = normaliser_floor(rel.eps, eps_px, self.local.median_depth, self.cam.focal)
         cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, eps)
         c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)

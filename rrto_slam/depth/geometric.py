@@ -126,13 +126,6 @@ def essential_pose(flow: np.ndarray, mask: np.ndarray, cam: Intrinsics, ransac_p
     return delta
 
 
-def pixel_scale(cfg: GeometricDepthConfig, width: int) -> float:
-    """The factor on the pixel thresholds (``flow_check_px``, ``ransac_px``) for an image ``width`` pixels wide: they
-    count pixels of an image ``cfg.px_width`` wide, the same angle of view at every size, never fewer than the
-    image's own (``px_width`` 0: the image's own pixels)."""
-    return max(1.0, width / cfg.px_width) if cfg.px_width > 0 else 1.0
-
-
 @dataclass
 class InitialPair:
     partner: int  # position (in the tracked sequence) of the frame paired with frame 0
@@ -150,12 +143,13 @@ def initial_depth(first: np.ndarray, candidates, cam: Intrinsics, cfg: Geometric
     without any parallax (a rotating or static camera) gives a constant depth of 1 with a warning.
     """
     rng = np.random.default_rng(seed)
-    px = pixel_scale(cfg, first.shape[1])
+    # both thresholds in pixels of a ``px_width``-wide image (Intrinsics.pixels_of_width)
+    check_px, ransac_px = (cam.pixels_of_width(v, cfg.px_width) for v in (cfg.flow_check_px, cfg.ransac_px))
     best = None
     for position, rgb in candidates:
         fw, bw = dense_flow(first, rgb), dense_flow(rgb, first)
-        mask = forward_backward_mask(fw, bw, cfg.flow_check_px * px)
-        delta = essential_pose(fw, mask, cam, cfg.ransac_px * px, rng)
+        mask = forward_backward_mask(fw, bw, check_px)
+        delta = essential_pose(fw, mask, cam, ransac_px, rng)
         if delta is None:
             continue
         geo = triangulate_flow(fw, mask, cam, delta, cfg.min_parallax_deg)
@@ -196,7 +190,7 @@ def complete_depth(rendered: np.ndarray | None, alpha: np.ndarray | None, rgb: n
     tri_frac, agreement = 0.0, None
     if earlier_rgb is not None and not covered.all():
         fw, bw = dense_flow(rgb, earlier_rgb), dense_flow(earlier_rgb, rgb)
-        mask = forward_backward_mask(fw, bw, cfg.flow_check_px * pixel_scale(cfg, w))
+        mask = forward_backward_mask(fw, bw, cam.pixels_of_width(cfg.flow_check_px, cfg.px_width))
         geo = triangulate_flow(fw, mask, cam, delta_to_earlier, cfg.min_parallax_deg)
         # Where the model covers the pixel too, the two depths must agree: a wrong tracked baseline (the small
         # translation reported for a turn on the spot) triangulates at the wrong scale and is refused whole.

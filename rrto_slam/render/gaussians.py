@@ -127,6 +127,6 @@ def lift_rgbd(rgb: Tensor, depth: Tensor, camera, camera_to_world: Tensor | None
     if camera_to_world is not None:
         c2w = camera_to_world.to(pts)
         pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
-    scales = scale_factor * depth / (0.5 * (camera.fx + camera.fy))
+    scales = scale_factor * depth / camera.focal
     sel = (depth > 0) if mask is None else (mask & (depth > 0))
     return GaussianCloud.from_points(pts[sel], rgb.to(pts.dtype)[sel], scales[sel], opacity)

@@ -400,9 +400,7 @@ def pixel_tolerance(cfg: TrackingConfig, camera: Intrinsics) -> float:
     the same image motion as a fraction of the width. Never finer than ``tol_px`` of the image's own pixels: on an
     80-pixel-wide sequence a stop at 0.025 of them ran longer for no better pose. The window refinement keeps
     ``tol_px`` pixels of the image (:func:`~rrto_slam.optimization.window.refine_window`)."""
-    if not cfg.tol_px_width:
-        return cfg.tol_px
-    return cfg.tol_px * max(1.0, camera.width / cfg.tol_px_width)
+    return camera.pixels_of_width(cfg.tol_px, cfg.tol_px_width)
 
 
 def level_tolerance(cfg: TrackingConfig, camera: Intrinsics, factor: int, median_depth: float,
