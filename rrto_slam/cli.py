@@ -100,6 +100,7 @@ def _track_config(args: argparse.Namespace, variant: str | None):
                      ("depth", args.depth), ("device", args.device), ("seed", args.seed),
                      ("eval_views", True if args.eval_views else None),
                      ("checkpoint_every", getattr(args, "checkpoint_every", None)),
+                     ("keyframe_every", getattr(args, "keyframe_every", None)),
                      ("refine.iters", getattr(args, "refine_iters", None))):
         if val is not None:
             overrides.append(f"{key}={val}")
@@ -427,6 +428,10 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
                    "tracking.lambda_depth=0 (repeatable)")
     p.add_argument("--stride", type=int, default=None)
     p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--keyframe-every", type=int, default=None, metavar="N",
+                   help="every N-th tracked frame is a keyframe, tracked by every stage of the variant; the frames "
+                   "between are tracked against the last keyframe alone (default 1: every frame; 5 suits 30 fps "
+                   "input at --stride 1)")
     p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
     p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size), "

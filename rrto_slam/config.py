@@ -313,6 +313,10 @@ class Config:
     # takes the frame in, and takes half the window's poses (the kernels release the GIL): the same results as one
     # after the other (false), faster
     overlap_stages: bool = True
+    # 1: every tracked frame is a keyframe (DESIGN section 1 for each). N > 1: every N-th tracked frame is a keyframe,
+    # which goes through every stage of the variant; each frame between two keyframes is tracked against the last
+    # keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's final pose
+    keyframe_every: int = 1
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -455,7 +459,8 @@ DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic gener
 RULES: dict[str, tuple | str] = {
     "backend": RENDER_BACKENDS, "tracking.solver": SOLVERS,
     "reliability.backward_init": BACKWARD_STARTS,
-    "seed": ">= 0", "stride": ">= 1", "max_frames": ">= 1 or null", "checkpoint_every": ">= 0",
+    "seed": ">= 0", "stride": ">= 1", "keyframe_every": ">= 1", "max_frames": ">= 1 or null",
+    "checkpoint_every": ">= 0",
     "geometric.px_width": ">= 0",
     "local.max_iters": ">= 0", "local.opacity": "(0, 1)", "local.scale_factor": "> 0",
     "tracking.lambda_ssim": "[0, 1]", "tracking.lambda_depth": ">= 0", "tracking.lambda_depth_fine": ">= 0 or null",

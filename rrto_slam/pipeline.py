@@ -82,6 +82,8 @@ class RunResult:
     deltas: list[np.ndarray | None] = field(default_factory=list)  # tracked Delta_hat_{k-1->k} (world-to-camera)
     confidences: list[float | None] = field(default_factory=list)  # c_k, where the variant computes it
     summary: dict = field(default_factory=dict)
+    # per frame: a keyframe (``keyframe_every``); a frame between keyframes has its delta from its keyframe
+    keyframes: list[bool] = field(default_factory=list)
 
 
 def check_input(source: FrameSource, cfg: Config) -> None:
@@ -239,7 +241,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 current = source.source_index(position)  # set before loading: a frame that fails to load is named
                 frame = ahead.pop(position) if position in ahead else source[position]
                 rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
-                if on_frame is not None:
+                if on_frame is not None and rec.keyframe:
                     tracker.wait_for_map()  # the viewer shows the map with the frame in it
                     on_frame(tracker, rec, frame)
                 bar.update(1)
@@ -247,7 +249,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 if rec.c is not None:
                     postfix["c"] = f"{rec.c:.2f}"
                 bar.set_postfix(**postfix)
-                if every and len(tracker.records) % every == 0 and position + 1 < len(source):
+                if every and rec.keyframe and len(tracker.records) % every == 0 and position + 1 < len(source):
                     state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
                     save_checkpoint(folder.path, tracker, state, source)
             tracker.wait_for_map()
@@ -280,7 +282,7 @@ def _final_stages(source: FrameSource, tracker: Tracker, loop: LoopState, folder
             finals["bundle"] = tracker.bundle_adjust(source)
             if views_apply:
                 stage = "the held-out views' scoring"
-                tracked = {r.position: r.pose for r in tracker.records}
+                tracked = {r.position: r.pose for r in tracker.frames()}
                 t0 = time.perf_counter()
                 finals["novel_views"] = evaluate_views(
                     tracker.gmap.cloud.detach(), source.intrinsics, [(p, source[p]) for p in loop.held], tracked,
@@ -326,9 +328,9 @@ class Tracker:
     tracker is the only writer of poses; the map reads them from the records.
     """
 
-    STATE_KEYS = ("records", "gmap", "local", "smoother", "depth_source", "timings", "counts")
+    STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "depth_source", "timings", "counts")
     COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
-              "failures", "turned_starts", "feature_starts")
+              "failures", "turned_starts", "feature_starts", "between_frames")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
@@ -341,7 +343,8 @@ class Tracker:
         self.backward_solver = backward_solver or track_pose
         self.depth_source = make_depth_source(depth, camera, cfg)  # monocular input's depth; None with a sensor
         self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
-        self.records: list[FrameRecord] = []
+        self.records: list[FrameRecord] = []  # the keyframes (every tracked frame with ``keyframe_every`` 1)
+        self.between: list[FrameRecord] = []  # the frames between keyframes (``FrameRecord.anchor``)
         self.local = None
         self.smoother = None
         if self.variant.graph:
@@ -369,7 +372,7 @@ class Tracker:
         tracker.backend, tracker.device = cfg.backend, torch.device(cfg.device)
         tracker.forward_solver = tracker.backward_solver = track_pose
         for key in cls.STATE_KEYS:
-            setattr(tracker, key, state[key])
+            setattr(tracker, key, state.get(key, []) if key == "between" else state[key])  # "between": newer
         tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **tracker.counts}  # a count newer than the checkpoint
         tracker._pool = tracker._map_pool = tracker._map_job = None
         return tracker
@@ -383,7 +386,9 @@ class Tracker:
         rgb = torch.from_numpy(frame.rgb).to(self.device)  # the frame's one upload; the host keeps frame's arrays
         sensor = self._sensor_depth(frame)
         depth = torch.from_numpy(sensor).to(self.device) if sensor is not None else None
-        rec = FrameRecord(frame.index, k if position is None else position, frame.timestamp,
+        if k > 0 and len(self._since_keyframe()) < self.cfg.keyframe_every - 1:
+            return self._step_between(frame, position, rgb, depth, t0)
+        rec = FrameRecord(frame.index, k + len(self.between) if position is None else position, frame.timestamp,
                           identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w)
         init = features = None
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
@@ -397,13 +402,16 @@ class Tracker:
             with self._timed("tracking"):
                 features = self._feature_estimate(frame.rgb, rec)
                 candidates = [torch.from_numpy(features.delta)] if features is not None else []
+                since = [r for r in self._since_keyframe() if not r.failed]
+                if since:  # the frame before, tracked against the same keyframe: one frame short of this one
+                    candidates.append(since[-1].delta)
                 res, retried, failed = self._track_checked(rgb, depth, init, candidates)
             rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
                        iterations=res.iters, converged=res.converged, retried=retried, failed=failed,
                        turned_start_deg=res.turned_deg)
             if rec.feature_inliers is not None:
-                rec.feature_start = res.from_candidate
-                self.counts["feature_starts"] += res.from_candidate
+                rec.feature_start = features is not None and res.from_candidate == 1
+                self.counts["feature_starts"] += rec.feature_start
             self.counts["turned_starts"] += res.turned_deg > 0
         prev = self.records[-1] if self.records else None
         lift_depth = self._lift_depth(frame, rec, lookahead, sensor)
@@ -424,6 +432,46 @@ class Tracker:
             self._refine(rec)
         rec.update(ms=(time.perf_counter() - t0) * 1000)
         return rec
+
+    def _since_keyframe(self) -> list[FrameRecord]:
+        """The frames tracked since the last keyframe (``keyframe_every`` > 1), in order."""
+        n = len(self.between)
+        while n and self.between[n - 1].anchor == len(self.records) - 1:
+            n -= 1
+        return self.between[n:]
+
+    def _step_between(self, frame, position: int | None, rgb: Tensor, depth: Tensor | None, t0: float) -> FrameRecord:
+        """A frame between keyframes: tracked against the last keyframe's local model, from the frame before's
+        estimate (identity after the keyframe) or the feature estimate where it fits better; no backward solve,
+        window, graph or map. Its pose follows the keyframe's (:meth:`frames`)."""
+        key = self.records[-1]
+        rec = FrameRecord(frame.index, len(self.records) + len(self.between) if position is None else position,
+                          frame.timestamp, identity_pose(), identity_pose().float(), None, gt_c2w=frame.pose_c2w,
+                          anchor=len(self.records) - 1)
+        since = [r for r in self._since_keyframe() if not r.failed]
+        init = since[-1].delta if since else identity_pose()
+        with self._timed("tracking"):
+            features = self._feature_estimate(frame.rgb, rec)
+            candidates = [torch.from_numpy(features.delta)] if features is not None else []
+            res, retried, failed = self._track_checked(rgb, depth, init, candidates)
+        rec.update(delta=res.delta, pose=res.delta @ key.pose, tracking_loss=res.loss, iterations=res.iters,
+                   converged=res.converged, retried=retried, failed=failed, turned_start_deg=res.turned_deg,
+                   gate="previous" if since else "identity")
+        if rec.feature_inliers is not None:
+            rec.feature_start = features is not None and res.from_candidate == 1
+        self.counts["between_frames"] += 1
+        self.between.append(rec)
+        rec.update(ms=(time.perf_counter() - t0) * 1000)
+        return rec
+
+    def frames(self) -> list[FrameRecord]:
+        """Every tracked frame in source order: the keyframes and the frames between them, each of those at its
+        tracked transition composed with its keyframe's current pose (refined since it was tracked)."""
+        for r in self.between:
+            r.pose = r.delta @ self.records[r.anchor].pose
+        if not self.between:
+            return list(self.records)
+        return sorted(self.records + self.between, key=lambda r: r.position)
 
     def _sensor_depth(self, frame) -> np.ndarray | None:
         """The frame's sensor depth for tracking; None on monocular input, and for a depth frame without a single
@@ -744,12 +792,12 @@ class Tracker:
 
     def result(self) -> RunResult:
         self.wait_for_map()  # the last frames' rows: what the map inserted, its size
-        recs = self.records
+        recs = self.frames()
         poses_c2w = np.stack([invert(r.pose).numpy() for r in recs]) if recs else np.zeros((0, 4, 4))
         return RunResult(np.array([r.timestamp for r in recs]), poses_c2w, [r.gt_c2w for r in recs],
                          [r.to_row() for r in recs], deltas=[r.delta.numpy() if r.delta is not None else None
                                                              for r in recs],
-                         confidences=[r.confidence for r in recs])
+                         confidences=[r.confidence for r in recs], keyframes=[r.keyframe for r in recs])
 
 
 def evaluate_against_reference(result: RunResult) -> dict:
@@ -758,7 +806,14 @@ def evaluate_against_reference(result: RunResult) -> dict:
     computes c_k, its Spearman correlation with the error of each transition; nothing for a source without poses."""
     if all(g is None for g in result.gt_c2w):
         return {}
-    return evaluate_frames(result.poses_c2w, result.gt_c2w, result.deltas, result.confidences)
+    key = [i for i, is_key in enumerate(result.keyframes) if is_key]
+    if len(key) == len(result.gt_c2w) or not result.keyframes:
+        return evaluate_frames(result.poses_c2w, result.gt_c2w, result.deltas, result.confidences)
+    # with frames between keyframes: the trajectory over every frame, c_k against the keyframes' own transitions
+    out = evaluate_frames(result.poses_c2w, result.gt_c2w)
+    at_keys = evaluate_frames(result.poses_c2w[key], [result.gt_c2w[i] for i in key], [result.deltas[i] for i in key],
+                              [result.confidences[i] for i in key])
+    return {**out, **{k: v for k, v in at_keys.items() if k.startswith("confidence_spearman")}}
 
 
 def _write_running(folder: RunFolder, source: FrameSource, cfg: Config) -> None:

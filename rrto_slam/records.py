@@ -15,8 +15,8 @@ import torch
 
 Tensor = torch.Tensor
 
-FRAME_COLUMNS = ["index", "timestamp", "tracking_loss", "iterations", "converged", "retried", "failed", "gate",
-                 "turned_start_deg", "feature_inliers", "feature_start", "backward_iters", "c", "e_t", "e_t_norm",
+FRAME_COLUMNS = ["index", "timestamp", "keyframe", "tracking_loss", "iterations", "converged", "retried", "failed",
+                 "gate", "turned_start_deg", "feature_inliers", "feature_start", "backward_iters", "c", "e_t", "e_t_norm",
                  "e_r_deg", "feature_agreement", "confidence", "factor", "window_rounds",
                  "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
                  "gaussians", "inserted", "ms"]
@@ -32,6 +32,10 @@ class FrameRecord:
     refined one each time the map follows a refinement (``mapping.follow_refined``). ``delta`` is the tracked
     ``Delta_hat_{k-1->k}`` and ``confidence`` its c_k (None where the variant computes none). ``rgb`` (H, W, 3) is
     kept for the map's replay; ``depth`` (H, W) only while the frame can be in the window.
+
+    A frame between keyframes (``keyframe_every`` > 1) has ``anchor``: the position among the keyframe records of
+    the keyframe it was tracked against. Its ``delta`` is then ``Delta_hat_{anchor->k}`` and its pose that transition
+    composed with the anchor's current pose; it is in no window, graph or map, and keeps no image.
     """
 
     index: int  # the source's own frame number
@@ -75,6 +79,11 @@ class FrameRecord:
     gaussians: int | None = None
     inserted: int | None = None
     ms: float | None = None
+    anchor: int | None = None  # a frame between keyframes: its keyframe's record index (None: a keyframe)
+
+    @property
+    def keyframe(self) -> bool:
+        return self.anchor is None
 
     def to_row(self) -> dict:
         """The frames.csv columns the frame has values for."""

@@ -49,8 +49,8 @@ class TrackResult:
         iters: optimiser iterations run (summed over pyramid levels).
         converged: whether every level stopped on its tolerance rather than its cap (always True for adam).
         turned_deg: the turn of the start the gaze search took (0: the given start was kept).
-        from_candidate: whether the solve started from one of the extra candidate starts (the feature estimate)
-            rather than the given one.
+        from_candidate: which of the extra candidate starts (the feature estimate, ...) the solve started from,
+            counted from 1; 0 where it started from the given one.
         init_loss: :func:`photometric_fit` at the given start, where the solve rendered it anyway (else None).
     """
 
@@ -59,7 +59,7 @@ class TrackResult:
     iters: int
     converged: bool
     turned_deg: float = 0.0
-    from_candidate: bool = False
+    from_candidate: int = 0
     init_loss: float | None = None
 
 
@@ -452,12 +452,12 @@ def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
 
 
 def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend,
-                 candidates=()) -> tuple[Tensor, float, bool, float | None]:
+                 candidates=()) -> tuple[Tensor, float, int, float | None]:
     """The start for the pyramid. First the base: ``init``, or the candidate start (e.g. the feature estimate)
     whose colour fit at the coarsest level is better than every other; then the base, or its turned start
     (:func:`turned_starts`) whose fit beats it by ``cfg.start_search_margin`` and every other turned start.
-    Returns the start, its turn from the base in degrees, whether the base is a candidate, and the full-resolution
-    fit at ``init`` (:func:`photometric_fit`; ``None`` where nothing was rendered).
+    Returns the start, its turn from the base in degrees, which candidate the base is (from 1; 0: ``init``), and
+    the full-resolution fit at ``init`` (:func:`photometric_fit`; ``None`` where nothing was rendered).
 
     The turned starts are first scored from the one render at the base (:func:`turned_fits`: a turn about the
     camera centre moves the image by a homography); the ``SEARCH_RESCORE`` best of them are then scored from
@@ -474,7 +474,7 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
     def fit(loss_covered: tuple[float, int]) -> float:  # a start that covers no pixel fits nothing
         return loss_covered[0] if loss_covered[1] else float("inf")
 
-    best, at_best, best_fit, from_candidate, init_loss = init, None, float("inf"), False, None
+    best, at_best, best_fit, from_candidate, init_loss = init, None, float("inf"), 0, None
     for i, start in enumerate([init, *(c.double() for c in candidates)]):
         with torch.no_grad():
             out = render(model, camera, start.to(target.dtype), backend=backend)
@@ -482,7 +482,7 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
         if i == 0:
             init_loss = _render_fit(out, rgb, cfg.min_alpha, 1)[0]
         if i == 0 or f < best_fit:
-            best, at_best, best_fit, from_candidate = start, out, f, i > 0
+            best, at_best, best_fit, from_candidate = start, out, f, i
     if not cfg.start_search_deg:
         return best, 0.0, from_candidate, init_loss
     base = best

@@ -1,0 +1,105 @@
+"""Keyframes (``keyframe_every`` N > 1): every N-th tracked frame goes through every stage of the variant; each frame
+between is tracked against the last keyframe's local model alone, and its pose follows its keyframe's refinements."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rrto_slam.checkpoint import LoopState, load_checkpoint, restore_random_state, save_checkpoint
+from rrto_slam.cli import main
+from rrto_slam.config import load_config
+from rrto_slam.data import open_source
+from rrto_slam.file_interface import read_tum_trajectory
+from rrto_slam.geometry import rotation_angle
+from rrto_slam.pipeline import Tracker, read_frames_csv
+
+SETTINGS = ["mapping.replay_iters=3", "local.max_iters=30"]
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    from rrto_slam.synthetic import write_sequence
+
+    out = tmp_path_factory.mktemp("keyframes_seq")
+    write_sequence(out, frames=10, width=80, height=60, seed=4, motion="smooth")
+    return out
+
+
+def test_frames_between_keyframes_follow_their_keyframe(seq, tmp_path, monkeypatch):
+    seen, tracked_at = {}, {}
+    import rrto_slam.pipeline as pipeline
+
+    original, step_between = pipeline.Tracker.frames, pipeline.Tracker._step_between
+
+    def frames(self):  # the tracker the run used, to read its records after the run
+        seen["tracker"] = self
+        return original(self)
+
+    def between(self, *args):  # each between frame's pose when it was tracked
+        rec = step_between(self, *args)
+        tracked_at[rec.position] = rec.pose.clone()
+        return rec
+
+    monkeypatch.setattr(pipeline.Tracker, "frames", frames)
+    monkeypatch.setattr(pipeline.Tracker, "_step_between", between)
+    run = tmp_path / "run"
+    args = ["track", str(seq), "--out", str(run), "--no-progress", "--keyframe-every", "3"]
+    assert main(args + sum((["--set", s] for s in SETTINGS), [])) == 0
+    tracker = seen["tracker"]
+    assert [r.position for r in tracker.records] == [0, 3, 6, 9]
+    assert [(r.position, r.anchor) for r in tracker.between] == [(1, 0), (2, 0), (4, 1), (5, 1), (7, 2), (8, 2)]
+
+    src = open_source(seq)
+    _, poses = read_tum_trajectory(run / "trajectory.txt")
+    assert len(poses) == 10
+    moved = 0
+    for r in tracker.between:
+        key = tracker.records[r.anchor]
+        # the written pose is the transition composed with the keyframe's final (refined) pose
+        np.testing.assert_allclose(np.linalg.inv(poses[r.position]), (r.delta @ key.pose).numpy(), atol=1e-6)
+        moved += not torch.allclose(tracked_at[r.position], r.delta @ key.pose, atol=1e-6)
+        # tracked against the keyframe, not against the frame before: the transition is the keyframe's to this frame
+        # (one or two steps of 3 cm; measured off by 0.3 to 11 mm at this 80x60 size)
+        truth = np.linalg.inv(src[r.position].pose_c2w) @ src[key.position].pose_c2w
+        off = np.linalg.inv(truth) @ r.delta.numpy()
+        assert np.linalg.norm(off[:3, 3]) < 0.25 * np.linalg.norm(truth[:3, 3])
+        assert np.degrees(rotation_angle(off[:3, :3])) < 0.5
+    assert moved == 4  # the keyframes after the first (the window's fixed anchor) were refined after their frames
+
+    rows = read_frames_csv(run / "frames.csv")
+    assert [r["keyframe"] for r in rows] == ["True" if p % 3 == 0 else "False" for p in range(10)]
+    assert all(r["c"] == "" and r["backward_iters"] == "" for r in rows if r["keyframe"] == "False")
+    doc = json.loads((run / "run.json").read_text())
+    assert doc["frames_tracked"] == 10 and doc["evaluated_frames"] == 10
+    assert doc["transitions"]["between_frames"] == 6 and doc["transitions"]["window_refinements"] == 3
+    assert doc["confidence_spearman_rot"] is not None  # c_k against the keyframes' own transitions
+
+
+def test_a_keyframed_run_resumed_from_a_checkpoint_ends_as_the_uninterrupted_one(seq, tmp_path):
+    src = open_source(seq)
+    cfg = load_config("default", SETTINGS + ["keyframe_every=3"])
+
+    def run(tracker, first, last):
+        for p in range(first, last):
+            tracker.step(src[p], p)
+        return tracker
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    whole = run(Tracker(src.intrinsics, cfg, n_frames=len(src)), 0, len(src)).result()
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    part = run(Tracker(src.intrinsics, cfg, n_frames=len(src)), 0, 5)  # stopped on a frame between keyframes
+    assert len(part.between) == 3
+    save_checkpoint(tmp_path, part, LoopState(5, [], 0.0), src)
+    state = load_checkpoint(tmp_path)
+    restore_random_state(state)
+    resumed = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
+    result = run(resumed, 5, len(src)).result()
+    np.testing.assert_array_equal(result.timestamps, whole.timestamps)
+    assert np.abs(result.poses_c2w - whole.poses_c2w).max() <= 1e-9
