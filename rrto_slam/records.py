@@ -16,8 +16,8 @@ import torch
 Tensor = torch.Tensor
 
 FRAME_COLUMNS = ["index", "timestamp", "keyframe", "tracking_loss", "iterations", "converged", "retried", "failed",
-                 "gate", "turned_start_deg", "feature_inliers", "feature_start", "backward_iters", "c", "e_t", "e_t_norm",
-                 "e_r_deg", "feature_agreement", "confidence", "factor", "window_rounds",
+                 "gate", "turned_start_deg", "feature_inliers", "feature_start", "backward_iters", "c", "e_t",
+                 "e_t_norm", "e_r_deg", "feature_agreement", "confidence", "factor", "window_rounds",
                  "window_iters", "window_loss", "depth_model", "depth_tri", "local_fit_iters", "local_psnr",
                  "gaussians", "inserted", "ms"]
 """frames.csv, in column order; a value the frame does not have (frame 0's confidence, ...) is left empty."""

@@ -110,6 +110,15 @@ def test_reference_check_pnp_scores_the_feature_start_alone(synth_smooth):
     assert summary["median_error_deg"] < 0.5 and all(r["inliers"] >= 15 for r in rows)
 
 
+def test_reference_check_scale_noise_reads_the_scale_translation_noise_gives(synth_smooth):
+    rows = _reference_tool("scale-noise", synth_smooth, "--stride", 1, "--noise-cm", "0,3,10", "--draws", 10)
+    assert [r["noise_cm"] for r in rows] == [0, 3, 10]
+    assert rows[0]["sim3_scale_median"] == pytest.approx(1.0, abs=1e-6)  # the reference itself
+    # more noise, a smaller scale: the chained path spreads wider than the reference
+    assert rows[0]["sim3_scale_median"] > rows[1]["sim3_scale_median"] > rows[2]["sim3_scale_median"]
+    assert all(r["p10"] <= r["sim3_scale_median"] <= r["p90"] for r in rows)
+
+
 def _json_lines(script, *argv, timeout=300):
     res = subprocess.run([sys.executable, str(ROOT / "tools" / script), *map(str, argv)], capture_output=True,
                          text=True, timeout=timeout)

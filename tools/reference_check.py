@@ -5,6 +5,7 @@
     python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 22 --transitions 5
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
     python tools/reference_check.py pnp ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --resolution 320x240
+    python tools/reference_check.py scale-noise ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
 acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for N transitions at the given
@@ -18,7 +19,11 @@ reference poses, with c_k beside it, then a summary (median errors, how many tra
 with the reference step length). ``pnp``: every transition estimated by the tracker's sparse-feature start alone
 (ORB matches to frame k-1 lifted by its sensor depth, PnP-RANSAC; no photometric solve) at the given resolution (the
 ORB patch grows with it), against the reference: its translation and rotation error per transition, then their
-medians beside the median reference step. One JSON line each.
+medians beside the median reference step. ``scale-noise``: what the Sim(3) scale of ``transitions`` reads for a
+given translation error per transition: the reference's own transitions, each with seeded Gaussian translation
+noise of the given RMS added, chained and aligned to the reference; the median and 10th / 90th percentiles of the
+scale over ``--draws`` draws per level (a trajectory that mostly turns in place has a small spread of positions,
+so its scale falls with noise that a long path would not show). One JSON line each.
 """
 
 from __future__ import annotations
@@ -145,6 +150,27 @@ def pnp(path: Path, stride: int, resolution: tuple[int, int]) -> list[dict]:
     return rows
 
 
+def scale_noise(path: Path, stride: int, noise_cm: list[float], draws: int = 50, seed: int = 0) -> list[dict]:
+    _, ref = open_source(path, stride=stride).reference_poses()
+    ref = np.asarray(ref, np.float64)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for sigma in noise_cm:
+        scales = []
+        for _ in range(draws):
+            est = [ref[0]]
+            for k in range(1, len(ref)):
+                rel = np.linalg.inv(ref[k - 1]) @ ref[k]
+                rel[:3, 3] += rng.normal(size=3) * sigma / 100 / np.sqrt(3)  # RMS of the 3-vector: sigma
+                est.append(est[-1] @ rel)
+            scales.append(umeyama(np.asarray(est)[:, :3, 3], ref[:, :3, 3], with_scale=True)[0])
+        rows.append({"check": "scale_noise", "stride": stride, "noise_cm": sigma, "draws": draws,
+                     "sim3_scale_median": round(float(np.median(scales)), 3),
+                     "p10": round(float(np.percentile(scales, 10)), 3),
+                     "p90": round(float(np.percentile(scales, 90)), 3)})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="check", required=True)
@@ -163,6 +189,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("input", type=Path)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--resolution", default="160x120")
+    p = sub.add_parser("scale-noise")
+    p.add_argument("input", type=Path)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--noise-cm", default="0.1,0.2,0.3,0.5,0.89", help="RMS translation noise per transition, cm")
+    p.add_argument("--draws", type=int, default=50)
     args = ap.parse_args(argv)
     if args.check == "smoothness":
         rows = [smoothness(args.input)]
@@ -170,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = fit(args.input, args.stride, parse_resolution(args.resolution), args.transitions, args.first)
     elif args.check == "pnp":
         rows = pnp(args.input, args.stride, parse_resolution(args.resolution))
+    elif args.check == "scale-noise":
+        rows = scale_noise(args.input, args.stride, [float(v) for v in args.noise_cm.split(",")], args.draws)
     else:
         rows = transitions(args.run, args.over_deg)
     for row in rows:
