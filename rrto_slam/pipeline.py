@@ -772,6 +772,9 @@ class Tracker:
                 if self.gmap is not None:
                     self.gmap.move_frame(k, r.map_pose, new.float(), float(scale))
                 r.pose, r.map_pose = new, new.float()
+            for r in self.between:  # tracked in its keyframe's scene scale, which the solve has rescaled
+                r.delta = r.delta.clone()
+                r.delta[:3, 3] *= float(res.depth_scales[r.anchor])
         return {"applied": True, **res.summary(), "size": list(src.resolution)}
 
     # -- bookkeeping ----------------------------------------------------------------------------------------------
