@@ -772,9 +772,8 @@ class Tracker:
                 if self.gmap is not None:
                     self.gmap.move_frame(k, r.map_pose, new.float(), float(scale))
                 r.pose, r.map_pose = new, new.float()
-            for r in self.between:  # tracked in its keyframe's scene scale, which the solve has rescaled
-                r.delta = r.delta.clone()
-                r.delta[:3, 3] *= float(res.depth_scales[r.anchor])
+            # the frames between keep their transitions as tracked: scaling each by its keyframe's depth scale (the
+            # median ratio over that frame's tracks) was tried and raised ATE on the 7-Scenes video (README)
         return {"applied": True, **res.summary(), "size": list(src.resolution)}
 
     # -- bookkeeping ----------------------------------------------------------------------------------------------

@@ -104,28 +104,3 @@ def test_a_keyframed_run_resumed_from_a_checkpoint_ends_as_the_uninterrupted_one
     np.testing.assert_array_equal(result.timestamps, whole.timestamps)
     assert np.abs(result.poses_c2w - whole.poses_c2w).max() <= 1e-9
 
-
-def test_the_bundle_adjustment_rescales_the_frames_between_with_their_keyframe(seq, monkeypatch):
-    """Monocular input: a frame between keyframes was tracked in its keyframe's scene scale, so the solve's depth
-    scale of the keyframe multiplies its translation (its rotation is scale-free)."""
-    import rrto_slam.pipeline as pipeline
-    from rrto_slam.optimization.bundle import BundleResult
-
-    src = open_source(seq / "video.mp4")
-    cfg = load_config("default", SETTINGS + ["keyframe_every=3", "bundle.enabled=true"])
-    tracker = Tracker(src.intrinsics, cfg, n_frames=7, depth="geometric")
-    for p in range(7):
-        tracker.step(src[p], p)
-    before = {r.position: r.delta.clone() for r in tracker.between}
-    scales = np.array([1.0, 2.0, 0.5])  # per keyframe (positions 0, 3, 6)
-
-    def solve(images, poses, camera, confidences, cfg, camera_guessed=False):
-        list(images)
-        return BundleResult(poses, scales, 100, 400, 2.0, 1.0, 0.0, {})
-
-    monkeypatch.setattr(pipeline, "bundle_adjust", solve)
-    assert tracker.bundle_adjust(src)["applied"]
-    assert [(r.position, r.anchor) for r in tracker.between] == [(1, 0), (2, 0), (4, 1), (5, 1)]
-    for r in tracker.between:
-        torch.testing.assert_close(r.delta[:3, :3], before[r.position][:3, :3])
-        torch.testing.assert_close(r.delta[:3, 3], before[r.position][:3, 3] * scales[r.anchor])
