@@ -591,6 +591,9 @@ class Tracker:
         history = [(r.rgb, r.pose) for r in self.records[-max(self.cfg.window.size, 2):]]
         median_depth = self.local.median_depth if self.local is not None else 1.0
         with self._timed("depth"):
+            every = self.cfg.keyframe_every
+            if lookahead is not None and every > 1:  # the initial pair is searched among the keyframes to come
+                lookahead = (lambda ahead: lambda n: ahead(n * every)[every - 1::every])(lookahead)
             out, info = self.depth_source(rgb, rec.pose, history, render, median_depth, lookahead)
         rec.update(**info)
         return out

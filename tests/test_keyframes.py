@@ -104,3 +104,23 @@ def test_a_keyframed_run_resumed_from_a_checkpoint_ends_as_the_uninterrupted_one
     np.testing.assert_array_equal(result.timestamps, whole.timestamps)
     assert np.abs(result.poses_c2w - whole.poses_c2w).max() <= 1e-9
 
+
+
+def test_monocular_input_pairs_the_first_frame_with_a_keyframe_to_come(seq, monkeypatch):
+    """The initial pair is searched among the frames that will be keyframes, as at N times the stride: at 30 fps
+    the next 12 frames are too short a baseline."""
+    import rrto_slam.depth.monocular as monocular
+
+    seen, original = {}, monocular.initial_depth
+
+    def initial_depth(rgb, ahead, *args, **kwargs):
+        seen["positions"] = [p for p, _ in ahead]
+        return original(rgb, ahead, *args, **kwargs)
+
+    monkeypatch.setattr(monocular, "initial_depth", initial_depth)
+    src = open_source(seq / "video.mp4")
+    cfg = load_config("default", SETTINGS + ["keyframe_every=3", "geometric.init_max_frames=3"])
+    tracker = Tracker(src.intrinsics, cfg, n_frames=len(src), depth="geometric")
+    tracker.step(src[0], 0, lambda n: [(p, src[p].rgb) for p in range(1, min(len(src), 1 + n))])
+    assert seen["positions"] == [3, 6, 9]
+    assert tracker.depth_source.init_pair["partner_position"] in (3, 6, 9)
