@@ -140,11 +140,29 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     if out_dir is not None:
         RunFolder(out_dir).check_new(overwrite)  # read-only: a refused folder is said before the slower checks
     check_input(source, cfg)
+    _hint_keyframes(source, cfg)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg), **tracker_options)
     folder = RunFolder(out_dir).claim_new(overwrite) if out_dir is not None else None
     return _run_loop(source, tracker, LoopState(), folder, progress, on_frame)
+
+
+def frame_rate(source: FrameSource) -> float | None:
+    """Frames per second of the sequence as tracked (after ``--stride``): the median timestamp step's inverse."""
+    steps = np.diff(source.timestamps)
+    steps = steps[steps > 0]
+    return float(1.0 / np.median(steps)) if len(steps) else None
+
+
+def _hint_keyframes(source: FrameSource, cfg: Config) -> None:
+    """A long sequence at video rate tracked frame by frame: say that keyframes are faster and, on the README's
+    30 fps measurements, more accurate."""
+    rate = frame_rate(source)
+    if cfg.keyframe_every == 1 and rate is not None and rate >= 20 and len(source) > 100:
+        every = max(2, round(rate / 6))
+        log.info("%d frames at %.0f fps tracked frame by frame: --keyframe-every %d (or --stride %d) is about three "
+                 "times faster, and more accurate on the README's 30 fps sequences", len(source), rate, every, every)
 
 
 def resume_run(run_dir: Path, progress: bool = True, on_frame=None) -> RunResult:

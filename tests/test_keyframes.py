@@ -124,3 +124,22 @@ def test_monocular_input_pairs_the_first_frame_with_a_keyframe_to_come(seq, monk
     tracker.step(src[0], 0, lambda n: [(p, src[p].rgb) for p in range(1, min(len(src), 1 + n))])
     assert seen["positions"] == [3, 6, 9]
     assert tracker.depth_source.init_pair["partner_position"] in (3, 6, 9)
+
+
+def test_a_long_video_rate_sequence_tracked_frame_by_frame_gets_a_hint(tmp_path, caplog):
+    import logging
+
+    from rrto_slam.pipeline import _hint_keyframes, frame_rate
+    from rrto_slam.synthetic import write_sequence
+
+    write_sequence(tmp_path, frames=110, width=32, height=24, seed=0, motion="smooth", video=False)
+    hints = []
+    for stride, overrides in ((1, []), (1, ["keyframe_every=5"]), (5, [])):
+        src = open_source(tmp_path, stride=stride)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="rrto_slam"):
+            _hint_keyframes(src, load_config("default", overrides))
+        hints.append([r.getMessage() for r in caplog.records if "--keyframe-every" in r.getMessage()])
+    assert frame_rate(open_source(tmp_path)) == pytest.approx(30.0, rel=1e-3)
+    assert len(hints[0]) == 1 and "--keyframe-every 5" in hints[0][0]  # 30 fps, 110 frames, frame by frame
+    assert hints[1] == [] and hints[2] == []  # keyframes asked for; 22 frames at 6 fps
