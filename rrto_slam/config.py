@@ -317,6 +317,10 @@ class Config:
     # which goes through every stage of the variant; each frame between two keyframes is tracked against the last
     # keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's final pose
     keyframe_every: int = 1
+    # with keyframe_every > 1: a frame between keyframes whose tracked motion from its keyframe moves the image by more
+    # than this (pixels of a 160-pixel-wide image, at the keyframe's median depth), or whose solve failed, becomes a
+    # keyframe itself, so keyframe_every is then the longest interval (0: the interval alone decides)
+    keyframe_px: float = 0.0
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -459,7 +463,7 @@ DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic gener
 RULES: dict[str, tuple | str] = {
     "backend": RENDER_BACKENDS, "tracking.solver": SOLVERS,
     "reliability.backward_init": BACKWARD_STARTS,
-    "seed": ">= 0", "stride": ">= 1", "keyframe_every": ">= 1", "max_frames": ">= 1 or null",
+    "seed": ">= 0", "stride": ">= 1", "keyframe_every": ">= 1", "keyframe_px": ">= 0", "max_frames": ">= 1 or null",
     "checkpoint_every": ">= 0",
     "geometric.px_width": ">= 0",
     "local.max_iters": ">= 0", "local.opacity": "(0, 1)", "local.scale_factor": "> 0",

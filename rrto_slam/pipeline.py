@@ -348,7 +348,7 @@ class Tracker:
 
     STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "depth_source", "timings", "counts")
     COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
-              "failures", "turned_starts", "feature_starts", "between_frames")
+              "failures", "turned_starts", "feature_starts", "between_frames", "promoted_keyframes")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
@@ -404,8 +404,15 @@ class Tracker:
         rgb = torch.from_numpy(frame.rgb).to(self.device)  # the frame's one upload; the host keeps frame's arrays
         sensor = self._sensor_depth(frame)
         depth = torch.from_numpy(sensor).to(self.device) if sensor is not None else None
+        promoted = None  # a frame first tracked as one between keyframes that moved too far: its estimate
         if k > 0 and len(self._since_keyframe()) < self.cfg.keyframe_every - 1:
-            return self._step_between(frame, position, rgb, depth, t0)
+            between = self._step_between(frame, position, rgb, depth, t0)
+            if not self._moved_too_far(between):
+                return between
+            self.between.pop()
+            self.counts["between_frames"] -= 1
+            self.counts["promoted_keyframes"] += 1
+            promoted = None if between.failed else between.delta
         rec = FrameRecord(frame.index, k + len(self.between) if position is None else position, frame.timestamp,
                           identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w)
         init = features = None
@@ -421,7 +428,9 @@ class Tracker:
                 features = self._feature_estimate(frame.rgb, rec)
                 candidates = [torch.from_numpy(features.delta)] if features is not None else []
                 since = [r for r in self._since_keyframe() if not r.failed]
-                if since:  # the frame before, tracked against the same keyframe: one frame short of this one
+                if promoted is not None:  # this frame's own estimate against the same keyframe
+                    candidates.append(promoted)
+                elif since:  # the frame before, tracked against the same keyframe: one frame short of this one
                     candidates.append(since[-1].delta)
                 res, retried, failed = self._track_checked(rgb, depth, init, candidates)
             rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
@@ -481,6 +490,16 @@ class Tracker:
         self.between.append(rec)
         rec.update(ms=(time.perf_counter() - t0) * 1000)
         return rec
+
+    def _moved_too_far(self, rec: FrameRecord) -> bool:
+        """Whether a frame tracked between keyframes becomes a keyframe (``keyframe_px``): its solve failed, or its
+        motion from the keyframe moves the image by more than ``keyframe_px`` pixels of a 160-pixel-wide one."""
+        if not self.cfg.keyframe_px:
+            return False
+        if rec.failed:
+            return True
+        moved = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth) * 160 / self.cam.width
+        return moved > self.cfg.keyframe_px
 
     def frames(self) -> list[FrameRecord]:
         """Every tracked frame in source order: the keyframes and the frames between them, each of those at its

@@ -143,3 +143,42 @@ def test_a_long_video_rate_sequence_tracked_frame_by_frame_gets_a_hint(tmp_path,
     assert frame_rate(open_source(tmp_path)) == pytest.approx(30.0, rel=1e-3)
     assert len(hints[0]) == 1 and "--keyframe-every 5" in hints[0][0]  # 30 fps, 110 frames, frame by frame
     assert hints[1] == [] and hints[2] == []  # keyframes asked for; 22 frames at 6 fps
+
+
+def test_a_frame_that_moved_too_far_from_its_keyframe_becomes_one(seq, monkeypatch):
+    """``keyframe_px``: a frame between keyframes whose motion from its keyframe moves the image by more than that
+    many pixels (of a 160-pixel-wide image) is tracked as a keyframe instead."""
+    from rrto_slam.geometry import se3_log
+    from rrto_slam.tracking.lm import step_pixels
+
+    src = open_source(seq)
+    seen = []
+
+    def moved_too_far(self, rec):  # the motion the rule measures, at the keyframe's local model's median depth
+        px = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth) * 160 / self.cam.width
+        seen.append((rec.position, px))
+        return original(self, rec)
+
+    original = Tracker._moved_too_far
+    monkeypatch.setattr(Tracker, "_moved_too_far", moved_too_far)
+
+    def run(px):
+        seen.clear()
+        cfg = load_config("default", SETTINGS + ["keyframe_every=4", f"keyframe_px={px}"])
+        tracker = Tracker(src.intrinsics, cfg, n_frames=len(src))
+        for p in range(len(src)):
+            tracker.step(src[p], p)
+        return tracker, dict(seen)
+
+    fixed, _ = run(0)  # off: the interval alone
+    assert [r.position for r in fixed.records] == [0, 4, 8] and fixed.counts["promoted_keyframes"] == 0
+    every, _ = run(1e-3)  # every frame moves more than that: each is a keyframe
+    assert [r.position for r in every.records] == list(range(10)) and not every.between
+    assert every.counts["promoted_keyframes"] == 9 and every.counts["between_frames"] == 0
+    _, motion = run(1e6)
+    threshold = float(np.median(list(motion.values())))
+    some, motion = run(threshold)
+    keys = {r.position for r in some.records}
+    assert 0 < some.counts["promoted_keyframes"] < 9 and len(keys) > 3
+    for position, px in motion.items():  # a keyframe exactly where the motion passed the threshold
+        assert (position in keys) == (px > threshold)
