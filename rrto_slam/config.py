@@ -318,8 +318,9 @@ class Config:
     # keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's final pose
     keyframe_every: int = 1
     # with keyframe_every > 1: a frame between keyframes whose tracked motion from its keyframe moves the image by more
-    # than this (pixels of a 160-pixel-wide image, at the keyframe's median depth), or whose solve failed, becomes a
-    # keyframe itself, so keyframe_every is then the longest interval (0: the interval alone decides)
+    # than this (pixels of a 160-pixel-wide image, never fewer than the image's own; at the keyframe's median depth),
+    # or whose solve failed, becomes a keyframe itself, so keyframe_every is then the longest interval (0: the
+    # interval alone decides)
     keyframe_px: float = 0.0
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

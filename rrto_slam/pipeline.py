@@ -69,6 +69,7 @@ from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
+KEYFRAME_PX_WIDTH = 160  # ``keyframe_px`` counts pixels of an image this wide (Intrinsics.pixels_of_width)
 
 
 @dataclass
@@ -424,20 +425,12 @@ class Tracker:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
         else:
             init, rec.gate = self._warm_start()
-            with self._timed("tracking"):
-                features = self._feature_estimate(frame.rgb, rec)
-                candidates = [torch.from_numpy(features.delta)] if features is not None else []
-                since = [r for r in self._since_keyframe() if not r.failed]
-                if promoted is not None:  # this frame's own estimate against the same keyframe
-                    candidates.append(promoted)
-                elif since:  # the frame before, tracked against the same keyframe: one frame short of this one
-                    candidates.append(since[-1].delta)
-                res, retried, failed = self._track_checked(rgb, depth, init, candidates)
-            rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
-                       iterations=res.iters, converged=res.converged, retried=retried, failed=failed,
-                       turned_start_deg=res.turned_deg)
+            since = [r for r in self._since_keyframe() if not r.failed]
+            # a further start: this frame's own estimate against the same keyframe, else the frame before's (one
+            # frame short of this one)
+            extra = promoted if promoted is not None else since[-1].delta if since else None
+            res, features = self._track_forward(frame, rec, rgb, depth, init, extra)
             if rec.feature_inliers is not None:
-                rec.feature_start = features is not None and res.from_candidate == 1
                 self.counts["feature_starts"] += rec.feature_start
             self.counts["turned_starts"] += res.turned_deg > 0
         prev = self.records[-1] if self.records else None
@@ -467,25 +460,34 @@ class Tracker:
             n -= 1
         return self.between[n:]
 
+    def _track_forward(self, frame, rec: FrameRecord, rgb: Tensor, depth: Tensor | None, init: Tensor,
+                       extra: Tensor | None = None):
+        """DESIGN step 2: ``frame`` tracked against the latest local model (the last keyframe's) from ``init``, with
+        the feature estimate and ``extra`` as further candidate starts; the outcome goes into ``rec``. Returns the
+        solve's result and the feature estimate."""
+        with self._timed("tracking"):
+            features = self._feature_estimate(frame.rgb, rec)
+            candidates = [torch.from_numpy(features.delta)] if features is not None else []
+            if extra is not None:
+                candidates.append(extra)
+            res, retried, failed = self._track_checked(rgb, depth, init, candidates)
+        rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
+                   iterations=res.iters, converged=res.converged, retried=retried, failed=failed,
+                   turned_start_deg=res.turned_deg)
+        if rec.feature_inliers is not None:
+            rec.feature_start = features is not None and res.from_candidate == 1
+        return res, features
+
     def _step_between(self, frame, position: int | None, rgb: Tensor, depth: Tensor | None, t0: float) -> FrameRecord:
         """A frame between keyframes: tracked against the last keyframe's local model, from the frame before's
         estimate (identity after the keyframe) or the feature estimate where it fits better; no backward solve,
         window, graph or map. Its pose follows the keyframe's (:meth:`frames`)."""
-        key = self.records[-1]
         rec = FrameRecord(frame.index, len(self.records) + len(self.between) if position is None else position,
                           frame.timestamp, identity_pose(), identity_pose().float(), None, gt_c2w=frame.pose_c2w,
                           anchor=len(self.records) - 1)
         since = [r for r in self._since_keyframe() if not r.failed]
-        init = since[-1].delta if since else identity_pose()
-        with self._timed("tracking"):
-            features = self._feature_estimate(frame.rgb, rec)
-            candidates = [torch.from_numpy(features.delta)] if features is not None else []
-            res, retried, failed = self._track_checked(rgb, depth, init, candidates)
-        rec.update(delta=res.delta, pose=res.delta @ key.pose, tracking_loss=res.loss, iterations=res.iters,
-                   converged=res.converged, retried=retried, failed=failed, turned_start_deg=res.turned_deg,
-                   gate="previous" if since else "identity")
-        if rec.feature_inliers is not None:
-            rec.feature_start = features is not None and res.from_candidate == 1
+        self._track_forward(frame, rec, rgb, depth, since[-1].delta if since else identity_pose())
+        rec.gate = "previous" if since else "identity"
         self.counts["between_frames"] += 1
         self.between.append(rec)
         rec.update(ms=(time.perf_counter() - t0) * 1000)
@@ -498,8 +500,8 @@ class Tracker:
             return False
         if rec.failed:
             return True
-        moved = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth) * 160 / self.cam.width
-        return moved > self.cfg.keyframe_px
+        moved = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth)
+        return moved > self.cam.pixels_of_width(self.cfg.keyframe_px, KEYFRAME_PX_WIDTH)
 
     def frames(self) -> list[FrameRecord]:
         """Every tracked frame in source order: the keyframes and the frames between them, each of those at its
@@ -628,12 +630,23 @@ class Tracker:
         history = [(r.rgb, r.pose) for r in self.records[-max(self.cfg.window.size, 2):]]
         median_depth = self.local.median_depth if self.local is not None else 1.0
         with self._timed("depth"):
-            every = self.cfg.keyframe_every
-            if lookahead is not None and every > 1:  # the initial pair is searched among the keyframes to come
-                lookahead = (lambda ahead: lambda n: ahead(n * every)[every - 1::every])(lookahead)
-            out, info = self.depth_source(rgb, rec.pose, history, render, median_depth, lookahead)
+            out, info = self.depth_source(rgb, rec.pose, history, render, median_depth,
+                                          self._keyframes_ahead(lookahead))
         rec.update(**info)
         return out
+
+    def _keyframes_ahead(self, lookahead):
+        """``lookahead`` (the next n frames) narrowed to the frames that will be keyframes, every
+        ``keyframe_every``-th: the monocular initial pair is searched among them, as at that multiple of the stride
+        (at 30 fps the next 12 frames are too short a baseline)."""
+        every = self.cfg.keyframe_every
+        if lookahead is None or every <= 1:
+            return lookahead
+
+        def ahead(n: int) -> list:
+            return lookahead(n * every)[every - 1::every]
+
+        return ahead
 
     def _feature_estimate(self, rgb: np.ndarray, rec: FrameRecord) -> FeatureEstimate | None:
         """The sparse-feature PnP estimate of ``Delta_{k-1->k}`` (variants with ``features``, on sensor depth: the
@@ -813,7 +826,8 @@ class Tracker:
                     self.gmap.move_frame(k, r.map_pose, new.float(), float(scale))
                 r.pose, r.map_pose = new, new.float()
             # the frames between keep their transitions as tracked: scaling each by its keyframe's depth scale (the
-            # median ratio over that frame's tracks) was tried and raised ATE on the 7-Scenes video (README)
+            # median ratio over that frame's tracks) was tried and raised ATE on the 7-Scenes video
+            # (docs/measurements.md, "Keyframes at 30 fps")
         return {"applied": True, **res.summary(), "size": list(src.resolution)}
 
     # -- bookkeeping ----------------------------------------------------------------------------------------------

@@ -154,8 +154,9 @@ def test_a_frame_that_moved_too_far_from_its_keyframe_becomes_one(seq, monkeypat
     src = open_source(seq)
     seen = []
 
-    def moved_too_far(self, rec):  # the motion the rule measures, at the keyframe's local model's median depth
-        px = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth) * 160 / self.cam.width
+    def moved_too_far(self, rec):  # the motion the rule measures, at the keyframe's local model's median depth,
+        # in pixels of a 160-wide image (Intrinsics.pixels_of_width: never fewer than the image's own)
+        px = step_pixels(se3_log(rec.delta), self.cam.focal, self.local.median_depth) / max(1.0, self.cam.width / 160)
         seen.append((rec.position, px))
         return original(self, rec)
 
