@@ -4,6 +4,9 @@ tracking:
   solver: gn
   lambda_depth: 10.0
   lambda_depth_fine: 100.0  # the full-resolution level: colour finds the basin, depth settles the pose
+  # the depth term compares surfaces only: not where a pixel's 3x3 neighbourhood spreads by more than 5 % of its depth
+  # (an edge, whose bilinear look-up blends foreground and background; docs/speed.md, ninth round)
+  depth_edge: 0.05
   start_search_deg: [4.0, 8.0]  # a shaken gaze: also try the start turned by these yaw / pitch angles
   # a level stops once a step moves the image by less than 0.05 of its pixels: a coarse level need only hand the
   # pose to the next one, and the full-resolution steps that follow are a hundredth of a pixel

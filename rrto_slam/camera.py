@@ -213,6 +213,21 @@ class Undistortion:
 DEPTH_SMOOTH = 0.05  # relative depth spread of a 3x3 neighbourhood below which depth is resampled bilinearly
 
 
+def depth_extremes(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The least and the greatest depth of each pixel's 3x3 neighbourhood (float32; 0 marks no measurement)."""
+    import cv2
+
+    depth = np.ascontiguousarray(depth, np.float32)
+    box = np.ones((3, 3), np.uint8)
+    return cv2.erode(depth, box), cv2.dilate(depth, box)
+
+
+def smooth_depth(lo: np.ndarray, hi: np.ndarray, spread: float = DEPTH_SMOOTH) -> np.ndarray:
+    """Where a neighbourhood whose extremes are ``lo`` and ``hi`` (:func:`depth_extremes`) is measured throughout
+    and spreads by at most ``spread`` of its depth: a surface, not an edge or a hole's border."""
+    return (lo > 0) & (hi - lo <= spread * lo)
+
+
 def remap_frame(rgb: np.ndarray, depth: np.ndarray | None, maps: tuple[np.ndarray, np.ndarray]
                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """A frame resampled by ``cv2.remap`` maps (:class:`Undistortion`'s rules): colour bilinearly; depth
@@ -229,7 +244,6 @@ def remap_frame(rgb: np.ndarray, depth: np.ndarray | None, maps: tuple[np.ndarra
         return cv2.remap(img, mx, my, how, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     depth = np.ascontiguousarray(depth, np.float32)
-    box = np.ones((3, 3), np.uint8)
-    lo, hi = sample(cv2.erode(depth, box), cv2.INTER_NEAREST), sample(cv2.dilate(depth, box), cv2.INTER_NEAREST)
-    smooth = (lo > 0) & (hi - lo <= DEPTH_SMOOTH * lo)
+    lo, hi = depth_extremes(depth)
+    smooth = smooth_depth(sample(lo, cv2.INTER_NEAREST), sample(hi, cv2.INTER_NEAREST))
     return rgb, np.where(smooth, sample(depth, cv2.INTER_LINEAR), sample(depth, cv2.INTER_NEAREST))

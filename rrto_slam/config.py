@@ -73,6 +73,11 @@ class TrackingConfig:
     # gn depth term on the splats lifted from measured depth only (a hole-filled splat carries its neighbours'
     # depth, not geometry)
     measured_depth_only: bool = True
+    # gn depth term: a pixel of the target depth is compared only where its 3x3 neighbourhood is measured and spreads
+    # by at most this fraction of its depth (0: every measured pixel). Next to a depth edge the bilinear look-up
+    # blends foreground and background, and its steep slope overstates the cost's curvature: the Gauss-Newton steps
+    # came out about half as long as the best along them (tools/gn_steps.py)
+    depth_edge: float = 0.0
     # gn: before the pyramid, the start is also tried turned about the camera centre by every combination of these
     # yaw / pitch angles (degrees, both signs); a turned start replaces it when its colour fit at the coarsest
     # level is better by ``start_search_margin``. A hand-held camera's shake turns the gaze by several degrees in
@@ -473,8 +478,9 @@ RULES: dict[str, tuple | str] = {
     "tracking.lambda_ssim": "[0, 1]", "tracking.lambda_depth": ">= 0", "tracking.lambda_depth_fine": ">= 0 or null",
     "tracking.iters": ">= 0", "tracking.lr": "> 0", "tracking.pyramid": "list of >= 1",
     "tracking.gn_iters": "list of >= 0", "tracking.huber_photo": "> 0", "tracking.cutoff_photo": "> 0",
-    "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0", "tracking.fd_step_rot": "> 0",
-    "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0", "tracking.tol_px": ">= 0",
+    "tracking.depth_edge": ">= 0", "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0",
+    "tracking.fd_step_rot": "> 0", "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0",
+    "tracking.tol_px": ">= 0",
     "tracking.tol_px_width": ">= 0", "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",

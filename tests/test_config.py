@@ -95,5 +95,5 @@ def test_default_v1_keeps_the_settings_it_measures_against():
     assert (v1.local.lr_color, v1.local.lr_opacity, v1.local.lr_scale, v1.local.psnr_target) == (0.02, 0.05, 0.01, 40)
     assert (now.local.lr_color, now.local.lr_opacity, now.local.lr_scale, now.local.psnr_target) == (0.04, 0.1, 0.02,
                                                                                                      40.5)
-    assert (v1.compiled_kernels, v1.tracking.tol_px) == (False, 0.0)
-    assert now.compiled_kernels and now.tracking.tol_px == 0.05
+    assert (v1.compiled_kernels, v1.tracking.tol_px, v1.tracking.depth_edge) == (False, 0.0, 0.0)
+    assert now.compiled_kernels and (now.tracking.tol_px, now.tracking.depth_edge) == (0.05, 0.05)

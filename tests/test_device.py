@@ -134,7 +134,7 @@ def test_a_solve_on_gsplat_keeps_its_compositing_order_on_the_reference(synth_sm
 
     src = open_source(synth_smooth, max_frames=2)
     f0, f1 = src[0], src[1]
-    cfg = load_config("default")
+    cfg = load_config("default", ["tracking.depth_edge=0"])  # every depth pixel compared, order matters most there
     local = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics, cfg.local)
     calls, rasterise = [], pose.render
 

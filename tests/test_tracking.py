@@ -84,9 +84,10 @@ def test_left_perturbation_convention():
 
 
 def test_depth_term_ignores_splats_lifted_from_filled_holes(synth_smooth):
-    """A hole filled with wrong depth must not pull the pose: the depth term compares measured splats only."""
+    """A hole filled with wrong depth must not pull the pose: the depth term compares measured splats only (the
+    target's edges compared too, so that this exclusion alone acts)."""
     cam, f0, f1, gt = _pair(synth_smooth)
-    cfg = load_config("default", ["tracking.lambda_depth=50"])
+    cfg = load_config("default", ["tracking.lambda_depth=50", "tracking.depth_edge=0"])
     depth = torch.from_numpy(f0.depth).clone()
     measured = torch.ones_like(depth, dtype=torch.bool)
     h, w = depth.shape
@@ -233,3 +234,61 @@ def test_a_colour_only_solve_starts_its_finest_level_in_its_own_compositing_orde
     assert own[0] and not own[1]  # the pose moved during the first level, the order did not follow it
     assert torch.equal(starts[1][1], starts[0][1])
     assert own[-1] != depth_term
+
+
+def test_the_depth_term_compares_surfaces_not_edges_or_hole_borders():
+    """``tracking.depth_edge``: a pixel whose 3x3 neighbourhood spreads by more than that fraction of its depth, or
+    touches a pixel with no measurement, is not compared; a slanted surface is."""
+    from rrto_slam.tracking.pose import compared_depth
+
+    depth = np.tile(1.0 + 0.004 * np.arange(12), (10, 1))  # a slanted wall: 0.4 % per pixel
+    depth[:, 8:] = 2.0  # ... in front of a wall twice as far
+    depth[2, 2] = 0.0  # a hole
+    kept = compared_depth(torch.from_numpy(depth), 0.05).numpy()
+    dropped = kept == 0
+    assert dropped[:, 7:9].all() and not dropped[:, 9:].any()  # both sides of the edge, nothing behind it
+    assert dropped[1:4, 1:4].all() and dropped.sum() == 9 + 2 * 10  # the hole and its border
+    assert np.array_equal(kept[~dropped], depth[~dropped])
+    assert torch.equal(compared_depth(torch.from_numpy(depth), 0.0), torch.from_numpy(depth))
+    # the spread is stated for a 160-pixel-wide image: a steeper wall (2 % per pixel, 4 % over a neighbourhood) is
+    # kept there and left out of an image twice as wide, whose pixels see half the angle
+    steep = torch.from_numpy(np.tile(1.0 + 0.02 * np.arange(12), (10, 1)))
+    assert (compared_depth(steep, 0.05, width=160) > 0).all()
+    assert (compared_depth(steep, 0.05, width=320)[:, 1:-1] == 0).all()  # the border columns see one side only
+
+
+def test_with_depth_edges_left_out_the_gauss_newton_step_is_nearer_the_best_along_it(tmp_path):
+    """Next to a depth edge, and on a steep slope, the bilinear look-up's slope carries residuals out of the Huber and
+    cut-off ranges within a fraction of a pixel, so the quadratic model overstates the cost's curvature and the
+    Gauss-Newton step falls short of the cost's minimum along it (on 7-Scenes by about half: tools/gn_steps.py).
+    Measured on synthetic pairs at the tracking resolution, from off their true pose: where a parabola through the
+    cost at 0, 1 and 2 steps has its minimum."""
+    import dataclasses
+
+    from rrto_slam.synthetic import write_sequence
+    from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config
+
+    write_sequence(tmp_path, frames=11, width=160, height=120, seed=3, motion="smooth", video=False)
+    src = open_source(tmp_path)
+    cfg = load_config("default")
+    pairs = range(0, 10, 2)
+    lms = [build_local_model(torch.from_numpy(src[k].rgb), torch.from_numpy(src[k].depth), src.intrinsics, cfg.local)
+           for k in pairs]
+
+    def best_multiple(spread):
+        tracking = level_config(dataclasses.replace(cfg.tracking, depth_edge=spread), 1)
+        out = []
+        for lm, k in zip(lms, pairs):
+            f0, f1 = src[k], src[k + 1]
+            level = AlignmentLevel(lm.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), 1,
+                                   tracking, "cpu")
+            x = se3_exp(torch.tensor([0.01, -0.008, 0.005, 0.01, 0.006, -0.008], dtype=torch.float64)) @ \
+                torch.from_numpy(np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w)
+            lin = level.normal_equations(x, fd_steps(tracking, lm.median_depth))
+            step = -torch.linalg.solve(lin.hess, lin.grad)
+            c0, c1, c2 = (level.trial(se3_exp(t * step) @ x, lin.aux)[0] for t in (0.0, 1.0, 2.0))
+            out.append((3 * c0 - 4 * c1 + c2) / (2 * (c0 - 2 * c1 + c2)))  # the parabola's minimum, in steps
+        return float(np.mean(out))
+
+    every, surfaces = best_multiple(0.0), best_multiple(cfg.tracking.depth_edge)
+    assert surfaces < 1.55 and every > surfaces + 0.1, (every, surfaces)

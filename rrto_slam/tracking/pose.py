@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rrto_slam.camera import Intrinsics
+from rrto_slam.camera import Intrinsics, smooth_depth
 from rrto_slam.config import TrackingConfig
 from rrto_slam.devices import HOST, identity_pose, is_host
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
@@ -185,13 +185,14 @@ class AlignmentLevel:
         resolved = resolve_backend(backend, model.means.device)
         self.forward_mode = resolved == "cpu"
         # gsplat sorts by the camera depth of each render's own pose and takes no other order; without the frozen
-        # order a synthetic pair's solve ends over ten times further off (tests/test_device.py), so on gsplat the
-        # solves render with the PyTorch reference, on the same device (the other renders stay gsplat's)
+        # order a synthetic pair's solve ends over ten times further off with every depth pixel compared, nine times
+        # with the default's (tests/test_device.py), so on gsplat the solves render with the PyTorch reference, on
+        # the same device (the other renders stay gsplat's)
         self.render_backend = "torch" if resolved == "gsplat" else backend
         self.host_kernels = is_host(model.means) and compiled_kernels()  # the compiled cost and depth look-ups
         if self.use_depth:
             # target depth and the splat centres, for bilinear look-ups of the one at the other
-            self.target_depth = depth.to(torch.float64)
+            self.target_depth = compared_depth(depth, cfg.depth_edge, camera.width)
             means = model.means.detach().to(torch.float64)
             self.means = means[depth_splats] if depth_splats is not None else means
             if self.host_kernels:
@@ -365,6 +366,25 @@ class AlignmentLevel:
             c = c + scale * _huber_cost(r[n_col:], cfg.huber_depth, cfg.cutoff_depth).sum()
             w[n_col:] = scale * _huber_weights(r[n_col:], cfg.huber_depth, cfg.cutoff_depth)
         return float(c) / n_col, w
+
+
+DEPTH_EDGE_WIDTH = 160  # ``tracking.depth_edge`` is stated for an image this wide (:func:`compared_depth`)
+
+
+def compared_depth(depth: Tensor, spread: float, width: int = DEPTH_EDGE_WIDTH) -> Tensor:
+    """The target depth (float64) the depth term compares splat centres with: 0 (no measurement) where a pixel's 3x3
+    neighbourhood is not measured throughout or spreads by more than ``spread`` of its depth (``tracking.depth_edge``;
+    0 keeps every measured pixel). ``spread`` is stated for an image ``DEPTH_EDGE_WIDTH`` pixels wide; on one
+    ``width`` wide it scales by the ratio, since a slanted surface spreads over a neighbourhood in proportion to the
+    angle its pixels see (the same surfaces are kept at every resolution). A centre whose bilinear look-up touches a
+    pixel left out drops out of the term, as it does next to a hole."""
+    depth = depth.to(torch.float64)
+    if spread <= 0:
+        return depth
+    x = depth.to(torch.float32)[None, None]
+    hi, lo = F.max_pool2d(x, 3, 1, 1)[0, 0], -F.max_pool2d(-x, 3, 1, 1)[0, 0]  # 3x3 extremes, the image's own border
+    keep = smooth_depth(lo, hi, spread * DEPTH_EDGE_WIDTH / width)
+    return torch.where(keep, depth, torch.zeros_like(depth))
 
 
 def depth_residuals_reference(means: Tensor, poses: Tensor, depth: Tensor, camera: Intrinsics) -> tuple[Tensor, Tensor]:
