@@ -10,7 +10,8 @@ Gauss-Newton steps are taken from there. For each step the full-resolution cost 
 step for every ``t`` in ``--multiples``; the multiple with the lowest cost is ``best``, and ``parabola`` is the
 minimum of the parabola through 0, 1 and 2 steps. A model whose curvature matches the cost gives about 1; a
 Hessian that overstates the curvature gives steps that stop short (``best`` above 1), and a solve that takes more
-iterations to converge than it would need. One JSON line per pair, then a summary with the medians.
+iterations to converge than it would need. ``depth_kept``: the fraction of the target's measured depth pixels the
+depth term compares (``tracking.depth_edge``). One JSON line per pair, then a summary with the medians.
 """
 
 from __future__ import annotations
@@ -53,7 +54,9 @@ def pair(src, k: int, cfg, multiples) -> dict:
     offset = torch.tensor(OFFSET, dtype=torch.float64)
     offset[3:] *= local.median_depth
     x = se3_exp(offset) @ solved.delta
-    out = {"frame": k, "step_px": [], "best": [], "parabola": []}
+    kept = (round(float((level.target_depth > 0).sum()) / max(int(valid_mask(f1.depth).sum()), 1), 3)
+            if level.use_depth else None)  # tracking.lambda_depth 0: colour alone
+    out = {"frame": k, "depth_kept": kept, "step_px": [], "best": [], "parabola": []}
     for _ in range(3):
         lin = level.normal_equations(x, steps)
         step = -torch.linalg.solve(lin.hess + tracking.lm_lambda * torch.diag(torch.diag(lin.hess)), lin.grad)
@@ -93,6 +96,8 @@ def main(argv=None) -> int:
     later = [b for r in rows for b in r["best"][1:]]
     parabola = [p for r in rows for p in r["parabola"] if p is not None]
     print(json.dumps({"summary": True, "depth_edge": cfg.tracking.depth_edge, "pairs": len(rows),
+                      "median_depth_kept": statistics.median(r["depth_kept"] for r in rows)
+                      if rows[0]["depth_kept"] is not None else None,
                       "median_best_first_step": statistics.median(first),
                       "median_best_later_steps": statistics.median(later),
                       "median_parabola": round(statistics.median(parabola), 3) if parabola else None}))
