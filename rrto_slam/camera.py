@@ -222,9 +222,10 @@ def depth_extremes(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cv2.erode(depth, box), cv2.dilate(depth, box)
 
 
-def smooth_depth(lo: np.ndarray, hi: np.ndarray, spread: float = DEPTH_SMOOTH) -> np.ndarray:
-    """Where a neighbourhood whose extremes are ``lo`` and ``hi`` (:func:`depth_extremes`) is measured throughout
-    and spreads by at most ``spread`` of its depth: a surface, not an edge or a hole's border."""
+def smooth_depth(lo, hi, spread: float = DEPTH_SMOOTH):
+    """Where a neighbourhood whose extremes are ``lo`` and ``hi`` (:func:`depth_extremes`; numpy arrays or tensors)
+    is measured throughout and spreads by at most ``spread`` of its depth: a surface, not an edge or a hole's
+    border."""
     return (lo > 0) & (hi - lo <= spread * lo)
 
 
