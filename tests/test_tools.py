@@ -212,3 +212,19 @@ def test_reference_check_finds_a_lever_arm_between_reference_and_optical_centre(
     assert out["lever_arm_rms_cm"][0] > 0.1 and out["lever_arm_rms_cm"][1] < 1e-3
     inflated = tool._axes(ref * [1.0, 1.0, 1.7], ref, turns)
     assert inflated["axis_slope"] == pytest.approx([1.0, 1.0, 1.7])
+
+
+def test_gn_steps_reads_where_the_cost_is_lowest_along_each_step(synth_smooth):
+    """tools/gn_steps.py: per pair, three Gauss-Newton steps that shrink as the solve converges, the multiple of each
+    step with the lowest cost, and the share of the target's depth the term compares (all of it with the spread
+    off)."""
+    every = _json_lines("gn_steps.py", synth_smooth, "--stride", 1, "--resolution", "80x60", "--pairs", "1,5",
+                        "--set", "tracking.depth_edge=0")
+    surfaces = _json_lines("gn_steps.py", synth_smooth, "--stride", 1, "--resolution", "80x60", "--pairs", "1,5")
+    for rows in (every, surfaces):
+        *pairs, summary = rows
+        assert [p["frame"] for p in pairs] == [1, 5] and summary["pairs"] == 2
+        assert all(p["step_px"][0] > p["step_px"][-1] for p in pairs)  # from off the pose back towards it
+        assert all(b in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0) for p in pairs for b in p["best"])
+        assert 0.5 <= summary["median_parabola"] <= 4
+    assert every[-1]["median_depth_kept"] == 1.0 and 0.5 < surfaces[-1]["median_depth_kept"] < 1.0
