@@ -74,7 +74,7 @@ class TrackingConfig:
     # depth, not geometry)
     measured_depth_only: bool = True
     # gn depth term: a pixel of the target depth is compared only where its 3x3 neighbourhood is measured and spreads
-    # by at most this fraction of its depth, stated for a 160-pixel-wide image and scaled by 160 / width on others
+    # by at most this fraction of its depth, stated for a 160-pixel-wide image, times 160 / width on narrower ones
     # (0: every measured pixel; the default preset: 0.05). Next to a depth edge the bilinear look-up
     # blends foreground and background, and its steep slope overstates the cost's curvature: the Gauss-Newton steps
     # came out about half as long as the best along them (tools/gn_steps.py)

@@ -250,11 +250,12 @@ def test_the_depth_term_compares_surfaces_not_edges_or_hole_borders():
     assert dropped[1:4, 1:4].all() and dropped.sum() == 9 + 2 * 10  # the hole and its border
     assert np.array_equal(kept[~dropped], depth[~dropped])
     assert torch.equal(compared_depth(torch.from_numpy(depth), 0.0), torch.from_numpy(depth))
-    # the spread is stated for a 160-pixel-wide image: a steeper wall (2 % per pixel, 4 % over a neighbourhood) is
-    # kept there and left out of an image twice as wide, whose pixels see half the angle
-    steep = torch.from_numpy(np.tile(1.0 + 0.02 * np.arange(12), (10, 1)))
-    assert (compared_depth(steep, 0.05, width=160) > 0).all()
-    assert (compared_depth(steep, 0.05, width=320)[:, 1:-1] == 0).all()  # the border columns see one side only
+    # the spread is stated for a 160-pixel-wide image: a steeper wall (4 % per pixel, 8 % over a neighbourhood) is
+    # kept in an image half as wide, whose pixels see twice the angle, and left out there and in wider ones
+    steep = torch.from_numpy(np.tile(1.0 + 0.04 * np.arange(12), (10, 1)))
+    assert (compared_depth(steep, 0.05, width=80) > 0).all()
+    for width in (160, 640):
+        assert (compared_depth(steep, 0.05, width=width)[:, 1:-1] == 0).all()  # the border columns see one side only
 
 
 def test_with_depth_edges_left_out_the_gauss_newton_step_is_nearer_the_best_along_it(tmp_path):

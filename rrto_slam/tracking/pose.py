@@ -374,16 +374,17 @@ DEPTH_EDGE_WIDTH = 160  # ``tracking.depth_edge`` is stated for an image this wi
 def compared_depth(depth: Tensor, spread: float, width: int = DEPTH_EDGE_WIDTH) -> Tensor:
     """The target depth (float64) the depth term compares splat centres with: 0 (no measurement) where a pixel's 3x3
     neighbourhood is not measured throughout or spreads by more than ``spread`` of its depth (``tracking.depth_edge``;
-    0 keeps every measured pixel). ``spread`` is stated for an image ``DEPTH_EDGE_WIDTH`` pixels wide; on one
-    ``width`` wide it scales by the ratio, since a slanted surface spreads over a neighbourhood in proportion to the
-    angle its pixels see (the same surfaces are kept at every resolution). A centre whose bilinear look-up touches a
-    pixel left out drops out of the term, as it does next to a hole."""
+    0 keeps every measured pixel). ``spread`` is stated for an image ``DEPTH_EDGE_WIDTH`` pixels wide; on a narrower
+    one it grows by the ratio, since a slanted surface spreads over a neighbourhood in proportion to the angle its
+    pixels see, and on a wider one it stays (a Kinect's depth steps do not shrink with finer pixels: at 640x480 a
+    spread scaled down to 0.0125 compared more and tracked worse). A centre whose bilinear look-up touches a pixel
+    left out drops out of the term, as it does next to a hole."""
     depth = depth.to(torch.float64)
     if spread <= 0:
         return depth
     x = depth.to(torch.float32)[None, None]
     hi, lo = F.max_pool2d(x, 3, 1, 1)[0, 0], -F.max_pool2d(-x, 3, 1, 1)[0, 0]  # 3x3 extremes, the image's own border
-    keep = smooth_depth(lo, hi, spread * DEPTH_EDGE_WIDTH / width)
+    keep = smooth_depth(lo, hi, spread * max(1.0, DEPTH_EDGE_WIDTH / width))
     return torch.where(keep, depth, torch.zeros_like(depth))
 
 
