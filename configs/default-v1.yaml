@@ -8,6 +8,9 @@ overlap_stages: false
 tracking:
   tol_px: 0.0
   depth_edge: 0.0
+  step_stretch: 1.0
+window:
+  hold_converged: false
 local:
   psnr_target: 40.0
   lr_color: 0.02

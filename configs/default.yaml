@@ -15,6 +15,9 @@ tracking:
   # stop below 0.2 of its pixels, the same image motion as a fraction of the width (at 0.05 of a 640-wide pixel they
   # ran to their caps for no accuracy; the window keeps 0.05 of the image's pixels, where the finer stop does pay)
   tol_px_width: 160
+  # each Levenberg-Marquardt step up to twice as long as the damped one, by the cost's curvature along the step
+  # before: the photometric cost is flatter than its Gauss-Newton model (docs/speed.md, tenth round)
+  step_stretch: 2.0
 local:
   max_iters: 100
   # twice the learning rates of 0.1.0 (default-v1), to a target 0.5 dB higher: a sharper local model in fewer steps
@@ -25,3 +28,6 @@ local:
   lr_scale: 0.02
 mapping:
   replay_iters: 10
+window:
+  # a pose the window has settled is not rendered again while the others converge (docs/speed.md, tenth round)
+  hold_converged: true

@@ -63,6 +63,9 @@ class TrackingConfig:
     fd_step_rot: float = 2e-3  # finite-difference step for the Jacobian, radians
     fd_step_trans: float = 2e-3  # ... and as a fraction of the median scene depth
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
+    # the most a Gauss-Newton step is lengthened by what the previous accepted step said of the cost's curvature
+    # along it (rrto_slam.tracking.lm.stretch_after; 1: plain Levenberg-Marquardt). The tracker's and the window's
+    step_stretch: float = 1.0
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
     tol_px: float = 0.0  # ... or moves the image by less than this many pixels of the level (0: tangent norm only)
     # on an image wider than this, the tracker's solves count ``tol_px`` in pixels of an image this wide: the same
@@ -177,6 +180,9 @@ class WindowConfig:
     older_geometry: bool = True
     # the full-resolution level's depth weight in the window (None: tracking.lambda_depth_fine, as the tracker's)
     lambda_depth_fine: float | None = None
+    # gn: a pose whose accepted step is below the stop is held where it is for the rest of the solve, which goes on
+    # for the others without rendering it again (false: every pose until the stacked step is below the stop)
+    hold_converged: bool = False
 
 
 @dataclass
@@ -481,7 +487,7 @@ RULES: dict[str, tuple | str] = {
     "tracking.gn_iters": "list of >= 0", "tracking.huber_photo": "> 0", "tracking.cutoff_photo": "> 0",
     "tracking.depth_edge": ">= 0", "tracking.huber_depth": "> 0", "tracking.cutoff_depth": "> 0",
     "tracking.fd_step_rot": "> 0", "tracking.fd_step_trans": "> 0", "tracking.lm_lambda": "> 0", "tracking.tol": ">= 0",
-    "tracking.tol_px": ">= 0",
+    "tracking.tol_px": ">= 0", "tracking.step_stretch": ">= 1",
     "tracking.tol_px_width": ">= 0", "tracking.min_alpha": "[0, 1]", "tracking.start_search_deg": "list of > 0",
     "tracking.start_search_roll_deg": "list of > 0",
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",

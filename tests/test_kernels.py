@@ -176,6 +176,39 @@ def test_levenberg_marquardt_core_solves_a_least_squares_problem():
     assert res.kept is not None and torch.equal(res.kept[0], residual(res.x))
 
 
+def test_stretched_steps_converge_where_the_hessian_overstates_the_curvature():
+    """``stretch``: on a quadratic whose Gauss-Newton model counts twice its curvature (each damped step goes half
+    the way), the cost at the accepted step says how much longer the next may be; the solve reaches the same
+    minimum in under half the iterations, and with ``stretch`` 1 the steps are the plain ones."""
+    from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, stretch_after
+
+    a = torch.tensor([[2.0, 0.3, 0.0], [0.0, 1.0, 0.2], [0.1, 0.0, 0.5]], dtype=torch.float64)
+    target = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+
+    def cost(x):
+        r = a @ (x - target)
+        return 0.5 * float(r @ r)
+
+    def linearize(x, kept):
+        r = a @ (x - target)
+        return Linearization(cost(x), a.T @ r, 2 * a.T @ a)  # twice the true curvature
+
+    def solve(stretch):
+        return levenberg_marquardt(torch.zeros(3, dtype=torch.float64), linearize, lambda x, lin, full: (cost(x), None),
+                                   lambda x, s: x + s, lambda s: float(s.norm()) < 1e-9, 100, 1e-9, stretch=stretch)
+
+    plain, stretched = solve(1.0), solve(2.0)
+    assert plain.converged and stretched.converged
+    assert torch.allclose(plain.x, target, atol=1e-7) and torch.allclose(stretched.x, target, atol=1e-7)
+    assert stretched.iters < plain.iters / 2, (stretched.iters, plain.iters)
+    # the rule itself: half the way along the exact direction says "twice as long", capped by ``stretch``
+    lin = linearize(torch.zeros(3, dtype=torch.float64), None)
+    half = -0.5 * torch.linalg.solve(a.T @ a, lin.grad)
+    assert stretch_after(lin, half, cost(half), 1.0, 3.0) == pytest.approx(2.0)
+    assert stretch_after(lin, half, cost(half), 1.0, 1.5) == 1.5
+    assert stretch_after(lin, 2 * half, cost(2 * half), 2.0, 3.0) == pytest.approx(2.0)  # the minimum: keep going
+
+
 def test_pixel_tolerance_cuts_iterations_not_accuracy(synth_smooth):
     """``tracking.tol_px`` stops a level once its steps move the image by a twentieth of a pixel: on three synthetic
     pairs about half the iterations, and the same error against the exact poses."""

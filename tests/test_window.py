@@ -145,6 +145,35 @@ def test_a_second_thread_shares_the_poses_and_changes_nothing(window):
     assert all(torch.equal(a, b) for a, b in zip(one.poses, two.poses))
 
 
+def test_a_settled_pose_is_held_while_the_others_converge(window, monkeypatch):
+    """``window.hold_converged``: two of the three free poses start at the truth and one 0.02 off; once a pose's
+    accepted step is below the stop it is not rendered again. The solve renders fewer trial poses (11 against 15)
+    and ends as close to the truth as the one that renders every pose throughout."""
+    from rrto_slam.tracking.pose import AlignmentLevel
+
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    start = [gt[0], gt[1], noisy[2], gt[3]]
+    real, counted = AlignmentLevel.trial, []
+
+    def trial(self, *args, **kwargs):
+        counted.append(1)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(AlignmentLevel, "trial", trial)
+    runs = {}
+    for hold in (False, True):
+        counted.clear()
+        c = load_config("default", [f"window.hold_converged={str(hold).lower()}", "window.gn_iters=[8]"])
+        res = refine_window(model, cam, images, depths, start, measured, [1.0, 1.0, 1.0], c.window, c.tracking,
+                            median_depth=float(depths[0].median()))
+        runs[hold] = (res, len(counted))
+    (every, every_trials), (held, held_trials) = runs[False], runs[True]
+    assert every.iters > 2 and held_trials < every_trials - 2, (every.iters, every_trials, held.iters, held_trials)
+    err_every, err_held = _pose_errors(every.poses[1:], gt[1:]), _pose_errors(held.poses[1:], gt[1:])
+    assert all(h < 1.05 * e + 1e-4 for h, e in zip(err_held, err_every)), (err_held, err_every)
+    assert err_held[1] < 0.2 * _pose_errors(start[1:], gt[1:])[1]
+
+
 def test_the_window_stops_in_pixels_of_the_image(window, monkeypatch):
     """On an image wider than ``tracking.tol_px_width`` the tracker counts ``tracking.tol_px`` in pixels of one that
     wide; the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""

@@ -240,28 +240,40 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         ratio = first["photo"] / paper if paper else 1.0
         cons = _Consistency(meas, w, lam_cons * ratio, eps)
 
-        def linearize(ps, kept, levels=levels, cons=cons, lin=None):
-            lin = _linearize(levels, ps, steps, n, kept, beside) if lin is None else lin
-            g_c, h_c = cons.derivatives(ps)
-            return Linearization(lin["photo"] + cons.value(ps), torch.cat(lin["grad"]) + g_c,
-                                 torch.block_diag(*lin["hess"]) + h_c, lin["mask"])
-
-        def evaluate(cand, lin, full, levels=levels, cons=cons):
-            trials = _shared(AlignmentLevel.trial, [(lvl, cand[i + 1], lin.aux[i], steps if full else None)
-                                                    for i, lvl in enumerate(levels)], beside)
-            return sum(t[0] for t in trials) / (n + 1) + cons.value(cand), [t[1] for t in trials]
-
-        def retract(ps, step):
-            step = step.reshape(n, 6)
-            return [ps[0]] + [se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
-
-        start = linearize(poses, None, lin=first)
-        before = start.cost if before is None else before
         # on the stacked step (its largest pose), in pixels of the image: the window is where a finer image pays, so
         # its stop is not counted at ``tracking.tol_px_width`` as the tracker's is
         small = level_tolerance(tracking, camera, factor, median_depth, tol_px=tracking.tol_px)
+        held: dict[int, tuple[float, object]] = {}  # pose -> its cost and render, where ``cfg.hold_converged`` holds it
+        last: dict = {}  # the last trial's step (n, 6) and costs per pose
+
+        def linearize(ps, kept, levels=levels, cons=cons, lin=None):
+            if lin is None:  # after an accepted step: hold the poses it moved by less than the stop
+                if cfg.hold_converged:
+                    held.update({i: (last["costs"][i], kept[i]) for i in range(n)
+                                 if i not in held and small(last["step"][i])})
+                lin = _linearize(levels, ps, steps, n, kept, beside, held)
+            g_c, h_c = cons.derivatives(ps)
+            grad, hess = torch.cat(lin["grad"]) + g_c, torch.block_diag(*lin["hess"]) + h_c
+            return Linearization(lin["photo"] + cons.value(ps), *_fix_rows(grad, hess, held), lin["mask"])
+
+        def evaluate(cand, lin, full, levels=levels, cons=cons):
+            moving = [i for i in range(n) if i not in held]
+            trials = dict(zip(moving, _shared(AlignmentLevel.trial,
+                                              [(levels[i], cand[i + 1], lin.aux[i], steps if full else None)
+                                               for i in moving], beside)))
+            trials.update(held)
+            last["costs"] = [trials[i][0] for i in range(n)]
+            return sum(last["costs"]) / (n + 1) + cons.value(cand), [trials[i][1] for i in range(n)]
+
+        def retract(ps, step):
+            last["step"] = step = step.reshape(n, 6)
+            return [ps[0]] + [ps[i] if i - 1 in held else se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
+
+        start = linearize(poses, None, lin=first)
+        before = start.cost if before is None else before
         res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
-                                  diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1)
+                                  diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1,
+                                  stretch=tracking.step_stretch)
         poses, total, kept = res.x, res.cost, res.kept
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)
@@ -282,17 +294,39 @@ def _shared(fn, calls: list[tuple], beside: Executor | None) -> list:
 
 
 def _linearize(levels: list[AlignmentLevel], poses: list[Tensor], steps: Tensor, n: int, kept=None,
-               beside: Executor | None = None) -> dict:
+               beside: Executor | None = None, held: dict | None = None) -> dict:
     """Per free pose: robust cost, its gradient and Gauss-Newton Hessian (scaled as the mean over |W|), masks;
-    ``kept``: each pose's probe from the accepted trial step, where there is one."""
+    ``kept``: each pose's probe from the accepted trial step, where there is one. A ``held`` pose (index -> its
+    cost and render) is not linearised: its cost is the one given, its gradient and Hessian zero."""
+    held = held or {}
+    moving = [i for i in range(n) if i not in held]
+    lins = dict(zip(moving, _shared(AlignmentLevel.normal_equations,
+                                    [(levels[i], poses[i + 1], steps, kept[i] if kept is not None else None)
+                                     for i in moving], beside)))
     out = {"photo": 0.0, "grad": [], "hess": [], "mask": []}
-    lins = _shared(AlignmentLevel.normal_equations,
-                   [(lvl, poses[i + 1], steps, kept[i] if kept is not None else None) for i, lvl in enumerate(levels)],
-                   beside)
-    for lin in lins:
+    for i in range(n):
+        if i in held:
+            out["photo"] += held[i][0] / (n + 1)
+            out["grad"].append(torch.zeros(6, dtype=torch.float64, device=HOST))
+            out["hess"].append(torch.zeros(6, 6, dtype=torch.float64, device=HOST))
+            out["mask"].append(None)
+            continue
+        lin = lins[i]
         n_col = lin.aux[0].numel() * 3
         out["photo"] += lin.cost / (n + 1)
         out["grad"].append(lin.grad / (n_col * (n + 1)))
         out["hess"].append(lin.hess / (n_col * (n + 1)))
         out["mask"].append(lin.aux)
     return out
+
+
+def _fix_rows(grad: Tensor, hess: Tensor, held) -> tuple[Tensor, Tensor]:
+    """The joint system with the ``held`` poses' rows fixed: their step is exactly zero and the others' is the solve
+    with them in place (their consistency terms still count)."""
+    for i in held:
+        rows = slice(6 * i, 6 * i + 6)
+        grad[rows] = 0
+        hess[rows, :] = 0
+        hess[:, rows] = 0
+        hess[rows, rows] = torch.eye(6, dtype=hess.dtype, device=hess.device)
+    return grad, hess

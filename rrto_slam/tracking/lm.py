@@ -4,7 +4,9 @@ The caller supplies the model: ``linearize(x, kept)`` returns the cost at ``x``,
 Hessian and whatever the trial evaluations need (masks, compositing order); ``evaluate(x, lin, full)`` the cost of
 a trial point under that linearisation's masks, and what it rendered there, which the linearisation at an accepted
 point starts from (``kept``); ``retract(x, step)`` the trial point. Each iteration tries up to four dampings
-(Marquardt's scaling by the Hessian's diagonal) and keeps the first that lowers the cost.
+(Marquardt's scaling by the Hessian's diagonal) and keeps the first that lowers the cost. With ``stretch`` above 1
+each step is taken longer by what the previous accepted one said of the cost's curvature along it
+(:func:`stretch_after`): photometric costs are flatter than their Gauss-Newton model.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class Linearization:
     grad: Tensor
     hess: Tensor
     aux: Any = None
+    scale: float = 1.0  # cost per unit of ``grad . step`` (a caller whose grad and hess are sums of a mean cost: 1 / n)
 
 
 @dataclass
@@ -44,7 +47,8 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
                         evaluate: Callable[[Any, Linearization, bool], tuple[float, Any]],
                         retract: Callable[[Any, Tensor], Any], small: Callable[[Tensor], bool], max_iters: int,
                         lam: float, diag_floor: float = 1e-9, attempts: int = 4,
-                        first: Linearization | None = None, kept: Any = None, full_last: bool = False) -> LMResult:
+                        first: Linearization | None = None, kept: Any = None, full_last: bool = False,
+                        stretch: float = 1.0) -> LMResult:
     """Minimise from ``x`` for at most ``max_iters`` iterations; stop once an accepted step is ``small`` or no
     damping lowers the cost. ``lam``: the initial damping (divided by 3 after a success, times 4 after a failure).
 
@@ -54,9 +58,12 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
     solve when accepted and is evaluated without (``full_last``: with, for a caller that goes on from the final
     point, as the next pyramid level does). ``first``: the linearisation at ``x`` where the caller already has it;
     ``kept``: else what an evaluation at ``x`` returned, for the first linearisation.
-    ``LMResult.kept``: the evaluation at the returned point, where there is one."""
+    ``LMResult.kept``: the evaluation at the returned point, where there is one. ``stretch``: the most the damped
+    step is multiplied by (:func:`stretch_after`; 1: plain Levenberg-Marquardt); ``small`` judges the step before
+    it, so the stop is the same."""
     lin = first if first is not None else linearize(x, kept)
     iters = 0
+    length = 1.0  # the multiple of the damped step taken
     for _ in range(max_iters):
         stop_point()
         iters += 1
@@ -69,13 +76,16 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
             except RuntimeError:
                 lam *= 10
                 continue
-            cand = retract(x, step)
+            cand = retract(x, step * length if length != 1.0 else step)
             cost, at_cand = evaluate(cand, lin, full_last or not small(step))
             if np.isfinite(cost) and cost < lin.cost:
+                if stretch > 1.0:
+                    length = stretch_after(lin, step * length, cost, length, stretch)
                 x, kept = cand, at_cand
                 lam = max(lam / 3, 1e-7)
                 improved = True
                 break
+            length = 1.0
             lam *= 4
         if not improved:
             return LMResult(x, lin.cost, iters, True, None)
@@ -83,6 +93,18 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
             return LMResult(x, cost, iters, True, kept)
         lin = linearize(x, kept)  # masks follow the accepted point
     return LMResult(x, lin.cost, iters, False, kept)
+
+
+def stretch_after(lin: Linearization, taken: Tensor, cost: float, length: float, stretch: float) -> float:
+    """The multiple of the damped step for the next iteration, after ``taken`` (``length`` times the damped step)
+    lowered the cost from ``lin.cost`` to ``cost``: the parabola through the cost at 0 and at the step, with the
+    slope ``grad . taken`` at 0, is lowest at ``-slope / (2 (cost - lin.cost - slope))`` steps; the next step is
+    taken that much longer than this one was, within [1, ``stretch``] (a cost that fell by more than its slope
+    says, no parabola: the longest)."""
+    slope = float(lin.grad @ taken) * lin.scale
+    curvature = cost - lin.cost - slope
+    best = -slope / (2 * curvature) if curvature > 0 else stretch
+    return min(max(length * best, 1.0), stretch)
 
 
 def step_pixels(step: Tensor, focal: float, median_depth: float) -> float:

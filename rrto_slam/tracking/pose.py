@@ -315,11 +315,11 @@ class AlignmentLevel:
             probe = self.probe(delta, steps)
         if probe.jac is not None and compiled_kernels():
             mask = self.masks(probe)
-            return Linearization(*self._fused(probe, mask, with_jac=True), mask)
+            return Linearization(*self._fused(probe, mask, with_jac=True), mask, 1.0 / (mask[0].numel() * 3))
         r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
-        return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST), mask)  # the 6 x 6 system: host
+        return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST), mask, 1.0 / (mask[0].numel() * 3))  # the 6 x 6 system: host
 
     def trial(self, delta: Tensor, mask, steps: Tensor | None = None) -> tuple[float, Probe]:
         """The cost at a trial pose under a linearisation's masks and compositing order, and the trial's probe
@@ -583,7 +583,7 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
                                   lambda d, lin, full, lvl=level: lvl.trial(d, lin.aux, steps if full else None),
                                   lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
                                   cap, cfg.lm_lambda, kept=None if fresh and i == len(levels) - 1 else kept,
-                                  full_last=i < len(levels) - (2 if fresh else 1))
+                                  full_last=i < len(levels) - (2 if fresh else 1), stretch=cfg.step_stretch)
         delta, kept = res.x, res.kept
         total_iters += res.iters
         converged &= res.converged
