@@ -243,40 +243,58 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         # on the stacked step (its largest pose), in pixels of the image: the window is where a finer image pays, so
         # its stop is not counted at ``tracking.tol_px_width`` as the tracker's is
         small = level_tolerance(tracking, camera, factor, median_depth, tol_px=tracking.tol_px)
-        held: dict[int, tuple[float, object]] = {}  # pose -> its cost and render, where ``cfg.hold_converged`` holds it
-        last: dict = {}  # the last trial's step (n, 6) and costs per pose
-
-        def linearize(ps, kept, levels=levels, cons=cons, lin=None):
-            if lin is None:  # after an accepted step: hold the poses it moved by less than the stop
-                if cfg.hold_converged:
-                    held.update({i: (last["costs"][i], kept[i]) for i in range(n)
-                                 if i not in held and small(last["step"][i])})
-                lin = _linearize(levels, ps, steps, n, kept, beside, held)
-            g_c, h_c = cons.derivatives(ps)
-            grad, hess = torch.cat(lin["grad"]) + g_c, torch.block_diag(*lin["hess"]) + h_c
-            return Linearization(lin["photo"] + cons.value(ps), *_fix_rows(grad, hess, held), lin["mask"])
-
-        def evaluate(cand, lin, full, levels=levels, cons=cons):
-            moving = [i for i in range(n) if i not in held]
-            trials = dict(zip(moving, _shared(AlignmentLevel.trial,
-                                              [(levels[i], cand[i + 1], lin.aux[i], steps if full else None)
-                                               for i in moving], beside)))
-            trials.update(held)
-            last["costs"] = [trials[i][0] for i in range(n)]
-            return sum(last["costs"]) / (n + 1) + cons.value(cand), [trials[i][1] for i in range(n)]
-
-        def retract(ps, step):
-            last["step"] = step = step.reshape(n, 6)
-            return [ps[0]] + [ps[i] if i - 1 in held else se3_exp(step[i - 1]) @ ps[i] for i in range(1, n + 1)]
-
-        start = linearize(poses, None, lin=first)
+        solve = _WindowLevel(levels, cons, steps, small, cfg.hold_converged, beside)
+        start = solve.linearize(poses, None, lin=first)
         before = start.cost if before is None else before
-        res = levenberg_marquardt(poses, linearize, evaluate, retract, small, cap, tracking.lm_lambda,
-                                  diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1,
+        res = levenberg_marquardt(poses, solve.linearize, solve.evaluate, solve.retract, small, cap,
+                                  tracking.lm_lambda, diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1,
                                   stretch=tracking.step_stretch)
         poses, total, kept = res.x, res.cost, res.kept
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)
+
+
+class _WindowLevel:
+    """The joint solve of one window level: :func:`~rrto_slam.tracking.lm.levenberg_marquardt`'s model over the free
+    poses (``levels``: one :class:`~rrto_slam.tracking.pose.AlignmentLevel` each, in window order) and the
+    consistency term ``cons``. With ``hold``, a pose whose accepted step is ``small`` is held where it is for the
+    rest of the level: its rows of the system are fixed (:func:`_fix_rows`), its cost stays that of the trial it was
+    accepted at, and it is not rendered again while the others converge."""
+
+    def __init__(self, levels: list[AlignmentLevel], cons: _Consistency, steps: Tensor, small, hold: bool,
+                 beside: Executor | None):
+        self.levels, self.cons, self.steps, self.small = levels, cons, steps, small
+        self.hold, self.beside = hold, beside
+        self.n = len(levels)
+        self.held: dict[int, tuple[float, object]] = {}  # pose -> the cost and render it is held at
+        self.step: Tensor | None = None  # the last trial's step (n, 6) ...
+        self.costs: list[tuple[float, object]] = []  # ... and its cost and render per pose
+
+    def linearize(self, poses: list[Tensor], kept, lin: dict | None = None) -> Linearization:
+        """The system at ``poses`` (``lin``: their :func:`_linearize` where the caller has it). Called after an
+        accepted step, it first holds the poses that step moved by less than the stop."""
+        n, held = self.n, self.held
+        if lin is None:
+            if self.hold:
+                held.update({i: self.costs[i] for i in range(n) if i not in held and self.small(self.step[i])})
+            lin = _linearize(self.levels, poses, self.steps, n, kept, self.beside, held)
+        g_c, h_c = self.cons.derivatives(poses)
+        grad, hess = torch.cat(lin["grad"]) + g_c, torch.block_diag(*lin["hess"]) + h_c
+        return Linearization(lin["photo"] + self.cons.value(poses), *_fix_rows(grad, hess, held), lin["mask"])
+
+    def evaluate(self, cand: list[Tensor], lin: Linearization, full: bool) -> tuple[float, list]:
+        n = self.n
+        moving = [i for i in range(n) if i not in self.held]
+        trials = _shared(AlignmentLevel.trial, [(self.levels[i], cand[i + 1], lin.aux[i], self.steps if full else None)
+                                                for i in moving], self.beside)
+        at = {**dict(zip(moving, trials)), **self.held}
+        self.costs = [at[i] for i in range(n)]
+        return sum(c for c, _ in self.costs) / (n + 1) + self.cons.value(cand), [r for _, r in self.costs]
+
+    def retract(self, poses: list[Tensor], step: Tensor) -> list[Tensor]:
+        self.step = step = step.reshape(self.n, 6)
+        return [poses[0]] + [poses[i] if i - 1 in self.held else se3_exp(step[i - 1]) @ poses[i]
+                             for i in range(1, self.n + 1)]
 
 
 def _as_render(probe) -> RenderOutput:

@@ -319,7 +319,8 @@ class AlignmentLevel:
         r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
-        return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST), mask, 1.0 / (mask[0].numel() * 3))  # the 6 x 6 system: host
+        return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST),  # the 6 x 6 system: host
+                             mask, 1.0 / (mask[0].numel() * 3))
 
     def trial(self, delta: Tensor, mask, steps: Tensor | None = None) -> tuple[float, Probe]:
         """The cost at a trial pose under a linearisation's masks and compositing order, and the trial's probe
