@@ -178,6 +178,17 @@ def test_bench_tracking_refuses_an_out_folder_that_holds_a_run(tmp_path, synth_s
     assert not (tmp_path / "fast").exists()
 
 
+def test_bench_tracking_runs_a_preset_named_twice_in_a_folder_of_its_own(tmp_path, synth_smooth):
+    """``--presets default,default`` measures the machine's noise: the second run goes to ``default-2``, which is
+    planned (and checked for an earlier run) before anything runs."""
+    (tmp_path / "default-2").mkdir()
+    (tmp_path / "default-2" / "run.json").write_text("{}")
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
+                          "default,default", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.startswith(f"bench_tracking.py: {tmp_path / 'default-2'} already")
+    assert not (tmp_path / "default").exists()
+
+
 def test_bench_refine_times_each_resolution(synth_smooth, tmp_path):
     from rrto_slam.cli import main
 

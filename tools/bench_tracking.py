@@ -37,10 +37,12 @@ def main(argv=None) -> int:
     root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
     first_spf = None
     variants = args.variants.split(",") if args.variants else [None]
-    plan = []
+    plan, names = [], []
     for preset, variant in [(p, v) for p in args.presets.split(",") for v in variants]:
         name = Path(preset).stem  # a preset name, or a YAML file's name
-        plan.append((preset, variant, root / (name if variant is None else f"{name}-{variant}")))
+        names.append(name if variant is None else f"{name}-{variant}")
+        repeat = names.count(names[-1])  # a preset named twice runs twice (the machine's noise), in folders of its own
+        plan.append((preset, variant, root / (names[-1] if repeat == 1 else f"{names[-1]}-{repeat}")))
     taken = [str(run) for _, _, run in plan if run.is_dir() and any(run.iterdir())]
     if taken:  # track refuses to overwrite a run; say so before the first preset has run for minutes
         print(f"bench_tracking.py: {', '.join(taken)} already hold a run: pick another --out", file=sys.stderr)
