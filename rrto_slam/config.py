@@ -65,6 +65,7 @@ class TrackingConfig:
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     # the most a Gauss-Newton step is lengthened by what the previous accepted step said of the cost's curvature
     # along it (rrto_slam.tracking.lm.stretch_after; 1: plain Levenberg-Marquardt). The tracker's and the window's
+    # solves with a depth term; on colour alone (monocular input) the steps stay plain
     step_stretch: float = 1.0
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
     tol_px: float = 0.0  # ... or moves the image by less than this many pixels of the level (0: tangent norm only)
@@ -180,8 +181,9 @@ class WindowConfig:
     older_geometry: bool = True
     # the full-resolution level's depth weight in the window (None: tracking.lambda_depth_fine, as the tracker's)
     lambda_depth_fine: float | None = None
-    # gn: a pose whose accepted step is below the stop is held where it is for the rest of the solve, which goes on
-    # for the others without rendering it again (false: every pose until the stacked step is below the stop)
+    # gn, with a depth term: a pose whose accepted step is below the stop is held where it is for the rest of the
+    # solve, which goes on for the others without rendering it again (false, or monocular input: every pose until
+    # the stacked step is below the stop)
     hold_converged: bool = False
 
 

@@ -47,6 +47,23 @@ def test_gn_tracks_a_synthetic_pair(synth_smooth, lambda_depth):
     assert err_t < 0.25 * motion_t and err_r < 0.25 * motion_r, (err_t, err_r, motion_t, motion_r)
 
 
+def test_steps_stretch_where_the_depth_term_is_on_and_stay_plain_on_colour_alone(synth_smooth):
+    """``tracking.step_stretch`` lengthens the solves with a depth term (as accurate; on these near-quadratic
+    synthetic costs a step goes most of the way, so it changes little, and ``test_kernels.py`` measures the rule
+    where it matters) and leaves a colour-alone solve (monocular input) exactly as plain Levenberg-Marquardt has
+    it: there, longer steps slid a synthetic monocular video's poses along the rotation / translation ambiguity."""
+    cam, f0, f1, gt = _pair(synth_smooth, 2)
+    plain, stretched = (load_config("default", [f"tracking.step_stretch={s}"]) for s in (1, 2))
+    lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), cam, plain.local)
+    rgb, depth = torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth)
+    runs = {(s, d is not None): track_pose(lm.cloud, cam, rgb, d, torch.eye(4), cfg.tracking,
+                                           median_depth=lm.median_depth)
+            for s, cfg in ((1, plain), (2, stretched)) for d in (depth, None)}
+    assert torch.equal(runs[1, False].delta, runs[2, False].delta) and runs[1, False].iters == runs[2, False].iters
+    assert not torch.equal(runs[1, True].delta, runs[2, True].delta)
+    assert _errors(runs[2, True].delta, gt)[0] < 1.1 * _errors(runs[1, True].delta, gt)[0] + 1e-4
+
+
 def test_gn_is_exact_on_a_target_rendered_from_the_model(synth_smooth):
     cam, f0, _, gt = _pair(synth_smooth)
     cfg = Config()

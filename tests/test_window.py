@@ -174,6 +174,18 @@ def test_a_settled_pose_is_held_while_the_others_converge(window, monkeypatch):
     assert err_held[1] < 0.2 * _pose_errors(start[1:], gt[1:])[1]
 
 
+def test_without_a_depth_term_the_window_holds_no_pose_and_takes_plain_steps(window):
+    """On colour alone (monocular input) ``window.hold_converged`` and ``tracking.step_stretch`` leave the solve as it
+    was: the same poses to the bit."""
+    cam, model, images, depths, gt, noisy, measured, cfg = window
+    runs = []
+    for sets in (["window.hold_converged=false", "tracking.step_stretch=1"], []):
+        c = load_config("default", sets)
+        runs.append(refine_window(model, cam, images, [None] * 4, noisy, measured, [1.0, 0.9, 0.8], c.window,
+                                  c.tracking, median_depth=float(depths[0].median())))
+    assert runs[0].iters == runs[1].iters and all(torch.equal(a, b) for a, b in zip(runs[0].poses, runs[1].poses))
+
+
 def test_the_window_stops_in_pixels_of_the_image(window, monkeypatch):
     """On an image wider than ``tracking.tol_px_width`` the tracker counts ``tracking.tol_px`` in pixels of one that
     wide; the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""

@@ -243,12 +243,15 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         # on the stacked step (its largest pose), in pixels of the image: the window is where a finer image pays, so
         # its stop is not counted at ``tracking.tol_px_width`` as the tracker's is
         small = level_tolerance(tracking, camera, factor, median_depth, tol_px=tracking.tol_px)
-        solve = _WindowLevel(levels, cons, steps, small, cfg.hold_converged, beside)
+        # longer steps and held poses where the depth term is on: on colour alone (monocular input) both let the
+        # poses slide along its rotation / translation ambiguity (docs/speed.md, tenth round)
+        depth_term = all(lvl.use_depth for lvl in levels)
+        solve = _WindowLevel(levels, cons, steps, small, cfg.hold_converged and depth_term, beside)
         start = solve.linearize(poses, None, lin=first)
         before = start.cost if before is None else before
         res = levenberg_marquardt(poses, solve.linearize, solve.evaluate, solve.retract, small, cap,
                                   tracking.lm_lambda, diag_floor=1e-12, first=start, full_last=li < len(schedule) - 1,
-                                  stretch=tracking.step_stretch)
+                                  stretch=tracking.step_stretch if depth_term else 1.0)
         poses, total, kept = res.x, res.cost, res.kept
         iters += res.iters
     return WindowResult(poses, iters, before if before is not None else total, total)

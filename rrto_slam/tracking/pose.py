@@ -584,7 +584,8 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
                                   lambda d, lin, full, lvl=level: lvl.trial(d, lin.aux, steps if full else None),
                                   lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
                                   cap, cfg.lm_lambda, kept=None if fresh and i == len(levels) - 1 else kept,
-                                  full_last=i < len(levels) - (2 if fresh else 1), stretch=cfg.step_stretch)
+                                  full_last=i < len(levels) - (2 if fresh else 1),
+                                  stretch=cfg.step_stretch if level.use_depth else 1.0)
         delta, kept = res.x, res.kept
         total_iters += res.iters
         converged &= res.converged
