@@ -76,11 +76,12 @@ def levenberg_marquardt(x, linearize: Callable[[Any, Any], Linearization],
             except RuntimeError:
                 lam *= 10
                 continue
-            cand = retract(x, step * length if length != 1.0 else step)
+            taken = step * length if length != 1.0 else step
+            cand = retract(x, taken)
             cost, at_cand = evaluate(cand, lin, full_last or not small(step))
             if np.isfinite(cost) and cost < lin.cost:
                 if stretch > 1.0:
-                    length = stretch_after(lin, step * length, cost, length, stretch)
+                    length = stretch_after(lin, taken, cost, length, stretch)
                 x, kept = cand, at_cand
                 lam = max(lam / 3, 1e-7)
                 improved = True

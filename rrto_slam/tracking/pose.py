@@ -315,12 +315,12 @@ class AlignmentLevel:
             probe = self.probe(delta, steps)
         if probe.jac is not None and compiled_kernels():
             mask = self.masks(probe)
-            return Linearization(*self._fused(probe, mask, with_jac=True), mask, 1.0 / (mask[0].numel() * 3))
+            return Linearization(*self._fused(probe, mask, with_jac=True), mask, _per_residual(mask))
         r, mask, jac = self.linearize(delta, steps, probe)
         cost, w = self.cost(r, mask)
         jw = jac * w[:, None]
         return Linearization(cost, (jw.T @ r).to(HOST), (jac.T @ jw).to(HOST),  # the 6 x 6 system: host
-                             mask, 1.0 / (mask[0].numel() * 3))
+                             mask, _per_residual(mask))
 
     def trial(self, delta: Tensor, mask, steps: Tensor | None = None) -> tuple[float, Probe]:
         """The cost at a trial pose under a linearisation's masks and compositing order, and the trial's probe
@@ -367,6 +367,11 @@ class AlignmentLevel:
             c = c + scale * _huber_cost(r[n_col:], cfg.huber_depth, cfg.cutoff_depth).sum()
             w[n_col:] = scale * _huber_weights(r[n_col:], cfg.huber_depth, cfg.cutoff_depth)
         return float(c) / n_col, w
+
+
+def _per_residual(mask) -> float:
+    """One over a linearisation's colour residual count: the cost is their mean, ``grad`` and ``hess`` are sums."""
+    return 1.0 / (mask[0].numel() * 3)
 
 
 DEPTH_EDGE_WIDTH = 160  # ``tracking.depth_edge`` is stated for an image this wide (:func:`compared_depth`)
