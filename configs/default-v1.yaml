@@ -11,6 +11,8 @@ tracking:
   step_stretch: 1.0
 window:
   hold_converged: false
+graph:
+  settle_px: null  # a second round wherever the factor solve moved a pose (tol_px is 0)
 local:
   psnr_target: 40.0
   lr_color: 0.02

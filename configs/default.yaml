@@ -31,3 +31,8 @@ mapping:
 window:
   # a pose the window has settled is not rendered again while the others converge (docs/speed.md, tenth round)
   hold_converged: true
+graph:
+  # the photometric / factor-solve alternation stops once the factor solve moves no window pose by 0.2 pixels (of a
+  # 160-pixel-wide image): below that a second round moves the poses by as much again and lands where the first
+  # did (docs/speed.md, eleventh round)
+  settle_px: 0.2

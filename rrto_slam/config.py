@@ -194,6 +194,9 @@ class GraphConfig:
     # photometric refinement / factor solve alternations per frame, at most: the next round is skipped once the factor
     # solve moves no window pose by ``tracking.tol_px`` pixels (0: every round runs)
     rounds: int = 2
+    # the alternation has settled once the factor solve moves no window pose by this many pixels of an image
+    # ``tracking.tol_px_width`` wide (null: ``tracking.tol_px`` pixels of the image tracked)
+    settle_px: float | None = None
     insert_threshold: float = 0.5  # c_k at or above this enters as a between factor, else a weak factor
     # [rotation (rad) x3, translation (scene units) x3]; a tracked transition's sigmas are these / sqrt(c_k)
     base_sigmas: list[float] = field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])
@@ -502,7 +505,8 @@ RULES: dict[str, tuple | str] = {
     "reliability.tau_c": "[0, 1]",
     "window.size": ">= 2", "window.lambda_cons": ">= 0", "window.adam_iters": ">= 0", "window.lr": "> 0",
     "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0", "window.lambda_depth_fine": ">= 0 or null",
-    "graph.rounds": ">= 1", "graph.insert_threshold": "[0, 1]", "graph.base_sigmas": "6 of > 0",
+    "graph.rounds": ">= 1", "graph.settle_px": ">= 0 or null", "graph.insert_threshold": "[0, 1]",
+    "graph.base_sigmas": "6 of > 0",
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",
     "bundle.enabled": (None, True, False), "bundle.intrinsics": (None, "fixed", "focal", "radial"),

@@ -347,6 +347,17 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
     return result
 
 
+def settle_pixels(cfg: Config, camera: Intrinsics) -> float:
+    """When the window's alternation of photometric refinement and factor solve has settled, in pixels of the image
+    tracked: once the factor solve moves no window pose by ``graph.settle_px`` pixels of an image
+    ``tracking.tol_px_width`` wide (the rule of the tracker's stop: :func:`~rrto_slam.tracking.pose.pixel_tolerance`),
+    or, with ``settle_px`` unset, by ``tracking.tol_px`` pixels of the image itself."""
+    settle = cfg.graph.settle_px
+    if settle is None:
+        return cfg.tracking.tol_px
+    return camera.pixels_of_width(settle, cfg.tracking.tol_px_width)
+
+
 class Tracker:
     """The per-frame state machine of DESIGN section 1; :meth:`step` processes one frame.
 
@@ -777,7 +788,9 @@ class Tracker:
         rounds = self.cfg.graph.rounds if self.smoother is not None else 1
         iters = done = 0
         cloud = self.gmap.geometry_before(s) if self.cfg.window.older_geometry else self.gmap.cloud
-        focal, tol_px = max(self.cam.fx, self.cam.fy), self.cfg.tracking.tol_px
+        focal, settle_px = max(self.cam.fx, self.cam.fy), settle_pixels(self.cfg, self.cam)
+        unit_px = self.cam.pixels_of_width(1.0, self.cfg.tracking.tol_px_width)  # frames.csv's pixel
+        solved_px = []  # per round: the factor solve's largest image motion of a window pose, pixels
         while done < rounds:
             with self._timed("window"):
                 res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],
@@ -799,7 +812,8 @@ class Tracker:
                             step = se3_log(solved @ invert(self.records[i].pose))
                             solve_px = max(solve_px, step_pixels(step, focal, self.local.median_depth))
                             self.records[i].pose = solved
-                if solve_px < tol_px:  # the alternation has settled: a photometric round would stop at its first step
+                solved_px.append(solve_px)
+                if solve_px < settle_px:  # settled: another round would land where this one did
                     break
         if self.cfg.mapping.follow_refined:
             for i, r in enumerate(window[1:], start=s + 1):
@@ -808,6 +822,9 @@ class Tracker:
                 r.map_pose = moved
         self.counts["window_refinements"] += 1
         rec.update(window_rounds=done, window_iters=iters, window_loss=res.loss_after)
+        if solved_px:
+            rec.update(graph_px=solved_px[0] / unit_px,
+                       graph_px_last=solved_px[-1] / unit_px if len(solved_px) > 1 else None)
 
     # -- after the last frame -------------------------------------------------------------------------------------
     def adjusts(self) -> bool:

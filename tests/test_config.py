@@ -99,3 +99,4 @@ def test_default_v1_keeps_the_settings_it_measures_against():
     assert now.compiled_kernels and (now.tracking.tol_px, now.tracking.depth_edge) == (0.05, 0.05)
     assert (v1.tracking.step_stretch, v1.window.hold_converged) == (1.0, False)
     assert (now.tracking.step_stretch, now.window.hold_converged) == (2.0, True)
+    assert (v1.graph.settle_px, now.graph.settle_px) == (None, 0.2)

@@ -5,10 +5,11 @@ import json
 import numpy as np
 import pytest
 
+from rrto_slam.camera import Intrinsics
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.evaluation import transition_errors
-from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
+from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, settle_pixels, track_sequence
 from rrto_slam.synthetic import write_sequence
 from rrto_slam.variants import VARIANTS
 
@@ -112,12 +113,29 @@ def test_gaze_search_tracks_the_jolts_of_a_jerky_sequence(gated_runs):
 
 def test_window_rounds_stop_once_the_factor_solve_settles(synth_smooth, tmp_path):
     """``graph.rounds`` is a cap: a second photometric round runs only where the factor solve moved a window pose by
-    ``tracking.tol_px`` pixels or more; with ``tol_px: 0`` every round runs."""
+    ``graph.settle_px`` pixels or more (frames.csv ``graph_px``, and ``graph_px_last`` after the last round); with
+    ``settle_px: 0`` every round runs."""
     src = open_source(synth_smooth, max_frames=6)
-    rounds = {}
-    for tol in (0.0, 0.05):
-        track_sequence(src, load_config("fast", [f"tracking.tol_px={tol}"], variant="rrto-graph"), tmp_path / str(tol),
-                       progress=False)
-        rounds[tol] = [int(r["window_rounds"]) for r in read_frames_csv(tmp_path / str(tol) / "frames.csv")[1:]]
-    assert rounds[0.0] == [2] * 5
-    assert set(rounds[0.05]) <= {1, 2} and 1 in rounds[0.05]
+    rows = {}
+    for settle in (0.0, 0.005, 1e6):
+        track_sequence(src, load_config("fast", [f"graph.settle_px={settle}"], variant="rrto-graph"),
+                       tmp_path / str(settle), progress=False)
+        rows[settle] = read_frames_csv(tmp_path / str(settle) / "frames.csv")[1:]
+    assert [int(r["window_rounds"]) for r in rows[0.0]] == [2] * 5
+    assert all(float(r["graph_px_last"]) > 0 for r in rows[0.0])
+    assert [int(r["window_rounds"]) for r in rows[1e6]] == [1] * 5
+    assert all(r["graph_px_last"] == "" for r in rows[1e6])
+    mid = rows[0.005]
+    assert [int(r["window_rounds"]) for r in mid] == [1 if float(r["graph_px"]) < 0.005 else 2 for r in mid]
+    assert {int(r["window_rounds"]) for r in mid} == {1, 2}  # the threshold splits this sequence's windows
+
+
+def test_settle_threshold_keeps_its_angle_of_view_at_finer_resolutions():
+    """``graph.settle_px`` counts pixels of a ``tracking.tol_px_width``-wide image, as the tracker's stop does; unset,
+    the alternation settles at ``tracking.tol_px`` pixels of the image tracked."""
+    cam = Intrinsics(132.5, 132.5, 79.625, 59.625, 160, 120)
+    cfg = load_config("default")
+    assert settle_pixels(cfg, cam) == pytest.approx(0.2)
+    assert settle_pixels(cfg, cam.scaled(640, 480)) == pytest.approx(0.8)
+    assert settle_pixels(load_config("default", ["graph.settle_px=null"]), cam.scaled(640, 480)) == 0.05
+    assert settle_pixels(load_config("default", ["tracking.tol_px_width=0"]), cam.scaled(640, 480)) == 0.2
