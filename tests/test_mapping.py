@@ -157,3 +157,44 @@ def test_moving_a_frame_with_a_depth_scale_keeps_its_view_and_scales_its_depth(s
     covered = before.alpha > 0.9
     ratio = after.expected_depth()[covered] / before.expected_depth()[covered]
     assert float(ratio.median()) == pytest.approx(1.25, rel=1e-3)
+
+
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_map_optimiser_takes_torch_adams_steps(contiguous):
+    """MapAdam is ``torch.optim.Adam`` (no weight decay) on each tensor: the compiled pass on contiguous host tensors
+    (float64 arithmetic on float32 values: a rounding apart), PyTorch's own operations elsewhere (to the bit)."""
+    from rrto_slam.mapping.global_map import MapAdam
+
+    gen = torch.Generator().manual_seed(0)
+    start = torch.randn(500, 3, generator=gen)
+    ours = start.clone() if contiguous else start.t().contiguous().t()
+    ref = start.clone()
+    ours.requires_grad_(True)
+    ref.requires_grad_(True)
+    opts = ((MapAdam([{"params": [ours], "lr": 0.01, "name": "x"}], eps=1e-15), ours),
+            (torch.optim.Adam([ref], lr=0.01, eps=1e-15), ref))
+    for _ in range(30):
+        g = torch.randn(500, 3, generator=gen)
+        for opt, p in opts:
+            opt.zero_grad(set_to_none=True)
+            (p * g).sum().backward()
+            opt.step()
+    moved = (ref - start).abs().max()
+    assert moved > 0.1  # the steps went somewhere
+    diff = (ours - ref).abs().max()
+    assert diff < 1e-5 * moved if contiguous else diff == 0
+    assert float(opts[0][0].state[ours]["step"]) == 30
+
+
+def test_tracking_never_loads_torchs_compiler(synth_smooth):
+    """The map's optimiser is the project's own: ``torch.optim``'s first optimiser imports ``torch._dynamo``, 1.8 s
+    of the first frame of every run here."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom rrto_slam.config import load_config\nfrom rrto_slam.data import open_source\n"
+            "from rrto_slam.pipeline import track_sequence\n"
+            f"track_sequence(open_source({str(synth_smooth)!r}, max_frames=3), load_config('fast'), None,"
+            " progress=False)\nprint('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "False", out.stdout + out.stderr

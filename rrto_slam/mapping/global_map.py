@@ -14,15 +14,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from rrto_slam import restore_torch_threads
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import MappingConfig
-from rrto_slam.devices import HOST, to_host
+from rrto_slam.devices import HOST, is_host, to_host
 from rrto_slam.geometry import invert, rotmat_to_quat
 from rrto_slam.losses import photometric_loss
-from rrto_slam.render import GaussianCloud, render
+from rrto_slam.render import GaussianCloud, compiled_kernels, render
 from rrto_slam.render.gaussians import lift_rgbd
 from rrto_slam.render.projection import quat_wxyz_to_rotmat
 from rrto_slam.stopping import stop_point
+from rrto_slam.tracking.local_model import adam_update
 
 Tensor = torch.Tensor
 
@@ -84,6 +86,48 @@ class DensifyStrategy:
         return keep, new, sources
 
 
+class MapAdam:
+    """Adam over the map's tensors, one parameter group per tensor (``params``, ``lr``, ``name``), no weight decay:
+    ``torch.optim.Adam``'s update, its ``param_groups`` and its per-tensor ``state`` (``step``, ``exp_avg``,
+    ``exp_avg_sq``), without ``torch.optim``, whose first optimiser imports ``torch._dynamo``: 1.8 s on the first
+    frame of every run here. On the host with the compiled kernels the update is one compiled pass over each tensor
+    (the local fit's, in PyTorch's order of operations), elsewhere PyTorch's in-place operations."""
+
+    def __init__(self, groups: list[dict], eps: float, betas: tuple[float, float] = (0.9, 0.999)):
+        self.param_groups = groups
+        self.state: dict[Tensor, dict] = {}
+        self.eps, self.betas = eps, betas
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for group in self.param_groups:
+            for p in group["params"]:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        b1, b2 = self.betas
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                st = self.state.get(p)
+                if not st:
+                    st = self.state[p] = {"step": torch.tensor(0.0, device=HOST), "exp_avg": torch.zeros_like(p),
+                                          "exp_avg_sq": torch.zeros_like(p)}
+                st["step"] += 1
+                n = float(st["step"])
+                step_size, bias2_sqrt = group["lr"] / (1 - b1**n), math.sqrt(1 - b2**n)
+                m, v, g = st["exp_avg"], st["exp_avg_sq"], p.grad
+                if compiled_kernels() and is_host(p) and all(t.is_contiguous() for t in (p, g, m, v)):
+                    adam_update(p.numpy().reshape(-1), g.numpy().reshape(-1), m.numpy().reshape(-1),
+                                v.numpy().reshape(-1), step_size, bias2_sqrt, b1, b2, self.eps)
+                else:
+                    m.lerp_(g, 1 - b1)
+                    v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                    p.addcdiv_(m, (v.sqrt() / bias2_sqrt).add_(self.eps), value=-step_size)
+        restore_torch_threads()
+
+
 def to_world(cloud: GaussianCloud, camera_to_world: Tensor) -> GaussianCloud:
     """Gaussians given in a camera's coordinates, expressed in the world: means and orientations move."""
     c2w = camera_to_world.to(cloud.means)
@@ -111,7 +155,7 @@ class GlobalMap:
         self.born = torch.zeros(0, dtype=torch.long, device=HOST)  # per Gaussian: the frame that inserted it
         self.gen = torch.Generator(HOST).manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.opt: torch.optim.Adam | None = None
+        self.opt: MapAdam | None = None
         self.extent = 1.0
         self.steps = 0
         self.strategy = DensifyStrategy(cfg.densify_grad, cfg.prune_opacity, cfg.max_gaussians, split_scale=0.0)
@@ -225,16 +269,15 @@ class GlobalMap:
 
     def _set_cloud(self, cloud: GaussianCloud, moments: dict[str, dict]) -> None:
         """Make ``cloud`` the trained model: a fresh Adam over its tensors with the current learning rates and the
-        given moments (per parameter name). Adam's fused kernel: a quarter of the time of the per-tensor loop on
-        750,000 Gaussians, the same update."""
+        given moments (per parameter name)."""
         self.cloud = cloud.map(lambda t: t.clone().requires_grad_(True))
         lr = {"means": self.cfg.lr_means * self.extent, "quats": self.cfg.lr_quat, "log_scales": self.cfg.lr_scale,
               "opacity_logits": self.cfg.lr_opacity, "colors": self.cfg.lr_color,
               "sh_rest": self.cfg.lr_color / 20}  # 3DGS: the higher SH bands at a twentieth of the base colour's
         if self.opt is not None:  # a schedule may have moved the rates since (refinement's decaying means)
             lr.update({g["name"]: g["lr"] for g in self.opt.param_groups})
-        self.opt = torch.optim.Adam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k}
-                                     for k in self._params(self.cloud)], eps=1e-15, fused=True)
+        self.opt = MapAdam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k}
+                            for k in self._params(self.cloud)], eps=1e-15)
         for name, st in moments.items():
             self.opt.state[getattr(self.cloud, name)] = st
         self.strategy.reset(len(self.cloud), self.cloud.means.device)

@@ -151,13 +151,13 @@ def _stale_bins(bins, index: np.ndarray, radii: np.ndarray, binned_index, binned
 def _adam_step(param: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray, lr: float, step: int) -> None:
     """``torch.optim.Adam``'s update (default betas and eps, no weight decay), in place."""
     b1, b2 = _ADAM_BETAS
-    _adam_kernel(param.reshape(-1), grad.reshape(-1), m.reshape(-1), v.reshape(-1), lr / (1 - b1**step),
+    adam_update(param.reshape(-1), grad.reshape(-1), m.reshape(-1), v.reshape(-1), lr / (1 - b1**step),
                  math.sqrt(1 - b2**step), b1, b2, _ADAM_EPS)
     restore_torch_threads()
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def _adam_kernel(param, grad, m, v, step_size, bias2_sqrt, b1, b2, eps):
+def adam_update(param, grad, m, v, step_size, bias2_sqrt, b1, b2, eps):
     """One pass of Adam over flat arrays, each element's operations in the order PyTorch's (and numpy's) code
     applies them, so the result is theirs to the bit."""
     for i in numba.prange(param.shape[0]):
