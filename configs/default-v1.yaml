@@ -11,6 +11,8 @@ tracking:
   step_stretch: 1.0
 window:
   hold_converged: false
+reliability:
+  backward_tol_px: null
 graph:
   settle_px: null  # a second round wherever the factor solve moved a pose (tol_px is 0)
 local:

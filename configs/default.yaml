@@ -36,3 +36,7 @@ graph:
   # 160-pixel-wide image): below that a second round moves the poses by as much again and lands where the first
   # did (docs/speed.md, eleventh round)
   settle_px: 0.2
+reliability:
+  # the backward solve stops at 0.2 pixels (of a 160-pixel-wide image) where the forward one goes on to 0.05: c_k
+  # compares the two transitions, whose cycle error is tenths of a pixel (docs/speed.md, eleventh round)
+  backward_tol_px: 0.2

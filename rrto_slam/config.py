@@ -157,6 +157,9 @@ class ReliabilityConfig:
     # inverse of the forward solve's warm start). A shared start lets both solves stay near it along directions
     # the images do not constrain, so the cycle would close there whatever the error.
     backward_init: str = "identity"
+    # the backward solve's stop (``tracking.tol_px``, pixels; null: the forward solve's): c_k compares the two solves'
+    # transitions, whose cycle error is tenths of a pixel
+    backward_tol_px: float | None = None
     # variants with the feature start: c_k is the cycle term times the feature agreement, the PnP inliers' mean
     # reprojection score exp(-e^2 / (2 sigma^2)) under the tracked transition over the same under PnP's pose, with
     # sigma in pixels of the image tracked (a shared wrong minimum closes the cycle but misses the features; a
@@ -502,7 +505,7 @@ RULES: dict[str, tuple | str] = {
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
     "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.eps_px": ">= 0",
-    "reliability.tau_c": "[0, 1]",
+    "reliability.tau_c": "[0, 1]", "reliability.backward_tol_px": ">= 0 or null",
     "window.size": ">= 2", "window.lambda_cons": ">= 0", "window.adam_iters": ">= 0", "window.lr": "> 0",
     "window.pyramid": "list of >= 1", "window.gn_iters": "list of >= 0", "window.lambda_depth_fine": ">= 0 or null",
     "graph.rounds": ">= 1", "graph.settle_px": ">= 0 or null", "graph.insert_threshold": "[0, 1]",

@@ -739,9 +739,9 @@ class Tracker:
         start = invert(init) if rel.backward_init == "inverse_init" else identity_pose()
         candidates = [invert(torch.from_numpy(features.delta))] if features is not None else []
         with self._timed("backward_tracking"):
-            back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start, self.cfg.tracking,
-                                        self.backend, self.local.median_depth, self.local.measured,
-                                        candidates=candidates)
+            back = self.backward_solver(self.local.cloud, self.cam, prev.rgb, prev.depth, start,
+                                        self._backward_tracking, self.backend, self.local.median_depth,
+                                        self.local.measured, candidates=candidates)
         # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
         eps_px = rel.eps_px if self.variant.features else 0.0
         eps = normaliser_floor(rel.eps, eps_px, self.local.median_depth, self.cam.focal)
@@ -771,6 +771,13 @@ class Tracker:
         if self.variant.consistency == "confidence":
             return [float(r.confidence) for r in window[1:]]
         return None
+
+    @property
+    def _backward_tracking(self):
+        """The tracking settings of the backward solve: the tracker's, with its stop at ``reliability.backward_tol_px``
+        where that is set."""
+        tol = self.cfg.reliability.backward_tol_px
+        return self.cfg.tracking if tol is None else dataclasses.replace(self.cfg.tracking, tol_px=tol)
 
     @property
     def _window_tracking(self):

@@ -100,3 +100,4 @@ def test_default_v1_keeps_the_settings_it_measures_against():
     assert (v1.tracking.step_stretch, v1.window.hold_converged) == (1.0, False)
     assert (now.tracking.step_stretch, now.window.hold_converged) == (2.0, True)
     assert (v1.graph.settle_px, now.graph.settle_px) == (None, 0.2)
+    assert (v1.reliability.backward_tol_px, now.reliability.backward_tol_px) == (None, 0.2)

@@ -117,6 +117,30 @@ def test_backward_solve_start(synth_smooth, start):
         assert not torch.allclose(b_init, invert(f_delta), atol=1e-6)
 
 
+@pytest.mark.parametrize("tol", [None, 0.2])
+def test_backward_solve_stops_at_its_own_tolerance(synth_smooth, tol):
+    """``reliability.backward_tol_px`` is the backward solve's stop in place of ``tracking.tol_px``; the forward solve
+    keeps the tracker's. Unset, both stop where the tracker does."""
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.config import load_config
+    from rrto_slam.data import open_source
+    from rrto_slam.tracking import track_pose
+
+    seen = {"forward": [], "backward": []}
+
+    def recording(direction):
+        def solve(model, cam, rgb, depth, init, cfg, *args, **kwargs):
+            seen[direction].append(cfg.tol_px)
+            return track_pose(model, cam, rgb, depth, init, cfg, *args, **kwargs)
+        return solve
+
+    cfg = load_config("fast", [f"reliability.backward_tol_px={'null' if tol is None else tol}"], variant="rrto")
+    pipeline.track_sequence(open_source(synth_smooth, max_frames=4), cfg, None, progress=False,
+                            forward_solver=recording("forward"), backward_solver=recording("backward"))
+    assert seen["forward"] == [0.05] * 3
+    assert seen["backward"] == [0.05 if tol is None else tol] * 3
+
+
 def test_unknown_backward_start_is_an_input_error():
     from rrto_slam.config import load_config
     from rrto_slam.errors import InputError
