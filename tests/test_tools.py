@@ -189,6 +189,28 @@ def test_bench_tracking_runs_a_preset_named_twice_in_a_folder_of_its_own(tmp_pat
     assert not (tmp_path / "default").exists()
 
 
+def test_bench_tracking_repeat_plans_each_round_and_summarises_the_ratio_within_rounds(tmp_path, synth_smooth):
+    """``--repeat 2`` runs the list twice, alternating (so the second round's runs are planned, and checked, before
+    anything runs), and its summary's speed-up is the median of each round's own ratio."""
+    import importlib.util
+
+    (tmp_path / "fast-2").mkdir()
+    (tmp_path / "fast-2" / "run.json").write_text("{}")
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
+                          "default,fast", "--repeat", "2", "--out", str(tmp_path)], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 2 and "fast-2" in res.stderr and not (tmp_path / "default").exists()
+    spec = importlib.util.spec_from_file_location("bench_tracking", ROOT / "tools" / "bench_tracking.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    # round 1: 6.0 and 1.0 s/frame; round 2 (a slower machine): 9.0 and 2.0; round 3: 6.0 and 1.2
+    lines = tool.summarise(["default-v1", "default"], [6.0, 1.0, 9.0, 2.0, 6.0, 1.2], 2)
+    assert [d["preset"] for d in lines] == ["default-v1", "default"] and all(d["summary"] for d in lines)
+    assert lines[1]["speedup_per_round"] == [6.0, 4.5, 5.0] and lines[1]["speedup_vs_first"] == 5.0
+    assert (lines[1]["seconds_per_frame_median"], lines[1]["seconds_per_frame_min"], lines[1]["runs"]) == (1.2, 1.0, 3)
+    assert lines[0]["speedup_vs_first"] == 1.0
+
+
 def test_bench_refine_times_each_resolution(synth_smooth, tmp_path):
     from rrto_slam.cli import main
 

@@ -13,10 +13,17 @@ against it on the same frames in one invocation:
         --stride 5 --resolution 160x120
     python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --variants photometric,rrto-graph \\
         --stride 5 --resolution 160x120
+
+This machine's speed drifts by more than a tenth between two runs of the same code minutes apart. `--repeat N` runs
+the whole list N times, alternating (default-v1, default, default-v1, default, ...), and then prints one summary line
+per preset: `"summary": true`, the median and the least of its seconds per frame, and `speedup_vs_first` as the
+median over the rounds of the ratio within each round (first preset's seconds per frame / this one's in the same
+round), with `speedup_per_round`: the ratio of two runs a few minutes apart rather than of two medians.
 """
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,12 +40,16 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", default=None)
     ap.add_argument("--out", default=None, help="keep the run folders here (default: a temporary folder)")
     ap.add_argument("--set", action="append", default=[], help="extra overrides for every preset")
+    ap.add_argument("--repeat", type=int, default=1, help="run the list this many times, alternating, then summarise")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
     first_spf = None
     variants = args.variants.split(",") if args.variants else [None]
     plan, names = [], []
-    for preset, variant in [(p, v) for p in args.presets.split(",") for v in variants]:
+    runs = [(p, v) for p in args.presets.split(",") for v in variants]
+    for preset, variant in runs * args.repeat:
         name = Path(preset).stem  # a preset name, or a YAML file's name
         names.append(name if variant is None else f"{name}-{variant}")
         repeat = names.count(names[-1])  # a preset named twice runs twice (the machine's noise), in folders of its own
@@ -47,6 +58,7 @@ def main(argv=None) -> int:
     if taken:  # track refuses to overwrite a run; say so before the first preset has run for minutes
         print(f"bench_tracking.py: {', '.join(taken)} already hold a run: pick another --out", file=sys.stderr)
         return 2
+    results = []  # (preset name, seconds per frame) in the order run
     for preset, variant, run in plan:
         cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
                "--stride", str(args.stride), "--no-progress"]
@@ -67,7 +79,26 @@ def main(argv=None) -> int:
         figures = {k: meta.get(k) for k in keys}
         print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **figures,
                           "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
+        results.append(spf)
+    if args.repeat > 1:
+        for line in summarise(names[:len(runs)], results, len(runs)):
+            print(json.dumps(line), flush=True)
     return 0
+
+
+def summarise(names: list[str], seconds: list[float], per_round: int) -> list[dict]:
+    """One summary per entry of a round (``names``) from the seconds per frame of every run, round after round."""
+    rounds = [seconds[i:i + per_round] for i in range(0, len(seconds), per_round)]
+    out = []
+    for j, name in enumerate(names):
+        mine = [r[j] for r in rounds]
+        ratios = [r[0] / r[j] for r in rounds]
+        out.append({"summary": True, "preset": name, "runs": len(mine),
+                    "seconds_per_frame_median": round(statistics.median(mine), 4),
+                    "seconds_per_frame_min": round(min(mine), 4),
+                    "speedup_vs_first": round(statistics.median(ratios), 2),
+                    "speedup_per_round": [round(x, 2) for x in ratios]})
+    return out
 
 
 if __name__ == "__main__":
