@@ -255,7 +255,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
         picks = [p for p in range(position + 1, len(source)) if not (cfg.eval_views and is_held_out(p))][:n]
         for p in picks:
             ahead.setdefault(p, source[p])
-        return [(p, ahead[p]) for p in picks]
+        return [(p, ahead[p].rgb) for p in picks]
 
     try:
         with deferred_stops():  # Ctrl-C / SIGTERM stop the loop at its next step, not inside a kernel call
@@ -368,7 +368,7 @@ class Tracker:
 
     STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "depth_source", "timings", "counts")
     COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
-              "failures", "turned_starts", "feature_starts", "between_frames", "promoted_keyframes", "local_ahead")
+              "failures", "turned_starts", "feature_starts", "between_frames", "promoted_keyframes")
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
@@ -395,8 +395,6 @@ class Tracker:
         self._pool: ThreadPoolExecutor | None = None  # the second thread of ``overlap_stages``, started on first use
         self._map_pool: ThreadPoolExecutor | None = None  # the map's own thread (:meth:`_maps_beside`)
         self._map_job: Future | None = None  # the frame the map is taking in there
-        self._ahead_pool: ThreadPoolExecutor | None = None  # the next frame's local model (:meth:`_fit_ahead`)
-        self._ahead: tuple[int, Future] | None = None  # (source position, its fit) of the frame fitted ahead
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -414,14 +412,13 @@ class Tracker:
         for key in cls.STATE_KEYS:
             setattr(tracker, key, state.get(key, []) if key == "between" else state[key])  # "between": newer
         tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **tracker.counts}  # a count newer than the checkpoint
-        tracker._pool = tracker._map_pool = tracker._map_job = tracker._ahead_pool = tracker._ahead = None
+        tracker._pool = tracker._map_pool = tracker._map_job = None
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
     def step(self, frame, position: int | None = None, lookahead=None) -> FrameRecord:
         """Track, commit and map one frame (``position``: its place in the source). ``lookahead(n)``: the next n
-        (position, frame) pairs of the sequence, which the monocular initialisation pairs frame 0 with and whose
-        first one's local model is fitted ahead (:meth:`_fit_ahead`)."""
+        (position, rgb) pairs of the sequence, which the monocular initialisation pairs frame 0 with."""
         t0 = time.perf_counter()
         k = len(self.records)
         rgb = torch.from_numpy(frame.rgb).to(self.device)  # the frame's one upload; the host keeps frame's arrays
@@ -442,9 +439,8 @@ class Tracker:
         init = features = None
         need_local = self.n_frames is None or k < self.n_frames - 1 or (k > 0 and self.variant.needs_confidence)
         # with a sensor, frame k's local model depends on frame k alone: fitted beside its tracking
-        local_job = None
-        if need_local and k > 0 and self.depth_source is None and depth is not None:
-            local_job = self._ahead_job(position) or self._beside(self._fit_local, rgb, sensor)
+        local_job = self._beside(self._fit_local, rgb, sensor) if (
+            need_local and k > 0 and self.depth_source is None and depth is not None) else None
         if k == 0:
             rec.update(tracking_loss=0.0, iterations=0, converged=True)
         else:
@@ -461,7 +457,6 @@ class Tracker:
         lift_depth = self._lift_depth(frame, rec, lookahead, sensor)
         if need_local:  # the last frame's local model is only needed for its backward tracking
             self._set_local(local_job.result() if local_job is not None else self._fit_local(rgb, lift_depth), rec)
-            self._fit_ahead(k + 1, lookahead)
         confidence_job = None
         if k > 0 and rec.failed:
             rec.update(confidence=0.0, c=0.0)  # unreliable: no between factor, no warm start, no window weight
@@ -565,42 +560,6 @@ class Tracker:
         self.local = local
         rec.update(local_fit_iters=local.iters, local_psnr=local.psnr)
 
-    def _fit_ahead(self, k: int, lookahead) -> None:
-        """Start fitting the next frame's local model (it becomes tracked frame ``k``) on a thread of its own
-        (``overlap_stages``), where it depends on that frame alone: sensor depth with a valid pixel, and every frame
-        a keyframe (a frame between keyframes has no local model, and which one is next is known only once it is
-        tracked). The fit fills the cores while this frame's backward solve, map update and window run; it is the
-        fit :meth:`step` would run, so the run is the same to the bit."""
-        if not (self.cfg.overlap_stages and lookahead is not None and self.depth_source is None
-                and self.depth == "sensor" and self.cfg.keyframe_every == 1):
-            return
-        if not (self.n_frames is None or k < self.n_frames - 1 or self.variant.needs_confidence):
-            return  # the last frame's local model is only fitted for its backward solve
-        try:
-            nxt = lookahead(1)
-        except (RrtoError, ValueError, RuntimeError):
-            return  # read again in its turn, where the error is that frame's
-        if not nxt:
-            return
-        position, frame = nxt[0]
-        if frame.depth is None or not valid_mask(frame.depth).any():
-            return  # tracked on colour alone, or its depth taken from the map: fitted when it is tracked
-        if self._ahead_pool is None:
-            self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-ahead")
-        rgb = torch.from_numpy(frame.rgb).to(self.device)
-        self._ahead = (position, self._ahead_pool.submit(self._fit_local, rgb, frame.depth))
-
-    def _ahead_job(self, position: int | None) -> Future | None:
-        """The local model fitted ahead for the frame at ``position`` (:meth:`_fit_ahead`), if there is one."""
-        ahead, self._ahead = self._ahead, None
-        if ahead is None:
-            return None
-        if ahead[0] != position:  # not the frame it was fitted for (a held-out view, a resumed run)
-            wait([ahead[1]])
-            return None
-        self.counts["local_ahead"] += 1
-        return ahead[1]
-
     def _beside(self, fn, *args) -> Future:
         """``fn(*args)`` on the second thread (``overlap_stages``), else here and now; ``.result()`` either way.
         What runs there reads only what the caller's thread leaves alone until it asks for the result, and the
@@ -691,8 +650,8 @@ class Tracker:
         history = [(r.rgb, r.pose) for r in self.records[-max(self.cfg.window.size, 2):]]
         median_depth = self.local.median_depth if self.local is not None else 1.0
         with self._timed("depth"):
-            pairs = None if lookahead is None else (lambda n: [(p, f.rgb) for p, f in lookahead(n)])
-            out, info = self.depth_source(rgb, rec.pose, history, render, median_depth, self._keyframes_ahead(pairs))
+            out, info = self.depth_source(rgb, rec.pose, history, render, median_depth,
+                                          self._keyframes_ahead(lookahead))
         rec.update(**info)
         return out
 

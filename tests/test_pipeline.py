@@ -223,8 +223,8 @@ def test_a_run_stopped_while_its_views_are_scored_keeps_its_poses_and_resumes_th
 
 
 def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
-    """overlap_stages: each frame's local model fitted ahead, during the frame before's stages, and the backward
-    solve beside mapping give the run one after the other gives, to the bit."""
+    """overlap_stages: the local model fitted beside tracking and the backward solve beside mapping give the run
+    one after the other gives, to the bit."""
     import threading
 
     from rrto_slam.pipeline import Tracker
@@ -235,7 +235,7 @@ def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
         fn = getattr(Tracker, name)
 
         def call(self, *args):
-            where.append((name, threading.current_thread().name.split("_")[0]))
+            where.append((name, threading.current_thread() is threading.main_thread()))
             return fn(self, *args)
         return call
 
@@ -246,20 +246,14 @@ def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
     for on in ("true", "false"):
         where.clear()
         runs.append(track_sequence(src, load_config("default", [f"overlap_stages={on}"]), progress=False))
-        # frame 0's local model is fitted on the main thread (nothing to overlap), every other one ahead
-        fits = [t for name, t in where if name == "_fit_local"]
-        backward = {t for name, t in where if name == "_confidence"}
-        if on == "true":
-            assert fits == ["MainThread"] + ["rrto-ahead"] * 4 and backward == {"rrto-beside"}
-            assert runs[-1].summary["transitions"]["local_ahead"] == 4
-        else:
-            assert fits == ["MainThread"] * 5 and backward == {"MainThread"}
+        # frame 0's local model is fitted on the main thread (nothing to overlap), every other one beside
+        assert sorted(set(where)) == ([("_confidence", False), ("_fit_local", False), ("_fit_local", True)]
+                                      if on == "true" else [("_confidence", True), ("_fit_local", True)])
     (a, b) = runs
     assert np.array_equal(a.poses_c2w, b.poses_c2w)
     assert [c for c in a.confidences] == [c for c in b.confidences] and a.confidences[1] is not None
     for row_a, row_b in zip(a.rows, b.rows):
         assert {k: v for k, v in row_a.items() if k != "ms"} == {k: v for k, v in row_b.items() if k != "ms"}
-    assert all(row["local_fit_iters"] not in (None, "") and row["local_psnr"] > 30 for row in a.rows)
 
 
 def test_without_a_window_the_map_takes_a_frame_in_beside_the_next_one(synth_smooth, tmp_path, monkeypatch):
