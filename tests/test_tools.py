@@ -129,6 +129,12 @@ def _json_lines(script, *argv, timeout=300):
     return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
 
 
+def test_bench_tiles_times_each_tile_size_and_checks_the_image_is_the_same():
+    lines = _json_lines("bench_tiles.py", "--width", 48, "--height", 36, "--tiles", "4,16", "--runs", 1, "--rounds", 1)
+    assert [d["tile"] for d in lines] == [4, 16] and all(d["same_image"] for d in lines)
+    assert all(d[k] > 0 for d in lines for k in ("forward_ms", "backward_ms", "pose_jvp_ms", "bin_ms"))
+
+
 def test_bench_stages_times_each_part_compiled_and_reference():
     lines = _json_lines("bench_stages.py", "--width", 48, "--height", 36, "--runs", 2)
     parts = {(d["part"], d["kernels"]) for d in lines}

@@ -29,7 +29,7 @@ from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402
 from rrto_slam.losses import photometric_loss  # noqa: E402
-from rrto_slam.render import bin_splats, project, render, set_compiled_kernels  # noqa: E402
+from rrto_slam.render import DEFAULT_TILE_SIZE, bin_splats, project, render, set_compiled_kernels  # noqa: E402
 from rrto_slam.render.composite import depth_order  # noqa: E402
 from rrto_slam.render.composite_cpu import _pack  # noqa: E402
 from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
@@ -72,7 +72,8 @@ def main(argv=None):
         m2, radii, z = s.means2d.numpy(), s.radii.numpy(), s.depths.numpy()
         emit("depth order", "reference", timed(lambda: np.argsort(z, kind="stable"), args.runs))
         emit("depth order", "compiled", timed(lambda: depth_order(z.astype(np.float32)), args.runs))
-        emit("bin", "compiled", timed(lambda: bin_splats(m2, radii, z, cam.width, cam.height, 16), args.runs))
+        emit("bin", "compiled", timed(lambda: bin_splats(m2, radii, z, cam.width, cam.height, DEFAULT_TILE_SIZE["cpu"]),
+                                      args.runs))
         emit("pack", "compiled", timed(lambda: _pack(s.means2d, s.conics, s.opacities, s.colors, s.depths),
                                        args.runs))
     grad_cloud = cloud.clone().requires_grad_(True, names=("colors", "opacity_logits", "log_scales"))
