@@ -3,7 +3,8 @@
 
 Keys: preset, variant, frames_tracked, ate_rmse (Sim(3)-aligned, metres), rpe_trans_rmse, rpe_rot_rmse_deg (run.json's
 names, which are eval's), seconds_per_frame, peak_rss_mb, stage_seconds (per stage), plus `speedup_vs_first` (first
-preset's seconds per frame / this one's). Runs are sequential, so the ratios come from one machine in one session.
+preset's seconds per frame / this one's, within the same round of `--repeat`). Runs are sequential, so the ratios
+come from one machine in one session.
 The previous default is kept as a preset (configs/default-v1.yaml), so the speed-up of the current one is measured
 against it on the same frames in one invocation:
 
@@ -45,7 +46,6 @@ def main(argv=None) -> int:
     if args.repeat < 1:
         ap.error("--repeat must be at least 1")
     root = Path(args.out or tempfile.mkdtemp(prefix="rrto-bench-"))
-    first_spf = None
     variants = args.variants.split(",") if args.variants else [None]
     plan, names = [], []
     runs = [(p, v) for p in args.presets.split(",") for v in variants]
@@ -58,8 +58,8 @@ def main(argv=None) -> int:
     if taken:  # track refuses to overwrite a run; say so before the first preset has run for minutes
         print(f"bench_tracking.py: {', '.join(taken)} already hold a run: pick another --out", file=sys.stderr)
         return 2
-    results = []  # (preset name, seconds per frame) in the order run
-    for preset, variant, run in plan:
+    results = []  # seconds per frame of each run, in the order run
+    for i, (preset, variant, run) in enumerate(plan):
         cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
                "--stride", str(args.stride), "--no-progress"]
         if variant:
@@ -73,7 +73,8 @@ def main(argv=None) -> int:
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         meta = json.loads((run / "run.json").read_text())
         spf = meta["seconds_per_frame"]
-        first_spf = first_spf or spf
+        if i % len(runs) == 0:  # each round's first run is what its speed-ups are against
+            first_spf = spf
         keys = ("frames_tracked", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "seconds_per_frame",
                 "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
         figures = {k: meta.get(k) for k in keys}
