@@ -24,6 +24,7 @@ from rrto_slam.render.projection import EPS_2D, FRUSTUM_SLACK, Splats, sh_colors
 Tensor = torch.Tensor
 
 _CHUNK = 256  # Gaussians per parallel work item of the backward kernel
+_PROJECTED_GRADS = np.array([0, 1, 2, 3, 4, 5, 7])  # the splat columns with a gradient: mean2d, conic, depth, opacity
 
 
 @numba.njit(cache=True, inline="always")
@@ -429,7 +430,7 @@ class _ProjectCPU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, _g_index, g_sel):
         arrays, w2c_np, camera, index, dtypes = ctx.saved
-        g = np.ascontiguousarray(g_sel.to(torch.float64).cpu().numpy()[:, [0, 1, 2, 3, 4, 5, 7]])
+        g = np.take(g_sel.to(torch.float64).cpu().numpy(), _PROJECTED_GRADS, axis=1)  # take: no fancy indexing
         grads = project_backward_arrays(*arrays, w2c_np, camera, index, g)
         return (*(torch.from_numpy(gr).to(dt) for gr, dt in zip(grads, dtypes)), None, None, None)
 

@@ -80,6 +80,8 @@ def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
 
 
 FITTED = ("colors", "opacity_logits", "log_scales")
+# the compositor's gradient columns the frozen projection's chain rule reads: mean2d, conic, depth, opacity
+_PROJECTED = np.array([0, 1, 2, 3, 4, 9, 5])
 _ADAM_BETAS, _ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which the autograd loop uses
 
 
@@ -126,11 +128,14 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
             break  # the lifted model is good enough as it is
         g_image = np.sign(image - target) / image.size  # d mean|image - target| / d image
         g = composite_backward_arrays(rec, bins, w, h, trans, last, g_image, no_grad, no_grad, len(index))
-        g_proj = np.ascontiguousarray(g[:, [0, 1, 2, 3, 4, 9, 5]])  # mean2d, conic, depth, opacity
+        g_proj = np.take(g, _PROJECTED, axis=1)  # a column gather by take: a tenth of fancy indexing's time
         g_scales, g_logits = project_frozen_backward(geo, params["log_scales"], params["opacity_logits"], index,
                                                      g_proj)
-        g_colors = np.zeros_like(params["colors"])
-        g_colors[index] = g[:, 6:9]
+        if every:
+            g_colors = np.ascontiguousarray(g[:, 6:9])
+        else:
+            g_colors = np.zeros_like(params["colors"])
+            g_colors[index] = g[:, 6:9]
         iters += 1
         for (name, lr), grad in zip(_rates(cfg), (g_colors, g_logits, g_scales)):
             _adam_step(params[name], grad, *moments[name], lr, iters)
