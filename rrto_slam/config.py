@@ -100,8 +100,9 @@ class TrackingConfig:
 @dataclass
 class FeatureConfig:
     """The sparse-feature start of the variants with ``features`` (:mod:`rrto_slam.tracking.features`): ORB at the
-    tracking resolution (a small patch: at 160x120 the default 31-pixel one leaves little image), Lowe's ratio
-    test, PnP-RANSAC (EPnP hypotheses, then Levenberg-Marquardt on the inliers)."""
+    tracking resolution (a small patch: at 160x120 the default 31-pixel one leaves little image; patch and RANSAC
+    tolerance grow with a wider image, ``px_width``), Lowe's ratio test, PnP-RANSAC (EPnP hypotheses, then
+    Levenberg-Marquardt on the inliers)."""
 
     max_features: int = 1000
     patch: int = 15  # ORB patch (and border) in pixels
@@ -109,6 +110,10 @@ class FeatureConfig:
     ratio: float = 0.8  # Lowe's ratio test
     ransac_px: float = 2.0  # reprojection tolerance of a RANSAC inlier
     min_inliers: int = 15  # fewer: no estimate
+    # ``patch`` and ``ransac_px`` count pixels of an image this wide (Intrinsics.pixels_of_width; 0: of the image
+    # tracked): at 320x240 a 15-pixel patch and a 2-pixel tolerance of its own pixels lost the PnP estimate on a
+    # blurred fast turn of fr1_rpy and the solve missed the turn (docs/measurements.md, "Features at finer images")
+    px_width: int = 160
 
 
 @dataclass
@@ -501,7 +506,7 @@ RULES: dict[str, tuple | str] = {
     "tracking.max_jump_trans": "> 0", "tracking.max_jump_rot_deg": "> 0", "tracking.max_loss_rise": ">= 1",
     "reliability.feature_sigma_px": "> 0", "features.max_features": ">= 1", "features.patch": ">= 3",
     "features.fast_threshold": ">= 1", "features.ratio": "(0, 1]", "features.ransac_px": "> 0",
-    "features.min_inliers": ">= 4",
+    "features.min_inliers": ">= 4", "features.px_width": ">= 0",
     "mapping.replay_iters": ">= 0", "mapping.recent_fraction": "[0, 1]", "mapping.insert_alpha": "[0, 1]",
     "mapping.densify_every": ">= 1", "mapping.max_gaussians": ">= 1",
     "reliability.theta0_deg": "> 0", "reliability.eps": "> 0", "reliability.eps_px": ">= 0",

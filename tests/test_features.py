@@ -48,6 +48,43 @@ def test_feature_pnp_recovers_a_large_turn(big_turn):
     assert np.array_equal(again.delta, est.delta)  # RANSAC is seeded
 
 
+@pytest.mark.parametrize("width, px_width, patch, ransac_px", [(160, 160, 15, 2.0), (320, 160, 30, 4.0),
+                                                               (320, 0, 15, 2.0)])
+def test_the_feature_settings_keep_their_angle_of_view_at_finer_images(monkeypatch, width, px_width, patch,
+                                                                       ransac_px):
+    """``features.patch`` and ``features.ransac_px`` count pixels of a ``features.px_width``-wide image (0: of the
+    image tracked), as the tracker's stop does; and the big turn is found at 320x240 as at 160x120."""
+    import cv2
+    from dataclasses import replace
+
+    from rrto_slam.config import FeatureConfig
+
+    seen = {}
+    orb, pnp = cv2.ORB_create, cv2.solvePnPRansac
+
+    def orb_create(**kw):
+        seen["patch"] = kw["patchSize"]
+        return orb(**kw)
+
+    def solve(*args, **kw):
+        seen["ransac_px"] = kw["reprojectionError"]
+        return pnp(*args, **kw)
+
+    monkeypatch.setattr(cv2, "ORB_create", orb_create)
+    monkeypatch.setattr(cv2, "solvePnPRansac", solve)
+    cam = default_intrinsics(width, 120 * width // 160)
+    scene = make_scene(2)
+    c2w0 = camera_path(2, 2, "smooth")[0]
+    truth = se3_exp(torch.tensor([0.0, np.radians(18.0), np.radians(10.0), 0.03, 0.0, 0.01],
+                                 dtype=torch.float64)).numpy()
+    rgb0, depth0 = render_view(scene, cam, c2w0)
+    rgb1, _ = render_view(scene, cam, c2w0 @ np.linalg.inv(truth))
+    est = feature_delta(rgb0, depth0, rgb1, cam, replace(FeatureConfig(), px_width=px_width))
+    assert seen == {"patch": patch, "ransac_px": ransac_px}
+    err_t, err_r = _errors(est.delta, truth)
+    assert err_r < 1.0 and err_t < 0.06, (err_t, err_r)
+
+
 def test_agreement_tells_the_motion_from_a_wrong_minimum(big_turn):
     """c_k's feature term: a transition that explains the matches scores near 1, one that stayed near the start
     (the shared wrong minimum a cycle check cannot see) near 0."""

@@ -58,7 +58,9 @@ def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, c
     """``Delta_{ref->k}`` for image ``rgb`` from the reference frame's image and depth (H, W; 0 = invalid), or
     ``None`` where too few matches with depth agree on one pose. ``cfg``: the ``features`` settings (defaults)."""
     cfg = cfg or FeatureConfig()
-    orb = cv2.ORB_create(nfeatures=cfg.max_features, edgeThreshold=cfg.patch // 2 + 1, patchSize=cfg.patch,
+    patch = round(camera.pixels_of_width(cfg.patch, cfg.px_width))  # both stated for a ``px_width``-wide image
+    ransac_px = camera.pixels_of_width(cfg.ransac_px, cfg.px_width)
+    orb = cv2.ORB_create(nfeatures=cfg.max_features, edgeThreshold=patch // 2 + 1, patchSize=patch,
                          fastThreshold=cfg.fast_threshold)
     kp_ref, des_ref = orb.detectAndCompute(gray_u8(ref_rgb), None)
     kp, des = orb.detectAndCompute(gray_u8(rgb), None)
@@ -80,7 +82,7 @@ def feature_delta(ref_rgb: np.ndarray, ref_depth: np.ndarray, rgb: np.ndarray, c
     z, uv_ref, uv = z[lifted], uv_ref[lifted], uv[lifted]
     points = camera.unproject(torch.from_numpy(uv_ref), torch.from_numpy(z)).numpy()
     cv2.setRNGSeed(0)  # RANSAC's samples: the same pose for the same frames
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, camera.K, None, reprojectionError=cfg.ransac_px,
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, camera.K, None, reprojectionError=ransac_px,
                                                  iterationsCount=300, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
     if not ok or inliers is None or len(inliers) < cfg.min_inliers:
         return None
