@@ -128,7 +128,7 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
             break  # the lifted model is good enough as it is
         g_image = np.sign(image - target) / image.size  # d mean|image - target| / d image
         g = composite_backward_arrays(rec, bins, w, h, trans, last, g_image, no_grad, no_grad, len(index))
-        g_proj = np.take(g, _PROJECTED, axis=1)  # a column gather by take: a tenth of fancy indexing's time
+        g_proj = np.take(g, _PROJECTED, axis=1)  # take: faster than fancy indexing over columns
         g_scales, g_logits = project_frozen_backward(geo, params["log_scales"], params["opacity_logits"], index,
                                                      g_proj)
         if every:
