@@ -337,8 +337,8 @@ class Config:
     # rounding, slower), which configs/default-v1.yaml keeps to measure speed-ups against
     compiled_kernels: bool = True
     # a second thread fits frame k's local model while frame k is tracked, runs the backward solve while the map
-    # takes the frame in, and takes half the window's poses (the kernels release the GIL): the same results as one
-    # after the other (false), faster
+    # takes the frame in, and takes half the window's poses (the kernels release the GIL), and a third reads frame
+    # k+1 meanwhile: the same results as one after the other (false), faster
     overlap_stages: bool = True
     # 1: every tracked frame is a keyframe (DESIGN section 1 for each). N > 1: every N-th tracked frame is a keyframe,
     # which goes through every stage of the variant; each frame between two keyframes is tracked against the last

@@ -249,13 +249,12 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     bar = progress_bar(len(source), progress, initial=loop.next_position)
     current = None
     every = cfg.checkpoint_every if folder is not None else 0
-    ahead: dict[int, object] = {}  # frames read ahead (the monocular initialisation), used once in order
+    tracked = [p for p in range(len(source)) if not (cfg.eval_views and is_held_out(p))]
+    reader = FrameReader(source, background=cfg.overlap_stages)
 
     def lookahead(position: int, n: int) -> list:
-        picks = [p for p in range(position + 1, len(source)) if not (cfg.eval_views and is_held_out(p))][:n]
-        for p in picks:
-            ahead.setdefault(p, source[p])
-        return [(p, ahead[p].rgb) for p in picks]
+        picks = [p for p in tracked if p > position][:n]
+        return [(p, reader.peek(p).rgb) for p in picks]
 
     try:
         with deferred_stops():  # Ctrl-C / SIGTERM stop the loop at its next step, not inside a kernel call
@@ -266,7 +265,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                     bar.update(1)
                     continue
                 current = source.source_index(position)  # set before loading: a frame that fails to load is named
-                frame = ahead.pop(position) if position in ahead else source[position]
+                frame = reader.take(position, then=next((p for p in tracked if p > position), None))
                 rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
                 if on_frame is not None and rec.keyframe:
                     tracker.wait_for_map()  # the viewer shows the map with the frame in it
@@ -286,9 +285,53 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     except KeyboardInterrupt as exc:
         return "interrupted", exc, type(exc).__name__
     finally:
+        reader.close()
         tracker.wait_for_map(raise_errors=False)  # what is written next reads the map
         bar.close()
     return "complete", None, None
+
+
+class FrameReader:
+    """The loop's frames, each read once, in order: with ``background`` the next frame is read (decoded, undistorted,
+    resized) on a thread of its own while the current one is tracked. Every read of the source goes through that one
+    thread, one at a time, so a source that keeps state between reads (a video's decoder) sees the reads it would
+    see without it; a frame that fails to load raises where the loop asks for it."""
+
+    def __init__(self, source: FrameSource, background: bool):
+        self.source = source
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-read") if background else None
+        self._ahead: dict[int, Future] = {}  # position -> its read, started or done
+
+    def _read(self, position: int) -> Future:
+        if position not in self._ahead:
+            if self._pool is not None:
+                self._ahead[position] = self._pool.submit(self.source.__getitem__, position)
+            else:
+                done = Future()
+                try:
+                    done.set_result(self.source[position])
+                except Exception as exc:  # raised where the frame is asked for, as a background read's would be
+                    done.set_exception(exc)
+                self._ahead[position] = done
+        return self._ahead[position]
+
+    def take(self, position: int, then: int | None = None) -> object:
+        """Frame ``position``, no longer kept here; with ``then`` (the loop's next position) that frame's read
+        starts in the background."""
+        future = self._read(position)
+        del self._ahead[position]
+        if then is not None and self._pool is not None:
+            self._read(then)
+        return future.result()
+
+    def peek(self, position: int) -> object:
+        """Frame ``position``, kept for :meth:`take` (the monocular initialisation's look ahead)."""
+        return self._read(position).result()
+
+    def close(self) -> None:
+        """Waits for a read still under way (the source is then left alone) and stops the thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _final_stages(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,

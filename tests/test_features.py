@@ -54,8 +54,9 @@ def test_the_feature_settings_keep_their_angle_of_view_at_finer_images(monkeypat
                                                                        ransac_px):
     """``features.patch`` and ``features.ransac_px`` count pixels of a ``features.px_width``-wide image (0: of the
     image tracked), as the tracker's stop does; and the big turn is found at 320x240 as at 160x120."""
-    import cv2
     from dataclasses import replace
+
+    import cv2
 
     from rrto_slam.config import FeatureConfig
 

@@ -312,3 +312,43 @@ def test_a_map_update_that_fails_beside_the_next_frame_fails_the_run(synth_smoot
         meta = json.loads((tmp_path / on / "run.json").read_text())
         assert meta["status"] == "failed" and "out of Gaussians" in meta["error"]
         assert meta["frames_tracked"] >= 3
+
+
+def test_the_next_frame_is_read_beside_the_current_one_one_read_at_a_time(synth_smooth):
+    """With ``overlap_stages`` the loop's next frame is read on a thread of its own while the current one is
+    tracked: each frame read once, in order, never two reads of the source at once (a video's decoder keeps state
+    between reads), and a frame that fails to load raises where the loop asks for it, not before."""
+    import threading
+    import time
+
+    from rrto_slam.pipeline import FrameReader
+
+    src = open_source(synth_smooth, max_frames=4)
+    reads, busy = [], threading.Lock()
+
+    class Spied:
+        def __getitem__(self, position):
+            assert busy.acquire(blocking=False), "two reads of the source at once"
+            try:
+                time.sleep(0.01)
+                if position == 3:
+                    raise InputError("frame 3: not a readable image")
+                reads.append((position, threading.current_thread() is threading.main_thread()))
+                return src[position]
+            finally:
+                busy.release()
+
+    reader = FrameReader(Spied(), background=True)
+    first = reader.take(0, then=1)
+    deadline = time.time() + 5
+    while len(reads) < 2 and time.time() < deadline:  # frame 1 arrives without being asked for
+        time.sleep(0.005)
+    assert reads == [(0, False), (1, False)] and first.index == 0
+    assert reader.peek(2).index == 2 and reader.take(1, then=2).index == 1
+    assert reader.take(2, then=3).index == 2 and [p for p, _ in reads] == [0, 1, 2]
+    with pytest.raises(InputError, match="frame 3"):
+        reader.take(3)
+    reader.close()
+    plain = FrameReader(Spied(), background=False)
+    reads.clear()
+    assert plain.take(0, then=1).index == 0 and reads == [(0, True)]  # read when asked, on the caller's thread
