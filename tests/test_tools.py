@@ -198,23 +198,69 @@ def test_bench_tracking_runs_a_preset_named_twice_in_a_folder_of_its_own(tmp_pat
 def test_bench_tracking_repeat_plans_each_round_and_summarises_the_ratio_within_rounds(tmp_path, synth_smooth):
     """``--repeat 2`` runs the list twice, alternating (so the second round's runs are planned, and checked, before
     anything runs), and its summary's speed-up is the median of each round's own ratio."""
-    import importlib.util
-
     (tmp_path / "fast-2").mkdir()
     (tmp_path / "fast-2" / "run.json").write_text("{}")
     res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
                           "default,fast", "--repeat", "2", "--out", str(tmp_path)], capture_output=True, text=True,
                          timeout=60)
     assert res.returncode == 2 and "fast-2" in res.stderr and not (tmp_path / "default").exists()
-    spec = importlib.util.spec_from_file_location("bench_tracking", ROOT / "tools" / "bench_tracking.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = _bench_tracking_module()
     # round 1: 6.0 and 1.0 s/frame; round 2 (a slower machine): 9.0 and 2.0; round 3: 6.0 and 1.2
     lines = tool.summarise(["default-v1", "default"], [6.0, 1.0, 9.0, 2.0, 6.0, 1.2], 2)
     assert [d["preset"] for d in lines] == ["default-v1", "default"] and all(d["summary"] for d in lines)
     assert lines[1]["speedup_per_round"] == [6.0, 4.5, 5.0] and lines[1]["speedup_vs_first"] == 5.0
     assert (lines[1]["seconds_per_frame_median"], lines[1]["seconds_per_frame_min"], lines[1]["runs"]) == (1.2, 1.0, 3)
     assert lines[0]["speedup_vs_first"] == 1.0
+
+
+def _bench_tracking_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_tracking", ROOT / "tools" / "bench_tracking.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="PRESET@REV checks out a revision of a git clone")
+def test_bench_tracking_runs_a_preset_on_the_code_of_a_revision(tmp_path, synth_smooth, monkeypatch, capsys):
+    """``--presets default@REV`` runs that preset on REV's code: a worktree of the repository at REV, whose package
+    is the one ``python -m rrto_slam.cli`` imports there (the working folder comes first on the path), with the input
+    and the run folder as absolute paths; the worktree is gone afterwards."""
+    import os
+
+    tool = _bench_tracking_module()
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    calls, real_run = [], subprocess.run
+
+    def fake_run(cmd, check=False, stdout=None, env=None, cwd=None):
+        if cmd[0] == "git":  # the checkout itself is real
+            return real_run(cmd, check=check, stdout=stdout)
+        calls.append((cmd, env, cwd))
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.mkdir(parents=True)
+        (out / "run.json").write_text(json.dumps({"seconds_per_frame": 2.0 if cwd else 0.5, "variant": "rrto-graph",
+                                                  "ate_rmse_sim3_m": 0.01, "frames_tracked": 2}))
+        # what the command would import, run the way it is run
+        where = real_run([sys.executable, "-c", "import rrto_slam; print(rrto_slam.__file__)"], env=env, cwd=cwd,
+                         capture_output=True, text=True, check=True).stdout.strip()
+        calls[-1] += (where,)
+
+    monkeypatch.setattr(tool.subprocess, "run", fake_run)
+    monkeypatch.chdir(ROOT)
+    assert tool.main([str(synth_smooth.relative_to(ROOT) if synth_smooth.is_relative_to(ROOT) else synth_smooth),
+                      "--presets", f"fast@{head[:10]},fast", "--max-frames", "2", "--out", str(tmp_path)]) == 0
+    (warm, env, cwd, imported), (run, _, _, _), (plain, plain_env, plain_cwd, plain_imported) = calls
+    tree = Path(cwd)
+    assert imported.startswith(str(tree)) and env["PYTHONPATH"].split(os.pathsep)[0] == str(tree)
+    assert "--max-frames" in warm and warm[warm.index("--max-frames") + 1] == "2"  # its kernels compiled first
+    assert Path(run[run.index("--out") + 1]).is_absolute() and Path(run[4]).is_absolute()
+    assert plain_cwd is None and plain_env is None and plain_imported.startswith(str(ROOT))
+    assert not tree.exists() and str(tree) not in real_run(["git", "-C", str(ROOT), "worktree", "list"],
+                                                            capture_output=True, text=True).stdout
+    old, new = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert old["ate_rmse"] == 0.01 and new["speedup_vs_first"] == 4.0  # an older run.json's names read too
 
 
 def test_bench_refine_times_each_resolution(synth_smooth, tmp_path):

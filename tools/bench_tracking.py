@@ -15,6 +15,18 @@ against it on the same frames in one invocation:
     python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --variants photometric,rrto-graph \\
         --stride 5 --resolution 160x120
 
+A preset written `PRESET@REV` runs that preset on the code of git revision REV instead of this tree's (checked out
+in a temporary `git worktree` of this repository, imported through PYTHONPATH, a two-frame run first to compile its
+kernels, removed afterwards): the default
+users ran before the speed work, its code and its settings, beside today's on the same frames in one invocation
+(`default-v1` keeps only the settings, so every change of the code shared by both speeds it up too):
+
+    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets default@8ceda66,default \\
+        --stride 5 --resolution 160x120
+
+Figures of such a run come from its own run.json (older versions name ATE and RPE_t `ate_rmse_sim3_m` and
+`rpe_trans_rmse_m`: the same Sim(3)-aligned RMSE).
+
 This machine's speed drifts by more than a tenth between two runs of the same code minutes apart. `--repeat N` runs
 the whole list N times, alternating (default-v1, default, default-v1, default, ...), and then prints one summary line
 per preset: `"summary": true`, the median and the least of its seconds per frame, and `speedup_vs_first` as the
@@ -24,11 +36,36 @@ round), with `speedup_per_round`: the ratio of two runs a few minutes apart rath
 
 import argparse
 import json
+import os
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# what older versions' run.json called the figures printed here
+OLD_KEYS = {"ate_rmse": "ate_rmse_sim3_m", "rpe_trans_rmse": "rpe_trans_rmse_m"}
+
+
+@contextmanager
+def checkout(rev: str):
+    """A temporary `git worktree` of this repository at ``rev`` (detached), removed on exit."""
+    tmp = Path(tempfile.mkdtemp(prefix="rrto-bench-code-"))
+    tree = tmp / rev.replace("/", "_")
+    try:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tree), rev],
+                       check=True, stdout=subprocess.DEVNULL)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        raise SystemExit(f"bench_tracking.py: cannot check out {rev!r} of {ROOT} (a git clone with its history "
+                         f"is needed for PRESET@REV): {exc}") from None
+    try:
+        yield tree
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main(argv=None) -> int:
@@ -59,32 +96,53 @@ def main(argv=None) -> int:
         print(f"bench_tracking.py: {', '.join(taken)} already hold a run: pick another --out", file=sys.stderr)
         return 2
     results = []  # seconds per frame of each run, in the order run
-    for i, (preset, variant, run) in enumerate(plan):
-        cmd = [sys.executable, "-m", "rrto_slam.cli", "track", args.input, "--out", str(run), "--config", preset,
-               "--stride", str(args.stride), "--no-progress"]
-        if variant:
-            cmd += ["--variant", variant]
-        if args.max_frames:
-            cmd += ["--max-frames", str(args.max_frames)]
-        if args.resolution:
-            cmd += ["--resolution", args.resolution]
-        for item in args.set:
-            cmd += ["--set", item]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-        meta = json.loads((run / "run.json").read_text())
-        spf = meta["seconds_per_frame"]
-        if i % len(runs) == 0:  # each round's first run is what its speed-ups are against
-            first_spf = spf
-        keys = ("frames_tracked", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "seconds_per_frame",
-                "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
-        figures = {k: meta.get(k) for k in keys}
-        print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **figures,
-                          "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
-        results.append(spf)
+    with ExitStack() as stack:
+        trees = {rev: stack.enter_context(checkout(rev))
+                 for rev in dict.fromkeys(p.split("@", 1)[1] for p, _ in runs if "@" in p)}
+        # a first short run on each checked-out code compiles its kernels (this tree's are cached by its own runs)
+        for preset, variant in {p.split("@", 1)[1]: (p, v) for p, v in runs if "@" in p}.values():
+            warm = argparse.Namespace(**{**vars(args), "max_frames": 2, "set": args.set})
+            _run(warm, preset, variant, Path(tempfile.mkdtemp(prefix="rrto-bench-warm-")) / "run", trees)
+        for i, (preset, variant, run) in enumerate(plan):
+            spf = _run(args, preset, variant, run, trees)
+            if i % len(runs) == 0:  # each round's first run is what its speed-ups are against
+                first_spf = spf
+            meta = json.loads((run / "run.json").read_text())
+            keys = ("frames_tracked", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "seconds_per_frame",
+                    "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
+            figures = {k: meta.get(k, meta.get(OLD_KEYS.get(k, k))) for k in keys}
+            print(json.dumps({"preset": preset, "variant": meta["variant"], "run": str(run), **figures,
+                              "speedup_vs_first": round(first_spf / spf, 2)}), flush=True)
+            results.append(spf)
     if args.repeat > 1:
         for line in summarise(names[:len(runs)], results, len(runs)):
             print(json.dumps(line), flush=True)
     return 0
+
+
+def _run(args, preset: str, variant: str | None, run: Path, trees: dict[str, Path]) -> float:
+    """One `track` run of ``preset`` (``PRESET@REV``: on the code checked out in ``trees[REV]``); its seconds per
+    frame."""
+    env, cwd, source = None, None, args.input
+    if "@" in preset:  # run from the checkout (``-m`` puts the working folder first on the path), paths absolute
+        preset, rev = preset.split("@", 1)
+        cwd = trees[rev]
+        path = [str(cwd)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+        source = str(Path(source).resolve()) if Path(source).exists() else source
+        preset = str(Path(preset).resolve()) if Path(preset).is_file() else preset
+    cmd = [sys.executable, "-m", "rrto_slam.cli", "track", source, "--out", str(run.resolve()), "--config", preset,
+           "--stride", str(args.stride), "--no-progress"]
+    if variant:
+        cmd += ["--variant", variant]
+    if args.max_frames:
+        cmd += ["--max-frames", str(args.max_frames)]
+    if args.resolution:
+        cmd += ["--resolution", args.resolution]
+    for item in args.set:
+        cmd += ["--set", item]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env, cwd=cwd)
+    return json.loads((run / "run.json").read_text())["seconds_per_frame"]
 
 
 def summarise(names: list[str], seconds: list[float], per_round: int) -> list[dict]:
