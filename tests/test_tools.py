@@ -129,6 +129,18 @@ def _json_lines(script, *argv, timeout=300):
     return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
 
 
+def test_stage_timeline_puts_each_stage_on_the_thread_it_ran_on(synth_smooth):
+    """With ``overlap_stages`` the local fit and the backward solve run on the second thread, the forward solve,
+    the map update and the window on the main one; shares of the wall clock, each thread's at most one."""
+    (line,) = _json_lines("stage_timeline.py", synth_smooth, "--max-frames", 7, "--config", "fast")
+    main, beside = line["threads"]["MainThread"], line["threads"]["rrto-beside"]
+    assert line["frames_timed"] == 4 and line["wall_s"] > 0 and 0 <= line["outside_step"] < 0.5
+    assert {"tracking", "mapping", "window"} <= set(main) and "local_model" not in main
+    assert {"local_model", "backward_tracking"} <= set(beside) and "tracking" not in beside
+    assert all(0 < t["busy"] <= 1.0 for t in (main, beside))
+    assert abs(main["busy"] - sum(v for k, v in main.items() if k != "busy")) < 1e-3
+
+
 def test_bench_tiles_times_each_tile_size_and_checks_the_image_is_the_same():
     lines = _json_lines("bench_tiles.py", "--width", 48, "--height", 36, "--tiles", "4,16", "--runs", 1, "--rounds", 1)
     assert [d["tile"] for d in lines] == [4, 16] and all(d["same_image"] for d in lines)
