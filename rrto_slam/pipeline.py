@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import logging
 import platform
@@ -249,12 +250,15 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
     bar = progress_bar(len(source), progress, initial=loop.next_position)
     current = None
     every = cfg.checkpoint_every if folder is not None else 0
-    tracked = [p for p in range(len(source)) if not (cfg.eval_views and is_held_out(p))]
     reader = FrameReader(source, background=cfg.overlap_stages)
 
+    def tracked_after(position: int, n: int) -> list[int]:
+        """The next n positions the loop tracks (not held out) after ``position``."""
+        ahead = (p for p in range(position + 1, len(source)) if not (cfg.eval_views and is_held_out(p)))
+        return list(itertools.islice(ahead, n))
+
     def lookahead(position: int, n: int) -> list:
-        picks = [p for p in tracked if p > position][:n]
-        return [(p, reader.peek(p).rgb) for p in picks]
+        return [(p, reader.peek(p).rgb) for p in tracked_after(position, n)]
 
     try:
         with deferred_stops():  # Ctrl-C / SIGTERM stop the loop at its next step, not inside a kernel call
@@ -265,7 +269,7 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                     bar.update(1)
                     continue
                 current = source.source_index(position)  # set before loading: a frame that fails to load is named
-                frame = reader.take(position, then=next((p for p in tracked if p > position), None))
+                frame = reader.take(position, then=next(iter(tracked_after(position, 1)), None))
                 rec = tracker.step(frame, position, lambda n, p=position: lookahead(p, n))
                 if on_frame is not None and rec.keyframe:
                     tracker.wait_for_map()  # the viewer shows the map with the frame in it

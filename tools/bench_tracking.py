@@ -97,17 +97,17 @@ def main(argv=None) -> int:
         return 2
     results = []  # seconds per frame of each run, in the order run
     with ExitStack() as stack:
-        trees = {rev: stack.enter_context(checkout(rev))
-                 for rev in dict.fromkeys(p.split("@", 1)[1] for p, _ in runs if "@" in p)}
+        first_of = {p.split("@", 1)[1]: (p, v) for p, v in reversed(runs) if "@" in p}  # REV -> its first entry
+        trees = {rev: stack.enter_context(checkout(rev)) for rev in first_of}
         # a first short run on each checked-out code compiles its kernels (this tree's are cached by its own runs)
-        for preset, variant in {p.split("@", 1)[1]: (p, v) for p, v in runs if "@" in p}.values():
-            warm = argparse.Namespace(**{**vars(args), "max_frames": 2, "set": args.set})
-            _run(warm, preset, variant, Path(tempfile.mkdtemp(prefix="rrto-bench-warm-")) / "run", trees)
+        warm_root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rrto-bench-warm-")))
+        for rev, (preset, variant) in first_of.items():
+            _run(argparse.Namespace(**{**vars(args), "max_frames": 2}), preset, variant, warm_root / rev, trees)
         for i, (preset, variant, run) in enumerate(plan):
-            spf = _run(args, preset, variant, run, trees)
+            meta = _run(args, preset, variant, run, trees)
+            spf = meta["seconds_per_frame"]
             if i % len(runs) == 0:  # each round's first run is what its speed-ups are against
                 first_spf = spf
-            meta = json.loads((run / "run.json").read_text())
             keys = ("frames_tracked", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "seconds_per_frame",
                     "peak_rss_mb", "stage_seconds", "confidence_spearman_trans", "transitions")
             figures = {k: meta.get(k, meta.get(OLD_KEYS.get(k, k))) for k in keys}
@@ -120,9 +120,8 @@ def main(argv=None) -> int:
     return 0
 
 
-def _run(args, preset: str, variant: str | None, run: Path, trees: dict[str, Path]) -> float:
-    """One `track` run of ``preset`` (``PRESET@REV``: on the code checked out in ``trees[REV]``); its seconds per
-    frame."""
+def _run(args, preset: str, variant: str | None, run: Path, trees: dict[str, Path]) -> dict:
+    """One `track` run of ``preset`` (``PRESET@REV``: on the code checked out in ``trees[REV]``); its run.json."""
     env, cwd, source = None, None, args.input
     if "@" in preset:  # run from the checkout (``-m`` puts the working folder first on the path), paths absolute
         preset, rev = preset.split("@", 1)
@@ -142,7 +141,7 @@ def _run(args, preset: str, variant: str | None, run: Path, trees: dict[str, Pat
     for item in args.set:
         cmd += ["--set", item]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env, cwd=cwd)
-    return json.loads((run / "run.json").read_text())["seconds_per_frame"]
+    return json.loads((run / "run.json").read_text())
 
 
 def summarise(names: list[str], seconds: list[float], per_round: int) -> list[dict]:
