@@ -98,6 +98,8 @@ def test_reference_check_transitions_of_a_run(synth_smooth, tmp_path):
     # RGB-D input keeps its metric scale: the alignment's scale is near 1 and the paths about as long
     assert summary["sim3_scale"] == pytest.approx(1.0, abs=0.1)
     assert summary["path_m"] == pytest.approx(summary["reference_path_m"], rel=0.2)
+    spread = summary["reference_spread_cm"]  # the reference positions' standard deviation, widest axis first
+    assert len(spread) == 3 and spread[0] >= spread[1] >= spread[2] >= 0 and spread[0] > 0
     # exact synthetic poses: every axis's step as the reference's; turns of a degree cannot tell a lever arm
     assert summary["axis_slope"] == pytest.approx([1.0, 1.0, 1.0], abs=0.2)
     assert max(summary["axis_error_rms_cm"]) < 0.5 and summary["lever_arm_cm"] is None
@@ -325,3 +327,69 @@ def test_gn_steps_reads_where_the_cost_is_lowest_along_each_step(synth_smooth):
         assert all(b in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0) for p in pairs for b in p["best"])
         assert 0.5 <= summary["median_parabola"] <= 4
     assert every[-1]["median_depth_kept"] == 1.0 and 0.5 < surfaces[-1]["median_depth_kept"] < 1.0
+
+
+def _with_depth(seq: Path, out: Path, change) -> Path:
+    """A copy of the synthetic sequence ``seq`` whose depth PNGs went through ``change`` (uint16 -> float array)."""
+    import shutil
+
+    import cv2
+
+    shutil.copytree(seq, out)
+    for png in sorted((out / "depth").glob("*.png")):
+        depth = cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        cv2.imwrite(str(png), np.clip(np.round(change(depth)), 0, 65535).astype(np.uint16))
+    return out
+
+
+def test_reference_check_depth_bias_sees_a_bias_fixed_to_the_pixels_not_a_gain(tmp_path):
+    """Exact synthetic depth and poses leave a residual of a few hundredths of a per cent (the nearest-pixel move);
+    a gain on every pixel cancels; 5 % more depth on the left half of the image shows where points cross to the
+    right half, whose first column then reads lower than the clean sequence's."""
+    from rrto_slam.synthetic import write_sequence
+
+    seq = tmp_path / "turns"
+    write_sequence(seq, frames=12, width=80, height=60, seed=3, motion="turns", video=False)
+
+    def grid(path):
+        (row,) = _reference_tool("depth-bias", path, "--stride", 1, "--resolution", "80x60")
+        assert row["check"] == "depth_bias" and row["pairs"] == 11 and row["pixels_compared"] > 40000
+        return np.array(row["grid_pct"])
+
+    clean = grid(seq)
+    assert np.abs(clean).max() < 0.25
+    gained = grid(_with_depth(seq, tmp_path / "gain", lambda d: 1.05 * d))
+    assert gained == pytest.approx(clean, abs=0.05)
+
+    def left_half(d):
+        d[:, : d.shape[1] // 2] *= 1.05
+        return d
+
+    biased = grid(_with_depth(seq, tmp_path / "left", left_half))
+    assert biased[:, 2].mean() < clean[:, 2].mean() - 0.1
+
+
+def test_reference_check_corrected_track_divides_the_sensor_depth_by_the_map(tmp_path, synth_smooth):
+    """A zero map leaves the run as plain `track` writes it; a uniform 25 % shrinks the metric path by as much."""
+    import importlib.util
+
+    from rrto_slam.cli import main
+    from rrto_slam.evaluation import path_length
+    from rrto_slam.run_folder import RunFolder
+
+    spec = importlib.util.spec_from_file_location("reference_check", ROOT / "tools" / "reference_check.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    args = [str(synth_smooth), "--max-frames", "4", "--variant", "rrto", "--no-progress"]
+    assert main(["track", *args, "--out", str(tmp_path / "plain")]) == 0
+    np.save(tmp_path / "zero.npy", np.zeros((60, 80), np.float32))
+    np.save(tmp_path / "quarter.npy", np.full((60, 80), 0.25, np.float32))
+    assert tool.main(["corrected-track", str(tmp_path / "zero.npy"), "--", *args, "--out", str(tmp_path / "zero")]) == 0
+    assert tool.main(["corrected-track", str(tmp_path / "quarter.npy"), "--gain", "1", "--", *args,
+                      "--out", str(tmp_path / "quarter")]) == 0
+    plain, zero, quarter = (RunFolder(tmp_path / n).trajectory()[1] for n in ("plain", "zero", "quarter"))
+    assert np.array_equal(plain, zero)
+    assert path_length(quarter) == pytest.approx(path_length(plain) / 1.25, rel=0.05)
+    np.save(tmp_path / "small.npy", np.zeros((30, 40), np.float32))
+    with pytest.raises(SystemExit, match="a 40x30 map for 80x60 depth frames"):
+        tool.main(["corrected-track", str(tmp_path / "small.npy"), "--", *args, "--out", str(tmp_path / "small")])

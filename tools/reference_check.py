@@ -6,6 +6,9 @@
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
     python tools/reference_check.py pnp ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --resolution 320x240
     python tools/reference_check.py scale-noise ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5
+    python tools/reference_check.py depth-bias ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --save M.npy
+    python tools/reference_check.py corrected-track M.npy --gain 1 -- ../shared/data/rgbd_dataset_freiburg1_rpy-dev \
+        --stride 5 --resolution 160x120 --out RUN
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's
 acceleration is smooth; jitter and jumps here are the reference's own). ``fit``: for N transitions at the given
@@ -15,7 +18,8 @@ splats) and the robust cost the tracker's full-resolution level minimises are co
 pose and at the reference's: where the reference fits the images far worse, its transition is in doubt.
 ``transitions``: the translational and rotational error of every committed transition of a run against its source's
 reference poses, with c_k beside it, then a summary (median errors, how many transitions are off by more than
-``--over-deg`` degrees, the scale of the Sim(3) alignment and both path lengths, per camera axis the slope of the
+``--over-deg`` degrees, the scale of the Sim(3) alignment and both path lengths, the reference positions' spread
+(standard deviation along each of their principal axes: the scale is fitted to it), per camera axis the slope of the
 estimated step on the reference's and the error's RMS, the lever arm that best explains the errors as the reference
 tracking a point off the optical centre, Spearman of c_k with the error and with the reference step length).
 ``pnp``: every transition estimated by the tracker's sparse-feature start alone
@@ -25,7 +29,17 @@ medians beside the median reference step. ``scale-noise``: what the Sim(3) scale
 given translation error per transition: the reference's own transitions, each with seeded Gaussian translation
 noise of the given RMS added, chained and aligned to the reference; the median and 10th / 90th percentiles of the
 scale over ``--draws`` draws per level (a trajectory that mostly turns in place has a small spread of positions,
-so its scale falls with noise that a long path would not show). One JSON line each.
+so its scale falls with noise that a long path would not show). ``depth-bias``: where in the image the depth
+disagrees with the reference's motion: each frame's sensor depth moved into the frame ``--stride`` later by the
+reference's relative pose and compared there with that frame's own depth (nearest pixel, depths within 10 %), the
+relative residual (measured - predicted) / predicted averaged per pixel over the sequence; its mean, a 4x4 grid of
+the image and rings of the normalised radius. A bias fixed to the sensor's pixels shows as the difference between
+where a point was seen and where it is seen next (a constant gain cancels), mixed with the reference's own pose
+errors: it says whether depth errors follow the image position, not what the sensor's calibration is.
+``--save`` writes the per-pixel map (smoothed, at the resolution given) as .npy. ``corrected-track``: ``rrto-slam
+track`` (the arguments after ``--``) with every sensor depth frame divided by ``1 + gain * map``: how far the
+trajectory follows such a correction; the map must be at the resolution tracked. One JSON line each (the
+tracking run prints `track`'s own output).
 """
 
 from __future__ import annotations
@@ -33,6 +47,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -120,8 +135,11 @@ def transitions(run: Path, over_deg: float = 2.0) -> list[dict]:
                f"over_{over_deg:g}_deg": sum(r["error_deg"] > over_deg for r in out)}
     if len(est) >= 3:
         scale, _, _ = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale=True)
+        centred = ref[:, :3, 3] - ref[:, :3, 3].mean(0)
+        spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(ref))
         summary.update(sim3_scale=round(float(scale), 3), path_m=round(float(path_length(est)), 3),
-                       reference_path_m=round(float(path_length(ref)), 3))
+                       reference_path_m=round(float(path_length(ref)), 3),
+                       reference_spread_cm=[round(100 * float(v), 2) for v in spread])
     if out:
         summary.update(_axes(np.array(steps_est), np.array(steps_ref), np.array(turns_ref)))
     if any(r["c"] is not None for r in out):
@@ -199,6 +217,79 @@ def scale_noise(path: Path, stride: int, noise_cm: list[float], draws: int = 50,
     return rows
 
 
+def depth_bias(path: Path, stride: int, resolution: tuple[int, int], save: Path | None = None,
+               smooth_px: float = 8.0) -> list[dict]:
+    import cv2
+
+    src = open_source(path, resolution=resolution)
+    cam = src.intrinsics
+    frames = [src[k] for k in range(len(src))]
+    h, w = frames[0].depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones((h, w))], -1)
+    total, count = np.zeros((h, w)), np.zeros((h, w))
+    pairs = 0
+    for a, b in zip(frames[:-stride], frames[stride:]):
+        if a.pose_c2w is None or b.pose_c2w is None or a.depth is None or b.depth is None:
+            continue
+        pairs += 1
+        delta = np.linalg.inv(b.pose_c2w) @ a.pose_c2w  # frame a's camera to frame b's
+        seen = a.depth > 0
+        moved = (rays[seen] * a.depth[seen][:, None]) @ delta[:3, :3].T + delta[:3, 3]
+        z = moved[:, 2]
+        front = z > 1e-6
+        ub = np.round(moved[front, 0] / z[front] * cam.fx + cam.cx).astype(int)
+        vb = np.round(moved[front, 1] / z[front] * cam.fy + cam.cy).astype(int)
+        z = z[front]
+        inside = (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
+        ub, vb, z = ub[inside], vb[inside], z[inside]
+        measured = b.depth[vb, ub]
+        ok = (measured > 0) & (np.abs(measured - z) < 0.1 * z)
+        np.add.at(total, (vb[ok], ub[ok]), (measured[ok] - z[ok]) / z[ok])
+        np.add.at(count, (vb[ok], ub[ok]), 1)
+    pct = lambda t, c: round(100 * float(t.sum() / max(c.sum(), 1)), 3)  # noqa: E731
+    grid = [[pct(total[i * h // 4:(i + 1) * h // 4, j * w // 4:(j + 1) * w // 4],
+                 count[i * h // 4:(i + 1) * h // 4, j * w // 4:(j + 1) * w // 4]) for j in range(4)] for i in range(4)]
+    radius = np.hypot(rays[..., 0], rays[..., 1])
+    edges = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7]
+    rings = [{"r": [lo, hi], "residual_pct": pct(total[(radius >= lo) & (radius < hi)],
+                                                  count[(radius >= lo) & (radius < hi)])}
+             for lo, hi in zip(edges[:-1], edges[1:]) if ((radius >= lo) & (radius < hi)).any()]
+    row = {"check": "depth_bias", "stride": stride, "resolution": f"{w}x{h}", "pairs": pairs,
+           "pixels_compared": int(count.sum()), "mean_residual_pct": pct(total, count), "grid_pct": grid,
+           "rings": rings}
+    if save is not None:
+        smooth = cv2.GaussianBlur(total, (0, 0), smooth_px) / np.maximum(cv2.GaussianBlur(count, (0, 0), smooth_px),
+                                                                          1e-12)
+        np.save(save, smooth.astype(np.float32))
+        row.update(saved=str(save), map_range_pct=[round(100 * float(smooth.min()), 3),
+                                                   round(100 * float(smooth.max()), 3)])
+    return [row]
+
+
+def corrected_track(correction: Path, gain: float, track_args: list[str]) -> int:
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.cli import main as rrto_main
+
+    factor = 1.0 + gain * np.load(correction).astype(np.float32)
+    original = pipeline.Tracker._sensor_depth
+
+    def corrected(self, frame):
+        depth = original(self, frame)
+        if depth is None:
+            return None
+        if depth.shape != factor.shape:
+            raise SystemExit(f"{correction}: a {factor.shape[1]}x{factor.shape[0]} map for "
+                             f"{depth.shape[1]}x{depth.shape[0]} depth frames")
+        return np.where(depth > 0, depth / factor, 0).astype(np.float32)
+
+    pipeline.Tracker._sensor_depth = corrected
+    try:
+        return rrto_main(["track", *track_args])
+    finally:
+        pipeline.Tracker._sensor_depth = original
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="check", required=True)
@@ -222,13 +313,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--noise-cm", default="0.1,0.2,0.3,0.5,0.89", help="RMS translation noise per transition, cm")
     p.add_argument("--draws", type=int, default=50)
-    args = ap.parse_args(argv)
+    p = sub.add_parser("depth-bias")
+    p.add_argument("input", type=Path)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--resolution", default="160x120")
+    p.add_argument("--save", type=Path, help="write the smoothed per-pixel map here (.npy)")
+    p = sub.add_parser("corrected-track")
+    p.add_argument("correction", type=Path, help="a map written by depth-bias --save")
+    p.add_argument("--gain", type=float, default=1.0, help="depth / (1 + gain * map)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cut = argv.index("--") if "--" in argv else len(argv)  # what follows "--" is rrto-slam track's
+    args = ap.parse_args(argv[:cut])
+    if args.check == "corrected-track":
+        return corrected_track(args.correction, args.gain, argv[cut + 1:])
     if args.check == "smoothness":
         rows = [smoothness(args.input)]
     elif args.check == "fit":
         rows = fit(args.input, args.stride, parse_resolution(args.resolution), args.transitions, args.first)
     elif args.check == "pnp":
         rows = pnp(args.input, args.stride, parse_resolution(args.resolution))
+    elif args.check == "depth-bias":
+        rows = depth_bias(args.input, args.stride, parse_resolution(args.resolution), args.save)
     elif args.check == "scale-noise":
         rows = scale_noise(args.input, args.stride, [float(v) for v in args.noise_cm.split(",")], args.draws)
     else:
