@@ -389,6 +389,12 @@ def test_reference_check_corrected_track_divides_the_sensor_depth_by_the_map(tmp
                       "--out", str(tmp_path / "quarter")]) == 0
     plain, zero, quarter = (RunFolder(tmp_path / n).trajectory()[1] for n in ("plain", "zero", "quarter"))
     assert np.array_equal(plain, zero)
+    # the run's own frames at its own poses (no reference): a well tracked synthetic run leaves little residual
+    (own,) = _reference_tool("depth-bias", "--run", tmp_path / "plain", "--stride", 1)
+    assert own["pairs"] == 3 and own["pixels_compared"] > 10000 and np.abs(own["grid_pct"]).max() < 0.5
+    both = subprocess.run([sys.executable, str(ROOT / "tools" / "reference_check.py"), "depth-bias",
+                           str(synth_smooth), "--run", str(tmp_path / "plain")], capture_output=True, text=True)
+    assert both.returncode == 2 and "one of the two" in both.stderr
     assert path_length(quarter) == pytest.approx(path_length(plain) / 1.25, rel=0.05)
     np.save(tmp_path / "small.npy", np.zeros((30, 40), np.float32))
     with pytest.raises(SystemExit, match="a 40x30 map for 80x60 depth frames"):

@@ -36,6 +36,8 @@ relative residual (measured - predicted) / predicted averaged per pixel over the
 the image and rings of the normalised radius. A bias fixed to the sensor's pixels shows as the difference between
 where a point was seen and where it is seen next (a constant gain cancels), mixed with the reference's own pose
 errors: it says whether depth errors follow the image position, not what the sensor's calibration is.
+``--run RUN`` does the same with a run's own frames and committed poses (no
+reference: what the tracker could measure of its sensor itself), pairs ``--stride`` frames apart in the run.
 ``--save`` writes the per-pixel map (smoothed, at the resolution given) as .npy. ``corrected-track``: ``rrto-slam
 track`` (the arguments after ``--``) with every sensor depth frame divided by ``1 + gain * map``: how far the
 trajectory follows such a correction; the map must be at the resolution tracked. One JSON line each (the
@@ -218,12 +220,22 @@ def scale_noise(path: Path, stride: int, noise_cm: list[float], draws: int = 50,
 
 
 def depth_bias(path: Path, stride: int, resolution: tuple[int, int], save: Path | None = None,
-               smooth_px: float = 8.0) -> list[dict]:
+               smooth_px: float = 8.0, run: Path | None = None) -> list[dict]:
     import cv2
 
-    src = open_source(path, resolution=resolution)
+    if run is None:
+        src = open_source(path, resolution=resolution)
+        frames = [src[k] for k in range(len(src))]
+    else:  # the run's own frames (as it read them) at its own committed poses, in place of the reference's
+        folder = RunFolder(run)
+        src = folder.reopen_source()
+        _, poses = folder.trajectory()
+        frames = [src[k] for k in range(len(src))]
+        if len(poses) != len(frames):
+            raise SystemExit(f"{run}: {len(poses)} poses for {len(frames)} frames")
+        for frame, pose in zip(frames, poses):
+            frame.pose_c2w = pose
     cam = src.intrinsics
-    frames = [src[k] for k in range(len(src))]
     h, w = frames[0].depth.shape
     v, u = np.mgrid[0:h, 0:w]
     rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones((h, w))], -1)
@@ -314,7 +326,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise-cm", default="0.1,0.2,0.3,0.5,0.89", help="RMS translation noise per transition, cm")
     p.add_argument("--draws", type=int, default=50)
     p = sub.add_parser("depth-bias")
-    p.add_argument("input", type=Path)
+    p.add_argument("input", type=Path, nargs="?", help="an RGB-D dataset with reference poses (or --run)")
+    p.add_argument("--run", type=Path, help="a run's frames at its committed poses instead (--stride counts "
+                   "its frames; --resolution is the run's)")
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--resolution", default="160x120")
     p.add_argument("--save", type=Path, help="write the smoothed per-pixel map here (.npy)")
@@ -333,7 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.check == "pnp":
         rows = pnp(args.input, args.stride, parse_resolution(args.resolution))
     elif args.check == "depth-bias":
-        rows = depth_bias(args.input, args.stride, parse_resolution(args.resolution), args.save)
+        if (args.input is None) == (args.run is None):
+            ap.error("depth-bias: give a dataset or --run, one of the two")
+        rows = depth_bias(args.input, args.stride, parse_resolution(args.resolution), args.save, run=args.run)
     elif args.check == "scale-noise":
         rows = scale_noise(args.input, args.stride, [float(v) for v in args.noise_cm.split(",")], args.draws)
     else:
