@@ -74,21 +74,29 @@ def run_colmap(source: FrameSource, workdir: Path, width: int | None = None) -> 
     sparse.mkdir()
     models = pycolmap.incremental_mapping(db, images, sparse, options=pipeline)
     seconds = time.perf_counter() - t0
-    poses: list[np.ndarray | None] = [None] * len(names)
-    if models:
-        best = max(models, key=lambda i: models[i].num_reg_images())
-        rec = models[best]
-        index = {name: k for k, name in enumerate(names)}
-        for image in rec.images.values():
-            if image.has_pose:
-                w2c = np.eye(4)
-                w2c[:3] = image.cam_from_world().matrix()
-                poses[index[image.name]] = np.linalg.inv(w2c)
+    best, poses = reconstruction_poses(models, names)
+    if best is not None:
         _keep_only(sparse, best)
     result = ColmapResult(poses, seconds / max(len(names), 1), src.resolution, fixed)
     log.info("COLMAP: %d of %d frames registered, %.2f s/frame", result.registered, len(names),
              result.seconds_per_frame)
     return result
+
+
+def reconstruction_poses(models: dict, names: list[str]) -> tuple[int | None, list[np.ndarray | None]]:
+    """The key of the reconstruction among ``models`` (pycolmap's incremental mapping) that registers the most
+    images, and the camera-to-world pose of each image of ``names`` in it (``None`` where it is not registered)."""
+    poses: list[np.ndarray | None] = [None] * len(names)
+    if not models:
+        return None, poses
+    best = max(models, key=lambda i: models[i].num_reg_images())
+    index = {name: k for k, name in enumerate(names)}
+    for image in models[best].images.values():
+        if image.has_pose:
+            w2c = np.eye(4)
+            w2c[:3] = image.cam_from_world().matrix()
+            poses[index[image.name]] = np.linalg.inv(w2c)
+    return best, poses
 
 
 def colmap_options(intrinsics=None):

@@ -207,3 +207,54 @@ def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplo
     assert out == {"applied": False, "error": "RuntimeError: Indeterminant linear system detected while working "
                                               "near variable x3"}
     assert "the tracked poses stand" in caplog.text
+
+
+@pytest.fixture(scope="module")
+def faster_pass(tmp_path_factory):
+    """12 frames at 240x180 covering the path four times as fast as the default: baseline enough for COLMAP's
+    incremental mapping to start (it creates no model from ``fast_pass``)."""
+    seq = tmp_path_factory.mktemp("bundle4") / "seq"
+    write_sequence(seq, frames=12, width=240, height=180, seed=0, speed=4, video=False)
+    src = open_source(seq)
+    return src, [f.rgb for f in src], np.stack([f.pose_c2w for f in src])
+
+
+def test_a_start_far_off_gives_way_to_colmaps_reconstruction(faster_pass):
+    """Tracked poses turned by up to 12 degrees and drifting: the solve from them settles far from the reference,
+    the one from COLMAP's incremental reconstruction over the same matches does not, and explains more of the
+    observations, so it is kept; its output is still in the tracked poses' gauge (the first pose where it was)."""
+    from scipy.spatial.transform import Rotation
+
+    src, images, ref = faster_pass
+    rng = np.random.default_rng(1)
+    est = drifted(ref, shrink=0.04, noise=0.01)
+    turns = Rotation.from_rotvec(np.cumsum(rng.normal(0, np.radians(2.5), (len(ref), 3)), axis=0)).as_matrix()
+    turns[0] = np.eye(3)
+    est[:, :3, :3] = turns @ est[:, :3, :3]
+    w2c, conf = [np.linalg.inv(p) for p in est], [0.9] * (len(ref) - 1)
+    alone = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig(colmap_start=False))
+    both = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig())
+    # from the tracked poses alone the solve is refused (too few tracks triangulate at them: the poses stand) or
+    # lands off; either way far from where COLMAP's start leads
+    alone_poses = est if alone is None else np.stack([np.linalg.inv(p) for p in alone.poses])
+    assert alone is None or (alone.start == "tracked" and alone.starts.keys() == {"tracked"})
+    assert both.start == "colmap" and both.starts["colmap"] > (both.starts["tracked"] or 0)
+    after = np.stack([np.linalg.inv(p) for p in both.poses])
+    assert ate_rmse(after, ref) < 0.005 * path_length(ref) < 0.2 * ate_rmse(alone_poses, ref)
+    assert np.allclose(after[0], est[0], atol=1e-6)
+
+
+def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
+    """Turned by a degree a frame, the tracked poses lead the solve to the solution COLMAP's start reaches: the same
+    observations, and the tie goes to the tracked start."""
+    from scipy.spatial.transform import Rotation
+
+    src, images, ref = faster_pass
+    rng = np.random.default_rng(1)
+    est = drifted(ref, shrink=0.04, noise=0.01)
+    est[1:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, np.radians(1.0), (len(ref) - 1, 3)),
+                                                     axis=0)).as_matrix() @ est[1:, :3, :3]
+    res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                        BundleConfig())
+    assert res.start == "tracked" and res.starts["tracked"] == res.starts["colmap"] == res.observations
+    assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)

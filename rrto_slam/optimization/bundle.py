@@ -42,14 +42,17 @@ class BundleResult:
     depth_scales: np.ndarray  # (n,) per frame: median ratio of its tracks' camera depths after / before the solve
     tracks: int  # triangulated tracks that entered the solve
     observations: int
-    rmse_px_before: float  # reprojection RMSE of the kept observations at the tracked poses
+    rmse_px_before: float  # reprojection RMSE of the kept observations at the poses the solve started from
     rmse_px_after: float
     seconds: float
     camera: dict  # the camera the solution holds: fx, fy, cx, cy, k1, k2 (refined with ``bundle.intrinsics``)
     intrinsics: str = "fixed"  # what the solve did with the camera (``bundle.intrinsics`` resolved)
+    start: str = "tracked"  # the poses the kept solution started from: "tracked" or "colmap" (``colmap_start``)
+    starts: dict | None = None  # observations each start's solution explains (None: too few tracks at its poses)
 
     def summary(self) -> dict:
         return {"tracks": self.tracks, "observations": self.observations, "intrinsics": self.intrinsics,
+                "start": self.start, "starts": self.starts,
                 "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
                 "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
@@ -89,18 +92,20 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
 
 def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig):
     """OpenCV's front end: SIFT keypoints of each image and the verified matches of each frame with the next
-    ``cfg.span``. Returns (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices})."""
+    ``cfg.span``. Returns (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices}, None: no start of its
+    own)."""
     features = detect(images, cfg)
     matches = {(i, j): match_pair(features[i], features[j], camera, cfg)
                for i in range(len(features)) for j in range(i + 1, min(len(features), i + 1 + cfg.span))}
-    return [uv for uv, _ in features], matches
+    return [uv for uv, _ in features], matches, None
 
 
 def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
     """COLMAP's front end through pycolmap (the one ``compare --with-colmap`` runs): SIFT on the CPU with the
     camera as one fixed PINHOLE camera, sequential matching (each frame against the next 10, plus COLMAP's
-    quadratic overlap), two-view geometric verification. Returns what :func:`opencv_matches` returns; keypoints in
-    the OpenCV pixel convention."""
+    quadratic overlap), two-view geometric verification. Returns what :func:`opencv_matches` returns (keypoints in
+    the OpenCV pixel convention), and with ``cfg.colmap_start`` in place of None the camera-to-world poses of
+    COLMAP's incremental reconstruction over the same matches (:func:`colmap_start`)."""
     import tempfile
 
     from rrto_slam.colmap_baseline import colmap_options
@@ -140,7 +145,24 @@ def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
                     matches[(i, j) if i < j else (j, i)] = inliers if i < j else inliers[:, ::-1]
         finally:
             db.close()
-    return keypoints, matches
+        start = colmap_start(db_path, folder, names, camera, cfg) if cfg.colmap_start else None
+    return keypoints, matches, start
+
+
+def colmap_start(db_path: Path, folder: Path, names: list[str], camera: Intrinsics, cfg: BundleConfig):
+    """Camera-to-world poses of COLMAP's incremental mapping over the database its front end wrote (its largest
+    reconstruction; ``None`` for a frame it leaves out), or ``None`` where it registers fewer than half the frames:
+    a start for the solve that owes nothing to the tracked poses."""
+    from rrto_slam.colmap_baseline import colmap_options, reconstruction_poses
+    from rrto_slam.file_interface import pycolmap
+
+    stop_point()
+    _, _, options = colmap_options(camera)  # the camera held, as the database has it
+    options.ba_refine_focal_length = cfg.intrinsics in ("focal", "radial")
+    sparse = folder.parent / "sparse"
+    sparse.mkdir(exist_ok=True)
+    _, poses = reconstruction_poses(pycolmap.incremental_mapping(db_path, folder, sparse, options=options), names)
+    return poses if 2 * sum(p is not None for p in poses) >= len(poses) else None
 
 
 def build_tracks(keypoints, matches, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
@@ -239,32 +261,83 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    keypoints, matches = (colmap_matches if cfg.features == "colmap" else opencv_matches)(images, camera, cfg)
+    front_end = colmap_matches if cfg.features == "colmap" else opencv_matches
+    keypoints, matches, independent = front_end(images, camera, cfg)
     if len(keypoints) != n:
         raise ValueError(f"{len(keypoints)} images for {n} poses")
     tracks = build_tracks(keypoints, matches, cfg)
-    lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
-    kept = _usable(tracks, keypoints, poses, lens, cfg)
-    per_frame = np.bincount([f for obs, _, _ in kept for f, _ in obs], minlength=n)
-    if len(kept) < cfg.min_tracks or per_frame.min() < cfg.min_frame_tracks:
-        log.warning("bundle adjustment: %d usable tracks, %d in the frame with fewest (%d needed in every frame); "
-                    "the tracked poses stand", len(kept), per_frame.min(), cfg.min_frame_tracks)
+    tracked = [np.linalg.inv(p) for p in poses]
+    starts = {"tracked": tracked}
+    if independent is not None:
+        starts["colmap"] = _into_tracked_frame(independent, tracked)
+    solved = {name: _adjust_from(c2w, tracks, keypoints, camera, confidences, cfg, name)
+              for name, c2w in starts.items()}
+    solved = {name: sol for name, sol in solved.items() if sol is not None}
+    if not solved:
         return None
-    log.info("bundle adjustment: %d usable tracks, %d to %d per frame", len(kept), per_frame.min(), per_frame.max())
-    c2w = [np.linalg.inv(p) for p in poses]
-    before = [_reprojection(x, uv, [poses[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
-    for cycle in range(cfg.retriangulations + 1):
-        if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
-            kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
-        kept, c2w, points, lens = solve_rounds(kept, c2w, lens, confidences, cfg)
+    observations = {name: sum(len(obs) for obs, _, _ in sol[0]) for name, sol in solved.items()}
+    # the solution that explains more of the observations, the tracked start on a tie
+    start = max(solved, key=lambda name: (observations[name], name == "tracked"))
+    kept, c2w, points, lens, before = solved[start]
     refined = [np.linalg.inv(c) for c in c2w]
     after = [_reprojection(x, uv, [refined[f] for f, _ in obs], lens)[0] for (obs, uv, _), x in zip(kept, points)]
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
     out = BundleResult(refined, _depth_scales(kept, points, poses, camera, refined), len(kept),
-                       sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0,
-                       dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))), cfg.intrinsics)
-    log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %.1f s",
-             out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, out.seconds)
+                       observations[start], rms(before), rms(after), time.perf_counter() - t0,
+                       dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))), cfg.intrinsics,
+                       start, {name: observations.get(name) for name in starts})
+    log.info("bundle adjustment: %d tracks, %d observations from the %s start, reprojection RMSE %.2f -> %.2f px, "
+             "%.1f s", out.tracks, out.observations, start, out.rmse_px_before, out.rmse_px_after, out.seconds)
+    return out
+
+
+def _adjust_from(c2w: list[np.ndarray], tracks, keypoints, camera: Intrinsics, confidences, cfg: BundleConfig,
+                 name: str):
+    """The solve cycles from the camera-to-world poses ``c2w``: (tracks kept, poses, points, lens parameters,
+    the kept observations' reprojection errors at the start), or None where too few tracks triangulate at them."""
+    n = len(c2w)
+    lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
+    w2c = [np.linalg.inv(c) for c in c2w]
+    kept = _usable(tracks, keypoints, w2c, lens, cfg)
+    per_frame = np.bincount([f for obs, _, _ in kept for f, _ in obs], minlength=n)
+    if len(kept) < cfg.min_tracks or per_frame.min() < cfg.min_frame_tracks:
+        log.warning("bundle adjustment from the %s poses: %d usable tracks, %d in the frame with fewest (%d needed "
+                    "in every frame); no solve from them", name, len(kept), per_frame.min(), cfg.min_frame_tracks)
+        return None
+    log.info("bundle adjustment from the %s poses: %d usable tracks, %d to %d per frame", name, len(kept),
+             per_frame.min(), per_frame.max())
+    before = [_reprojection(x, uv, [w2c[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
+    for cycle in range(cfg.retriangulations + 1):
+        if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
+            kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
+        kept, c2w, points, lens = solve_rounds(kept, c2w, lens, confidences, cfg)
+    return kept, c2w, points, lens, before
+
+
+def _into_tracked_frame(independent: list[np.ndarray | None], tracked: list[np.ndarray]) -> list[np.ndarray]:
+    """Camera-to-world poses of an independent reconstruction (``None`` where it has none) in the tracked poses'
+    frame: the similarity that puts its first posed frame exactly onto the tracked one and the distance from there
+    to the farthest posed frame at the tracked distance (the solve's gauge); a frame without a pose chained from
+    its nearest posed neighbour with the tracked transition between them."""
+    posed = [k for k, p in enumerate(independent) if p is not None]
+    r = posed[0]
+    far = max(posed, key=lambda k: np.linalg.norm(tracked[k][:3, 3] - tracked[r][:3, 3]))
+    own = np.linalg.norm(independent[far][:3, 3] - independent[r][:3, 3])
+    scale = np.linalg.norm(tracked[far][:3, 3] - tracked[r][:3, 3]) / own if own > 1e-12 else 1.0
+    rot = tracked[r][:3, :3] @ independent[r][:3, :3].T
+    out: list[np.ndarray | None] = []
+    for p in independent:
+        if p is None:
+            out.append(None)
+            continue
+        q = np.eye(4)
+        q[:3, :3] = rot @ p[:3, :3]
+        q[:3, 3] = tracked[r][:3, 3] + scale * rot @ (p[:3, 3] - independent[r][:3, 3])
+        out.append(q)
+    for k in range(len(out)):
+        if out[k] is None:
+            m = min(posed, key=lambda j: abs(j - k))
+            out[k] = out[m] @ np.linalg.inv(tracked[m]) @ tracked[k]
     return out
 
 
