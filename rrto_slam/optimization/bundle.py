@@ -13,6 +13,11 @@ reaches from moving freely). Observations a solve cannot explain leave; every tr
 the refined poses and solved again. The gauge: the first pose is fixed, and the distance from it to the farthest
 pose keeps the tracked value (one range factor), so the output is in the tracker's scene units and ``eval``'s
 Sim(3) is still the only scale it needs. Too few tracks, or a frame that sees too few: the tracked poses stand.
+
+The tracked poses are one start of the solve. With COLMAP's front end, COLMAP's incremental reconstruction over the
+same matches is a second (``bundle.colmap_start``), moved into the tracked poses' gauge. A tracked start that is far
+off makes the tracks' gates keep only the tracks that agree with it, and the solve settles near it. Both starts
+are solved, and the solution that explains more of the observations is kept; on a tie it is the tracked one.
 """
 
 from __future__ import annotations
