@@ -225,9 +225,10 @@ class BundleConfig:
     # "opencv" (OpenCV's SIFT matched to the next `span` frames, an essential matrix per pair)
     max_features: int = 4000  # SIFT keypoints per frame (both front ends)
     min_matches: int = 20  # a pair with fewer verified matches adds none (both)
-    # COLMAP's front end: the solve also starts from COLMAP's incremental reconstruction over the same matches, and
-    # the solution that explains more observations is kept (a tracked start far off can lead the solve astray)
-    colmap_start: bool = True
+    # COLMAP's front end: where the solution from the tracked poses explains less than this share of the tracks'
+    # observations, COLMAP's incremental reconstruction over the same matches is a second start, and the solution
+    # that explains more is kept (a tracked start far off leads the solve astray); 0: never, 1: always
+    colmap_start_below: float = 0.85
     # the OpenCV front end only (COLMAP's uses its own defaults: sequential overlap 10, its verification)
     contrast_threshold: float = 0.04  # OpenCV's SIFT contrast threshold (COLMAP's peak threshold is about 0.02 here)
     ratio: float = 0.8  # Lowe's ratio test
@@ -521,7 +522,7 @@ RULES: dict[str, tuple | str] = {
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",
     "bundle.enabled": (None, True, False), "bundle.intrinsics": (None, "fixed", "focal", "radial"),
-    "bundle.features": ("colmap", "opencv"), "bundle.colmap_start": (True, False),
+    "bundle.features": ("colmap", "opencv"), "bundle.colmap_start_below": "[0, 1]",
     "bundle.width": ">= 16 or null", "bundle.max_features": ">= 8", "bundle.contrast_threshold": "> 0",
     "bundle.ratio": "(0, 1]", "bundle.span": ">= 1", "bundle.min_matches": ">= 8", "bundle.verify_px": "> 0",
     "bundle.min_track": ">= 2", "bundle.init_px": "> 0", "bundle.min_parallax_deg": ">= 0",

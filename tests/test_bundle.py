@@ -232,10 +232,10 @@ def test_a_start_far_off_gives_way_to_colmaps_reconstruction(faster_pass):
     turns[0] = np.eye(3)
     est[:, :3, :3] = turns @ est[:, :3, :3]
     w2c, conf = [np.linalg.inv(p) for p in est], [0.9] * (len(ref) - 1)
-    alone = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig(colmap_start=False))
+    alone = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig(colmap_start_below=0.0))
     both = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig())
     # from the tracked poses alone the solve is refused (too few tracks triangulate at them: the poses stand) or
-    # lands off; either way far from where COLMAP's start leads
+    # lands off, explaining little; either way far from where COLMAP's start, tried for that reason, leads
     alone_poses = est if alone is None else np.stack([np.linalg.inv(p) for p in alone.poses])
     assert alone is None or (alone.start == "tracked" and alone.starts.keys() == {"tracked"})
     assert both.start == "colmap" and both.starts["colmap"] > (both.starts["tracked"] or 0)
@@ -246,7 +246,8 @@ def test_a_start_far_off_gives_way_to_colmaps_reconstruction(faster_pass):
 
 def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
     """Turned by a degree a frame, the tracked poses lead the solve to the solution COLMAP's start reaches: the same
-    observations, and the tie goes to the tracked start."""
+    observations, and the tie goes to the tracked start; a solution that explains this much is not second-guessed
+    by default."""
     from scipy.spatial.transform import Rotation
 
     src, images, ref = faster_pass
@@ -255,6 +256,10 @@ def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
     est[1:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, np.radians(1.0), (len(ref) - 1, 3)),
                                                      axis=0)).as_matrix() @ est[1:, :3, :3]
     res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                        BundleConfig())
+                        BundleConfig(colmap_start_below=1.0))  # COLMAP's start tried whatever the tracked one gives
     assert res.start == "tracked" and res.starts["tracked"] == res.starts["colmap"] == res.observations
+    assert res.observations >= 0.85 * res.observed  # so by default the second start is not tried at all
+    default = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                            BundleConfig())
+    assert default.starts.keys() == {"tracked"} and np.allclose(default.poses, res.poses)
     assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)

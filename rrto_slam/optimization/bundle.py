@@ -14,10 +14,11 @@ the refined poses and solved again. The gauge: the first pose is fixed, and the 
 pose keeps the tracked value (one range factor), so the output is in the tracker's scene units and ``eval``'s
 Sim(3) is still the only scale it needs. Too few tracks, or a frame that sees too few: the tracked poses stand.
 
-The tracked poses are one start of the solve. With COLMAP's front end, COLMAP's incremental reconstruction over the
-same matches is a second (``bundle.colmap_start``), moved into the tracked poses' gauge. A tracked start that is far
-off makes the tracks' gates keep only the tracks that agree with it, and the solve settles near it. Both starts
-are solved, and the solution that explains more of the observations is kept; on a tie it is the tracked one.
+The tracked poses are the solve's start. A tracked start far off keeps only the tracks that agree with it (the
+tracks' gates), and the solve settles near it, leaving many observations unexplained. So where the solution from
+the tracked poses explains less than ``bundle.colmap_start_below`` of the tracks' observations (and COLMAP's
+front end found them), COLMAP's incremental reconstruction over the same matches is a second start, moved into the
+tracked poses' gauge. The solution that explains more observations is kept; on a tie it is the tracked one.
 """
 
 from __future__ import annotations
@@ -52,12 +53,14 @@ class BundleResult:
     seconds: float
     camera: dict  # the camera the solution holds: fx, fy, cx, cy, k1, k2 (refined with ``bundle.intrinsics``)
     intrinsics: str = "fixed"  # what the solve did with the camera (``bundle.intrinsics`` resolved)
-    start: str = "tracked"  # the poses the kept solution started from: "tracked" or "colmap" (``colmap_start``)
-    starts: dict | None = None  # observations each start's solution explains (None: too few tracks at its poses)
+    start: str = "tracked"  # the poses the kept solution started from: "tracked" or "colmap" (:func:`colmap_start`)
+    starts: dict | None = None  # observations each start tried explains (None: too few tracks at its poses, or
+    # COLMAP registered under half the frames)
+    observed: int = 0  # observations in all the tracks
 
     def summary(self) -> dict:
         return {"tracks": self.tracks, "observations": self.observations, "intrinsics": self.intrinsics,
-                "start": self.start, "starts": self.starts,
+                "start": self.start, "starts": self.starts, "observed": self.observed,
                 "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
                 "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
@@ -95,63 +98,60 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
     return kept if len(kept) >= cfg.min_matches else np.zeros((0, 2), np.int64)
 
 
-def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig):
+def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig, workdir: Path | None = None):
     """OpenCV's front end: SIFT keypoints of each image and the verified matches of each frame with the next
     ``cfg.span``. Returns (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices}, None: no start of its
-    own)."""
+    own); ``workdir`` is not used."""
     features = detect(images, cfg)
     matches = {(i, j): match_pair(features[i], features[j], camera, cfg)
                for i in range(len(features)) for j in range(i + 1, min(len(features), i + 1 + cfg.span))}
     return [uv for uv, _ in features], matches, None
 
 
-def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig):
+def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig, workdir: Path):
     """COLMAP's front end through pycolmap (the one ``compare --with-colmap`` runs): SIFT on the CPU with the
     camera as one fixed PINHOLE camera, sequential matching (each frame against the next 10, plus COLMAP's
-    quadratic overlap), two-view geometric verification. Returns what :func:`opencv_matches` returns (keypoints in
-    the OpenCV pixel convention), and with ``cfg.colmap_start`` in place of None the camera-to-world poses of
-    COLMAP's incremental reconstruction over the same matches (:func:`colmap_start`)."""
-    import tempfile
-
+    quadratic overlap), two-view geometric verification, in ``workdir`` (images and database, kept there until the
+    caller is done). Returns what :func:`opencv_matches` returns (keypoints in the OpenCV pixel convention), with in
+    place of None a function that runs COLMAP's incremental reconstruction over the same matches
+    (:func:`colmap_start`)."""
     from rrto_slam.colmap_baseline import colmap_options
     from rrto_slam.file_interface import pycolmap, write_rgb_image
 
     if not log.isEnabledFor(logging.DEBUG):  # COLMAP's own progress lines only with --debug
         pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
-    with tempfile.TemporaryDirectory(prefix="rrto-bundle-") as tmp:
-        folder, db_path = Path(tmp) / "images", Path(tmp) / "database.db"
-        folder.mkdir()
-        names = []
-        for k, rgb in enumerate(images):
-            stop_point()
-            names.append(f"{k:06d}.png")
-            write_rgb_image(folder / names[-1], rgb)
-        reader, extraction, _ = colmap_options(camera)
-        extraction.sift.max_num_features = cfg.max_features
-        pycolmap.extract_features(db_path, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-        verification = pycolmap.TwoViewGeometryOptions()
-        verification.ransac.random_seed = 0  # the same matches for the same frames (COLMAP seeds from time else)
-        stop_point()  # between COLMAP's calls: each is one call into C++, which no signal interrupts
-        pycolmap.match_sequential(db_path, verification_options=verification, device=pycolmap.Device.cpu)
+    folder, db_path = workdir / "images", workdir / "database.db"
+    folder.mkdir()
+    names = []
+    for k, rgb in enumerate(images):
         stop_point()
-        db = pycolmap.Database.open(db_path)
-        try:
-            frame_of = {im.image_id: int(im.name.split(".")[0]) for im in db.read_all_images()}
-            keypoints = [np.zeros((0, 2))] * len(names)
-            for image_id, k in frame_of.items():
-                keypoints[k] = np.asarray(db.read_keypoints(image_id), np.float64)[:, :2] - 0.5
-            matches = {}
-            for pair, geometry in zip(*db.read_two_view_geometries()):
-                a, b = pycolmap.pair_id_to_image_pair(pair)
-                inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
-                if len(inliers) >= cfg.min_matches:
-                    i, j = frame_of[a], frame_of[b]
-                    matches[(i, j) if i < j else (j, i)] = inliers if i < j else inliers[:, ::-1]
-        finally:
-            db.close()
-        start = colmap_start(db_path, folder, names, camera, cfg) if cfg.colmap_start else None
-    return keypoints, matches, start
+        names.append(f"{k:06d}.png")
+        write_rgb_image(folder / names[-1], rgb)
+    reader, extraction, _ = colmap_options(camera)
+    extraction.sift.max_num_features = cfg.max_features
+    pycolmap.extract_features(db_path, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0  # the same matches for the same frames (COLMAP seeds from time else)
+    stop_point()  # between COLMAP's calls: each is one call into C++, which no signal interrupts
+    pycolmap.match_sequential(db_path, verification_options=verification, device=pycolmap.Device.cpu)
+    stop_point()
+    db = pycolmap.Database.open(db_path)
+    try:
+        frame_of = {im.image_id: int(im.name.split(".")[0]) for im in db.read_all_images()}
+        keypoints = [np.zeros((0, 2))] * len(names)
+        for image_id, k in frame_of.items():
+            keypoints[k] = np.asarray(db.read_keypoints(image_id), np.float64)[:, :2] - 0.5
+        matches = {}
+        for pair, geometry in zip(*db.read_two_view_geometries()):
+            a, b = pycolmap.pair_id_to_image_pair(pair)
+            inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
+            if len(inliers) >= cfg.min_matches:
+                i, j = frame_of[a], frame_of[b]
+                matches[(i, j) if i < j else (j, i)] = inliers if i < j else inliers[:, ::-1]
+    finally:
+        db.close()
+    return keypoints, matches, lambda: colmap_start(db_path, folder, names, camera, cfg)
 
 
 def colmap_start(db_path: Path, folder: Path, names: list[str], camera: Intrinsics, cfg: BundleConfig):
@@ -266,17 +266,26 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
+    import tempfile
+
     front_end = colmap_matches if cfg.features == "colmap" else opencv_matches
-    keypoints, matches, independent = front_end(images, camera, cfg)
-    if len(keypoints) != n:
-        raise ValueError(f"{len(keypoints)} images for {n} poses")
-    tracks = build_tracks(keypoints, matches, cfg)
-    tracked = [np.linalg.inv(p) for p in poses]
-    starts = {"tracked": tracked}
-    if independent is not None:
-        starts["colmap"] = _into_tracked_frame(independent, tracked)
-    solved = {name: _adjust_from(c2w, tracks, keypoints, camera, confidences, cfg, name)
-              for name, c2w in starts.items()}
+    with tempfile.TemporaryDirectory(prefix="rrto-bundle-") as tmp:
+        keypoints, matches, reconstruct = front_end(images, camera, cfg, Path(tmp))
+        if len(keypoints) != n:
+            raise ValueError(f"{len(keypoints)} images for {n} poses")
+        tracks = build_tracks(keypoints, matches, cfg)
+        tracked = [np.linalg.inv(p) for p in poses]
+        tried = ["tracked"]
+        solved = {"tracked": _adjust_from(tracked, tracks, keypoints, camera, confidences, cfg, "tracked")}
+        observed = sum(len(obs) for obs in tracks)
+        explained = sum(len(obs) for obs, _, _ in solved["tracked"][0]) if solved["tracked"] else 0
+        if reconstruct is not None and explained < cfg.colmap_start_below * observed:
+            # the tracked start's solution leaves too much unexplained: COLMAP's reconstruction as a second start
+            tried.append("colmap")
+            independent = reconstruct()
+            if independent is not None:
+                solved["colmap"] = _adjust_from(_into_tracked_frame(independent, tracked), tracks, keypoints,
+                                                camera, confidences, cfg, "colmap")
     solved = {name: sol for name, sol in solved.items() if sol is not None}
     if not solved:
         return None
@@ -290,7 +299,7 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     out = BundleResult(refined, _depth_scales(kept, points, poses, camera, refined), len(kept),
                        observations[start], rms(before), rms(after), time.perf_counter() - t0,
                        dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))), cfg.intrinsics,
-                       start, {name: observations.get(name) for name in starts})
+                       start, {name: observations.get(name) for name in tried}, observed)
     log.info("bundle adjustment: %d tracks, %d observations from the %s start, reprojection RMSE %.2f -> %.2f px, "
              "%.1f s", out.tracks, out.observations, start, out.rmse_px_before, out.rmse_px_after, out.seconds)
     return out
