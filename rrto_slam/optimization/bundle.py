@@ -259,6 +259,7 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     ``camera_guessed``: ``camera`` is a field-of-view guess, not a calibration; with ``cfg.intrinsics`` null the
     solve then refines its focal length (as COLMAP does for an uncalibrated camera), else holds it.
     """
+    import tempfile
     import time
 
     t0 = time.perf_counter()
@@ -266,8 +267,6 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    import tempfile
-
     front_end = colmap_matches if cfg.features == "colmap" else opencv_matches
     with tempfile.TemporaryDirectory(prefix="rrto-bundle-") as tmp:
         keypoints, matches, reconstruct = front_end(images, camera, cfg, Path(tmp))
