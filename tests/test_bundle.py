@@ -263,3 +263,21 @@ def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
                             BundleConfig())
     assert default.starts.keys() == {"tracked"} and np.allclose(default.poses, res.poses)
     assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)
+
+
+def test_colmaps_reconstruction_failing_leaves_the_tracked_solution(faster_pass, monkeypatch):
+    """COLMAP's mapping raising (its own errors come as RuntimeError) costs the second start, not the first's
+    solution, which is kept with a warning."""
+    import rrto_slam.optimization.bundle as B
+
+    src, images, ref = faster_pass
+
+    def broken(*args):
+        raise RuntimeError("no initial pair")
+
+    monkeypatch.setattr(B, "colmap_start", broken)
+    est = drifted(ref, shrink=0.04, noise=0.002)
+    res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                        BundleConfig(colmap_start_below=1.0))
+    assert res is not None and res.start == "tracked" and res.starts == {"tracked": res.observations, "colmap": None}
+    assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)

@@ -236,6 +236,8 @@ def depth_bias(path: Path, stride: int, resolution: tuple[int, int], save: Path 
         for frame, pose in zip(frames, poses):
             frame.pose_c2w = pose
     cam = src.intrinsics
+    if not frames or frames[0].depth is None:
+        raise SystemExit(f"{run or path}: no depth frames to compare (an RGB-D dataset is needed)")
     h, w = frames[0].depth.shape
     v, u = np.mgrid[0:h, 0:w]
     rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones((h, w))], -1)
@@ -283,7 +285,10 @@ def corrected_track(correction: Path, gain: float, track_args: list[str]) -> int
     import rrto_slam.pipeline as pipeline
     from rrto_slam.cli import main as rrto_main
 
-    factor = 1.0 + gain * np.load(correction).astype(np.float32)
+    try:
+        factor = 1.0 + gain * np.load(correction).astype(np.float32)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"{correction}: not a map written by depth-bias --save ({exc})") from None
     original = pipeline.Tracker._sensor_depth
 
     def corrected(self, frame):

@@ -277,18 +277,22 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
         tried = ["tracked"]
         solved = {"tracked": _adjust_from(tracked, tracks, keypoints, camera, confidences, cfg, "tracked")}
         observed = sum(len(obs) for obs in tracks)
-        explained = sum(len(obs) for obs, _, _ in solved["tracked"][0]) if solved["tracked"] else 0
-        if reconstruct is not None and explained < cfg.colmap_start_below * observed:
+        if reconstruct is not None and _explained(solved["tracked"]) < cfg.colmap_start_below * observed:
             # the tracked start's solution leaves too much unexplained: COLMAP's reconstruction as a second start
             tried.append("colmap")
-            independent = reconstruct()
+            try:
+                independent = reconstruct()
+            except (RuntimeError, ValueError) as exc:  # COLMAP's own failure: the tracked start's solution stands
+                log.warning("bundle adjustment: COLMAP's reconstruction failed (%s: %s); no second start",
+                            type(exc).__name__, exc)
+                independent = None
             if independent is not None:
                 solved["colmap"] = _adjust_from(_into_tracked_frame(independent, tracked), tracks, keypoints,
                                                 camera, confidences, cfg, "colmap")
     solved = {name: sol for name, sol in solved.items() if sol is not None}
     if not solved:
         return None
-    observations = {name: sum(len(obs) for obs, _, _ in sol[0]) for name, sol in solved.items()}
+    observations = {name: _explained(sol) for name, sol in solved.items()}
     # the solution that explains more of the observations, the tracked start on a tie
     start = max(solved, key=lambda name: (observations[name], name == "tracked"))
     kept, c2w, points, lens, before = solved[start]
@@ -302,6 +306,11 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     log.info("bundle adjustment: %d tracks, %d observations from the %s start, reprojection RMSE %.2f -> %.2f px, "
              "%.1f s", out.tracks, out.observations, start, out.rmse_px_before, out.rmse_px_after, out.seconds)
     return out
+
+
+def _explained(solution) -> int:
+    """Observations a solution of :func:`_adjust_from` keeps (0 for none)."""
+    return sum(len(obs) for obs, _, _ in solution[0]) if solution is not None else 0
 
 
 def _adjust_from(c2w: list[np.ndarray], tracks, keypoints, camera: Intrinsics, confidences, cfg: BundleConfig,
