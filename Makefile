@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml tools/install_system_deps.sh
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/rrto-slam synth --out $(DEMO_DIR)/sample --frames 30 --width 160 --height 120 --seed 0
+	$(VENV)/bin/rrto-slam synth --out $(DEMO_DIR)/sample --frames 30 --width 160 --height 120 --seed 0 --overwrite
 	$(VENV)/bin/rrto-slam track $(DEMO_DIR)/sample --out $(DEMO_DIR)/run --overwrite
 
 # one test file per worker, a worker per core: the module-scoped fixtures (a local Ray instance, rendered

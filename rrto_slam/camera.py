@@ -21,6 +21,9 @@ class IntrinsicsError(InputError):
     """Intrinsics that cannot describe a camera (non-positive focal length, principal point off the image)."""
 
 
+MIN_FOV_DEG, MAX_FOV_DEG = 0.5, 179.0  # the fields of view a user's camera may have (Intrinsics.checked_plausible)
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole camera: focal lengths and principal point in pixels, image size in pixels."""
@@ -72,7 +75,18 @@ class Intrinsics:
             raise IntrinsicsError(f"intrinsics must be four numbers 'fx,fy,cx,cy', got {text!r}") from None
         if len(vals) != 4:
             raise IntrinsicsError(f"intrinsics must be four numbers 'fx,fy,cx,cy', got {text!r}")
-        return cls(*vals, int(width), int(height))
+        return cls(*vals, int(width), int(height)).checked_plausible("--intrinsics")
+
+    def checked_plausible(self, where: str) -> Intrinsics:
+        """The camera a user gave, refused where its focal lengths give a field of view no camera has (under
+        ``MIN_FOV_DEG`` or over ``MAX_FOV_DEG`` across the image): a focal of 1e-30 or 1e30 is a typo, not a lens."""
+        for name, f, span in (("fx", self.fx, self.width), ("fy", self.fy, self.height)):
+            fov = math.degrees(2 * math.atan(0.5 * span / f))
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                raise IntrinsicsError(f"{where}: {name}={f:g} px gives a {fov:.3g} degree field of view across "
+                                      f"{span} pixels; a camera's is {MIN_FOV_DEG}-{MAX_FOV_DEG} degrees (are the "
+                                      "intrinsics at this resolution?)")
+        return self
 
     @classmethod
     def from_file(cls, path: str | Path, width: int, height: int) -> Intrinsics:
@@ -165,7 +179,12 @@ def read_calibration(path: str | Path, width: int, height: int) -> tuple[Intrins
         rows = [[float(v) for v in r] for r in rows if r and not r[0].startswith("#")]
     except FileNotFoundError:
         raise IntrinsicsError(f"{path}: intrinsics file not found") from None
-    except ValueError:
+    except IsADirectoryError:
+        raise IntrinsicsError(f"{path}: a folder; the intrinsics file is a text file ('fx fy cx cy' or a 3x3 "
+                              "K)") from None
+    except OSError as exc:
+        raise IntrinsicsError(f"{path}: cannot read the intrinsics file ({exc.strerror})") from None
+    except (ValueError, UnicodeDecodeError):
         raise IntrinsicsError(f"{path}: intrinsics file holds non-numeric values") from None
     k_lines = 3 if rows and len(rows[0]) == 3 else 1  # a 3x3 K row by row, or K on one line
     k_rows, rest = rows[:k_lines], rows[k_lines:]
@@ -176,7 +195,7 @@ def read_calibration(path: str | Path, width: int, height: int) -> tuple[Intrins
     vals = np.array([v for r in k_rows for v in r])
     cam = (Intrinsics.from_matrix(vals.reshape(3, 3), width, height) if vals.size == 9
            else Intrinsics(*map(float, vals), int(width), int(height)))
-    return cam, dist
+    return cam.checked_plausible(str(path)), dist
 
 
 class Undistortion:

@@ -10,7 +10,9 @@ renamed over the previous one, so a run killed at any moment (SIGKILL included) 
 checkpoint, never a torn one. Tracking is deterministic on the CPU, so a resumed run ends with the same trajectory
 as an uninterrupted one.
 
-A checkpoint is a pickle: load only checkpoints you wrote yourself.
+A checkpoint holds plain data only (:mod:`rrto_slam.state`): it is read with ``torch.load(weights_only=True)``, so
+a checkpoint planted in a run folder someone hands you cannot run code when the run is resumed; one that is not
+this version's is refused in one line.
 """
 
 from __future__ import annotations
@@ -23,11 +25,10 @@ import torch
 
 from rrto_slam import __version__
 from rrto_slam.errors import InputError
-from rrto_slam.file_interface import atomic_write
 from rrto_slam.run_folder import CHECKPOINT, RunFolder, source_spec
 
 CHECKPOINT_NAME = CHECKPOINT
-FORMAT = 2  # 2: frame records and the models (1: a pickled Tracker)
+FORMAT = 3  # 3: the plain state format (2: frame records and the models, pickled; 1: a pickled Tracker)
 
 
 @dataclass
@@ -45,38 +46,48 @@ def checkpoint_path(run_dir: Path) -> Path:
 
 def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
     """Write the checkpoint atomically (temporary file, fsync, rename). Returns its path."""
+    from rrto_slam.state import encode, save_state
+
     path = checkpoint_path(run_dir)
     state = {"format": FORMAT, "version": __version__, "source": source_spec(source), "loop": loop,
              "config": tracker.cfg, "depth": tracker.depth, "tracker": tracker.state(),
              "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
-    with atomic_write(path, "wb") as f:
-        torch.save(state, f)
+    save_state(path, encode(state))
     return path
 
 
 def load_checkpoint(run_dir: Path) -> dict:
     """Read ``RUN/checkpoint.pt``; raises :class:`InputError` when there is none or it is of another version."""
+    from rrto_slam.state import load_state
+
     path = checkpoint_path(run_dir)
     if not path.is_file():
-        meta = RunFolder(run_dir).read_meta()
-        status = meta["status"] if meta else None
-        why = f" (run.json says the run is {status})" if status else ""
-        raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{why}")
-    try:
-        # a run tracked on a GPU resumes there; without one its tensors load to the host, and the run's device is
-        # refused where it is checked (:func:`rrto_slam.pipeline.resume_run`)
-        state = torch.load(path, weights_only=False, map_location=None if torch.cuda.is_available() else "cpu")
-    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is the same problem for the user
-        raise InputError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(state, dict) or "format" not in state:
+        raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{RunFolder(run_dir).why_no_checkpoint()}")
+    data = load_state(path)
+    if not isinstance(data.get("format"), int):
         raise InputError(f"{path}: not an rrto-slam checkpoint")
-    if state["format"] != FORMAT:
-        raise InputError(f"{path}: a checkpoint of format {state['format']} (an earlier rrto-slam); this version "
+    if data["format"] != FORMAT:
+        raise InputError(f"{path}: a checkpoint of format {data['format']} (an earlier rrto-slam); this version "
                          f"resumes format {FORMAT} only: track the input again")
-    if state.get("version") != __version__:
-        raise InputError(f"{path}: written by rrto-slam {state.get('version')}, this is {__version__}; "
+    if data.get("version") != __version__:
+        raise InputError(f"{path}: written by rrto-slam {data.get('version')}, this is {__version__}; "
                          "resume with that version or track again")
-    return state
+    return decode_checkpoint(path, data, ("source", "loop", "config", "depth", "tracker", "torch_rng", "numpy_rng"))
+
+
+def decode_checkpoint(path: Path, data: dict, keys: tuple[str, ...]) -> dict:
+    """The objects of a checkpoint's plain ``data``, which must hold ``keys``; :class:`InputError` in one line for
+    anything this version did not write."""
+    from rrto_slam.state import decode
+
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise InputError(f"{path}: not a complete rrto-slam checkpoint (no {missing[0]!r})")
+    try:
+        return decode(data)
+    except Exception as exc:  # noqa: BLE001 - whatever the state holds, it is the same problem for the user
+        raise InputError(f"{path}: a damaged or foreign checkpoint ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''}); track the input again") from None
 
 
 def restore_random_state(state: dict) -> None:

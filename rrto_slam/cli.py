@@ -35,7 +35,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,
                           video=not args.no_video, distortion=distortion, speed=args.speed, room=args.room,
-                          texture=args.texture, rolling_shutter=args.rolling_shutter)
+                          texture=args.texture, rolling_shutter=args.rolling_shutter, overwrite=args.overwrite)
     print(json.dumps({"out": str(args.out), **meta}))
     return 0
 
@@ -129,8 +129,11 @@ def _cmd_track(args: argparse.Namespace) -> int:
         print(f"rrto-slam: watch the run at {viewer.url}", flush=True)
     try:
         if args.resume is not None:
-            if args.input is not None or args.out is not None or args.overwrite:
-                raise InputError("--resume RUN continues RUN with its own input and settings; give it alone")
+            given = _given_options(args, TRACK_SETTINGS)
+            if args.input is not None or args.out is not None or args.overwrite or given:
+                extra = f" (got {given[0]})" if given else ""
+                raise InputError(f"--resume RUN continues RUN with its own input and settings; give --resume "
+                                 f"alone{extra}")
             result = resume_run(args.resume, progress=not args.no_progress, on_frame=viewer)
             out = args.resume
         else:
@@ -158,6 +161,17 @@ def _cmd_track(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
     return 0
+
+
+# the options that set what a run tracks: refused beside --resume, which continues a run with its own
+TRACK_SETTINGS = ("config", "set", "stride", "max_frames", "keyframe_every", "resolution", "intrinsics",
+                  "intrinsics_file", "distortion", "rolling_shutter", "depth", "raw_depth", "device", "seed",
+                  "eval_views", "refine_iters", "variant", "checkpoint_every")
+
+
+def _given_options(args: argparse.Namespace, names: tuple[str, ...]) -> list[str]:
+    """The flags among ``names`` the command line gave (not left at their defaults), as ``--flag``."""
+    return [f"--{n.replace('_', '-')}" for n in names if getattr(args, n, None) not in (None, False, [])]
 
 
 def _refine_settings(args: argparse.Namespace):
@@ -321,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "k1,k2,p1,p2[,k3] (OpenCV's order); the intrinsics files carry it")
     p.add_argument("--rolling-shutter", type=float, default=0.0, metavar="SECONDS", help="render through a "
                    "rolling shutter with this readout time: each row from the pose at its own time")
+    p.add_argument("--overwrite", action="store_true", help="replace a sequence synth wrote in --out (a folder "
+                   "of other files is never touched)")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("info", help="describe what an input path holds (source kind, frames, intrinsics)")

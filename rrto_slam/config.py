@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -406,6 +407,11 @@ def _apply(obj: Any, key: str, value: Any, where: str) -> None:
         for k, v in value.items():
             _apply(obj, f"{key}.{k}", v, where)
         return
+    field_type = next(f.type for f in dataclasses.fields(target) if f.name == name)
+    if current is None and isinstance(value, str) and str(field_type).startswith("str"):
+        # a text setting unset by default (resolution): its text stays text ("0x0" is no hex number here)
+        setattr(target, name, None if value.strip().lower() in ("null", "~", "none", "") else value.strip())
+        return
     setattr(target, name, _coerce(current, value, key, where))
 
 
@@ -495,8 +501,8 @@ DEPTH_HELP = ("depth sources: 'sensor' (TUM RGB-D, 7-Scenes, the synthetic gener
 RULES: dict[str, tuple | str] = {
     "backend": RENDER_BACKENDS, "tracking.solver": SOLVERS,
     "reliability.backward_init": BACKWARD_STARTS,
-    "seed": ">= 0", "stride": ">= 1", "keyframe_every": ">= 1", "keyframe_px": ">= 0", "max_frames": ">= 1 or null",
-    "checkpoint_every": ">= 0",
+    "seed": "[0, 4294967295]", "stride": ">= 1", "keyframe_every": ">= 1", "keyframe_px": ">= 0",
+    "max_frames": ">= 1 or null", "checkpoint_every": ">= 0",
     "geometric.px_width": ">= 0",
     "local.max_iters": ">= 0", "local.opacity": "(0, 1)", "local.scale_factor": "> 0",
     "tracking.lambda_ssim": "[0, 1]", "tracking.lambda_depth": ">= 0", "tracking.lambda_depth_fine": ">= 0 or null",
@@ -599,8 +605,8 @@ def _in_range(value: Any, rule: str) -> bool:
         count, _, inner = rule.partition(" of ")
         return (isinstance(value, list) and (count == "list" or len(value) == int(count))
                 and all(_in_range(v, inner) for v in value))
-    if isinstance(value, bool) or not isinstance(value, int | float) or value != value:
-        return False
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return False  # NaN and infinity are in no range (run.json could not even hold them)
     if rule.startswith(("[", "(")):
         lo, hi = (float(x) for x in rule[1:-1].split(","))
         return (lo <= value if rule[0] == "[" else lo < value) and (value <= hi if rule[-1] == "]" else value < hi)
@@ -613,7 +619,16 @@ def read_yaml_mapping(path: Path, what: str = "a config file") -> dict[str, Any]
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
     except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML ({exc})") from None
+        raise InputError(f"{path}: not valid YAML ({yaml_problem(exc)})") from None
     if not isinstance(data, dict):
         raise InputError(f"{path}: {what} must be a mapping of keys to values")
     return data
+
+
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """A YAML error in one line: where and what (PyYAML's own message spans several, with a caret drawing)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or type(exc).__name__
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    context = getattr(exc, "context", None)
+    return f"{where}{problem}" + (f" ({context})" if context else "")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ from rrto_slam.file_interface import (
     ColmapCamera,
     ColmapImage,
     ColmapModel,
+    atomic_write,
     read_gaussian_ply,
     write_colmap_model,
     write_nerfstudio,
@@ -29,24 +32,32 @@ def _image_names(n: int) -> list[str]:
     return [f"frame_{i:06d}.png" for i in range(n)]
 
 
-def _write_images(folder: RunFolder, out_images: Path, names: list[str]) -> bool:
-    """Re-read the run's source at its tracking resolution and write each tracked frame (held-out views skipped)
-    under the name its pose is exported with."""
+def _image_frames(folder: RunFolder, n_poses: int):
+    """The run's source and the source position of each pose's frame, or None (with a warning) where the source
+    cannot be read here; frames.csv is checked against the trajectory and the source first."""
+    folder.tracked_indices()  # frames.csv as the run wrote it, whether or not the source can be read
     try:
         src = folder.reopen_source()
     except InputError as exc:
         log.warning("images not exported: the run's source is not readable here (%s)", exc)
-        return False
+        return None
     position = {src.source_index(k): k for k in range(len(src))}
-    indices = folder.tracked_indices()[: len(names)]
-    out_images.mkdir(parents=True, exist_ok=True)
-    for index, name in zip(indices, names):
-        write_rgb_image(out_images / name, src[position[index]].rgb)
-    return True
+    return src, [position[i] for i in folder.checked_indices(src, n_poses)]
+
+
+def _write_images(frames, out_images: Path, names: list[str]) -> None:
+    """Each tracked frame at the run's tracking resolution (held-out views skipped), under the name its pose is
+    exported with."""
+    src, positions = frames
+    out_images.mkdir()
+    for pos, name in zip(positions, names):
+        write_rgb_image(out_images / name, src[pos].rgb)
 
 
 def export_run(run: str | Path, fmt: str, out: str | Path, images: bool = True) -> Path:
-    """Write ``run`` as ``fmt`` to ``out`` (a file for tum/ply, a folder for colmap/nerfstudio)."""
+    """Write ``run`` as ``fmt`` to ``out`` (a file for tum/ply, a folder for colmap/nerfstudio). Everything is read
+    and checked first and written into a temporary file or folder beside ``out``, renamed into place when complete:
+    a run folder that cannot be exported leaves nothing behind."""
     run, out = Path(run), Path(out)
     if fmt not in FORMATS:
         raise InputError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
@@ -54,32 +65,37 @@ def export_run(run: str | Path, fmt: str, out: str | Path, images: bool = True) 
     folder = RunFolder(run)
     meta = folder.meta()
     ts, poses_c2w = folder.trajectory()
-    intr_vals = meta["source"]["intrinsics"]
     w, h = meta["source"]["resolution"]
-    intr = Intrinsics(*intr_vals, w, h)
-    if fmt == "tum":
-        shutil.copyfile(folder.file(TRAJECTORY), out)
-    elif fmt == "ply":
-        if not folder.file(GAUSSIANS).is_file():
-            raise InputError(f"{run}: the run has no {GAUSSIANS}")
-        shutil.copyfile(folder.file(GAUSSIANS), out)
-    elif fmt == "colmap":
-        names = _image_names(len(ts))
-        imgs = [ColmapImage(k + 1, names[k], 1, np.linalg.inv(poses_c2w[k])) for k in range(len(ts))]
-        model = ColmapModel({1: ColmapCamera.pinhole(1, intr)}, imgs)
-        if folder.file(GAUSSIANS).is_file():
-            cloud = read_gaussian_ply(folder.file(GAUSSIANS))
-            model.points_xyz = cloud.means.numpy().astype(np.float64)
-            model.points_rgb = (cloud.colors.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-        write_colmap_model(out / "sparse" / "0", model)
-        if images:
-            _write_images(folder, out / "images", names)
-    else:  # nerfstudio
-        names = [f"images/{n}" for n in _image_names(len(ts))]
-        out.mkdir(parents=True, exist_ok=True)
-        write_nerfstudio(out / "transforms.json", intr, names, poses_c2w)
-        if images:
-            _write_images(folder, out / "images", _image_names(len(ts)))
+    intr = Intrinsics(*meta["source"]["intrinsics"], w, h)
+    if fmt in ("tum", "ply"):
+        name = TRAJECTORY if fmt == "tum" else GAUSSIANS
+        if not folder.file(name).is_file():
+            raise InputError(f"{run}: the run has no {name}")
+        with open(folder.file(name), "rb") as src, atomic_write(out, "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        return out
+    names = _image_names(len(ts))
+    frames = _image_frames(folder, len(ts)) if images else None
+    cloud = read_gaussian_ply(folder.file(GAUSSIANS)) if fmt == "colmap" and folder.file(GAUSSIANS).is_file() else None
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        if fmt == "colmap":
+            imgs = [ColmapImage(k + 1, names[k], 1, np.linalg.inv(poses_c2w[k])) for k in range(len(ts))]
+            model = ColmapModel({1: ColmapCamera.pinhole(1, intr)}, imgs)
+            if cloud is not None:
+                model.points_xyz = cloud.means.numpy().astype(np.float64)
+                model.points_rgb = (cloud.colors.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+            write_colmap_model(stage / "sparse" / "0", model)
+        else:  # nerfstudio
+            write_nerfstudio(stage / "transforms.json", intr, [f"images/{n}" for n in names], poses_c2w)
+        if frames is not None:
+            _write_images(frames, stage / "images", names)
+        if out.is_dir():
+            out.rmdir()  # empty (checked): the complete export takes its place
+        os.replace(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
     return out
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import errno
 import os
 import re
+import secrets
 import shutil
 import signal
 import struct
@@ -156,12 +157,15 @@ def write_tum_trajectory(path: str | Path, timestamps: np.ndarray, poses_c2w: np
 @contextmanager
 def atomic_write(path: str | Path, mode: str = "w"):
     """``with atomic_write(path) as f: ...``: the file appears under ``path`` only once it is complete (a
-    temporary file beside it, flushed, fsynced and renamed). On any failure the temporary file is removed and
-    ``path`` keeps what it held; a full disk raises :class:`~rrto_slam.errors.DiskFullError` naming the file."""
+    temporary file beside it, flushed, fsynced and renamed). The temporary file is created, never opened where it
+    stands: a new random name in the target folder, ``O_EXCL | O_NOFOLLOW``, so a link planted there is never
+    followed; the rename replaces ``path`` itself (a link at ``path`` is replaced, not written through). On any
+    failure the temporary file is removed and ``path`` keeps what it held; a full disk raises
+    :class:`~rrto_slam.errors.DiskFullError` naming the file."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    fd, tmp = create_exclusive(path.parent, f".{path.name}.", ".tmp")
     try:
-        with open(tmp, mode) as f:
+        with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -173,6 +177,19 @@ def atomic_write(path: str | Path, mode: str = "w"):
         raise
 
 
+def create_exclusive(folder: Path, prefix: str, suffix: str) -> tuple[int, Path]:
+    """A new file ``folder/<prefix><random><suffix>`` created with ``O_CREAT | O_EXCL | O_NOFOLLOW`` (mode 0666
+    less the umask, as ``open`` gives): its descriptor and path."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        tmp = Path(folder) / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, "no free temporary file name", str(folder))
+
+
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_write(path) as f:
         f.write(text)
@@ -182,12 +199,17 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 
 
 def read_file_list(path: str | Path) -> list[tuple[float, str]]:
-    """``timestamp filename`` lines of a TUM RGB-D list file."""
+    """``timestamp filename`` lines of a TUM RGB-D list file, sorted by timestamp (as the benchmark's own
+    associate.py reads them, whatever their order in the file); a timestamp listed twice is refused with both
+    line numbers."""
     path = Path(path)
-    out = []
-    for lineno, parts in _numeric_rows(path, 2):
-        out.append((float(_floats(path, lineno, parts[:1])[0]), parts[1]))
-    return out
+    rows = sorted(((float(_floats(path, lineno, parts[:1])[0]), lineno, parts[1])
+                   for lineno, parts in _numeric_rows(path, 2)), key=lambda r: (r[0], r[1]))
+    for (t0, l0, _), (t1, l1, _) in zip(rows, rows[1:]):
+        if t0 == t1:
+            raise InputError(f"{path}:{l0} and line {l1}: timestamp {t0:.6f} is listed twice; keep one of "
+                             "the two lines")
+    return [(t, name) for t, _, name in rows]
 
 
 # -- intrinsics ------------------------------------------------------------------------------------------------

@@ -394,6 +394,13 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
     return result
 
 
+def _no_depth(frame) -> str:
+    """Why a frame of a source with depth has none: an empty depth frame, or no depth frame at all."""
+    if frame.depth_name is None:
+        return f"{frame.name}: no depth frame is associated with the frame (none listed near its timestamp)"
+    return f"{frame.depth_name}: the depth frame has no valid pixel"
+
+
 def settle_pixels(cfg: Config, camera: Intrinsics) -> float:
     """When the window's alternation of photometric refinement and factor solve has settled, in pixels of the image
     tracked: once the factor solve moves no window pose by ``graph.settle_px`` pixels of an image
@@ -584,8 +591,7 @@ class Tracker:
         valid pixel (then tracked on colour alone)."""
         sensor = frame.depth if self.depth == "sensor" else None
         if sensor is not None and not valid_mask(sensor).any():
-            log.warning("%s: the depth frame has no valid pixel; frame %d is tracked on colour alone",
-                        frame.depth_name or frame.name, frame.index)
+            log.warning("%s; frame %d is tracked on colour alone", _no_depth(frame), frame.index)
             sensor = None
         return sensor
 
@@ -678,15 +684,14 @@ class Tracker:
     def _map_depth(self, pose: Tensor, frame) -> np.ndarray:
         """Depth for the local model of a frame whose sensor depth is empty: the global model's, rendered at the
         frame's committed pose where it covers the image."""
-        where = frame.depth_name or frame.name
         self.wait_for_map()
         if self.gmap is None or self.gmap.cloud is None:
-            raise InputError(f"{where}: the depth frame has no valid pixel, and there is no map yet to take depth "
-                             "from (the first frame needs depth)")
+            raise InputError(f"{_no_depth(frame)}, and there is no map yet to take depth from (the first frame "
+                             "needs depth)")
         rendered, alpha = self.gmap.render_depth(pose.float())
         depth = np.where(alpha > self.cfg.mapping.insert_alpha, rendered, 0).astype(np.float32)
         if not valid_mask(depth).any():
-            raise InputError(f"{where}: the depth frame has no valid pixel, and the map does not cover the frame")
+            raise InputError(f"{_no_depth(frame)}, and the map does not cover the frame")
         return depth
 
     def _monocular_depth(self, rgb: np.ndarray, rec: FrameRecord, lookahead) -> np.ndarray:

@@ -30,12 +30,12 @@ import torch
 
 from rrto_slam import __version__
 from rrto_slam.camera import Intrinsics
+from rrto_slam.checkpoint import decode_checkpoint
 from rrto_slam.config import Config, MappingConfig, RefineConfig, config_from_dict, validate
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import align_trajectory, evaluate_frames
 from rrto_slam.file_interface import (
-    atomic_write,
     read_gaussian_frames,
     read_gaussian_ply,
     write_gaussian_ply,
@@ -57,6 +57,7 @@ from rrto_slam.run_folder import (
     reopen_source,
     source_spec,
 )
+from rrto_slam.state import encode, load_state, save_state
 from rrto_slam.stopping import deferred_stops, stop_point
 
 Tensor = torch.Tensor
@@ -64,7 +65,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_ITERS = 3000
 REFINED = "refined"  # the folder, inside a tracking run, that `refine` writes by default
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: the plain state format (:mod:`rrto_slam.state`); 1: pickled
 CURVE_EVERY = 10  # iterations between points of run.json's training curve
 # memory a refinement needs: the process itself (PyTorch, Numba), each Gaussian (parameters, gradients, Adam's moments,
 # the projection's and compositor's buffers) and each pixel of the refined size (the render, its loss and their
@@ -146,16 +147,14 @@ def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
         path = out_dir / CHECKPOINT
         if not path.is_file():
             raise InputError(f"{out_dir}: no {CHECKPOINT} to resume from")
-        try:
-            state = torch.load(path, weights_only=False)
-        except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is the same problem for the user
-            raise InputError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
-        if not isinstance(state, dict) or state.get("kind") != "refine":
+        data = load_state(path)
+        if data.get("kind") != "refine":
             raise InputError(f"{path}: not a checkpoint of `rrto-slam refine` (a tracking run resumes with "
                              "`rrto-slam track --resume`)")
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("version") != __version__:
-            raise InputError(f"{path}: written by rrto-slam {state.get('version')} (format {state.get('format')}); "
+        if data.get("format") != CHECKPOINT_FORMAT or data.get("version") != __version__:
+            raise InputError(f"{path}: written by rrto-slam {data.get('version')} (format {data.get('format')}); "
                              f"this is {__version__}: refine again")
+        state = decode_checkpoint(path, data, ("run_dir", "settings", "gmap", "pose_deltas", "state", "torch_rng"))
         setup = _prepare(Path(state["run_dir"]), state["settings"])
     except BaseException:
         folder.release()
@@ -444,5 +443,4 @@ def _save_checkpoint(out_dir: Path, setup: _Setup, gmap: GlobalMap, pose_deltas:
     payload = {"kind": "refine", "format": CHECKPOINT_FORMAT, "version": __version__, "run_dir": str(setup.run_dir),
                "settings": setup.settings, "gmap": gmap, "pose_deltas": pose_deltas,
                "state": state, "torch_rng": torch.get_rng_state()}
-    with atomic_write(out_dir / CHECKPOINT, "wb") as f:
-        torch.save(payload, f)
+    save_state(out_dir / CHECKPOINT, encode(payload))

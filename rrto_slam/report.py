@@ -6,6 +6,7 @@ a COLMAP model, the synthetic generator's output). A run folder's own source is 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,8 @@ def evaluate(estimate: Path, gt: Path | None = None, align: str = "sim3", delta:
     """The JSON object ``rrto-slam eval --json`` prints. ``t_offset``: seconds added to the estimate's timestamps
     before they are associated with the reference (evo's ``--t_offset``): a camera whose clock runs against the
     motion capture's, as TUM's Kinect does by some milliseconds."""
+    if not math.isfinite(t_offset):
+        raise InputError(f"--t-offset {t_offset}: the offset must be a finite number of seconds")
     if t_offset and (gt is None or Path(gt).is_dir()):
         raise InputError("--t-offset re-associates the estimate with a reference trajectory at its own rate: give "
                          "--gt the TUM file itself (e.g. DATASET/groundtruth.txt; a dataset folder's reference, "

@@ -17,11 +17,13 @@
 from __future__ import annotations
 
 import csv
+import errno
 import fcntl
 import json
 import logging
 import os
 import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -59,12 +61,70 @@ def source_spec(source) -> dict:
     return spec
 
 
-def reopen_source(spec: dict):
+SOURCE_OPTIONS = {"raw_depth": bool}  # what :meth:`FrameSource.options` may give back, with its type
+STATUSES = ("running", "complete", "failed", "interrupted")
+
+
+def check_source_spec(spec, where: str) -> dict:
+    """``spec`` (run.json's ``source``) as :func:`source_spec` writes it, else :class:`InputError` naming the first
+    key that is not: a run.json edited by hand is refused in one line before anything reads it."""
+    def bad(key: str, want: str, got) -> InputError:
+        return InputError(f"{where}: 'source.{key}' must be {want}, got {json.dumps(got)[:60]}; the run folder was "
+                          "edited: track the input again")
+
+    def number_list(key: str, value, sizes: tuple[int, ...], want: str, positive: bool = False) -> None:
+        if not (isinstance(value, list) and len(value) in sizes and all(_is_number(v) for v in value)
+                and all(v > 0 for v in value if positive)):
+            raise bad(key, want, value)
+
+    if not isinstance(spec, dict):
+        raise InputError(f"{where}: no 'source' (the input the run tracked); the run folder was edited or is not "
+                         "an rrto-slam run: track the input again")
+    for key in ("kind", "path"):
+        if not isinstance(spec.get(key), str) or not spec.get(key):
+            raise bad(key, "a string", spec.get(key))
+    res = spec.get("resolution")
+    if not (isinstance(res, list) and len(res) == 2 and all(_is_int(v) and v > 0 for v in res)):
+        raise bad("resolution", "[width, height]", res)
+    number_list("intrinsics", spec.get("intrinsics"), (4,), "[fx, fy, cx, cy]")
+    if not (_is_int(spec.get("stride", 1)) and spec.get("stride", 1) >= 1):
+        raise bad("stride", "a whole number >= 1", spec.get("stride"))
+    for key in ("max_frames", "frames"):
+        if spec.get(key) is not None and not (_is_int(spec[key]) and spec[key] >= 1):
+            raise bad(key, "a whole number >= 1", spec[key])
+    options = spec.get("options", {})
+    if not isinstance(options, dict):
+        raise bad("options", "a mapping", options)
+    for key, value in options.items():
+        if key not in SOURCE_OPTIONS or not isinstance(value, SOURCE_OPTIONS[key]):
+            raise bad(f"options.{key}", f"one of {', '.join(SOURCE_OPTIONS)} with a value of its type", value)
+    cam = spec.get("distorted_camera")
+    if cam is not None:
+        if not isinstance(cam, dict):
+            raise bad("distorted_camera", "a mapping", cam)
+        number_list("distorted_camera.intrinsics", cam.get("intrinsics"), (4,), "[fx, fy, cx, cy]")
+        number_list("distorted_camera.size", cam.get("size"), (2,), "[width, height]", positive=True)
+        number_list("distorted_camera.distortion", cam.get("distortion"), (4, 5, 8), "4, 5 or 8 numbers")
+    if spec.get("rolling_shutter") is not None and not _is_number(spec["rolling_shutter"]):
+        raise bad("rolling_shutter", "a number of seconds", spec["rolling_shutter"])
+    return spec
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) != float("inf")
+
+
+def reopen_source(spec: dict, where: str = "run.json"):
     """The source ``spec`` describes, with its stride, frame cap, resolution and intrinsics; refused when the input
     no longer has the number of frames it had."""
     from rrto_slam.camera import Intrinsics
     from rrto_slam.data import open_source
 
+    check_source_spec(spec, where)
     w, h = spec["resolution"]
     if "distorted_camera" in spec:
         cam = spec["distorted_camera"]
@@ -113,7 +173,7 @@ class RunFolder:
         if self._lock_fd is not None:
             return os.getpid()
         try:
-            fd = os.open(path, os.O_RDONLY)
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
         except OSError:
             return None
         try:
@@ -134,14 +194,41 @@ class RunFolder:
         meta = self.read_meta()
         if meta is None:
             raise InputError(f"{self.path}: not a run folder (no {RUN_JSON})")
+        if meta["status"] not in STATUSES:
+            raise InputError(f"{self.file(RUN_JSON)}: 'status' must be one of {', '.join(STATUSES)}, got "
+                             f"{json.dumps(meta['status'])[:60]}; the run folder was edited")
+        if "source" in meta or "config" in meta:  # a run's own run.json (a refined run's has the same keys)
+            check_source_spec(meta.get("source"), str(self.file(RUN_JSON)))
+            if not isinstance(meta.get("config"), dict):
+                raise InputError(f"{self.file(RUN_JSON)}: 'config' must be a mapping of settings; the run folder "
+                                 "was edited")
         if finished and meta["status"] == "running":
             pid = self.holder()
             if pid is not None:
                 raise InputError(f"{self.path}: the run is still going (process {pid or 'unknown'}); "
                                  "try again once it has finished")
             raise InputError(f"{self.path}: the run did not finish (run.json says running and no process holds it: "
-                             f"it was killed); continue it with `rrto-slam track --resume {self.path}`")
+                             f"it was killed); {self._way_on()}")
         return meta
+
+    def _way_on(self) -> str:
+        """What a user can do with a killed run: resume it from its checkpoint, or track it again."""
+        if self.file(CHECKPOINT).is_file():
+            return f"continue it with `rrto-slam track --resume {self.path}`"
+        return (f"it was killed before its first checkpoint, so it cannot be resumed: track the input again with "
+                f"`--out {self.path} --overwrite`")
+
+    def why_no_checkpoint(self) -> str:
+        """Why a run has no checkpoint to resume from, as a clause for an error message."""
+        meta = self.read_meta()
+        if meta is None:
+            return " (not an rrto-slam run folder)"
+        if meta["status"] == "running" and self.holder() is None:
+            return (" (it was killed before its first checkpoint; track the input again with "
+                    f"`--out {self.path} --overwrite`)")
+        if meta["status"] == "complete":
+            return " (the run is complete)"
+        return f" (run.json says the run is {meta['status']}; track the input again with `--overwrite`)"
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """``(timestamps, camera-to-world poses)`` of a finished run; a failed run's frames so far, with a warning."""
@@ -157,12 +244,43 @@ class RunFolder:
 
     def reopen_source(self):
         """The run's input, opened as the run read it (stride, frame cap, resolution, intrinsics)."""
-        return reopen_source(self.meta(finished=False)["source"])
+        return reopen_source(self.meta(finished=False)["source"], str(self.file(RUN_JSON)))
 
     def tracked_indices(self) -> list[int]:
-        """The source's own frame number of each tracked frame, in order (held-out views are not among them)."""
-        with open(self.file(FRAMES_CSV), newline="") as f:
-            return [int(row["index"]) for row in csv.DictReader(f)]
+        """The source's own frame number of each tracked frame, in order (held-out views are not among them);
+        :class:`InputError` naming the line where frames.csv is not what the run wrote."""
+        path = self.file(FRAMES_CSV)
+        try:
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read the run's frame list ({exc.strerror})") from None
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: not a frame list ({exc})") from None
+        out = []
+        for line, row in enumerate(rows, start=2):
+            text = row.get("index")
+            if text is None or not text.strip().isdigit():
+                raise InputError(f"{path}:{line}: 'index' must be a frame number, got {text!r}; the run folder was "
+                                 "edited")
+            out.append(int(text))
+        if len(set(out)) != len(out):
+            raise InputError(f"{path}: a frame is listed twice; the run folder was edited")
+        return out
+
+    def checked_indices(self, source, n_poses: int) -> list[int]:
+        """:meth:`tracked_indices`, checked against the run's source and its trajectory: one row a pose, each a
+        frame the source has."""
+        indices = self.tracked_indices()
+        if len(indices) != n_poses:
+            raise InputError(f"{self.file(FRAMES_CSV)}: lists {len(indices)} frames, {TRAJECTORY} holds {n_poses} "
+                             "poses; the run folder was edited")
+        have = {source.source_index(k) for k in range(len(source))}
+        for line, index in enumerate(indices, start=2):
+            if index not in have:
+                raise InputError(f"{self.file(FRAMES_CSV)}:{line}: frame {index} is not a frame of the run's input "
+                                 f"({len(source)} frames); the run folder was edited")
+        return indices
 
     def held_out_positions(self) -> list[int]:
         """Source positions (after stride) held out for novel-view scoring, not tracked."""
@@ -211,6 +329,8 @@ class RunFolder:
         """Lock the folder of a run to continue it (``--resume``)."""
         if not self.path.is_dir():
             raise InputError(f"{self.path}: no such run folder")
+        if not self.is_run():  # checked before the lock, which would leave a file in somebody's folder
+            raise InputError(f"{self.path}: not an rrto-slam run folder (no {RUN_JSON}); nothing to resume")
         self._lock()
         return self
 
@@ -237,10 +357,19 @@ class RunFolder:
         return [q for q in self.path.iterdir() if q.name not in _BOOKKEEPING]
 
     def _lock(self) -> None:
-        try:
-            fd = os.open(self.file(LOCK), os.O_RDWR | os.O_CREAT, 0o644)
+        path = self.file(LOCK)
+        try:  # a link planted as .lock is not followed, so no other file is truncated
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
         except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise InputError(f"{path} is a symbolic link; rrto-slam creates that file itself: remove the "
+                                 "link") from None
             raise InputError(f"{self.path}: cannot write the run folder ({exc.strerror})") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:  # a second name would let the PID overwrite a file
+            os.close(fd)
+            raise InputError(f"{path} is not a plain file of its own (a hard link or a special file); rrto-slam "
+                             "creates that file itself: remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

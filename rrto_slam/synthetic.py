@@ -14,6 +14,7 @@ camera-to-world, camera axes OpenCV.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -322,8 +323,11 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
                    motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None,
                    camera: Intrinsics | None = None, speed: int = 1, room: str = "default",
-                   texture: str = "rich", rolling_shutter: float = 0.0) -> dict:
+                   texture: str = "rich", rolling_shutter: float = 0.0, overwrite: bool = False) -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
+
+    ``out`` must be new or empty, or (with ``overwrite``) hold a sequence this generator wrote and nothing else,
+    which is then replaced: the rule of every command that writes (:func:`_claim_folder`).
 
     ``distortion``: OpenCV coefficients of a lens the images are rendered through (colour and depth alike); the
     intrinsics files then carry them as their last line. ``camera``: the intrinsics (default: 60 degrees across).
@@ -342,8 +346,7 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     if width < 16 or height < 16:
         raise InputError(f"--width {width} --height {height}: the images must be at least 16x16")
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: --out must be a folder, this is a file")
+    _claim_folder(out, overwrite)
     try:
         (out / "rgb").mkdir(parents=True, exist_ok=True)
         (out / "depth").mkdir(parents=True, exist_ok=True)
@@ -391,5 +394,39 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
             "room": room, "texture": texture, "rolling_shutter": rolling_shutter,
             "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "distortion": list(distortion) if distortion else None,
             "path_length_m": path_length(poses), "fps": FPS}
-    write_text_atomic(out / "scene.json", json.dumps(meta, indent=2) + "\n")
+    write_text_atomic(out / SCENE_JSON, json.dumps({"generator": GENERATOR, **meta}, indent=2) + "\n")
     return meta
+
+
+SCENE_JSON = "scene.json"
+GENERATOR = "rrto-slam synth"  # scene.json's mark of a folder this generator wrote
+_WRITTEN = ("rgb", "depth", "rgb.txt", "depth.txt", "groundtruth.txt", "intrinsics.txt", "video.mp4",
+            "video.intrinsics.txt", SCENE_JSON)
+
+
+def _claim_folder(out: Path, overwrite: bool) -> None:
+    """Make ``out`` ready for a new sequence: new or empty; with ``overwrite``, a sequence of this generator's with
+    nothing else in it is removed first. A folder of anyone else's files is refused, whatever ``overwrite`` says."""
+    from rrto_slam.errors import InputError
+
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out must be a folder, this is a file")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    try:
+        ours = json.loads((out / SCENE_JSON).read_text()).get("generator") == GENERATOR
+    except (OSError, ValueError, AttributeError):
+        ours = False
+    others = sorted(q.name for q in out.iterdir() if q.name not in _WRITTEN)
+    if not ours or others:
+        what = (f"files synth did not write ({', '.join(others[:3])})" if ours
+                else "files that are not a sequence synth wrote")
+        raise InputError(f"{out}: the folder holds {what}; give --out a new or empty folder")
+    if not overwrite:
+        raise InputError(f"{out}: holds a synthetic sequence already; pass --overwrite to replace it")
+    for name in _WRITTEN:
+        q = out / name
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q)
+        elif q.exists() or q.is_symlink():
+            q.unlink()

@@ -197,6 +197,8 @@ class RunViewer:
     def __init__(self, host: str = "127.0.0.1", port: int | None = None):
         import viser
 
+        if port is not None and not 0 <= port <= 65535:
+            raise InputError(f"--port {port}: a port is a number from 0 to 65535 (0: any free port)")
         if port is not None and not _free(host, port):  # viser itself would move to another port unasked
             raise InputError(f"--port {port}: cannot listen on {host}:{port} (in use, or not this machine's "
                              "address); leave --port out for the first free port from 8080")

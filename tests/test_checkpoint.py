@@ -3,9 +3,9 @@ trajectory as an uninterrupted run; the smoother survives pickling; resume error
 
 from __future__ import annotations
 
+import io
 import json
 import os
-import pickle
 import signal
 import subprocess
 import sys
@@ -21,6 +21,7 @@ from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
 from rrto_slam.optimization.factor_graph import PoseSmoother
+from rrto_slam.state import decode, encode
 
 CLI = [sys.executable, "-m", "rrto_slam.cli"]
 
@@ -36,13 +37,21 @@ def _feed(sm: PoseSmoother, poses, ks, rng) -> list[dict]:
     return out
 
 
-def test_a_pickled_smoother_continues_exactly():
+def _stored(obj):
+    """``obj`` through a checkpoint's plain state format and back (``torch.load(weights_only=True)``)."""
+    buffer = io.BytesIO()
+    torch.save(encode(obj), buffer)
+    buffer.seek(0)
+    return decode(torch.load(buffer, weights_only=True))
+
+
+def test_a_stored_smoother_continues_exactly():
     poses = chain(14, seed=2)
     rng = np.random.default_rng(0)
     sm = PoseSmoother(lag=4.0)
     sm.add_first(0, poses[0])
     _feed(sm, poses, range(1, 8), rng)
-    clone = pickle.loads(pickle.dumps(sm))
+    clone = _stored(sm)
     assert clone.size == sm.size and clone.between_factors == sm.between_factors
     a = _feed(sm, poses, range(8, 14), np.random.default_rng(1))
     b = _feed(clone, poses, range(8, 14), np.random.default_rng(1))
@@ -122,7 +131,7 @@ def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
     restore_random_state(state)
     np.testing.assert_array_equal(torch.rand(3).numpy(), expect_t.numpy())
     np.testing.assert_array_equal(np.random.rand(3), expect_n)
-    assert state["format"] == 2 and set(state["tracker"]) == set(Tracker.STATE_KEYS)  # records and models only
+    assert state["format"] == 3 and set(state["tracker"]) == set(Tracker.STATE_KEYS)  # records and models only
     clone = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
     assert len(clone.records) == 1 and len(clone.gmap) == len(tracker.gmap)
     assert torch.equal(clone.records[0].pose, tracker.records[0].pose)
@@ -136,6 +145,10 @@ def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
 
 def test_resume_errors_are_one_line(small_sequence, tmp_path):
     res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
+    assert res.returncode == 2 and "not an rrto-slam run folder" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / ".lock").exists()
+    (tmp_path / "run.json").write_text(json.dumps({"status": "interrupted"}))
+    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
     assert res.returncode == 2 and "no checkpoint.pt to resume from" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
     res = subprocess.run(CLI + ["track", str(small_sequence), "--resume", str(tmp_path)], capture_output=True,
@@ -147,5 +160,5 @@ def test_resume_errors_are_one_line(small_sequence, tmp_path):
     assert len(res.stderr.strip().splitlines()) == 1
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
-    assert res.returncode == 2 and "cannot read the checkpoint" in res.stderr
+    assert res.returncode == 2 and "not an rrto-slam checkpoint" in res.stderr
     assert os.path.getsize(tmp_path / "checkpoint.pt") == len(b"not a checkpoint")  # left for the user to inspect

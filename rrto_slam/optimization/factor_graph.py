@@ -55,10 +55,13 @@ class NoiseConfig:
 class PoseSmoother:
     """Fixed-lag smoother fed with tracked transitions and extra relative-pose factors.
 
-    GTSAM's smoother cannot be serialised from Python, so a pickled PoseSmoother keeps the calls that built it
-    (their arguments are plain arrays) and unpickling replays them into a fresh smoother: the solver is
-    deterministic, so the replayed state is the same one (this is what a checkpoint stores).
+    GTSAM's smoother cannot be serialised from Python, so a stored PoseSmoother keeps the calls that built it
+    (their arguments are plain arrays) and restoring it replays them into a fresh smoother: the solver is
+    deterministic, so the replayed state is the same one (this is what a checkpoint stores). Only the building
+    calls (:attr:`REPLAYED`) are replayed; a stored state naming any other is refused.
     """
+
+    REPLAYED = ("add_first", "add_transition", "add_relative", "set_window", "solve")
 
     def __init__(self, lag: float, noise: NoiseConfig | None = None, insert_threshold: float = 0.5):
         self._init_args = (lag, noise, insert_threshold)
@@ -81,6 +84,8 @@ class PoseSmoother:
     def __setstate__(self, state: dict) -> None:
         self.__init__(*state["init_args"])
         for name, args in state["calls"]:
+            if name not in self.REPLAYED:
+                raise ValueError(f"PoseSmoother: {name!r} is not a call that builds a smoother")
             getattr(self, name)(*args)
 
     def _log(self, name: str, *args) -> None:
