@@ -42,6 +42,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     src = _open_input(args, args.stride, args.max_frames, args.resolution)
+    src.check_frames()  # as `track` does before it starts: the frame count info gives is the one track finds
     first = src[0]
     print(json.dumps({
         "source": src.kind, "path": str(src.path), "frames": len(src), "resolution": list(src.resolution),

@@ -8,6 +8,7 @@ Every variant's run folder is kept under the output folder, so any row can be re
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -15,11 +16,13 @@ import numpy as np
 
 from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
-from rrto_slam.errors import InputError
+from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import align_trajectory, evaluate_frames, transition_errors
 from rrto_slam.file_interface import write_text_atomic, write_tum_trajectory
 from rrto_slam.pipeline import RunResult, track_sequence
 from rrto_slam.run_folder import RunFolder
+
+log = logging.getLogger(__name__)
 
 COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "SSIM", "{:.3f}"),
            ("lpips", "LPIPS", "{:.3f}"), ("ate_rmse", "ATE (m)", "{:.4f}"), ("rpe_trans_rmse", "RPE_t (m)", "{:.4f}"),
@@ -72,14 +75,9 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
         estimates[name], ref_tracked = _per_frame(source, res, ref)
         rows.append(_row(name, res.poses_c2w, ref_tracked, summary))
     if with_open3d:
-        poses, spf = open3d_odometry(source)
-        (out / "open3d").mkdir(exist_ok=True)
-        write_tum_trajectory(out / "open3d" / "trajectory.txt", source.timestamps, poses)
-        rows.append(_row("open3d-hybrid", poses, ref, {"seconds_per_frame": spf}))
-        estimates["open3d-hybrid"] = poses
+        rows.append(_baseline("open3d-hybrid", estimates, lambda: _open3d_row(source, ref, out / "open3d")))
     if with_colmap:
-        row, estimates["colmap"] = _colmap_row(source, ref, out / "colmap", colmap_width)
-        rows.append(row)
+        rows.append(_baseline("colmap", estimates, lambda: _colmap_row(source, ref, out / "colmap", colmap_width)))
     write_text_atomic(out / "compare.json", json.dumps(rows, indent=2) + "\n")
     write_text_atomic(out / "compare.md", format_markdown(rows, source))
     plot_trajectories(out / "trajectories.png", ref, estimates)
@@ -120,10 +118,14 @@ def _reference_for(source: FrameSource, ref_ts: np.ndarray, ref: np.ndarray, max
     return [ref[j] if j >= 0 else None for j in associate(source.timestamps, ref_ts, max_diff)]
 
 
+METRICS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "paper_ate", "paper_rpe_t", "paper_rpe_r")
+
+
 def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
     m = evaluate_frames(poses, ref)
-    row = {"variant": name, **{k: m[k] for k in ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg", "paper_ate",
-                                                 "paper_rpe_t", "paper_rpe_r", "evaluated_frames", "frames")}}
+    row = {"variant": name, **{k: m.get(k) for k in (*METRICS, "evaluated_frames", "frames")}}
+    if "ate_rmse" not in m:  # too few frames with a pose and a reference to align (a baseline that registered few)
+        row["failed"] = f"{m['evaluated_frames']} of {m['frames']} frames have a pose to score (3 are needed)"
     row["seconds_per_frame"] = summary.get("seconds_per_frame")
     row["confidence_spearman_trans"] = summary.get("confidence_spearman_trans")
     nv = summary.get("novel_views")
@@ -133,6 +135,30 @@ def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
         r = summary["refined"]
         row["refined"] = f"{r['width']}x{r['height']}, {r['iterations_done']} iterations"
     return row
+
+
+def _baseline(name: str, estimates: dict, run) -> dict:
+    """A baseline's row (``run() -> (row, poses)``); one that fails is a row that says why, and the other rows'
+    report is written all the same."""
+    try:
+        row, poses = run()
+    except (RrtoError, RuntimeError, ValueError, OSError) as exc:
+        if isinstance(exc, DiskFullError):
+            raise
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        log.warning("%s: the baseline failed (%s)", name, reason)
+        return {"variant": name, **dict.fromkeys(METRICS), "failed": reason}
+    if row.get("failed"):
+        log.warning("%s: no scores (%s)", name, row["failed"])
+    estimates[name] = poses
+    return row
+
+
+def _open3d_row(source: FrameSource, ref: list, folder: Path) -> tuple[dict, list]:
+    poses, spf = open3d_odometry(source)
+    folder.mkdir(exist_ok=True)
+    write_tum_trajectory(folder / "trajectory.txt", source.timestamps, poses)
+    return _row("open3d-hybrid", poses, ref, {"seconds_per_frame": spf}), poses
 
 
 def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None) -> tuple[dict, list]:
@@ -168,6 +194,9 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
     for r in rows:
         cells = ["–" if r.get(k) is None else fmt.format(r[k]) for k, _, fmt in cols]
         lines.append("| " + " | ".join(cells) + " |")
+    failed = [f"{r['variant']}: {r['failed']}" for r in rows if r.get("failed")]
+    if failed:
+        lines += ["", "No scores for " + "; ".join(failed) + "."]
     refined = [f"{r['variant']} ({r['refined']})" for r in rows if r.get("refined")]
     if refined:
         lines += ["", "PSNR, SSIM and LPIPS of the held-out views after `rrto-slam refine`: " + ", ".join(refined)

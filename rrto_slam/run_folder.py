@@ -219,11 +219,12 @@ class RunFolder:
                 f"`--out {self.path} --overwrite`")
 
     def why_no_checkpoint(self) -> str:
-        """Why a run has no checkpoint to resume from, as a clause for an error message."""
+        """Why a run has no checkpoint to resume from, as a clause for an error message (asked under the run's
+        lock, so a run.json that says running is one of a run that was killed)."""
         meta = self.read_meta()
         if meta is None:
             return " (not an rrto-slam run folder)"
-        if meta["status"] == "running" and self.holder() is None:
+        if meta["status"] == "running":
             return (" (it was killed before its first checkpoint; track the input again with "
                     f"`--out {self.path} --overwrite`)")
         if meta["status"] == "complete":

@@ -345,6 +345,8 @@ def sweep(suite: Suite, out: Path, address: str | None = None, cpus_per_run: int
     if cpus_per_run < 1:
         raise InputError(f"--cpus-per-run {cpus_per_run}: at least 1")
     _check_out(out, resume)
+    if address is None:  # a local instance: every input must be here, checked before Ray takes its seconds to start
+        _check_inputs(suite)
     runs = suite.runs()
     import ray
 
@@ -384,6 +386,13 @@ def sweep(suite: Suite, out: Path, address: str | None = None, cpus_per_run: int
         if started:
             ray.shutdown()
     return table
+
+
+def _check_inputs(suite: Suite) -> None:
+    for seq in suite.sequences:
+        for p, what in ((seq.path, "input"), (seq.gt, "reference (gt)")):
+            if p is not None and not Path(p).exists():
+                raise InputError(f"{suite.path}: sequence {seq.name!r}: {p}: no such {what} file or folder")
 
 
 def _check_out(out: Path, resume: bool) -> None:

@@ -182,9 +182,11 @@ def local_ray():
 
 @pytest.fixture(scope="module")
 def two_by_two(seqs, local_ray, tmp_path_factory):
-    """2 sequences (and one that does not exist) x 2 variants, one CPU per run."""
+    """2 sequences (and one that cannot be tracked) x 2 variants, one CPU per run."""
     folder = tmp_path_factory.mktemp("sweep_2x2")
-    suite = load_suite(_suite(folder, f"sequences: [{seqs / 'a'}, {seqs / 'b'}, {folder / 'missing'}]\n"
+    (folder / "broken").mkdir()
+    (folder / "broken" / "rgb.txt").write_text("# timestamp filename\n")  # a TUM folder that lists no image
+    suite = load_suite(_suite(folder, f"sequences: [{seqs / 'a'}, {seqs / 'b'}, {folder / 'broken'}]\n"
                                       "variants: [photometric, mp-ungated]\nconfig: fast\n"))
     out = folder / "out"
     table = sweep(suite, out, cpus_per_run=1, progress=False)
@@ -208,12 +210,12 @@ def test_the_table_is_eval_of_each_run_folder(two_by_two):
             assert RunFolder(out / seq / variant).meta()["status"] == "complete"
     md = (out / "table.md").read_text()
     assert f"{rows['photometric']['sequences']['a']['ate_rmse']:.4f}" in md
-    # the sequence that does not exist: one failed row per variant with its reason, and the others complete
+    # the sequence that cannot be tracked: one failed row per variant with its reason, and the others complete
     failed = [r for r in table["runs"] if r["status"] == "failed"]
-    assert sorted(r["key"] for r in failed) == ["missing/mp-ungated", "missing/photometric"]
-    assert all("not visible on worker" in r["reason"] for r in failed)
+    assert sorted(r["key"] for r in failed) == ["broken/mp-ungated", "broken/photometric"]
+    assert all("lists no images" in r["reason"] for r in failed)
     assert sum(r["status"] == "complete" for r in table["runs"]) == 4
-    assert "not visible on worker" in md and rows["photometric"]["mean"]["ate_rmse"] is None
+    assert "lists no images" in md and rows["photometric"]["mean"]["ate_rmse"] is None
 
 
 @pytest.mark.slow
