@@ -313,8 +313,8 @@ def test_a_video_whose_frames_do_not_decode_is_refused_before_the_run(seq, tmp_p
     data[mdat + (moov - mdat) // 2: moov - 8] = bytes(moov - 8 - mdat - (moov - mdat) // 2)  # zero the last frames
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(bytes(data))
-    assert main(["info", str(bad)]) == 0  # the header is intact
-    capsys.readouterr()
+    assert main(["info", str(bad)]) == 2  # the header is intact, but info counts the frames as track does
+    assert f"{bad}: frame 4 does not decode" in _error_line(capsys)
     assert main(["track", str(bad), "--out", str(tmp_path / "run"), *FAST]) == 2
     line = _error_line(capsys)
     assert f"{bad}: frame 4 does not decode" in line and "--max-frames" in line

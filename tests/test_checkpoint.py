@@ -153,7 +153,7 @@ def test_resume_errors_are_one_line(small_sequence, tmp_path):
     assert len(res.stderr.strip().splitlines()) == 1
     res = subprocess.run(CLI + ["track", str(small_sequence), "--resume", str(tmp_path)], capture_output=True,
                          text=True)
-    assert res.returncode == 2 and "give it alone" in res.stderr
+    assert res.returncode == 2 and "give --resume alone" in res.stderr
     torch.save({"format": 1, "tracker": None}, tmp_path / "checkpoint.pt")  # the layout before frame records
     res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
     assert res.returncode == 2 and "a checkpoint of format 1 (an earlier rrto-slam)" in res.stderr

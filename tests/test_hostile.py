@@ -414,18 +414,28 @@ def test_a_baseline_that_fails_is_a_row_that_says_why(seq, tmp_path, monkeypatch
     assert rows[-1]["failed"] == "Failed to create any sparse model"
 
 
-def test_a_full_disk_while_writing_a_checkpoint_names_the_disk(tmp_path):
+def _small_disk(path: Path, size: str) -> None:
+    path.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True).returncode:
+        pytest.skip("needs root to mount a small tmpfs")
+
+
+def test_a_full_disk_while_writing_a_checkpoint_names_the_disk(seq, tmp_path, capsys):
     from rrto_slam.state import save_state
 
     full = tmp_path / "full"
-    full.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None or subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(full)], capture_output=True).returncode:
-        pytest.skip("needs root to mount a small tmpfs")
+    _small_disk(full, "24k")
     try:
         with pytest.raises(DiskFullError, match=f"no space left on {full} while writing .*checkpoint.pt"):
             save_state(full / "checkpoint.pt", {"big": torch.zeros(100_000)})
         assert list(full.iterdir()) == []
+        # a run whose first checkpoint does not fit: exit 1, the disk named, the frames tracked so far kept
+        rc = main(["track", str(seq), "--out", str(full / "run"), *FAST, "--checkpoint-every", "2"])
+        line = _one_error(capsys, rc, expect_rc=1)
+        assert f"no space left on {full} while writing" in line and "tracking stopped after 2 of 5 frames" in line
+        poses = [ln for ln in (full / "run" / "trajectory.txt").read_text().splitlines() if not ln.startswith("#")]
+        assert "enforce fail" not in line and len(poses) == 2
     finally:
         subprocess.run(["umount", str(full)], check=True)
 
