@@ -17,15 +17,25 @@ this version's is refused in one line.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from rrto_slam import __version__
+from rrto_slam import __version__, config
+from rrto_slam.camera import Intrinsics
+from rrto_slam.depth.monocular import GeometricDepthSource, NetworkDepthSource
+from rrto_slam.depth.network import NetworkDepth
 from rrto_slam.errors import InputError
+from rrto_slam.mapping.global_map import DensifyStrategy, GlobalMap, MapAdam
+from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
+from rrto_slam.records import FrameRecord
+from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.run_folder import CHECKPOINT, RunFolder, source_spec
+from rrto_slam.state import class_table, decode, encode, load_state, save_state
+from rrto_slam.tracking.local_model import LocalModel
 
 CHECKPOINT_NAME = CHECKPOINT
 FORMAT = 3  # 3: the plain state format (2: frame records and the models, pickled; 1: a pickled Tracker)
@@ -40,26 +50,30 @@ class LoopState:
     elapsed: float = 0.0
 
 
+CONFIG_CLASSES = class_table(*(c for c in vars(config).values() if isinstance(c, type)
+                               and dataclasses.is_dataclass(c) and c.__module__ == config.__name__))
+STATE_CLASSES = {**CONFIG_CLASSES, **class_table(
+    Intrinsics, LoopState, FrameRecord, GlobalMap, MapAdam, DensifyStrategy, GaussianCloud, LocalModel, PoseSmoother,
+    NoiseConfig, GeometricDepthSource, NetworkDepthSource, NetworkDepth)}
+"""Every class a tracking run's checkpoint may hold (:mod:`rrto_slam.state`): nothing else is ever built from one."""
+
+
 def checkpoint_path(run_dir: Path) -> Path:
     return Path(run_dir) / CHECKPOINT_NAME
 
 
 def save_checkpoint(run_dir: Path, tracker, loop: LoopState, source) -> Path:
     """Write the checkpoint atomically (temporary file, fsync, rename). Returns its path."""
-    from rrto_slam.state import encode, save_state
-
     path = checkpoint_path(run_dir)
     state = {"format": FORMAT, "version": __version__, "source": source_spec(source), "loop": loop,
              "config": tracker.cfg, "depth": tracker.depth, "tracker": tracker.state(),
              "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
-    save_state(path, encode(state))
+    save_state(path, encode(state, STATE_CLASSES))
     return path
 
 
 def load_checkpoint(run_dir: Path) -> dict:
     """Read ``RUN/checkpoint.pt``; raises :class:`InputError` when there is none or it is of another version."""
-    from rrto_slam.state import load_state
-
     path = checkpoint_path(run_dir)
     if not path.is_file():
         raise InputError(f"{run_dir}: no {CHECKPOINT_NAME} to resume from{RunFolder(run_dir).why_no_checkpoint()}")
@@ -72,19 +86,18 @@ def load_checkpoint(run_dir: Path) -> dict:
     if data.get("version") != __version__:
         raise InputError(f"{path}: written by rrto-slam {data.get('version')}, this is {__version__}; "
                          "resume with that version or track again")
-    return decode_checkpoint(path, data, ("source", "loop", "config", "depth", "tracker", "torch_rng", "numpy_rng"))
+    return decode_checkpoint(path, data, ("source", "loop", "config", "depth", "tracker", "torch_rng", "numpy_rng"),
+                             STATE_CLASSES)
 
 
-def decode_checkpoint(path: Path, data: dict, keys: tuple[str, ...]) -> dict:
-    """The objects of a checkpoint's plain ``data``, which must hold ``keys``; :class:`InputError` in one line for
-    anything this version did not write."""
-    from rrto_slam.state import decode
-
+def decode_checkpoint(path: Path, data: dict, keys: tuple[str, ...], classes: dict[str, type]) -> dict:
+    """The objects of a checkpoint's plain ``data``, which must hold ``keys``, built from ``classes`` alone;
+    :class:`InputError` in one line for anything this version did not write."""
     missing = [k for k in keys if k not in data]
     if missing:
         raise InputError(f"{path}: not a complete rrto-slam checkpoint (no {missing[0]!r})")
     try:
-        return decode(data)
+        return decode(data, classes)
     except Exception as exc:  # noqa: BLE001 - whatever the state holds, it is the same problem for the user
         raise InputError(f"{path}: a damaged or foreign checkpoint ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''}); track the input again") from None

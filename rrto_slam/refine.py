@@ -30,7 +30,7 @@ import torch
 
 from rrto_slam import __version__
 from rrto_slam.camera import Intrinsics
-from rrto_slam.checkpoint import decode_checkpoint
+from rrto_slam.checkpoint import STATE_CLASSES, decode_checkpoint
 from rrto_slam.config import Config, MappingConfig, RefineConfig, config_from_dict, validate
 from rrto_slam.depth import fill_invalid, valid_mask
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
@@ -57,7 +57,7 @@ from rrto_slam.run_folder import (
     reopen_source,
     source_spec,
 )
-from rrto_slam.state import encode, load_state, save_state
+from rrto_slam.state import class_table, encode, load_state, save_state
 from rrto_slam.stopping import deferred_stops, stop_point
 
 Tensor = torch.Tensor
@@ -88,6 +88,9 @@ class RefineState:
     order: list[int] = field(default_factory=list)  # training-frame indices left in the current pass
     pose_opt: dict | None = None  # --poses joint: the pose optimiser's state
     start: dict = field(default_factory=dict)  # the starting model: how it was made, its size, the seconds it took
+
+
+REFINE_CLASSES = {**STATE_CLASSES, **class_table(RefineState)}  # what a refinement's checkpoint may hold
 
 
 @dataclass
@@ -154,7 +157,8 @@ def resume_refine(out_dir: str | Path, progress: bool = True) -> dict:
         if data.get("format") != CHECKPOINT_FORMAT or data.get("version") != __version__:
             raise InputError(f"{path}: written by rrto-slam {data.get('version')} (format {data.get('format')}); "
                              f"this is {__version__}: refine again")
-        state = decode_checkpoint(path, data, ("run_dir", "settings", "gmap", "pose_deltas", "state", "torch_rng"))
+        state = decode_checkpoint(path, data, ("run_dir", "settings", "gmap", "pose_deltas", "state", "torch_rng"),
+                                  REFINE_CLASSES)
         setup = _prepare(Path(state["run_dir"]), state["settings"])
     except BaseException:
         folder.release()
@@ -443,4 +447,4 @@ def _save_checkpoint(out_dir: Path, setup: _Setup, gmap: GlobalMap, pose_deltas:
     payload = {"kind": "refine", "format": CHECKPOINT_FORMAT, "version": __version__, "run_dir": str(setup.run_dir),
                "settings": setup.settings, "gmap": gmap, "pose_deltas": pose_deltas,
                "state": state, "torch_rng": torch.get_rng_state()}
-    save_state(out_dir / CHECKPOINT, encode(payload))
+    save_state(out_dir / CHECKPOINT, encode(payload, REFINE_CLASSES))

@@ -5,8 +5,9 @@ A checkpoint (``track``'s ``checkpoint.pt``, ``refine``'s) is written with ``tor
 bytes and lists, tuples and dicts of them: PyTorch's restricted unpickler refuses anything else before it is built.
 The tracker's objects are turned into that form here and back:
 
-- an instance of one of the project's state classes (:func:`state_classes`: the config sections, frame records,
-  the maps, the local model, the smoother, the depth sources, ...) becomes ``{"__type__": NAME, "state": ...}``
+- an instance of one of the state classes the caller names (a :func:`class_table`: for a tracking run's checkpoint,
+  :data:`rrto_slam.checkpoint.STATE_CLASSES`: the config sections, frame records, the maps, the local model, the
+  smoother, the depth sources, ...) becomes ``{"__type__": NAME, "state": ...}``
   with its attributes (or its ``__getstate__``), and is rebuilt with ``cls.__new__`` and its ``__setstate__`` or
   attribute dict: no constructor, no other class, is ever named by the file;
 - a NumPy array or scalar becomes its dtype, shape and bytes (numeric dtypes only); a NumPy ``Generator`` its
@@ -14,15 +15,13 @@ The tracker's objects are turned into that form here and back:
 - an object met twice is stored once and referenced (``{"__type__": "ref"}``), so shared objects (a parameter
   tensor and its optimiser's state key, a config section) stay shared.
 
-Adding state to a checkpoint means adding the class to :func:`state_classes`; encoding an unknown class is a
-programming error and raises ``TypeError``.
+Adding state to a checkpoint means adding its class to that table; encoding a class outside it is a programming
+error and raises ``TypeError``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import io
-from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -35,37 +34,21 @@ TYPE = "__type__"
 _NUMERIC_KINDS = "biufc"
 
 
-@cache
-def state_classes() -> dict[str, type]:
-    """Every class a checkpoint may hold, by qualified name."""
-    from rrto_slam import config
-    from rrto_slam.camera import Intrinsics
-    from rrto_slam.checkpoint import LoopState
-    from rrto_slam.depth.monocular import GeometricDepthSource, NetworkDepthSource
-    from rrto_slam.depth.network import NetworkDepth
-    from rrto_slam.mapping.global_map import DensifyStrategy, GlobalMap, MapAdam
-    from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
-    from rrto_slam.records import FrameRecord
-    from rrto_slam.refine import RefineState
-    from rrto_slam.render.gaussians import GaussianCloud
-    from rrto_slam.tracking.local_model import LocalModel
-
-    sections = [c for c in vars(config).values()
-                if isinstance(c, type) and dataclasses.is_dataclass(c) and c.__module__ == config.__name__]
-    classes = [*sections, Intrinsics, LoopState, FrameRecord, GlobalMap, MapAdam, DensifyStrategy, GaussianCloud,
-               LocalModel, PoseSmoother, NoiseConfig, GeometricDepthSource, NetworkDepthSource, NetworkDepth,
-               RefineState]
+def class_table(*classes: type) -> dict[str, type]:
+    """The state classes a kind of checkpoint may hold, by qualified name (what :func:`encode` writes)."""
     return {f"{c.__module__}.{c.__qualname__}": c for c in classes}
 
 
 # -- encoding -------------------------------------------------------------------------------------------------------
-def encode(obj):
-    """``obj`` in the plain form (tensors, numbers, strings, bytes, lists, tuples, dicts)."""
-    return _Encoder().encode(obj)
+def encode(obj, classes: dict[str, type]):
+    """``obj`` in the plain form (tensors, numbers, strings, bytes, lists, tuples, dicts); ``classes``: the state
+    classes it may hold (:func:`class_table`)."""
+    return _Encoder(classes).encode(obj)
 
 
 class _Encoder:
-    def __init__(self):
+    def __init__(self, classes: dict[str, type]):
+        self.classes = classes
         self.seen: dict[int, int] = {}
         self.keep: list = []  # the objects ``seen`` refers to, alive until the end (their ids stay unique)
 
@@ -98,8 +81,8 @@ class _Encoder:
             out = {TYPE: "torch.Generator", "device": str(obj.device), "state": obj.get_state()}
         else:
             name = f"{type(obj).__module__}.{type(obj).__qualname__}"
-            if state_classes().get(name) is not type(obj):
-                raise TypeError(f"{name} is not a checkpoint state class (rrto_slam.state.state_classes)")
+            if self.classes.get(name) is not type(obj):
+                raise TypeError(f"{name} is not a state class of this checkpoint (its class_table)")
             raw = obj.__getstate__() if _own_getstate(type(obj)) else dict(vars(obj))
             out = {TYPE: name, "state": self.encode(raw)}
         out["id"] = ref
@@ -121,13 +104,15 @@ class StateError(ValueError):
     """The plain data is not a state this version wrote."""
 
 
-def decode(data):
-    """The objects :func:`encode` turned into ``data``; raises :class:`StateError` on anything else."""
-    return _Decoder().decode(data)
+def decode(data, classes: dict[str, type]):
+    """The objects :func:`encode` turned into ``data``, building only ``classes``; raises :class:`StateError` on
+    anything else."""
+    return _Decoder(classes).decode(data)
 
 
 class _Decoder:
-    def __init__(self):
+    def __init__(self, classes: dict[str, type]):
+        self.classes = classes
         self.objects: dict[int, object] = {}
 
     def decode(self, data):
@@ -172,7 +157,7 @@ class _Decoder:
             obj.set_state(_typed(data, "state", torch.Tensor))
             self.objects[ref] = obj
             return obj
-        cls = state_classes().get(kind) if isinstance(kind, str) else None
+        cls = self.classes.get(kind) if isinstance(kind, str) else None
         if cls is None:
             raise StateError(f"an object of type {kind!r}, which no checkpoint holds")
         obj = self.objects[ref] = cls.__new__(cls)

@@ -16,7 +16,7 @@ import pytest
 import torch
 from conftest import chain, relative
 
-from rrto_slam.checkpoint import checkpoint_path, load_checkpoint
+from rrto_slam.checkpoint import STATE_CLASSES, checkpoint_path, load_checkpoint
 from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
@@ -40,9 +40,9 @@ def _feed(sm: PoseSmoother, poses, ks, rng) -> list[dict]:
 def _stored(obj):
     """``obj`` through a checkpoint's plain state format and back (``torch.load(weights_only=True)``)."""
     buffer = io.BytesIO()
-    torch.save(encode(obj), buffer)
+    torch.save(encode(obj, STATE_CLASSES), buffer)
     buffer.seek(0)
-    return decode(torch.load(buffer, weights_only=True))
+    return decode(torch.load(buffer, weights_only=True), STATE_CLASSES)
 
 
 def test_a_stored_smoother_continues_exactly():

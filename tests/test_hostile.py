@@ -441,7 +441,7 @@ def test_a_full_disk_while_writing_a_checkpoint_names_the_disk(seq, tmp_path, ca
 
 
 def test_a_state_round_trip_keeps_types_and_shared_objects():
-    from rrto_slam.checkpoint import LoopState
+    from rrto_slam.checkpoint import STATE_CLASSES, LoopState
     from rrto_slam.state import decode, encode
 
     arr = np.arange(6, dtype=np.uint16).reshape(2, 3)
@@ -450,14 +450,14 @@ def test_a_state_round_trip_keeps_types_and_shared_objects():
     obj = {"a": arr, "b": [arr, np.float64(0.1), np.int64(7), np.bool_(True)], "t": t, "opt": {t: 1}, "l": loop,
            "again": loop, "rng": np.random.default_rng(4), "gen": torch.Generator().manual_seed(3), "s": {3, 1}}
     buffer = io.BytesIO()
-    torch.save(encode(obj), buffer)
+    torch.save(encode(obj, STATE_CLASSES), buffer)
     buffer.seek(0)
-    back = decode(torch.load(buffer, weights_only=True))
+    back = decode(torch.load(buffer, weights_only=True), STATE_CLASSES)
     assert back["a"].dtype == np.uint16 and np.array_equal(back["a"], arr) and back["b"][0] is back["a"]
     assert type(back["b"][1]) is np.float64 and type(back["b"][2]) is np.int64 and type(back["b"][3]) is np.bool_
     assert back["l"] is back["again"] and back["l"] == loop and back["s"] == {1, 3}
     assert list(back["opt"]) == [back["t"]] and back["t"].requires_grad
     assert back["rng"].random() == np.random.default_rng(4).random()
     assert torch.equal(torch.rand(2, generator=back["gen"]), torch.rand(2, generator=torch.Generator().manual_seed(3)))
-    with pytest.raises(TypeError, match="not a checkpoint state class"):
-        encode({"x": object()})
+    with pytest.raises(TypeError, match="not a state class of this checkpoint"):
+        encode({"x": object()}, STATE_CLASSES)
