@@ -74,3 +74,17 @@ def restore_torch_threads() -> None:
 
 
 _limit_torch_threads()
+
+
+_API = ("track", "resume", "make_config", "open_input")  # the library API (rrto_slam/api.py), imported on first use
+
+
+def __getattr__(name: str):
+    if name in _API:
+        from rrto_slam import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'rrto_slam' has no attribute {name!r}")
+
+
+__all__ = ["__version__", *_API]

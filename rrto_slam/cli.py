@@ -58,64 +58,17 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, resolution: str | None):
     """Open INPUT with the command line's stride, frame cap, resolution, intrinsics and distortion."""
-    from rrto_slam.camera import Intrinsics, parse_distortion, read_calibration
-    from rrto_slam.data import open_source, parse_resolution
+    from rrto_slam.api import INPUT_OPTIONS, open_input
 
-    res = parse_resolution(resolution) if resolution else None
-    extra = {"raw_depth": True} if getattr(args, "raw_depth", False) else {}
-    dist_text = getattr(args, "distortion", None)
-    if dist_text is not None:
-        extra["distortion"] = parse_distortion(dist_text) or ()
-    if getattr(args, "rolling_shutter", None):
-        extra["rolling_shutter"] = args.rolling_shutter
-    intr_text = getattr(args, "intrinsics", None)
-    intr_file = getattr(args, "intrinsics_file", None)
-    if intr_text and intr_file:
-        from rrto_slam.errors import InputError
-
-        raise InputError("give either --intrinsics or --intrinsics-file, not both")
-    if not (intr_text or intr_file):
-        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, **extra)
-    if intr_text and res is not None:  # given at the tracking resolution, which is known: open once
-        intr = Intrinsics.parse(intr_text, *res)
-        return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
-    with _no_guess_warning():  # the size is needed first; the field-of-view guess this open makes is discarded
-        w, h = open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, **extra).resolution
-    if intr_text:
-        intr = Intrinsics.parse(intr_text, w, h)
-    else:
-        intr, file_dist = read_calibration(intr_file, w, h)
-        extra.setdefault("distortion", file_dist or ())
-    return open_source(args.input, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
-
-
-class _no_guess_warning:
-    def __enter__(self):
-        self.logger = logging.getLogger("rrto_slam.data.sources")
-        self.level = self.logger.level
-        self.logger.setLevel(logging.ERROR)
-
-    def __exit__(self, *exc):
-        self.logger.setLevel(self.level)
+    return open_input(args.input, stride, max_frames, resolution,
+                      **{k: getattr(args, k) for k in INPUT_OPTIONS if hasattr(args, k)})
 
 
 def _track_config(args: argparse.Namespace, variant: str | None):
-    from rrto_slam.config import load_config
+    from rrto_slam.api import SETTING_OPTIONS, make_config
 
-    overrides = list(args.set or [])
-    for key, val in (("stride", args.stride), ("max_frames", args.max_frames), ("resolution", args.resolution),
-                     ("depth", args.depth), ("device", args.device), ("seed", args.seed),
-                     ("eval_views", True if args.eval_views else None),
-                     ("checkpoint_every", getattr(args, "checkpoint_every", None)),
-                     ("keyframe_every", getattr(args, "keyframe_every", None)),
-                     ("refine.iters", getattr(args, "refine_iters", None))):
-        if val is not None:
-            overrides.append(f"{key}={val}")
-    cfg = load_config(args.config or "default", overrides, variant=variant)
-    from rrto_slam.devices import check_device
-
-    check_device(cfg.device)
-    return cfg
+    return make_config(args.config, args.set or [], variant,
+                       **{k: getattr(args, k, None) for k in SETTING_OPTIONS})
 
 
 def _cmd_track(args: argparse.Namespace) -> int:

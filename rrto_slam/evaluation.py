@@ -14,10 +14,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rrto_slam.geometry import rotation_angle, umeyama
-from rrto_slam.trajectory import Trajectory
-
-ALIGNMENTS = ("se3", "sim3", "none")
+from rrto_slam.geometry import rotation_angle
+from rrto_slam.trajectory import ALIGNMENTS, Trajectory, align_trajectory  # noqa: F401 - re-exported
 
 
 @dataclass
@@ -46,19 +44,6 @@ def associate_trajectories(ts_est, est_c2w, ts_ref, ref_c2w, max_diff: float = 0
     :meth:`rrto_slam.trajectory.Trajectory.associate`)."""
     est, ref = Trajectory(ts_est, est_c2w).associate(Trajectory(ts_ref, ref_c2w), max_diff)
     return est.poses, ref.poses
-
-
-def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3") -> np.ndarray:
-    """``est`` poses moved (and for 'sim3' scaled) onto ``ref`` by Umeyama on the positions."""
-    if mode not in ALIGNMENTS:
-        raise ValueError(f"unknown alignment {mode!r}; choose one of {', '.join(ALIGNMENTS)}")
-    est = np.array(est_c2w, np.float64)
-    if mode == "none":
-        return est
-    s, r, t = umeyama(est[:, :3, 3], np.asarray(ref_c2w)[:, :3, 3], with_scale=(mode == "sim3"))
-    est[:, :3, 3] = s * est[:, :3, 3] @ r.T + t
-    est[:, :3, :3] = r @ est[:, :3, :3]
-    return est
 
 
 def relative_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray, delta: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -7,17 +7,10 @@ import math
 import torch
 import torch.nn.functional as F
 
-from rrto_slam.losses_cpu import TAPS, ssim_map_cpu
+from rrto_slam.losses_cpu import TAPS, gaussian_window, ssim_map_cpu
 from rrto_slam.render import compiled_kernels
 
 Tensor = torch.Tensor
-
-
-def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
-    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
-    g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return g
 
 
 def ssim_map(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
@@ -37,7 +30,7 @@ def ssim_map_torch(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -
     c = a.shape[-1]
     x = a.permute(2, 0, 1)[None]
     y = b.permute(2, 0, 1)[None]
-    g = _gaussian_window(window, sigma, a.dtype, a.device)
+    g = gaussian_window(window, sigma, a.dtype, a.device)
     kx = g.view(1, 1, 1, -1).expand(c, 1, 1, window)
     ky = g.view(1, 1, -1, 1).expand(c, 1, window, 1)
     pad = window // 2

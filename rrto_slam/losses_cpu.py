@@ -128,6 +128,14 @@ def _input_grad(bg, x, y):
     return out
 
 
+def gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
+    """The normalised 1D Gaussian taps of SSIM's window (the reference's, :func:`rrto_slam.losses.ssim_map`)."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return g
+
+
 def _planes(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to(torch.float64).permute(2, 0, 1).numpy())
 
@@ -135,9 +143,7 @@ def _planes(t: Tensor) -> np.ndarray:
 class _SSIMMap(torch.autograd.Function):
     @staticmethod
     def forward(ctx, a, b, window: int, sigma: float):
-        from rrto_slam.losses import _gaussian_window  # the reference's taps (this module is imported by that one)
-
-        g = _gaussian_window(window, sigma, torch.float64, "cpu").numpy()
+        g = gaussian_window(window, sigma, torch.float64, "cpu").numpy()
         x, y = _planes(a), _planes(b)
         moments = _moments(x, y)
         blurred = np.empty_like(moments)

@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rrto_slam.api import INPUT_OPTIONS, SETTING_OPTIONS, TRACK_OPTIONS, make_config, open_for
 from rrto_slam.config import preset_path, read_yaml_mapping
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.file_interface import write_text_atomic
@@ -100,21 +101,32 @@ class RunSpec:
         return {"sequence": self.sequence.name, "path": self.sequence.path, "options": self.sequence.options,
                 "gt": self.sequence.gt, "variant": self.variant, "seed": self.seed, "config": self.config}
 
-    def track_argv(self, run_dir: Path) -> list[str]:
-        """The ``rrto-slam track`` command line of this run."""
-        argv = ["track", self.sequence.path, "--out", str(run_dir), "--variant", self.variant, "--no-progress"]
-        if self.config is not None and "config" not in self.sequence.options:
-            argv += ["--config", self.config]
+    def track_call(self) -> dict:
+        """This run as :func:`rrto_slam.api.make_config` and :func:`rrto_slam.api.open_input` take it: ``config``,
+        ``overrides``, ``settings`` and ``input`` (the input options), from the sequence's options, the suite's
+        config and the run's variant and seed."""
+        opts = dict(self.sequence.options)
+        config = opts.pop("config", self.config)
+        overrides = opts.pop("set", [])
+        settings = {k: opts[k] for k in SETTING_OPTIONS if k in opts}
         if self.seed is not None:
-            argv += ["--seed", str(self.seed)]
-        for key, value in self.sequence.options.items():
-            flag = "--" + key.replace("_", "-")
-            for v in value if isinstance(value, list) else [value]:
-                if v is True:
-                    argv.append(flag)
-                elif v is not False and v is not None:
-                    argv += [flag, str(v)]
-        return argv
+            settings["seed"] = self.seed
+        inputs = {k: _input_value(k, opts[k]) for k in INPUT_OPTIONS if k in opts}
+        return {"config": config, "overrides": [str(o) for o in (overrides if isinstance(overrides, list)
+                                                                 else [overrides])],
+                "settings": settings, "input": inputs}
+
+
+def _input_value(key: str, value):
+    """A suite's value of an input option as the option takes it (a YAML number for a text option, ...)."""
+    if key == "raw_depth":
+        return bool(value)
+    if key == "rolling_shutter":
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"rolling_shutter: a readout time in seconds, got {value!r}") from None
+    return str(value)
 
 
 @dataclass
@@ -131,14 +143,9 @@ class Suite:
 
 
 def _track_options() -> set[str]:
-    """The long option names (underscored) of ``rrto-slam track``."""
-    import argparse
-
-    from rrto_slam.cli import build_parser
-
-    parser = build_parser()
-    track = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["track"]
-    return {a.dest for a in track._actions if a.option_strings and a.dest != "help"}
+    """The option names (underscored) a sequence of a suite may name: those of one track run, and the ones the
+    sweep sets itself (named to be refused as such)."""
+    return set(TRACK_OPTIONS) | _RESERVED
 
 
 def load_suite(path: Path, sequences: list[str] | None = None) -> Suite:
@@ -253,7 +260,6 @@ def execute(run: RunSpec, run_dir: str, threads: int | None = None, reuse: bool 
 
 
 def _execute(run: RunSpec, run_dir: str, record: dict, t0: float, threads: int | None, reuse: bool) -> dict:
-    from rrto_slam.cli import _open_input, _track_config, build_parser
     from rrto_slam.pipeline import resume_run, track_sequence
     from rrto_slam.report import evaluate
 
@@ -267,8 +273,8 @@ def _execute(run: RunSpec, run_dir: str, record: dict, t0: float, threads: int |
             if not p.exists():
                 raise InputError(f"{p}: {what} is not visible on worker {host} (no such file or folder; inputs "
                                  "and --out must be on a file system every worker sees)")
-        args = build_parser().parse_args(run.track_argv(Path(run_dir)))
-        cfg = _track_config(args, run.variant)
+        call = run.track_call()
+        cfg = make_config(call["config"], call["overrides"], run.variant, **call["settings"])
         want = cfg.fingerprint()
         meta = folder.read_meta()
         same = reuse and meta is not None and meta.get("config_hash") == want
@@ -279,7 +285,7 @@ def _execute(run: RunSpec, run_dir: str, record: dict, t0: float, threads: int |
             resume_run(Path(run_dir), progress=False)
         else:
             record["action"] = "tracked"
-            src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
+            src = open_for(run.sequence.path, cfg, **call["input"])
             track_sequence(src, cfg, Path(run_dir), progress=False, overwrite=True)
         meta = folder.meta()
         record.update(status="complete", seconds_per_frame=meta.get("seconds_per_frame"),

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rrto_slam.geometry import umeyama
+
 
 def associate(query: np.ndarray, reference: np.ndarray, max_difference: float) -> np.ndarray:
     """For each query timestamp the index of the nearest reference timestamp, or -1 beyond ``max_difference``."""
@@ -73,8 +75,6 @@ class Trajectory:
     def aligned_to(self, other: Trajectory, mode: str = "sim3") -> Trajectory:
         """This trajectory moved (``se3``) or moved and scaled (``sim3``) onto ``other``, matched pose for pose, by
         Umeyama on the camera centres; ``none`` leaves it as it is."""
-        from rrto_slam.evaluation import align_trajectory
-
         if len(other) != len(self):
             raise ValueError(f"align {len(self)} poses to {len(other)}: associate them first")
         return Trajectory(self.timestamps, align_trajectory(self.poses, other.poses, mode))
@@ -89,3 +89,19 @@ class Trajectory:
         from rrto_slam.file_interface import write_tum_trajectory
 
         write_tum_trajectory(path, self.timestamps, self.poses)
+
+
+ALIGNMENTS = ("se3", "sim3", "none")
+
+
+def align_trajectory(est_c2w: np.ndarray, ref_c2w: np.ndarray, mode: str = "sim3") -> np.ndarray:
+    """``est`` poses moved (and for 'sim3' scaled) onto ``ref`` by Umeyama on the positions."""
+    if mode not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {mode!r}; choose one of {', '.join(ALIGNMENTS)}")
+    est = np.array(est_c2w, np.float64)
+    if mode == "none":
+        return est
+    s, r, t = umeyama(est[:, :3, 3], np.asarray(ref_c2w)[:, :3, 3], with_scale=(mode == "sim3"))
+    est[:, :3, 3] = s * est[:, :3, 3] @ r.T + t
+    est[:, :3, :3] = r @ est[:, :3, :3]
+    return est

@@ -77,11 +77,10 @@ seeds: [0, 1]
     assert [r.key for r in runs][:4] == ["seq_a/photometric-0", "seq_a/photometric-1", "seq_a/rrto-graph-0",
                                          "seq_a/rrto-graph-1"]
     assert len(runs) == 8
-    argv = runs[-1].track_argv(Path("/o"))
-    assert argv[:6] == ["track", b.path, "--out", "/o", "--variant", "rrto-graph"]
-    for piece in (["--config", "fast"], ["--seed", "1"], ["--intrinsics-file", str(tmp_path / "calib.txt")],
-                  ["--set", "tracking.lambda_depth=0"]):
-        assert any(argv[i:i + 2] == piece for i in range(len(argv))), piece
+    call = runs[-1].track_call()
+    assert (runs[-1].sequence.path, runs[-1].variant) == (b.path, "rrto-graph")
+    assert call == {"config": "fast", "overrides": ["tracking.lambda_depth=0"], "settings": {"seed": 1},
+                    "input": {"intrinsics_file": str(tmp_path / "calib.txt")}}
     # --sequence replaces the file's list; its paths are the user's, relative to the working directory
     suite = load_suite(path, ["x/c"])
     assert [s.path for s in suite.sequences] == [str(Path.cwd() / "x" / "c")]

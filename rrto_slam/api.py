@@ -1,0 +1,123 @@
+"""The library's API: open an input, build a config, track. The command line (:mod:`rrto_slam.cli`) and the sweep
+(:mod:`rrto_slam.sweep`) are thin shells over it; a notebook uses it directly::
+
+    from rrto_slam import track
+    result = track("video.mp4", "runs/video", resolution="160x120", stride=5)
+    result.poses_c2w  # (N, 4, 4) camera-to-world, one per tracked frame; result.summary is run.json's figures
+
+Every keyword a function here takes has the name of the ``rrto-slam track`` option it stands for
+(:data:`INPUT_OPTIONS`, :data:`SETTING_OPTIONS`).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from rrto_slam.errors import InputError
+
+log = logging.getLogger("rrto_slam")
+
+# how the input is read (opened once, before the config applies)
+INPUT_OPTIONS = ("intrinsics", "intrinsics_file", "distortion", "rolling_shutter", "raw_depth")
+# what a run tracks with: config keys the command line names directly (the rest through ``set``)
+SETTING_OPTIONS = ("stride", "max_frames", "resolution", "depth", "device", "seed", "eval_views", "checkpoint_every",
+                   "keyframe_every", "refine_iters")
+TRACK_OPTIONS = ("config", "set", *INPUT_OPTIONS, *SETTING_OPTIONS)  # "set": the overrides
+"""The options of one track run, beyond its input, output and variant (a sweep's sequences take these)."""
+_CONFIG_KEYS = {"refine_iters": "refine.iters"}  # an option whose config key is not its own name
+
+
+def make_config(config: str | None = None, overrides: list[str] | tuple[str, ...] = (), variant: str | None = None,
+                **settings):
+    """The :class:`~rrto_slam.config.Config` of a run: the preset or YAML file ``config`` (default: ``default``),
+    then ``overrides`` (``KEY=VALUE``), then the ``settings`` (:data:`SETTING_OPTIONS`; None leaves a key alone),
+    and ``variant``; checked, and its device checked for availability."""
+    from rrto_slam.config import load_config
+    from rrto_slam.devices import check_device
+
+    unknown = set(settings) - set(SETTING_OPTIONS)
+    if unknown:
+        raise InputError(f"unknown setting {sorted(unknown)[0]!r} (settings: {', '.join(SETTING_OPTIONS)})")
+    items = list(overrides)
+    for key in SETTING_OPTIONS:
+        value = settings.get(key)
+        if key == "eval_views" and not value:
+            continue
+        if value is not None:
+            items.append(f"{_CONFIG_KEYS.get(key, key)}={value}")
+    cfg = load_config(config or "default", items, variant=variant)
+    check_device(cfg.device)
+    return cfg
+
+
+def open_input(path: str | Path, stride: int = 1, max_frames: int | None = None, resolution: str | None = None, *,
+               intrinsics: str | None = None, intrinsics_file: str | Path | None = None,
+               distortion: str | None = None, rolling_shutter: float | None = None, raw_depth: bool = False):
+    """The :class:`~rrto_slam.data.FrameSource` for ``path`` with the given stride, frame cap, resolution (``WxH``)
+    and camera: ``intrinsics`` (``fx,fy,cx,cy`` at the tracking resolution) or ``intrinsics_file`` (at native
+    size), ``distortion`` (``k1,k2,p1,p2[,k3]``), a rolling-shutter readout in seconds, 7-Scenes' ``raw_depth``."""
+    from rrto_slam.camera import Intrinsics, parse_distortion, read_calibration
+    from rrto_slam.data import open_source, parse_resolution
+
+    res = parse_resolution(resolution) if resolution else None
+    extra: dict = {"raw_depth": True} if raw_depth else {}
+    if distortion is not None:
+        extra["distortion"] = parse_distortion(distortion) or ()
+    if rolling_shutter:
+        extra["rolling_shutter"] = rolling_shutter
+    if intrinsics and intrinsics_file:
+        raise InputError("give either --intrinsics or --intrinsics-file, not both")
+    if not (intrinsics or intrinsics_file):
+        return open_source(path, stride=stride, max_frames=max_frames, resolution=res, **extra)
+    if intrinsics and res is not None:  # given at the tracking resolution, which is known: open once
+        intr = Intrinsics.parse(intrinsics, *res)
+        return open_source(path, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
+    with _no_guess_warning():  # the size is needed first; the field-of-view guess this open makes is discarded
+        w, h = open_source(path, stride=stride, max_frames=max_frames, resolution=res, **extra).resolution
+    if intrinsics:
+        intr = Intrinsics.parse(intrinsics, w, h)
+    else:
+        intr, file_dist = read_calibration(intrinsics_file, w, h)
+        extra.setdefault("distortion", file_dist or ())
+    return open_source(path, stride=stride, max_frames=max_frames, resolution=res, intrinsics=intr, **extra)
+
+
+class _no_guess_warning:
+    def __enter__(self):
+        self.logger = logging.getLogger("rrto_slam.data.sources")
+        self.level = self.logger.level
+        self.logger.setLevel(logging.ERROR)
+
+    def __exit__(self, *exc):
+        self.logger.setLevel(self.level)
+
+
+def open_for(path: str | Path, cfg, **input_options):
+    """:func:`open_input` with the stride, frame cap and resolution of ``cfg``."""
+    return open_input(path, cfg.stride, cfg.max_frames, cfg.resolution, **input_options)
+
+
+def track(path: str | Path, out: str | Path, *, config: str | None = None,
+          overrides: list[str] | tuple[str, ...] = (), variant: str | None = None, progress: bool = True,
+          overwrite: bool = False, on_frame=None, **options):
+    """Track the input at ``path`` into the run folder ``out`` and return the
+    :class:`~rrto_slam.pipeline.RunResult` (trajectory, per-frame rows, run.json's summary). ``overrides``: what
+    ``--set`` takes (``KEY=VALUE``); ``options``: the other options of ``rrto-slam track`` (:data:`INPUT_OPTIONS`,
+    :data:`SETTING_OPTIONS`), by their underscored names."""
+    from rrto_slam.pipeline import track_sequence
+
+    unknown = set(options) - set(INPUT_OPTIONS) - set(SETTING_OPTIONS)
+    if unknown:
+        raise InputError(f"unknown track option {sorted(unknown)[0]!r} (options: {', '.join(TRACK_OPTIONS)})")
+    cfg = make_config(config, overrides, variant, **{k: v for k, v in options.items() if k in SETTING_OPTIONS})
+    src = open_for(path, cfg, **{k: v for k, v in options.items() if k in INPUT_OPTIONS})
+    log.info("input: %s", src.describe())
+    return track_sequence(src, cfg, Path(out), progress=progress, overwrite=overwrite, on_frame=on_frame)
+
+
+def resume(run: str | Path, progress: bool = True, on_frame=None):
+    """Continue the run in ``run`` from its checkpoint (:func:`rrto_slam.pipeline.resume_run`)."""
+    from rrto_slam.pipeline import resume_run
+
+    return resume_run(Path(run), progress=progress, on_frame=on_frame)
