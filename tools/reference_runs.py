@@ -55,15 +55,23 @@ def _inputs(scratch: Path, data: Path | None) -> dict[str, Path | None]:
             "7scenes": seven if seven is not None and seven.is_dir() else None}
 
 
+def _reference(source: Path) -> Path | None:
+    """The reference poses of a video the generator wrote (its folder's groundtruth.txt): a video has none."""
+    gt = source.parent / "groundtruth.txt"
+    return gt if source.is_file() and gt.is_file() else None
+
+
 def _track(source: Path, flags: list[str], out: Path) -> dict:
+    from rrto_slam.report import evaluate
+
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(source), "--out", str(out),
                           "--no-progress", *flags], capture_output=True, text=True)
     if res.returncode != 0:
         raise SystemExit(f"reference run failed ({res.returncode}): {res.stderr.strip().splitlines()[-1:]}")
-    meta = json.loads((out / "run.json").read_text())
     rows = [ln.split() for ln in (out / "trajectory.txt").read_text().splitlines() if not ln.startswith("#")]
-    return {"flags": flags, "trajectory": [[float(v) for v in r] for r in rows], "ate_rmse": meta.get("ate_rmse"),
+    ate = evaluate(out, _reference(source))["ate_rmse"]
+    return {"flags": flags, "trajectory": [[float(v) for v in r] for r in rows], "ate_rmse": ate,
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
