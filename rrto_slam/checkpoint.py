@@ -25,12 +25,12 @@ import numpy as np
 import torch
 
 from rrto_slam import __version__, config
+from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.camera import Intrinsics
 from rrto_slam.depth.monocular import GeometricDepthSource, NetworkDepthSource
 from rrto_slam.depth.network import NetworkDepth
 from rrto_slam.errors import InputError
 from rrto_slam.mapping.global_map import DensifyStrategy, GlobalMap, MapAdam
-from rrto_slam.optimization.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.records import FrameRecord
 from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.run_folder import CHECKPOINT, RunFolder, source_spec

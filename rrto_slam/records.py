@@ -8,7 +8,7 @@ and only moves Gaussians; the fixed-lag smoother keeps its own estimates, which 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -102,3 +102,18 @@ class FrameRecord:
 
 
 _FIELDS = {f.name for f in fields(FrameRecord)}
+
+
+@dataclass
+class RunResult:
+    """What a finished run produced: camera-to-world poses per tracked frame and summary figures."""
+
+    timestamps: np.ndarray
+    poses_c2w: np.ndarray
+    gt_c2w: list[np.ndarray | None]
+    rows: list[dict] = field(default_factory=list)
+    deltas: list[np.ndarray | None] = field(default_factory=list)  # tracked Delta_hat_{k-1->k} (world-to-camera)
+    confidences: list[float | None] = field(default_factory=list)  # c_k, where the variant computes it
+    summary: dict = field(default_factory=dict)
+    # per frame: a keyframe (``keyframe_every``); a frame between keyframes has its delta from its keyframe
+    keyframes: list[bool] = field(default_factory=list)

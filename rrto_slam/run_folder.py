@@ -28,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rrto_slam.errors import InputError
+from rrto_slam.errors import DiskFullError, InputError
+from rrto_slam.file_interface import format_timestamp, write_gaussian_ply, write_text_atomic, write_tum_trajectory
+from rrto_slam.records import FRAME_COLUMNS
 
 log = logging.getLogger(__name__)
 
@@ -396,3 +398,82 @@ class RunFolder:
             os.replace(q, self.path / q.name)
         previous.rmdir()
         log.warning("%s: the new run ended before it had tracked two frames; the previous run is kept", self.path)
+
+
+# -- the files a run writes ---------------------------------------------------------------------------------------
+def write_running(folder: RunFolder, source, cfg) -> None:
+    """Mark the folder as a run in progress (run.json: ``running``, the source and the settings)."""
+    doc = {"status": "running", "variant": cfg.variant, "source": source_spec(source), "config": cfg.to_dict(),
+           "config_hash": cfg.fingerprint()}
+    write_text_atomic(folder.file(RUN_JSON), json.dumps(doc, indent=2) + "\n")
+
+
+def write_outputs(folder: RunFolder, source, cfg, result, gmap) -> DiskFullError | None:
+    """Write the run's files (``result``: a :class:`~rrto_slam.records.RunResult`; ``gmap``: the global map or
+    None). A full disk stops the outputs but not run.json (status ``failed``, if it still fits); the checkpoint goes
+    only once everything is written. Returns the disk-full error, if one happened."""
+    try:
+        write_run(folder, source, cfg, result, gmap)
+    except DiskFullError as exc:
+        result.summary.update(status="failed", error=str(exc))
+        try:
+            write_text_atomic(folder.file(RUN_JSON), json.dumps(_run_doc(source, cfg, result), indent=2) + "\n")
+        except DiskFullError:
+            pass
+        return exc
+    if result.summary["status"] == "complete":
+        folder.file(CHECKPOINT).unlink(missing_ok=True)
+    return None
+
+
+def write_run(folder: RunFolder, source, cfg, result, gmap) -> None:
+    """trajectory.txt, gaussians.ply, frames.csv and run.json of a run."""
+    from rrto_slam.devices import to_host
+
+    if len(result.poses_c2w):
+        write_tum_trajectory(folder.file(TRAJECTORY), result.timestamps, result.poses_c2w)
+    if gmap is not None and gmap.cloud is not None:
+        write_gaussian_ply(folder.file(GAUSSIANS), gmap.cloud, to_host(gmap.born))
+    lines = [",".join(FRAME_COLUMNS)]
+    for row in result.rows:
+        lines.append(",".join(format_timestamp(row[c]) if c == "timestamp" else _fmt(row.get(c, ""))
+                              for c in FRAME_COLUMNS))
+    write_text_atomic(folder.file(FRAMES_CSV), "\n".join(lines) + "\n")
+    write_text_atomic(folder.file(RUN_JSON), json.dumps(_run_doc(source, cfg, result), indent=2) + "\n")
+
+
+def _run_doc(source, cfg, result) -> dict:
+    return {**result.summary, "source": source_spec(source), "config": cfg.to_dict(),
+            "config_hash": cfg.fingerprint(), "versions": package_versions()}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def read_frames_csv(path: Path) -> list[dict]:
+    """frames.csv's rows as dicts of strings, by column name."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def package_versions() -> dict:
+    """The versions run.json records: this package, Python and the libraries the numbers depend on."""
+    import platform
+    from importlib.metadata import version
+
+    import cv2
+    import numba
+    import torch
+
+    from rrto_slam import __version__
+
+    versions = {"rrto_slam": __version__, "python": platform.python_version(), "torch": torch.__version__,
+                "numpy": np.__version__, "numba": numba.__version__, "opencv": cv2.__version__}
+    try:
+        versions["gtsam"] = version("gtsam")
+    except Exception:  # noqa: BLE001 - the version string is informational only
+        pass
+    return versions

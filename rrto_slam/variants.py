@@ -23,7 +23,7 @@ class Variant:
         features: also start the forward solve from a sparse-feature PnP estimate where it fits better (RGB-D:
             :mod:`rrto_slam.tracking.features`), a basin for turns the photometric start search does not reach.
         bundle: on monocular input, a global bundle adjustment over SIFT feature tracks once every frame is
-            tracked (:mod:`rrto_slam.optimization.bundle`; ``bundle.enabled`` overrides it either way).
+            tracked (:mod:`rrto_slam.backend.bundle`; ``bundle.enabled`` overrides it either way).
     """
 
     name: str

@@ -190,6 +190,7 @@ def test_a_full_disk_ends_in_one_line_and_a_failed_run(seq, tmp_path):
 
 def test_a_full_disk_keeps_the_last_checkpoint_and_the_run_resumes(seq, tmp_path, monkeypatch):
     import rrto_slam.pipeline as pipeline
+    import rrto_slam.run_folder as run_folder
     from rrto_slam.config import load_config
     from rrto_slam.data import open_source
     from rrto_slam.file_interface import atomic_write
@@ -201,7 +202,7 @@ def test_a_full_disk_keeps_the_last_checkpoint_and_the_run_resumes(seq, tmp_path
 
     run = tmp_path / "run"
     cfg = load_config("fast", ["local.max_iters=3", "mapping.replay_iters=1", "checkpoint_every=2"])
-    monkeypatch.setattr(pipeline, "write_gaussian_ply", ply_on_a_full_disk)
+    monkeypatch.setattr(run_folder, "write_gaussian_ply", ply_on_a_full_disk)
     with pytest.raises(DiskFullError, match=r"no space left on .* while writing .*gaussians\.ply \(tracking stopped "
                                             r"after 5 of 5 frames; its last checkpoint is kept"):
         pipeline.track_sequence(open_source(seq), cfg, run, progress=False)

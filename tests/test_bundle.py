@@ -1,12 +1,12 @@
-"""Global bundle adjustment over feature tracks (rrto_slam.optimization.bundle): it removes a scale drift."""
+"""Global bundle adjustment over feature tracks (rrto_slam.backend.bundle): it removes a scale drift."""
 
 import numpy as np
 import pytest
 
+from rrto_slam.backend.bundle import bundle_adjust, camera_mode
 from rrto_slam.config import BundleConfig
 from rrto_slam.data import open_source
 from rrto_slam.evaluation import ate_rmse, path_length
-from rrto_slam.optimization.bundle import bundle_adjust, camera_mode
 from rrto_slam.synthetic import write_sequence
 
 
@@ -157,7 +157,7 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
     import json
     import signal
 
-    import rrto_slam.optimization.bundle as bundle
+    import rrto_slam.backend.bundle as bundle
     from rrto_slam.checkpoint import load_checkpoint
     from rrto_slam.cli import main
     from rrto_slam.file_interface import read_tum_trajectory
@@ -194,13 +194,14 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
 
 def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplog):
     """GTSAM refusing a singular system (or COLMAP failing) at the end of a long run must not lose the run."""
+    import rrto_slam.backend.rrto as backend
     import rrto_slam.pipeline as pipeline
     from rrto_slam.config import load_config
 
     def singular(*args, **kwargs):
         raise RuntimeError("Indeterminant linear system detected while working near variable x3")
 
-    monkeypatch.setattr(pipeline, "bundle_adjust", singular)
+    monkeypatch.setattr(backend, "bundle_adjust", singular)
     src = open_source(synth_smooth / "video.mp4")
     tracker = pipeline.Tracker(src.intrinsics, load_config("default"), len(src), depth="geometric")
     out = tracker.bundle_adjust(src)
@@ -261,14 +262,18 @@ def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
     assert res.observations >= 0.85 * res.observed  # so by default the second start is not tried at all
     default = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
                             BundleConfig())
-    assert default.starts.keys() == {"tracked"} and np.allclose(default.poses, res.poses)
+    assert default.starts.keys() == {"tracked"}
+    # the same solution as the tracked start's above, up to COLMAP's matching, which moves a few of the ~15000
+    # observations from one run to the next (its threads)
+    centres = [np.stack([np.linalg.inv(p)[:3, 3] for p in r.poses]) for r in (default, res)]
+    assert np.abs(centres[0] - centres[1]).max() < 1e-4 * path_length(ref)
     assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)
 
 
 def test_colmaps_reconstruction_failing_leaves_the_tracked_solution(faster_pass, monkeypatch):
     """COLMAP's mapping raising (its own errors come as RuntimeError) costs the second start, not the first's
     solution, which is kept with a warning."""
-    import rrto_slam.optimization.bundle as B
+    import rrto_slam.backend.bundle as B
 
     src, images, ref = faster_pass
 

@@ -16,11 +16,11 @@ import pytest
 import torch
 from conftest import chain, relative
 
+from rrto_slam.backend.factor_graph import PoseSmoother
 from rrto_slam.checkpoint import STATE_CLASSES, checkpoint_path, load_checkpoint
 from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
-from rrto_slam.optimization.factor_graph import PoseSmoother
 from rrto_slam.state import decode, encode
 
 CLI = [sys.executable, "-m", "rrto_slam.cli"]

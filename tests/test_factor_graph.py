@@ -4,8 +4,8 @@ from conftest import chain, relative
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rrto_slam.backend.factor_graph import PoseSmoother
 from rrto_slam.geometry import se3_exp, se3_log
-from rrto_slam.optimization.factor_graph import PoseSmoother
 
 
 def transition_error(est, poses, k):

@@ -227,20 +227,21 @@ def test_overlapped_stages_give_the_same_run(synth_smooth, monkeypatch):
     one after the other gives, to the bit."""
     import threading
 
+    from rrto_slam.backend.rrto import Backend
     from rrto_slam.pipeline import Tracker
 
     where = []
 
-    def spy(name):
-        fn = getattr(Tracker, name)
+    def spy(cls, name, label):
+        fn = getattr(cls, name)
 
         def call(self, *args):
-            where.append((name, threading.current_thread() is threading.main_thread()))
+            where.append((label, threading.current_thread() is threading.main_thread()))
             return fn(self, *args)
         return call
 
-    for name in ("_fit_local", "_confidence"):
-        monkeypatch.setattr(Tracker, name, spy(name))
+    monkeypatch.setattr(Tracker, "_fit_local", spy(Tracker, "_fit_local", "_fit_local"))
+    monkeypatch.setattr(Backend, "confidence", spy(Backend, "confidence", "_confidence"))
     src = open_source(synth_smooth, max_frames=5)
     runs = []
     for on in ("true", "false"):

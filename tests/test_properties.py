@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from rrto_slam.backend.reliability import cycle_confidence
 from rrto_slam.camera import Intrinsics
 from rrto_slam.file_interface import (
     ColmapCamera,
@@ -17,7 +18,6 @@ from rrto_slam.file_interface import (
     write_tum_trajectory,
 )
 from rrto_slam.geometry import se3_exp, se3_log, so3_exp, umeyama
-from rrto_slam.optimization.reliability import cycle_confidence
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 rotvec = arrays(np.float64, 3, elements=st.floats(-3.0, 3.0)).filter(lambda w: np.linalg.norm(w) < np.pi - 1e-3)

@@ -6,8 +6,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rrto_slam.backend.reliability import cycle_confidence, motion_prior, normaliser_floor
 from rrto_slam.geometry import se3_exp
-from rrto_slam.optimization.reliability import cycle_confidence, motion_prior, normaliser_floor
 
 
 def pose(omega=(0, 0, 0), v=(0, 0, 0)):
@@ -152,6 +152,7 @@ def test_unknown_backward_start_is_an_input_error():
 def test_the_pipeline_floors_the_normaliser_at_the_local_models_median_depth(synth_smooth, monkeypatch):
     """With the feature start (rrto-graph), c_k is computed with the floor of ``reliability.eps_px`` pixels at frame
     k's local model's median depth; the paper's variants (rrto) keep its eps."""
+    import rrto_slam.backend.rrto as backend
     import rrto_slam.pipeline as pipeline
     from rrto_slam.config import load_config
     from rrto_slam.data import open_source
@@ -162,7 +163,7 @@ def test_the_pipeline_floors_the_normaliser_at_the_local_models_median_depth(syn
         seen.append(eps)
         return cycle_confidence(fwd, bwd, theta0_deg, eps)
 
-    monkeypatch.setattr(pipeline, "cycle_confidence", recording)
+    monkeypatch.setattr(backend, "cycle_confidence", recording)
     medians = []
     real_set_local = pipeline.Tracker._set_local
 

@@ -5,11 +5,12 @@ import json
 import numpy as np
 import pytest
 
+from rrto_slam.backend.rrto import settle_pixels
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.evaluation import transition_errors
-from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, settle_pixels, track_sequence
+from rrto_slam.pipeline import FRAME_COLUMNS, read_frames_csv, track_sequence
 from rrto_slam.synthetic import write_sequence
 from rrto_slam.variants import VARIANTS
 

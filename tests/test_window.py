@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+from rrto_slam.backend.window import consistency_loss, refine_window
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.geometry import se3_exp, se3_log
-from rrto_slam.optimization.window import consistency_loss, refine_window
 from rrto_slam.tracking import build_local_model
 
 
@@ -77,7 +77,7 @@ def test_consistency_loss_hand_computed():
 def test_consistency_derivatives_in_closed_form(noise):
     """The window's L_cons gradient is autograd's; its Gauss-Newton Hessian is autograd's exact Hessian where the
     measurements are met (the dropped second-order terms vanish there) and positive semi-definite everywhere."""
-    from rrto_slam.optimization.window import _Consistency
+    from rrto_slam.backend.window import _Consistency
 
     gen = torch.Generator().manual_seed(3)
     rnd = lambda scale: scale * torch.randn(6, generator=gen, dtype=torch.float64)  # noqa: E731
@@ -189,7 +189,7 @@ def test_without_a_depth_term_the_window_holds_no_pose_and_takes_plain_steps(win
 def test_the_window_stops_in_pixels_of_the_image(window, monkeypatch):
     """On an image wider than ``tracking.tol_px_width`` the tracker counts ``tracking.tol_px`` in pixels of one that
     wide; the window refinement stops at ``tol_px`` pixels of the image, where a finer image pays."""
-    import rrto_slam.optimization.window as window_module
+    import rrto_slam.backend.window as window_module
     from rrto_slam.tracking import pixel_tolerance
 
     cam, model, images, depths, gt, noisy, measured, cfg = window
@@ -224,6 +224,6 @@ def test_the_window_has_a_depth_weight_of_its_own(tmp_path):
     assert not np.allclose(own.poses_c2w, same.poses_c2w, atol=1e-9)
     cfg = load_config("default", ["window.lambda_depth_fine=3"])
     src = open_source(tmp_path / "s")
-    assert Tracker(src.intrinsics, cfg)._window_tracking.lambda_depth_fine == 3
+    assert Tracker(src.intrinsics, cfg).backend._window_settings.lambda_depth_fine == 3
     default = load_config("default")
-    assert Tracker(src.intrinsics, default)._window_tracking is default.tracking
+    assert Tracker(src.intrinsics, default).backend._window_settings is default.tracking

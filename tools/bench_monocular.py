@@ -100,9 +100,9 @@ def cmd_bundle(args) -> int:
     import dataclasses
     import time
 
+    from rrto_slam.backend.bundle import bundle_adjust
     from rrto_slam.config import load_config
     from rrto_slam.evaluation import ate_rmse
-    from rrto_slam.optimization.bundle import bundle_adjust
     from rrto_slam.pipeline import read_frames_csv
     from rrto_slam.report import load_reference
     from rrto_slam.run_folder import RunFolder
@@ -144,11 +144,11 @@ def cmd_bundle(args) -> int:
 
 
 def cmd_colmap_model(args) -> int:
+    from rrto_slam.backend import bundle as B
     from rrto_slam.camera import Intrinsics
     from rrto_slam.config import BundleConfig
     from rrto_slam.evaluation import ate_rmse
     from rrto_slam.file_interface import pycolmap
-    from rrto_slam.optimization import bundle as B
     from rrto_slam.report import load_reference
     from rrto_slam.trajectory import Trajectory
 

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bench_render import load_frame  # noqa: E402
-from rrto_slam.optimization.window import _Consistency, consistency_loss  # noqa: E402
+from rrto_slam.backend.window import _Consistency, consistency_loss  # noqa: E402
 from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402

@@ -37,6 +37,19 @@ def make_depth_source(depth: str, cam: Intrinsics, cfg: Config):
     return GeometricDepthSource(cam, cfg)
 
 
+def keyframes_ahead(lookahead, every: int):
+    """``lookahead`` (the next n frames) narrowed to the frames that will be keyframes, every ``every``-th
+    (``keyframe_every``): the monocular initial pair is searched among them, as at that multiple of the stride (at
+    30 fps the next 12 frames are too short a baseline)."""
+    if lookahead is None or every <= 1:
+        return lookahead
+
+    def ahead(n: int) -> list:
+        return lookahead(n * every)[every - 1::every]
+
+    return ahead
+
+
 class GeometricDepthSource:
     def __init__(self, cam: Intrinsics, cfg: Config):
         self.cam, self.cfg, self.seed = cam, cfg.geometric, cfg.seed

@@ -292,6 +292,14 @@ class GlobalMap:
             out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
         return to_host(out.expected_depth()), to_host(out.alpha)
 
+    def depth_at(self, world_to_camera: Tensor) -> np.ndarray | None:
+        """The model's depth (H, W) float32 at a pose where it covers the image (rendered alpha above
+        ``insert_alpha``), 0 elsewhere; None before the model exists."""
+        if self.cloud is None:
+            return None
+        rendered, alpha = self.render_depth(world_to_camera.float())
+        return np.where(alpha > self.cfg.insert_alpha, rendered, 0).astype(np.float32)
+
     def geometry_before(self, frame: int) -> GaussianCloud:
         """The Gaussians inserted by committed frames up to and including ``frame`` (detached): what the window
         refinement aligns frames after ``frame`` to, so no frame is pulled towards its own insertion."""

@@ -2,7 +2,7 @@
 
 What other packages may use is exported here: the solvers (``track_pose``, ``photometric_fit``), the local model,
 the sparse-feature start (``feature_delta``), and the pieces the window refinement
-(:mod:`rrto_slam.optimization.window`) solves with: the per-level alignment (``AlignmentLevel``, ``level_config``,
+(:mod:`rrto_slam.backend.window`) solves with: the per-level alignment (``AlignmentLevel``, ``level_config``,
 ``level_tolerance``, ``pixel_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
 """
 

@@ -426,7 +426,7 @@ def pixel_tolerance(cfg: TrackingConfig, camera: Intrinsics) -> float:
     that is set) ``tol_px`` pixels of an image that wide, so the forward and backward solves of a finer image stop at
     the same image motion as a fraction of the width. Never finer than ``tol_px`` of the image's own pixels: on an
     80-pixel-wide sequence a stop at 0.025 of them ran longer for no better pose. The window refinement keeps
-    ``tol_px`` pixels of the image (:func:`~rrto_slam.optimization.window.refine_window`)."""
+    ``tol_px`` pixels of the image (:func:`~rrto_slam.backend.window.refine_window`)."""
     return camera.pixels_of_width(cfg.tol_px, cfg.tol_px_width)
 
 
