@@ -6,8 +6,8 @@ import os as _os
 __version__ = "0.1.0"
 
 # OpenMP threads (Numba's kernels and PyTorch both use libgomp) sleep rather than spin between parallel regions:
-# spinning threads of two processes on shared cores starve each other (docs/measurements.md, "Threads", has the
-# figures). libgomp reads this when it is loaded, so it is set before torch is imported.
+# spinning threads of two processes on shared cores starve each other. libgomp reads this when it is loaded, so it
+# is set before torch is imported.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # OpenCV's and FFmpeg's own log lines ("[ WARN:0@...]", "moov atom not found") would stand beside the one-line
 # error rrto-slam prints for the same problem; OpenCV reads these when it is loaded.
@@ -55,8 +55,8 @@ def _limit_torch_threads() -> None:
     """One PyTorch intra-op thread unless ``RRTO_SLAM_TORCH_THREADS`` says otherwise.
 
     The tensors here are small (tens of thousands of Gaussians), and the per-pixel work runs in the Numba
-    kernels' own threads: a second intra-op thread only competes with them for the cores (docs/measurements.md,
-    "Threads"; tools/bench_render.py reports the thread count it ran with).
+    kernels' own threads: a second intra-op thread only competes with them for the cores (tools/bench_render.py
+    reports the thread count it ran with).
     """
     import torch
 

@@ -36,9 +36,10 @@ from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.run_folder import CHECKPOINT, RunFolder, source_spec
 from rrto_slam.state import class_table, decode, encode, load_state, save_state
 from rrto_slam.tracking.local_model import LocalModel
+from rrto_slam.variants import StagesConfig
 
 CHECKPOINT_NAME = CHECKPOINT
-FORMAT = 3  # 3: the plain state format (2: frame records and the models, pickled; 1: a pickled Tracker)
+FORMAT = 4  # 4: the variant's stages in the config; 3: the plain state format; 2: pickled records; 1: a pickled Tracker
 
 
 @dataclass
@@ -54,7 +55,7 @@ CONFIG_CLASSES = class_table(*(c for c in vars(config).values() if isinstance(c,
                                and dataclasses.is_dataclass(c) and c.__module__ == config.__name__))
 STATE_CLASSES = {**CONFIG_CLASSES, **class_table(
     Intrinsics, LoopState, FrameRecord, GlobalMap, MapAdam, DensifyStrategy, GaussianCloud, LocalModel, PoseSmoother,
-    NoiseConfig, GeometricDepthSource, NetworkDepthSource, NetworkDepth)}
+    NoiseConfig, GeometricDepthSource, NetworkDepthSource, NetworkDepth, StagesConfig)}
 """Every class a tracking run's checkpoint may hold (:mod:`rrto_slam.state`): nothing else is ever built from one."""
 
 

@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(nothing else is given: RUN knows its input and settings)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                    help="checkpoint every N tracked frames (default 10; 0: never)")
-    p.add_argument("--variant", default=None, help="a row of DESIGN section 2 (default rrto-graph): "
+    p.add_argument("--variant", default=None, help="a row of docs/design.md section 2 (default rrto-graph): "
                    + ", ".join(VARIANTS))
     p.add_argument("--view", action="store_true", help="watch the run in the browser as it is tracked (as `view` "
                    "shows a run); the viewer stays up after the run until Ctrl-C")

@@ -17,14 +17,14 @@ from typing import Any
 import yaml
 
 from rrto_slam.errors import InputError
-from rrto_slam.variants import VARIANTS
+from rrto_slam.variants import CONSISTENCY, DEFAULT_VARIANT, StagesConfig, variant_names, variant_path
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
 @dataclass
 class LocalModelConfig:
-    """DESIGN section 1 step 1: lift one Gaussian per pixel of the reference frame, fit with positions frozen."""
+    """docs/design.md section 1, step 1: one Gaussian per pixel of the reference frame, fitted with positions frozen."""
 
     max_iters: int = 100  # the paper caps at 1000
     psnr_target: float = 40.0  # stop early above this (CF-3DGS: 35 dB); a sharper local model tracks better
@@ -39,7 +39,7 @@ class LocalModelConfig:
 
 @dataclass
 class TrackingConfig:
-    """DESIGN section 1 step 2: relative pose of frame k against the frozen local model of frame k-1."""
+    """docs/design.md section 1 step 2: relative pose of frame k against the frozen local model of frame k-1."""
 
     solver: str = "gn"  # "gn": coarse-to-fine Levenberg-Marquardt; "adam": the paper's protocol
     lambda_ssim: float = 0.2  # L_photo = (1 - lambda) L1 + lambda (1 - SSIM), for "adam"
@@ -54,7 +54,7 @@ class TrackingConfig:
     # the full-resolution (last) level starts from a render of its own at the pose the coarser levels reached, in the
     # compositing order there (true), or from their last trial render, whose order is the solve start's (false: one
     # render less). null: fresh where the solve has no depth term (monocular input): colour alone depends on the
-    # order, and carried to the last level it took a monocular video from 0.055 to 0.096 m (docs/measurements.md);
+    # order, and carried to the last level it took a monocular video from 0.055 to 0.096 m (on a monocular video);
     # the depth term, which does not, kept RGB-D tracking the same either way
     fresh_finest_order: bool | None = None
     huber_photo: float = 0.1  # Huber threshold of colour residuals (intensity units)
@@ -113,13 +113,13 @@ class FeatureConfig:
     min_inliers: int = 15  # fewer: no estimate
     # ``patch`` and ``ransac_px`` count pixels of an image this wide (Intrinsics.pixels_of_width; 0: of the image
     # tracked): at 320x240 a 15-pixel patch and a 2-pixel tolerance of its own pixels lost the PnP estimate on a
-    # blurred fast turn of fr1_rpy and the solve missed the turn (docs/measurements.md, "Features at finer images")
+    # blurred fast turn of fr1_rpy and the solve missed the turn
     px_width: int = 160
 
 
 @dataclass
 class MappingConfig:
-    """DESIGN section 1 step 5: grow the global model and replay-train it with poses frozen."""
+    """docs/design.md section 1 step 5: grow the global model and replay-train it with poses frozen."""
 
     enabled: bool = True
     replay_iters: int = 10  # Adam steps per new frame
@@ -149,7 +149,7 @@ BACKWARD_STARTS = ("identity", "inverse_init")
 
 @dataclass
 class ReliabilityConfig:
-    """DESIGN section 1 steps 3 and 4: the cycle-consistency confidence and the gate of the warm start."""
+    """docs/design.md section 1 steps 3 and 4: the cycle-consistency confidence and the gate of the warm start."""
 
     theta0_deg: float = 5.0
     eps: float = 1e-3
@@ -175,7 +175,8 @@ class ReliabilityConfig:
 
 @dataclass
 class WindowConfig:
-    """DESIGN section 1 step 6: photometric refinement of the last ``size`` poses, anchor and Gaussians frozen."""
+    """docs/design.md section 1, step 6: photometric refinement of the last ``size`` poses, anchor and Gaussians
+    frozen."""
 
     size: int = 5  # |W|, stride 1: refined after every frame once at least two poses exist
     lambda_cons: float = 0.1  # weight of L_cons relative to the paper's L_photo (gn rescales it to its own cost)
@@ -198,7 +199,7 @@ class WindowConfig:
 
 @dataclass
 class GraphConfig:
-    """DESIGN section 1 step 6: the GTSAM fixed-lag smoother (lag = the window)."""
+    """docs/design.md section 1 step 6: the GTSAM fixed-lag smoother (lag = the window)."""
 
     # photometric refinement / factor solve alternations per frame, at most: the next round is skipped once the factor
     # solve moves no window pose by ``tracking.tol_px`` pixels (0: every round runs)
@@ -219,8 +220,8 @@ class GraphConfig:
 class BundleConfig:
     """Global bundle adjustment of a monocular run over SIFT feature tracks, after the last frame."""
 
-    # monocular input only: null = the variant decides (DESIGN section 2: rrto-graph has it), true / false = forced
-    enabled: bool | None = None
+    # monocular input only: the stage runs after the last frame (the variant presets set it: rrto-graph has it)
+    enabled: bool = True
     width: int | None = None  # image width the features are found at; None = the input's native size
     features: str = "colmap"  # the front end: "colmap" (pycolmap's SIFT, sequential matching, verification) or
     # "opencv" (OpenCV's SIFT matched to the next `span` frames, an essential matrix per pair)
@@ -326,7 +327,7 @@ class NetworkDepthConfig:
 
 @dataclass
 class Config:
-    variant: str = "rrto-graph"
+    variant: str = DEFAULT_VARIANT  # the name of the variant preset the stages below came from
     seed: int = 0
     device: str = "cpu"
     backend: str = "auto"
@@ -345,8 +346,8 @@ class Config:
     # takes the frame in, and takes half the window's poses (the kernels release the GIL), and a third reads frame
     # k+1 meanwhile: the same results as one after the other (false), faster
     overlap_stages: bool = True
-    # 1: every tracked frame is a keyframe (DESIGN section 1 for each). N > 1: every N-th tracked frame is a keyframe,
-    # which goes through every stage of the variant; each frame between two keyframes is tracked against the last
+    # 1: every tracked frame is a keyframe (docs/design.md section 1 for each). N > 1: every N-th tracked frame is a
+    # keyframe, which goes through every stage of the variant; each frame between two keyframes is tracked against the last
     # keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's final pose
     keyframe_every: int = 1
     # with keyframe_every > 1: a frame between keyframes whose tracked motion from its keyframe moves the image by more
@@ -354,6 +355,7 @@ class Config:
     # or whose solve failed, becomes a keyframe itself, so keyframe_every is then the longest interval (0: the
     # interval alone decides)
     keyframe_px: float = 0.0
+    stages: StagesConfig = field(default_factory=StagesConfig)  # which steps run: the variant preset's
     local: LocalModelConfig = field(default_factory=LocalModelConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -464,7 +466,9 @@ def preset_path(name_or_path: str | Path) -> Path:
 
 def load_config(preset: str | Path | None = "default", overrides: list[str] | None = None,
                 variant: str | None = None) -> Config:
-    """Defaults, then the preset (following ``base:``), then ``key=value`` overrides, then ``variant``."""
+    """Defaults, then the variant's preset (``variant``, else the one the preset or ``--set`` names, else
+    rrto-graph: ``configs/variants/NAME.yaml`` or a YAML file), then the preset (following ``base:``), then
+    ``key=value`` overrides; checked (:func:`validate`)."""
     cfg = Config()
     chain: list[Path] = []
     if preset is not None:
@@ -475,17 +479,30 @@ def load_config(preset: str | Path | None = "default", overrides: list[str] | No
             chain.append(p)
             data = read_yaml_mapping(p)
             p = preset_path(data["base"]) if data.get("base") else None
-    for p in reversed(chain):
-        for k, v in read_yaml_mapping(p).items():
-            if k != "base":
-                _apply(cfg, k, v, str(p))
+    layers = [(str(p), read_yaml_mapping(p)) for p in reversed(chain)]
+    items = []
     for item in overrides or []:
         if "=" not in item:
             raise InputError(f"--set expects key=value, got {item!r}")
         k, v = item.split("=", 1)
-        _apply(cfg, k.strip(), v.strip(), "--set")
-    if variant is not None:
-        cfg.variant = variant
+        items.append((k.strip(), v.strip()))
+    named = [str(data["variant"]) for _, data in layers if "variant" in data] + [v for k, v in items if k == "variant"]
+    name = variant if variant is not None else (named[-1] if named else DEFAULT_VARIANT)
+    path = variant_path(name)
+    if path is None:
+        raise InputError(f"unknown variant {name!r}; choose one of {', '.join(variant_names())} (or give a variant "
+                         "preset's YAML file)")
+    stages = read_yaml_mapping(path, "a variant preset")
+    for k, v in stages.items():
+        _apply(cfg, k, v, str(path))
+    cfg.variant = str(stages.get("variant", Path(name).stem))
+    for where, data in layers:
+        for k, v in data.items():
+            if k not in ("base", "variant"):
+                _apply(cfg, k, v, where)
+    for k, v in items:
+        if k != "variant":
+            _apply(cfg, k, v, "--set")
     validate(cfg)
     return cfg
 
@@ -527,7 +544,8 @@ RULES: dict[str, tuple | str] = {
     "graph.base_sigmas": "6 of > 0",
     "graph.refine_sigmas": "6 of > 0", "graph.weak_scale": ">= 1", "graph.huber": "> 0 or null",
     "network.input_size": ">= 14",
-    "bundle.enabled": (None, True, False), "bundle.intrinsics": (None, "fixed", "focal", "radial"),
+    "bundle.enabled": (True, False), "stages.consistency": CONSISTENCY,
+    "bundle.intrinsics": (None, "fixed", "focal", "radial"),
     "bundle.features": ("colmap", "opencv"), "bundle.colmap_start_below": "[0, 1]",
     "bundle.width": ">= 16 or null", "bundle.max_features": ">= 8", "bundle.contrast_threshold": "> 0",
     "bundle.ratio": "(0, 1]", "bundle.span": ">= 1", "bundle.min_matches": ">= 8", "bundle.verify_px": "> 0",
@@ -550,8 +568,9 @@ RULES: dict[str, tuple | str] = {
 def validate(cfg: Config) -> None:
     """Every enumerated and range-bound setting, checked once when the configuration is loaded (before any input is
     read), with the key and its allowed values in the message."""
-    if cfg.variant not in VARIANTS:
-        raise InputError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
+    for name in ("motion_prior", "gate", "window", "graph", "features"):
+        if not isinstance(getattr(cfg.stages, name), bool):
+            raise InputError(f"stages.{name}: {getattr(cfg.stages, name)!r} is not true or false")
     for key, rule in RULES.items():
         value = _get(cfg, key)
         if isinstance(rule, tuple):

@@ -1,4 +1,4 @@
-"""Trajectory metrics against a reference (DESIGN section 6).
+"""Trajectory metrics against a reference (docs/design.md section 6).
 
 Conventions follow evo (Grupp, "evo: Python package for the evaluation of odometry and SLAM"): poses are
 camera-to-world; association by nearest timestamp within ``max_diff`` seconds, starting from the trajectory with

@@ -1,6 +1,6 @@
 """SO(3) / SE(3) / Sim(3) maths on batched torch tensors.
 
-Conventions (DESIGN section 3):
+Conventions (docs/design.md section 3):
 - A pose is a 4x4 homogeneous matrix, shape (..., 4, 4). Which frame it maps from and to is the caller's
   business; the pipeline stores world-to-camera poses.
 - Tangent vectors are ordered [omega, v] (rotation first), shape (..., 6), exactly as GTSAM's
@@ -147,7 +147,7 @@ def invert(pose: Tensor) -> Tensor:
 
 
 def relative(pose_a: Tensor, pose_b: Tensor) -> Tensor:
-    """``Delta_{a->b} = P_b P_a^{-1}`` for world-to-camera poses (DESIGN notation)."""
+    """``Delta_{a->b} = P_b P_a^{-1}`` for world-to-camera poses (docs/design.md notation)."""
     return pose_b @ invert(pose_a)
 
 

@@ -52,7 +52,7 @@ def ssim(a: Tensor, b: Tensor) -> Tensor:
 
 
 def photometric_loss(render: Tensor, target: Tensor, lambda_ssim: float = 0.2, mask: Tensor | None = None) -> Tensor:
-    """``L_photo = (1 - lambda) L1 + lambda (1 - SSIM)`` (DESIGN section 1, step 2), optionally over a mask."""
+    """``L_photo = (1 - lambda) L1 + lambda (1 - SSIM)`` (docs/design.md section 1, step 2), optionally over a mask."""
     d = (render - target).abs().mean(-1)
     if lambda_ssim:
         d = (1 - lambda_ssim) * d + lambda_ssim * (1 - ssim_map(render, target))

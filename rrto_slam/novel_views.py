@@ -1,4 +1,4 @@
-"""Novel-view evaluation on held-out frames (DESIGN section 6; CF-3DGS's protocol).
+"""Novel-view evaluation on held-out frames (docs/design.md section 6; CF-3DGS's protocol).
 
 With ``eval_views``, every 8th frame of the tracked sequence (positions 4, 12, 20, ...) is left out of tracking.
 After the run, each held-out pose starts at the geodesic midpoint of its tracked neighbours, is optimised

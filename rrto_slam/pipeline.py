@@ -1,5 +1,5 @@
 """The tracking loop: a source's frames through the :class:`~rrto_slam.tracker.Tracker`, the stages after the last
-frame, and the run folder around it (docs/design.md, "The pipeline" and "The run folder").
+frame, and the run folder around it (docs/design.md sections 1 and 7).
 
 :func:`track_sequence` starts a run, :func:`resume_run` continues one from its checkpoint; both end in
 :func:`_run_loop`: frames read ahead on a thread of their own (:class:`FrameReader`), a checkpoint every

@@ -47,7 +47,7 @@ from rrto_slam.config import preset_path, read_yaml_mapping
 from rrto_slam.errors import InputError, RrtoError
 from rrto_slam.file_interface import write_text_atomic
 from rrto_slam.run_folder import CHECKPOINT, RunFolder
-from rrto_slam.variants import VARIANTS
+from rrto_slam.variants import VARIANTS, variant_path
 
 SWEEP_JSON = "sweep.json"
 TABLE_MD = "table.md"
@@ -176,8 +176,9 @@ def load_suite(path: Path, sequences: list[str] | None = None) -> Suite:
     if not variants or not isinstance(variants, list):
         raise InputError(f"{path}: the suite lists no variants (choose from {', '.join(VARIANTS)})")
     for v in variants:
-        if v not in VARIANTS:
-            raise InputError(f"{path}: unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
+        if variant_path(str(v)) is None:
+            raise InputError(f"{path}: unknown variant {v!r}; choose from {', '.join(VARIANTS)} (or a variant "
+                             "preset's YAML file)")
     if len(set(variants)) != len(variants):
         raise InputError(f"{path}: a variant is listed twice")
     seeds = doc.get("seeds")

@@ -1,5 +1,5 @@
-"""The per-frame sequencer: one frame through the front end, the back end and the mapping (docs/design.md, "The
-pipeline").
+"""The per-frame sequencer: one frame through the front end, the back end and the mapping (docs/design.md
+section 1).
 
 For each frame k > 0: the back end's warm start (step 4), forward tracking of ``Delta_hat_{k-1->k}`` against the
 frozen local model of frame k-1 (step 2), frame k's local model (step 1) and the back end's backward solve for c_k
@@ -34,7 +34,6 @@ from rrto_slam.threads import SecondThread
 from rrto_slam.tracking import FeatureEstimate, LocalModel, build_local_model, feature_delta, track_pose
 from rrto_slam.tracking.forward import track_checked
 from rrto_slam.tracking.lm import step_pixels
-from rrto_slam.variants import get_variant
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
@@ -49,7 +48,7 @@ def _no_depth(frame) -> str:
 
 
 class Tracker:
-    """The per-frame sequencer of docs/design.md, "The pipeline": :meth:`step` runs one frame through the front end
+    """The per-frame sequencer of docs/design.md section 1: :meth:`step` runs one frame through the front end
     (local model, forward tracking: steps 1-2), the back end (:class:`~rrto_slam.backend.rrto.Backend`: steps 3, 4
     and 6, the factor graph) and the mapping (step 5).
 
@@ -64,7 +63,7 @@ class Tracker:
 
     def __init__(self, camera: Intrinsics, cfg: Config, n_frames: int | None = None, depth: str = "sensor",
                  forward_solver=None, backward_solver=None):
-        self.cam, self.cfg, self.variant = camera, cfg, get_variant(cfg.variant)
+        self.cam, self.cfg, self.variant = camera, cfg, cfg.stages
         self.depth = depth  # "sensor", "geometric" (the model and triangulation) or "network:NAME"
         self.n_frames = n_frames
         self.device = torch.device(cfg.device)  # :mod:`rrto_slam.devices`
@@ -102,7 +101,7 @@ class Tracker:
     @classmethod
     def restore(cls, camera: Intrinsics, cfg: Config, n_frames: int | None, depth: str, state: dict) -> Tracker:
         tracker = cls.__new__(cls)
-        tracker.cam, tracker.cfg, tracker.variant = camera, cfg, get_variant(cfg.variant)
+        tracker.cam, tracker.cfg, tracker.variant = camera, cfg, cfg.stages
         tracker.depth, tracker.n_frames = depth, n_frames
         tracker.device = torch.device(cfg.device)
         tracker.forward_solver = track_pose
@@ -181,7 +180,8 @@ class Tracker:
 
     def _track_forward(self, frame, rec: FrameRecord, rgb: Tensor, depth: Tensor | None, init: Tensor,
                        extra: Tensor | None = None):
-        """DESIGN step 2: ``frame`` tracked against the latest local model (the last keyframe's) from ``init``, with
+        """docs/design.md section 1, step 2: ``frame`` tracked against the latest local model (the last
+        keyframe's) from ``init``, with
         the feature estimate and ``extra`` as further candidate starts; the outcome goes into ``rec``. Returns the
         solve's result and the feature estimate."""
         with self._timed("tracking"):
@@ -262,7 +262,8 @@ class Tracker:
         rec.update(local_fit_iters=local.iters, local_psnr=local.psnr)
 
     def _commit(self, rec: FrameRecord, lift_depth: np.ndarray, need_local: bool) -> None:
-        """DESIGN step 5: append the record (older frames' depth is dropped: the window no longer reaches them) and
+        """docs/design.md section 1, step 5: append the record (older frames' depth is dropped: the window no
+        longer reaches them) and
         grow the global model from the frame."""
         self.records.append(rec)
         keep = max(self.cfg.window.size, 2)

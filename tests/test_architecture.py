@@ -107,3 +107,50 @@ def test_track_from_a_notebook_gives_the_trajectory_the_cli_writes(tmp_path):
     ts, poses = read_tum_trajectory(tmp_path / "b" / "trajectory.txt")
     assert (tmp_path / "a" / "trajectory.txt").read_bytes() == (tmp_path / "b" / "trajectory.txt").read_bytes()
     assert abs(poses - result.poses_c2w).max() < 1e-9
+
+
+def test_no_code_branches_on_a_variant_s_name():
+    """Variants are data (configs/variants/): the package names none of them but the default."""
+    from rrto_slam.variants import variant_names
+
+    names = [n for n in variant_names() if n != "rrto-graph"]
+    for path in PACKAGE.rglob("*.py"):
+        text = path.read_text()
+        assert not [n for n in names if f'"{n}"' in text or f"'{n}'" in text], path
+
+
+def test_a_variant_is_a_preset_a_user_can_write(tmp_path):
+    from rrto_slam.config import load_config
+
+    own = tmp_path / "no-gate.yaml"
+    own.write_text("variant: no-gate\nstages: {gate: false}\n")
+    cfg = load_config("fast", ["window.size=4"], variant=str(own))
+    assert cfg.variant == "no-gate" and cfg.stages.gate is False and cfg.stages.graph is True
+    assert cfg.window.size == 4 and cfg.tracking.pyramid == [4, 2]  # --config and --set lay over the variant
+    paper = load_config("default", variant="rrto")
+    assert (paper.stages.graph, paper.stages.features, paper.bundle.enabled) == (False, False, False)
+    assert load_config("default", ["variant=photometric"]).stages.window is False
+
+
+def test_every_design_reference_names_a_section_design_md_has():
+    import re
+
+    design = (PACKAGE.parent / "docs" / "design.md").read_text()
+    sections = {int(m) for m in re.findall(r"^## (\d+)\. ", design, flags=re.M)}
+    refs = []
+    for path in [*PACKAGE.rglob("*.py"), *(PACKAGE.parent / "configs").rglob("*.yaml")]:
+        text = path.read_text()
+        assert "DESIGN" not in text, path
+        refs += [(path.name, int(n)) for n in re.findall(r"docs/design\.md,?\s+sections?\s+(\d+)", text)]
+    assert refs and all(n in sections for _, n in refs), [r for r in refs if r[1] not in sections]
+
+
+def test_readme_and_docs_are_a_user_s_pages():
+    import re
+
+    readme = PACKAGE.parent / "README.md"
+    assert readme.stat().st_size <= 16 * 1024
+    for path in [readme, *(PACKAGE.parent / "docs").glob("*.md")]:
+        text = path.read_text()
+        assert "../shared" not in text, path
+        assert not re.search(r"(?<![.\w])rounds?\b|\bitem \d+|before item", text), path

@@ -22,7 +22,7 @@ from a run's (``--init``, points re-triangulated there); the frames' timestamps 
 ``steps``: the ratio of estimated to reference camera-step length over consecutive segments of a run (one scale for
 the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
 
-    python tools/bench_monocular.py steps RUN --gt ../shared/data/7scenes-redkitchen-dev --segment 6
+    python tools/bench_monocular.py steps RUN --gt $DATA/7scenes-redkitchen-dev --segment 6
 """
 
 from __future__ import annotations

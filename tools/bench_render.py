@@ -3,7 +3,7 @@
 
 Keys: backend, width, height, gaussians, forward_ms, forward_backward_ms (medians over --runs after warm-up),
 compile_s (first-call cost: Numba compilation or cache load, CUDA context...). The scene is one Gaussian per
-pixel lifted from a real 7-Scenes frame (../shared/data) when present, else from a synthetic frame; a
+pixel lifted from a real 7-Scenes frame ($DATA) when present, else from a synthetic frame; a
 backend that cannot run here prints a line with "skipped" and the reason.
 
     python tools/bench_render.py [--width 160 --height 120 --runs 10 --backends torch,cpu,gsplat]

@@ -8,11 +8,11 @@ come from one machine in one session.
 The previous default is kept as a preset (configs/default-v1.yaml), so the speed-up of the current one is measured
 against it on the same frames in one invocation:
 
-    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets default-v1,default \\
+    python tools/bench_tracking.py $DATA/7scenes-redkitchen-dev --presets default-v1,default \\
         --stride 5 --resolution 160x120
-    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets paper-tanks,default \\
+    python tools/bench_tracking.py $DATA/7scenes-redkitchen-dev --presets paper-tanks,default \\
         --stride 5 --resolution 160x120
-    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --variants photometric,rrto-graph \\
+    python tools/bench_tracking.py $DATA/7scenes-redkitchen-dev --variants photometric,rrto-graph \\
         --stride 5 --resolution 160x120
 
 A preset written `PRESET@REV` runs that preset on the code of git revision REV instead of this tree's (checked out
@@ -21,7 +21,7 @@ kernels, removed afterwards): the default
 users ran before the speed work, its code and its settings, beside today's on the same frames in one invocation
 (`default-v1` keeps only the settings, so every change of the code shared by both speeds it up too):
 
-    python tools/bench_tracking.py ../shared/data/7scenes-redkitchen-dev --presets default@8ceda66,default \\
+    python tools/bench_tracking.py $DATA/7scenes-redkitchen-dev --presets default@8ceda66,default \\
         --stride 5 --resolution 160x120
 
 Figures of such a run come from its own run.json (older versions name ATE and RPE_t `ate_rmse_sim3_m` and

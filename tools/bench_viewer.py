@@ -5,7 +5,7 @@ With the viewer, a websocket client stays connected for the whole run and takes 
 a browser tab does; the browser's own drawing, which runs in its process and on the user's GPU, is not counted).
 One invocation, one after the other, so the ratio comes from one machine in one session:
 
-    python tools/bench_viewer.py ../shared/data/7scenes-redkitchen-dev --stride 5 --max-frames 20 \\
+    python tools/bench_viewer.py $DATA/7scenes-redkitchen-dev --stride 5 --max-frames 20 \\
         --resolution 160x120
 """
 

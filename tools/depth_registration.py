@@ -5,7 +5,7 @@ length f, depth-to-colour offset t_x; :class:`rrto_slam.data.registration.DepthR
 registered inverse depth are correlated with the colour image's edges (normalised cross-correlation of gradient
 magnitudes, away from depth holes). A coarse grid, then a fine one around its best; one JSON line per stage:
 
-    python tools/depth_registration.py ../shared/data/7scenes-redkitchen-dev
+    python tools/depth_registration.py $DATA/7scenes-redkitchen-dev
 
 The "recorded" line scores the depth as recorded (same pixel grid, no registration) for comparison.
 """

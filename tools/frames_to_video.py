@@ -5,9 +5,9 @@ Reads any input `rrto-slam` recognises (7-Scenes, TUM RGB-D, COLMAP, image folde
 FIRST..LAST (inclusive, in the source's order), and writes them at FPS. Nothing else travels with the video: no
 depth, no poses, no intrinsics, so tracking it exercises the monocular path. Prints one JSON line.
 
-    python tools/frames_to_video.py ../shared/data/7scenes-redkitchen-dev /tmp/redkitchen.mp4 --first 0 --last 299
+    python tools/frames_to_video.py $DATA/7scenes-redkitchen-dev /tmp/redkitchen.mp4 --first 0 --last 299
     rrto-slam track /tmp/redkitchen.mp4 --stride 5 --resolution 160x120 --intrinsics 146.25,146.25,80,60 --out RUN
-    rrto-slam eval RUN --gt ../shared/data/7scenes-redkitchen-dev
+    rrto-slam eval RUN --gt $DATA/7scenes-redkitchen-dev
 """
 
 from __future__ import annotations

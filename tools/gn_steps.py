@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """How well the tracker's Gauss-Newton model predicts its own cost: along each step, where the cost is lowest.
 
-    python tools/gn_steps.py ../shared/data/7scenes-redkitchen-dev --stride 5 --resolution 160x120
-    python tools/gn_steps.py ../shared/data/7scenes-redkitchen-dev --set tracking.depth_edge=0
+    python tools/gn_steps.py $DATA/7scenes-redkitchen-dev --stride 5 --resolution 160x120
+    python tools/gn_steps.py $DATA/7scenes-redkitchen-dev --set tracking.depth_edge=0
 
 For each of ``--pairs`` transitions (frame k against frame k-1's local model, sensor depth, the preset's
 full-resolution level), the pose the tracker converges to is moved off by a fixed small turn and shift, and three

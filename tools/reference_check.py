@@ -1,13 +1,13 @@
 """How far to trust a dataset's reference poses, and where a run's transitions disagree with them.
 
-    python tools/reference_check.py smoothness ../shared/data/7scenes-redkitchen-dev
-    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --stride 5 --transitions 10
-    python tools/reference_check.py fit ../shared/data/7scenes-redkitchen-dev --first 22 --transitions 5
+    python tools/reference_check.py smoothness $DATA/7scenes-redkitchen-dev
+    python tools/reference_check.py fit $DATA/7scenes-redkitchen-dev --stride 5 --transitions 10
+    python tools/reference_check.py fit $DATA/7scenes-redkitchen-dev --first 22 --transitions 5
     python tools/reference_check.py transitions runs/7s-compare/rrto-graph
-    python tools/reference_check.py pnp ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --resolution 320x240
-    python tools/reference_check.py scale-noise ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5
-    python tools/reference_check.py depth-bias ../shared/data/rgbd_dataset_freiburg1_rpy-dev --stride 5 --save M.npy
-    python tools/reference_check.py corrected-track M.npy --gain 1 -- ../shared/data/rgbd_dataset_freiburg1_rpy-dev \
+    python tools/reference_check.py pnp $DATA/rgbd_dataset_freiburg1_rpy-dev --stride 5 --resolution 320x240
+    python tools/reference_check.py scale-noise $DATA/rgbd_dataset_freiburg1_rpy-dev --stride 5
+    python tools/reference_check.py depth-bias $DATA/rgbd_dataset_freiburg1_rpy-dev --stride 5 --save M.npy
+    python tools/reference_check.py corrected-track M.npy --gain 1 -- $DATA/rgbd_dataset_freiburg1_rpy-dev \
         --stride 5 --resolution 160x120 --out RUN
 
 ``smoothness``: second differences of the reference positions at the native frame rate (a hand-held camera's

@@ -2,7 +2,7 @@
 """Where a run's threads spend the wall clock: `rrto-slam track` in this process, every stage timed on the thread
 it ran on, then one JSON line.
 
-    python tools/stage_timeline.py ../shared/data/7scenes-redkitchen-dev --stride 5 --resolution 160x120
+    python tools/stage_timeline.py $DATA/7scenes-redkitchen-dev --stride 5 --resolution 160x120
 
 The arguments are `track`'s (an `--out` in a temporary folder is added when none is given). Over the frames after
 the first three (compilation and the first frames' set-up left out): `wall_s`, the share of it the loop spends

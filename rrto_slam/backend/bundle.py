@@ -367,7 +367,7 @@ def camera_mode(cfg: BundleConfig, camera_guessed: bool) -> str:
     """``cfg.intrinsics`` resolved: as set, or where null ``focal`` for a guessed camera and ``fixed`` for a given
     one. A focal length is refined where it is a guess: a video's features fix it to a few per cent, where a
     field-of-view guess can be off by a third; a calibration is held, since one video's features can pull it off
-    (forward motion leaves focal length and depth nearly interchangeable; docs/measurements.md)."""
+    (forward motion leaves focal length and depth nearly interchangeable)."""
     if cfg.intrinsics is not None:
         return cfg.intrinsics
     return "focal" if camera_guessed else "fixed"

@@ -1,4 +1,4 @@
-"""GTSAM fixed-lag smoother over the trajectory (DESIGN section 1, step 6: the factor solve).
+"""GTSAM fixed-lag smoother over the trajectory (docs/design.md section 1, step 6: the factor solve).
 
 Keys are ``gtsam.symbol('x', k)`` with timestamp k (the frame's position in the tracked sequence). GTSAM holds
 camera-to-world poses ``T_k = P_k^{-1}``; a tracked ``Delta_{a->b} = P_b P_a^{-1}`` (world-to-camera convention)

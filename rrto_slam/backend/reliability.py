@@ -1,4 +1,4 @@
-"""Cycle-consistency confidence and the gated kinematic warm start (DESIGN section 1, steps 3 and 4).
+"""Cycle-consistency confidence and the gated kinematic warm start (docs/design.md section 1, steps 3 and 4).
 
 Poses here are world-to-camera relative transforms: ``Delta_{a->b} = P_b P_a^{-1}`` (4x4, float64).
 """

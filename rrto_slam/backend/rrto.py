@@ -1,4 +1,4 @@
-"""The paper's back end as one object: steps 3, 4 and 6 of docs/design.md, "The pipeline", and the factor graph.
+"""The paper's back end as one object: steps 3, 4 and 6 of docs/design.md section 1, and the factor graph.
 
 :class:`Backend` takes the frames the front end tracked (their records: world-to-camera poses, the tracked
 transitions ``Delta_hat_{k-1->k}``) and
@@ -38,7 +38,7 @@ from rrto_slam.geometry import invert, se3_log
 from rrto_slam.records import FrameRecord
 from rrto_slam.tracking import FeatureEstimate, LocalModel, track_pose
 from rrto_slam.tracking.lm import step_pixels
-from rrto_slam.variants import Variant
+from rrto_slam.variants import StagesConfig
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
@@ -62,7 +62,7 @@ class Backend:
     ``timed(stage)`` is the caller's stage timer; ``backward_solver`` has :func:`~rrto_slam.tracking.track_pose`'s
     signature (a seam for tests)."""
 
-    def __init__(self, camera: Intrinsics, cfg: Config, variant: Variant, counts: dict | None = None, timed=None,
+    def __init__(self, camera: Intrinsics, cfg: Config, variant: StagesConfig, counts: dict | None = None, timed=None,
                  backward_solver=None):
         self.cam, self.cfg, self.variant = camera, cfg, variant
         self.counts = counts if counts is not None else dict.fromkeys(COUNTS, 0)
@@ -213,14 +213,13 @@ class Backend:
 
     # -- after the last frame --------------------------------------------------------------------------------------
     def adjusts(self, depth: str) -> bool:
-        """Whether :meth:`bundle_adjust` applies: monocular input (``depth`` other than sensor), and a variant with
-        ``bundle`` (or ``bundle.enabled`` true)."""
-        enabled = self.cfg.bundle.enabled
-        return depth != "sensor" and bool(enabled or (enabled is None and self.variant.bundle))
+        """Whether :meth:`bundle_adjust` applies: monocular input (``depth`` other than sensor) and
+        ``bundle.enabled`` (which the variant presets set)."""
+        return depth != "sensor" and self.cfg.bundle.enabled
 
     def bundle_adjust(self, records: list[FrameRecord], gmap, source, depth: str) -> dict | None:
-        """After the last frame, on monocular input for the variants with ``bundle`` (or with ``bundle.enabled``
-        true): every keyframe pose of ``records`` refined by a global bundle adjustment over feature tracks found at
+        """After the last frame, on monocular input with ``bundle.enabled``: every keyframe pose of ``records``
+        refined by a global bundle adjustment over feature tracks found at
         ``bundle.width`` (native by default); the map's Gaussians follow their frames (pose and depth scale).
         Returns what run.json records, ``None`` where the stage does not apply."""
         if not self.adjusts(depth):

@@ -1,4 +1,4 @@
-"""Retrospective window refinement with frozen geometry (DESIGN section 1, step 6, photometric part).
+"""Retrospective window refinement with frozen geometry (docs/design.md section 1, step 6, photometric part).
 
 The poses ``P_s .. P_e`` of the last |W| frames are refined against the frozen global Gaussian model; the anchor
 ``P_s`` is fixed and no Gaussian parameter changes (gradients flow only into the poses). The loss is
@@ -244,7 +244,7 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
         # its stop is not counted at ``tracking.tol_px_width`` as the tracker's is
         small = level_tolerance(tracking, camera, factor, median_depth, tol_px=tracking.tol_px)
         # longer steps and held poses where the depth term is on: on colour alone (monocular input) both let the
-        # poses slide along its rotation / translation ambiguity (docs/speed.md, tenth round)
+        # poses slide along its rotation / translation ambiguity
         depth_term = all(lvl.use_depth for lvl in levels)
         solve = _WindowLevel(levels, cons, steps, small, cfg.hold_converged and depth_term, beside)
         start = solve.linearize(poses, None, lin=first)

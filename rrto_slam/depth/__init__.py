@@ -1,4 +1,4 @@
-"""Depth maps: validity, hole filling, and (later) the depth sources of DESIGN section 4."""
+"""Depth maps: validity, hole filling, and (later) the depth sources of docs/design.md section 4."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Geometric depth for monocular input (DESIGN section 4, ``geometric``): no sensor, no model weights.
+"""Geometric depth for monocular input (docs/design.md section 4, ``geometric``): no sensor, no model weights.
 
 * Initialisation (:func:`initial_depth`): the first reference frame is paired with the first later frame that
   shows enough parallax (not blindly frame 1). Dense optical flow (OpenCV's DIS) both ways, a forward-backward

@@ -1,4 +1,4 @@
-"""Monocular depth from a network (DESIGN section 4, ``network:NAME``): optional extra ``rrto-slam[depth]``.
+"""Monocular depth from a network (docs/design.md section 4, ``network:NAME``): optional extra ``rrto-slam[depth]``.
 
 A depth-estimation model of Hugging Face ``transformers`` (for example ``depth-anything/Depth-Anything-V2-Small-hf``)
 is loaded from the local model cache or from a folder, never downloaded: fetch it once yourself

@@ -1,4 +1,4 @@
-"""The global Gaussian model (DESIGN section 1, step 5): growth at committed poses and replay training.
+"""The global Gaussian model (docs/design.md section 1, step 5): growth at committed poses and replay training.
 
 Poses are frozen here: the map only learns Gaussians. Densification follows 3DGS's rule in a small strategy
 object: Gaussians whose mean screen-space gradient is large are cloned (small ones) or split (large ones),

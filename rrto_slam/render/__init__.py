@@ -26,7 +26,7 @@ from rrto_slam.render.projection_cpu import pose_tangents, project_cpu
 Tensor = torch.Tensor
 
 BACKENDS = RENDER_BACKENDS
-DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 32}  # cpu: docs/speed.md, twelfth round
+DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 32}  # cpu: tools/bench_tiles.py
 
 # Whether ``cpu`` renders project with the compiled kernels (:mod:`rrto_slam.render.projection_cpu`; every render
 # but those that need pose gradients) and the tracker's depth look-ups run compiled. Off, both run the PyTorch

@@ -113,7 +113,7 @@ class GaussianCloud:
 
 def lift_rgbd(rgb: Tensor, depth: Tensor, camera, camera_to_world: Tensor | None = None,
               opacity: float = 0.9, mask: Tensor | None = None, scale_factor: float = 1.0) -> GaussianCloud:
-    """One isotropic Gaussian per pixel, back-projected from a depth map (DESIGN section 1, step 1).
+    """One isotropic Gaussian per pixel, back-projected from a depth map (docs/design.md section 1, step 1).
 
     Args:
         rgb: (H, W, 3) colours in [0, 1]; ``depth``: (H, W) z-depth, every pixel used must be > 0.

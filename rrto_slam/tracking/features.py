@@ -1,4 +1,4 @@
-"""A wide-basin start for the photometric solve: sparse features and PnP (DESIGN section 1, step 2).
+"""A wide-basin start for the photometric solve: sparse features and PnP (docs/design.md section 1, step 2).
 
 The photometric solve converges from a start within its basin, a few degrees of turn at the coarsest level; a
 hand-held camera turns by up to 20 degrees between frames at stride 5. Sparse features do not depend on that

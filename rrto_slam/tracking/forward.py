@@ -1,5 +1,5 @@
 """Step 2 with its failure handling: the forward solve of frame k against the latest local model, checked, and
-retried once where it broke down (docs/design.md, "The pipeline", step 2)."""
+retried once where it broke down (docs/design.md section 1, step 2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Local Gaussian model of a reference frame (DESIGN section 1, step 1)."""
+"""Local Gaussian model of a reference frame (docs/design.md section 1, step 1)."""
 
 from __future__ import annotations
 

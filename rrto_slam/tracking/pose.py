@@ -1,4 +1,4 @@
-"""Relative pose tracking against a frozen local model (DESIGN section 1, step 2).
+"""Relative pose tracking against a frozen local model (docs/design.md section 1, step 2).
 
 The unknown is ``Delta_{ref->k}``: the pose that maps the reference frame's camera coordinates (where the local
 model lives) to frame k's camera coordinates, so rendering the model at ``Delta`` should reproduce frame k.
