@@ -65,7 +65,7 @@ class TrackingConfig:
     fd_step_trans: float = 2e-3  # ... and as a fraction of the median scene depth
     lm_lambda: float = 1e-3  # initial Levenberg-Marquardt damping
     # the most a Gauss-Newton step is lengthened by what the previous accepted step said of the cost's curvature
-    # along it (rrto_slam.tracking.lm.stretch_after; 1: plain Levenberg-Marquardt). The tracker's and the window's
+    # along it (rrto_slam.optim.lm.stretch_after; 1: plain Levenberg-Marquardt). The tracker's and the window's
     # solves with a depth term; on colour alone (monocular input) the steps stay plain
     step_stretch: float = 1.0
     tol: float = 1e-5  # stop a level when the update is below this (tangent norm) ...
@@ -347,8 +347,9 @@ class Config:
     # k+1 meanwhile: the same results as one after the other (false), faster
     overlap_stages: bool = True
     # 1: every tracked frame is a keyframe (docs/design.md section 1 for each). N > 1: every N-th tracked frame is a
-    # keyframe, which goes through every stage of the variant; each frame between two keyframes is tracked against the last
-    # keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's final pose
+    # keyframe, which goes through every stage of the variant; each frame between two keyframes is tracked against
+    # the last keyframe's local model alone (forward solve), its pose that transition composed with the keyframe's
+    # final pose
     keyframe_every: int = 1
     # with keyframe_every > 1: a frame between keyframes whose tracked motion from its keyframe moves the image by more
     # than this (pixels of a 160-pixel-wide image, never fewer than the image's own; at the keyframe's median depth),

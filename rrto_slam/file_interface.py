@@ -32,6 +32,7 @@ import torch
 from rrto_slam import geometry
 from rrto_slam.camera import Intrinsics
 from rrto_slam.errors import DiskFullError, InputError
+from rrto_slam.images import gray_u8, rgb_to_u8  # noqa: F401 - re-exported (the writers' quantisation)
 
 
 def _import_pycolmap():
@@ -213,18 +214,6 @@ def read_file_list(path: str | Path) -> list[tuple[float, str]]:
 
 
 # -- intrinsics ------------------------------------------------------------------------------------------------
-
-
-def rgb_to_u8(rgb: np.ndarray) -> np.ndarray:
-    """An image in [0, 1] as 8 bits, rounded (the one quantisation every writer and feature detector uses)."""
-    return (np.clip(np.asarray(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-
-
-def gray_u8(rgb: np.ndarray) -> np.ndarray:
-    """An (H, W, 3) RGB frame in [0, 1] as 8-bit grey, for OpenCV's detectors and optical flow."""
-    import cv2
-
-    return cv2.cvtColor(rgb_to_u8(rgb), cv2.COLOR_RGB2GRAY)
 
 
 def write_rgb_image(path: str | Path, rgb: np.ndarray) -> None:

@@ -19,8 +19,8 @@ import torch
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import to_host
-from rrto_slam.file_interface import rgb_to_u8
 from rrto_slam.geometry import invert, se3_exp, se3_log
+from rrto_slam.images import rgb_to_u8
 from rrto_slam.losses import psnr, ssim
 from rrto_slam.render import GaussianCloud, render
 from rrto_slam.tracking import track_pose

@@ -28,12 +28,12 @@ from rrto_slam.devices import identity_pose, to_host
 from rrto_slam.errors import InputError
 from rrto_slam.geometry import invert, se3_log
 from rrto_slam.mapping.global_map import GlobalMap
+from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord, RunResult
 from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.threads import SecondThread
 from rrto_slam.tracking import FeatureEstimate, LocalModel, build_local_model, feature_delta, track_pose
 from rrto_slam.tracking.forward import track_checked
-from rrto_slam.tracking.lm import step_pixels
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")

@@ -149,7 +149,7 @@ def test_levenberg_marquardt_core_solves_a_least_squares_problem():
     """The shared core converges, and linearises each accepted point from its trial evaluation: one evaluation of
     the residual per trial, none again for the linearisation, and the final small step's trial without the
     Jacobian."""
-    from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
+    from rrto_slam.optim.lm import Linearization, levenberg_marquardt
 
     target = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
     calls = {"fresh": 0, "full": 0, "cheap": 0}
@@ -180,7 +180,7 @@ def test_stretched_steps_converge_where_the_hessian_overstates_the_curvature():
     """``stretch``: on a quadratic whose Gauss-Newton model counts twice its curvature (each damped step goes half
     the way), the cost at the accepted step says how much longer the next may be; the solve reaches the same
     minimum in under half the iterations, and with ``stretch`` 1 the steps are the plain ones."""
-    from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, stretch_after
+    from rrto_slam.optim.lm import Linearization, levenberg_marquardt, stretch_after
 
     a = torch.tensor([[2.0, 0.3, 0.0], [0.0, 1.0, 0.2], [0.1, 0.0, 0.5]], dtype=torch.float64)
     target = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)

@@ -149,7 +149,7 @@ def test_a_frame_that_moved_too_far_from_its_keyframe_becomes_one(seq, monkeypat
     """``keyframe_px``: a frame between keyframes whose motion from its keyframe moves the image by more than that
     many pixels (of a 160-pixel-wide image) is tracked as a keyframe instead."""
     from rrto_slam.geometry import se3_log
-    from rrto_slam.tracking.lm import step_pixels
+    from rrto_slam.optim.lm import step_pixels
 
     src = open_source(seq)
     seen = []

@@ -48,8 +48,8 @@ def _depth_error(depth: np.ndarray, ref: np.ndarray) -> dict:
 def cmd_pair(args) -> int:
     from rrto_slam.data import open_source
     from rrto_slam.depth import geometric as G
-    from rrto_slam.file_interface import gray_u8
     from rrto_slam.geometry import rotation_angle
+    from rrto_slam.images import gray_u8
     from rrto_slam.synthetic import write_sequence
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -33,7 +33,7 @@ from rrto_slam.data import open_source  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402
 from rrto_slam.tracking import build_local_model, track_pose  # noqa: E402
-from rrto_slam.tracking.lm import step_pixels  # noqa: E402
+from rrto_slam.optim.lm import step_pixels  # noqa: E402
 from rrto_slam.tracking.pose import AlignmentLevel, fd_steps, level_config  # noqa: E402
 
 OFFSET = (0.004, -0.003, 0.002, 0.003, 0.002, -0.004)  # the move off the converged pose: [omega (rad), v (depths)]

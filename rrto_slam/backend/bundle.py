@@ -34,7 +34,7 @@ import numpy as np
 from rrto_slam.backend.factor_graph import pose3
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import BundleConfig
-from rrto_slam.file_interface import gray_u8
+from rrto_slam.images import gray_u8
 from rrto_slam.stopping import stop_point
 
 log = logging.getLogger(__name__)

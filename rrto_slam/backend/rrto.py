@@ -35,9 +35,9 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import identity_pose
 from rrto_slam.geometry import invert, se3_log
+from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord
 from rrto_slam.tracking import FeatureEstimate, LocalModel, track_pose
-from rrto_slam.tracking.lm import step_pixels
 from rrto_slam.variants import StagesConfig
 
 Tensor = torch.Tensor

@@ -258,7 +258,7 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
 
 
 class _WindowLevel:
-    """The joint solve of one window level: :func:`~rrto_slam.tracking.lm.levenberg_marquardt`'s model over the free
+    """The joint solve of one window level: :func:`~rrto_slam.optim.lm.levenberg_marquardt`'s model over the free
     poses (``levels``: one :class:`~rrto_slam.tracking.pose.AlignmentLevel` each, in window order) and the
     consistency term ``cons``. With ``hold``, a pose whose accepted step is ``small`` is held where it is for the
     rest of the level: its rows of the system are fixed (:func:`_fix_rows`), its cost stays that of the trial it was

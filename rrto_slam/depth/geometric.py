@@ -29,7 +29,7 @@ import numpy as np
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import GeometricDepthConfig
-from rrto_slam.file_interface import gray_u8
+from rrto_slam.images import gray_u8
 
 log = logging.getLogger(__name__)
 

@@ -14,17 +14,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from rrto_slam import restore_torch_threads
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import MappingConfig
-from rrto_slam.devices import HOST, is_host, to_host
+from rrto_slam.devices import HOST, to_host
 from rrto_slam.geometry import invert, rotmat_to_quat
 from rrto_slam.losses import photometric_loss
-from rrto_slam.render import GaussianCloud, compiled_kernels, render
+from rrto_slam.optim.adam import MapAdam
+from rrto_slam.render import GaussianCloud, render
 from rrto_slam.render.gaussians import lift_rgbd
 from rrto_slam.render.projection import quat_wxyz_to_rotmat
 from rrto_slam.stopping import stop_point
-from rrto_slam.tracking.local_model import adam_update
 
 Tensor = torch.Tensor
 
@@ -84,48 +83,6 @@ class DensifyStrategy:
             new = GaussianCloud.cat([clones, *halves])
             sources = torch.cat([clone_idx, split_idx, split_idx])  # the Gaussian each new one came from
         return keep, new, sources
-
-
-class MapAdam:
-    """Adam over the map's tensors, one parameter group per tensor (``params``, ``lr``, ``name``), no weight decay:
-    ``torch.optim.Adam``'s update, its ``param_groups`` and its per-tensor ``state`` (``step``, ``exp_avg``,
-    ``exp_avg_sq``), without ``torch.optim``, whose first optimiser imports ``torch._dynamo``: 1.8 s on the first
-    frame of every run here. On the host with the compiled kernels the update is one compiled pass over each tensor
-    (the local fit's, in PyTorch's order of operations), elsewhere PyTorch's in-place operations."""
-
-    def __init__(self, groups: list[dict], eps: float, betas: tuple[float, float] = (0.9, 0.999)):
-        self.param_groups = groups
-        self.state: dict[Tensor, dict] = {}
-        self.eps, self.betas = eps, betas
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for group in self.param_groups:
-            for p in group["params"]:
-                p.grad = None
-
-    @torch.no_grad()
-    def step(self) -> None:
-        b1, b2 = self.betas
-        for group in self.param_groups:
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                st = self.state.get(p)
-                if not st:
-                    st = self.state[p] = {"step": torch.tensor(0.0, device=HOST), "exp_avg": torch.zeros_like(p),
-                                          "exp_avg_sq": torch.zeros_like(p)}
-                st["step"] += 1
-                n = float(st["step"])
-                step_size, bias2_sqrt = group["lr"] / (1 - b1**n), math.sqrt(1 - b2**n)
-                m, v, g = st["exp_avg"], st["exp_avg_sq"], p.grad
-                if compiled_kernels() and is_host(p) and all(t.is_contiguous() for t in (p, g, m, v)):
-                    adam_update(p.numpy().reshape(-1), g.numpy().reshape(-1), m.numpy().reshape(-1),
-                                v.numpy().reshape(-1), step_size, bias2_sqrt, b1, b2, self.eps)
-                else:
-                    m.lerp_(g, 1 - b1)
-                    v.mul_(b2).addcmul_(g, g, value=1 - b2)
-                    p.addcdiv_(m, (v.sqrt() / bias2_sqrt).add_(self.eps), value=-step_size)
-        restore_torch_threads()
 
 
 def to_world(cloud: GaussianCloud, camera_to_world: Tensor) -> GaussianCloud:

@@ -6,8 +6,8 @@ the sparse-feature start (``feature_delta``), and the pieces the window refineme
 ``level_tolerance``, ``pixel_tolerance``, ``fd_steps``) and the Levenberg-Marquardt core.
 """
 
+from rrto_slam.optim.lm import Linearization, levenberg_marquardt
 from rrto_slam.tracking.features import FeatureEstimate, feature_delta
-from rrto_slam.tracking.lm import Linearization, levenberg_marquardt
 from rrto_slam.tracking.local_model import LocalModel, build_local_model
 from rrto_slam.tracking.pose import (
     AlignmentLevel,

@@ -18,7 +18,7 @@ import torch
 
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import FeatureConfig
-from rrto_slam.file_interface import gray_u8
+from rrto_slam.images import gray_u8
 
 
 @dataclass

@@ -5,14 +5,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import torch
 
-from rrto_slam import restore_torch_threads
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import LocalModelConfig
 from rrto_slam.losses import psnr
+from rrto_slam.optim.adam import adam_step
 from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, compiled_kernels, render, resolve_backend
 from rrto_slam.render.composite_cpu import composite_arrays, composite_backward_arrays, pack_records
 from rrto_slam.render.gaussians import lift_rgbd
@@ -82,7 +81,6 @@ def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
 FITTED = ("colors", "opacity_logits", "log_scales")
 # the compositor's gradient columns the frozen projection's chain rule reads: mean2d, conic, depth, opacity
 _PROJECTED = np.array([0, 1, 2, 3, 4, 9, 5])
-_ADAM_BETAS, _ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which the autograd loop uses
 
 
 def _rates(cfg: LocalModelConfig) -> list[tuple[str, float]]:
@@ -138,7 +136,7 @@ def _fit_compiled(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: Lo
             g_colors[index] = g[:, 6:9]
         iters += 1
         for (name, lr), grad in zip(_rates(cfg), (g_colors, g_logits, g_scales)):
-            _adam_step(params[name], grad, *moments[name], lr, iters)
+            adam_step(params[name], grad, *moments[name], lr, iters)
         np.clip(params["colors"], 0.0, 1.0, out=params["colors"])
         if quality >= cfg.psnr_target or iters >= cfg.max_iters:
             break
@@ -151,25 +149,6 @@ def _stale_bins(bins, index: np.ndarray, radii: np.ndarray, binned_index, binned
     """Whether the local fit must bin again: no bins yet, another set of splats kept, or a splat whose footprint
     has outgrown the radius it was binned with."""
     return bins is None or not np.array_equal(index, binned_index) or bool(np.any(radii > binned_radii))
-
-
-def _adam_step(param: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray, lr: float, step: int) -> None:
-    """``torch.optim.Adam``'s update (default betas and eps, no weight decay), in place."""
-    b1, b2 = _ADAM_BETAS
-    adam_update(param.reshape(-1), grad.reshape(-1), m.reshape(-1), v.reshape(-1), lr / (1 - b1**step),
-                 math.sqrt(1 - b2**step), b1, b2, _ADAM_EPS)
-    restore_torch_threads()
-
-
-@numba.njit(parallel=True, cache=True, nogil=True)
-def adam_update(param, grad, m, v, step_size, bias2_sqrt, b1, b2, eps):
-    """One pass of Adam over flat arrays, each element's operations in the order PyTorch's (and numpy's) code
-    applies them, so the result is theirs to the bit."""
-    for i in numba.prange(param.shape[0]):
-        g = grad[i]
-        m[i] += (1 - b1) * (g - m[i])
-        v[i] = v[i] * b2 + (1 - b2) * g * g
-        param[i] -= step_size * m[i] / (math.sqrt(v[i]) / bias2_sqrt + eps)
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:

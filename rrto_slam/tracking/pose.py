@@ -28,10 +28,10 @@ from rrto_slam.config import TrackingConfig
 from rrto_slam.devices import HOST, identity_pose, is_host
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
+from rrto_slam.optim.lm import Linearization, levenberg_marquardt, step_pixels
 from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
 from rrto_slam.stopping import stop_point
 from rrto_slam.tracking.kernels import depth_residuals, normal_equations_kernel, turned_fits_compiled
-from rrto_slam.tracking.lm import Linearization, levenberg_marquardt, step_pixels
 
 Tensor = torch.Tensor
 _NO_JAC = np.zeros((0, 0, 3, 6))
