@@ -18,7 +18,7 @@ from rrto_slam.config import Config
 from rrto_slam.data import FrameSource
 from rrto_slam.errors import DiskFullError, InputError, RrtoError
 from rrto_slam.evaluation import align_trajectory, evaluate_frames, transition_errors
-from rrto_slam.file_interface import write_text_atomic, write_tum_trajectory
+from rrto_slam.file_interface import save_figure, write_text_atomic, write_tum_trajectory
 from rrto_slam.pipeline import RunResult, track_sequence
 from rrto_slam.run_folder import RunFolder
 
@@ -276,7 +276,7 @@ def plot_trajectories(path: Path, ref: list, estimates: dict[str, np.ndarray]) -
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -303,5 +303,5 @@ def plot_confidence(path: Path, results: dict[str, RunResult], ref: list) -> Non
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)

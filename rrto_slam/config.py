@@ -294,7 +294,7 @@ class RefineConfig:
     # large steps: on this machine a refinement has a thousand steps where 3DGS has thirty thousand. Opacity and scale
     # at four times 3DGS's rates, colour 0.01 in rgb (the tracking map's 0.0025 times four; 3DGS's 0.0025 on f_dc is
     # 0.0007 in rgb). 7-Scenes dev at 160x120: held-out PSNR 24.5 dB after 300 steps against 23.4 at a quarter of
-    # these, 26.5 against 25.6 after 1000 (README, "Refining the scene"). The SH bands learn at a twentieth of colour.
+    # these, 26.5 against 25.6 after 1000 (on 7-Scenes dev). The SH bands learn at a twentieth of colour.
     lr_color: float = 0.01
     lr_opacity: float = 0.2
     lr_scale: float = 0.02

@@ -191,6 +191,16 @@ def create_exclusive(folder: Path, prefix: str, suffix: str) -> tuple[int, Path]
     raise FileExistsError(errno.EEXIST, "no free temporary file name", str(folder))
 
 
+def save_figure(fig, path: str | Path, dpi: int = 120) -> None:
+    """A matplotlib figure as a PNG, written as every file is (:func:`atomic_write`: no link at ``path`` followed)."""
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=dpi, format="png")
+    with atomic_write(path, "wb") as f:
+        f.write(buffer.getbuffer())
+
+
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_write(path) as f:
         f.write(text)

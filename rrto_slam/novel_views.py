@@ -19,6 +19,8 @@ import torch
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import to_host
+from rrto_slam.errors import DiskFullError, InputError
+from rrto_slam.file_interface import atomic_write
 from rrto_slam.geometry import invert, se3_exp, se3_log
 from rrto_slam.images import rgb_to_u8
 from rrto_slam.losses import psnr, ssim
@@ -79,6 +81,8 @@ def evaluate_views(cloud: GaussianCloud, camera: Intrinsics, held: list[tuple[in
     views = []
     folder = out_dir / "novel_views" if out_dir is not None else None
     if folder is not None:
+        if folder.is_symlink():  # the tool makes this folder itself: a link planted there is not followed
+            raise InputError(f"{folder} is a symbolic link; rrto-slam creates that folder itself: remove the link")
         folder.mkdir(parents=True, exist_ok=True)
     for pos, frame in held:
         before = [p for p in positions if p < pos]
@@ -99,7 +103,11 @@ def evaluate_views(cloud: GaussianCloud, camera: Intrinsics, held: list[tuple[in
             for name, img in (("render", out), ("gt", rgb)):
                 bgr = cv2.cvtColor(rgb_to_u8(to_host(img)), cv2.COLOR_RGB2BGR)
                 path = folder / f"{frame.index:06d}.{name}.png"
-                if not cv2.imwrite(str(path), bgr):  # OpenCV reports a failed write (a full disk) by returning False
+                try:  # encoded here and written as every file is: no link planted in the folder is followed
+                    _, png = cv2.imencode(".png", bgr)
+                    with atomic_write(path, "wb") as f:
+                        f.write(png.tobytes())
+                except (OSError, DiskFullError):
                     log.warning("%s: could not write the image; the view's scores are in run.json", path)
     summary = {"views": views, "psnr": _mean(v["psnr"] for v in views), "ssim": _mean(v["ssim"] for v in views),
                "lpips": _mean(v["lpips"] for v in views) if lp is not None else None}

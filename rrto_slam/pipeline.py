@@ -103,20 +103,19 @@ def frame_rate(source: FrameSource) -> float | None:
 
 
 def _hint_keyframes(source: FrameSource, cfg: Config) -> None:
-    """A long sequence at video rate tracked frame by frame: say that keyframes are faster and, on the README's
-    30 fps measurements, more accurate."""
+    """A long sequence at video rate tracked frame by frame: say that keyframes are faster."""
     rate = frame_rate(source)
     if cfg.keyframe_every == 1 and rate is not None and rate >= 20 and len(source) > 100:
         every = max(2, round(rate / 6))
         log.info("%d frames at %.0f fps tracked frame by frame: --keyframe-every %d (or --stride %d) is about three "
-                 "times faster, and more accurate on the README's 30 fps sequences", len(source), rate, every, every)
+                 "times faster", len(source), rate, every, every)
 
 
 def _hint_rolling_shutter(source: FrameSource) -> None:
     """A camera known to have a rolling shutter, tracked as a global one: say how to rectify it."""
     if source.known_readout and not source.readout:
         log.info("%s: its camera has a rolling shutter; --rolling-shutter %g rectifies every frame for the turn during "
-                 "its readout (README, Inputs)", source.path, source.known_readout)
+                 "its readout", source.path, source.known_readout)
 
 
 def resume_run(run_dir: Path, progress: bool = True, on_frame=None) -> RunResult:

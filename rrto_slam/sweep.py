@@ -45,7 +45,7 @@ from pathlib import Path
 from rrto_slam.api import INPUT_OPTIONS, SETTING_OPTIONS, TRACK_OPTIONS, make_config, open_for
 from rrto_slam.config import preset_path, read_yaml_mapping
 from rrto_slam.errors import InputError, RrtoError
-from rrto_slam.file_interface import write_text_atomic
+from rrto_slam.file_interface import save_figure, write_text_atomic
 from rrto_slam.run_folder import CHECKPOINT, RunFolder
 from rrto_slam.variants import VARIANTS, variant_path
 
@@ -607,5 +607,5 @@ def plot_ablation(path: Path, table: dict) -> None:
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)

@@ -461,3 +461,27 @@ def test_a_state_round_trip_keeps_types_and_shared_objects():
     assert torch.equal(torch.rand(2, generator=back["gen"]), torch.rand(2, generator=torch.Generator().manual_seed(3)))
     with pytest.raises(TypeError, match="not a state class of this checkpoint"):
         encode({"x": object()}, STATE_CLASSES)
+
+
+def test_figures_and_held_out_views_are_written_without_following_links(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rrto_slam.config import load_config
+    from rrto_slam.file_interface import save_figure
+    from rrto_slam.novel_views import evaluate_views
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    os.symlink(victim, tmp_path / "trajectories.png")
+    fig = plt.figure()
+    save_figure(fig, tmp_path / "trajectories.png")
+    plt.close(fig)
+    assert victim.read_text() == "precious\n" and (tmp_path / "trajectories.png").read_bytes()[:4] == b"\x89PNG"
+    run = tmp_path / "run"
+    run.mkdir()
+    os.symlink(tmp_path, run / "novel_views")
+    with pytest.raises(InputError, match="novel_views is a symbolic link"):
+        evaluate_views(None, None, [], {}, load_config("fast"), run)

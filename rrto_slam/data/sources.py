@@ -44,7 +44,7 @@ REPAIR_WARN_ERROR = 1e-6  # re-orthonormalising a rotation further than this fro
 _warned_repairs: set[str] = set()
 
 # Calibrations of the TUM RGB-D benchmark's three Kinects (colour camera, 640x480).
-KINECT_READOUT = 0.025  # s; fr1_rpy dev is tracked best with 20-30 ms (README, "Measured")
+KINECT_READOUT = 0.025  # s; fr1_rpy dev is tracked best with 20-30 ms of readout
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
     "freiburg2": (520.9, 521.0, 325.1, 249.7),
