@@ -154,3 +154,13 @@ def test_readme_and_docs_are_a_user_s_pages():
         text = path.read_text()
         assert "../shared" not in text, path
         assert not re.search(r"(?<![.\w])rounds?\b|\bitem \d+|before item", text), path
+
+
+def test_the_loop_and_its_classes_stay_small():
+    """The loop in pipeline.py, one frame in tracker.py, the paper's back end in backend/rrto.py: none grows into
+    the others again."""
+    assert len((PACKAGE / "pipeline.py").read_text().splitlines()) <= 500
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef):
+                assert node.end_lineno - node.lineno + 1 <= 350, (path.name, node.name)

@@ -473,9 +473,13 @@ def test_novel_view_images_that_cannot_be_written_are_named_and_the_run_complete
     import rrto_slam.novel_views as novel_views
     from rrto_slam.config import load_config
     from rrto_slam.data import open_source
+    from rrto_slam.errors import DiskFullError
     from rrto_slam.pipeline import track_sequence
 
-    monkeypatch.setattr(novel_views.cv2, "imwrite", lambda path, img: False)  # what OpenCV does on a full disk
+    def full(path, mode="w"):  # the image's write on a full disk
+        raise DiskFullError(path)
+
+    monkeypatch.setattr(novel_views, "atomic_write", full)
     cfg = load_config("fast", ["local.max_iters=3", "mapping.replay_iters=1", "eval_views=true"])
     with caplog.at_level("WARNING"):
         result = track_sequence(open_source(seq), cfg, tmp_path / "run", progress=False)

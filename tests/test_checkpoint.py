@@ -17,7 +17,7 @@ import torch
 from conftest import chain, relative
 
 from rrto_slam.backend.factor_graph import PoseSmoother
-from rrto_slam.checkpoint import STATE_CLASSES, checkpoint_path, load_checkpoint
+from rrto_slam.checkpoint import FORMAT, STATE_CLASSES, checkpoint_path, load_checkpoint
 from rrto_slam.cli import main
 from rrto_slam.errors import InputError
 from rrto_slam.file_interface import read_tum_trajectory
@@ -131,7 +131,7 @@ def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
     restore_random_state(state)
     np.testing.assert_array_equal(torch.rand(3).numpy(), expect_t.numpy())
     np.testing.assert_array_equal(np.random.rand(3), expect_n)
-    assert state["format"] == 3 and set(state["tracker"]) == set(Tracker.STATE_KEYS)  # records and models only
+    assert state["format"] == FORMAT and set(state["tracker"]) == set(Tracker.STATE_KEYS)  # records and models only
     clone = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
     assert len(clone.records) == 1 and len(clone.gmap) == len(tracker.gmap)
     assert torch.equal(clone.records[0].pose, tracker.records[0].pose)

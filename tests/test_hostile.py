@@ -47,7 +47,11 @@ class _Payload:
 
 
 def _plant_checkpoint(folder: Path, marker: Path, **keys) -> None:
-    torch.save({"format": 3, "version": "0.1.0", **keys, "tracker": _Payload(marker)}, folder / "checkpoint.pt")
+    from rrto_slam import __version__
+    from rrto_slam.checkpoint import FORMAT
+
+    torch.save({"format": FORMAT, "version": __version__, **keys, "tracker": _Payload(marker)},
+               folder / "checkpoint.pt")
 
 
 @pytest.fixture(scope="module")
@@ -135,10 +139,11 @@ def test_a_sweep_resuming_a_planted_checkpoint_fails_its_row_and_runs_no_code(se
 def test_a_checkpoint_of_the_right_keys_but_foreign_objects_is_refused(run, capsys):
     """Plain data that names a class no checkpoint holds is refused while decoding, in one line."""
     from rrto_slam import __version__
+    from rrto_slam.checkpoint import FORMAT
 
     _edit_meta(run, lambda m: m.update(status="interrupted"))
     keys = dict.fromkeys(("source", "loop", "config", "depth", "torch_rng", "numpy_rng"), None)
-    torch.save({"format": 3, "version": __version__, **keys, "tracker": {"__type__": "os.system", "id": 0,
+    torch.save({"format": FORMAT, "version": __version__, **keys, "tracker": {"__type__": "os.system", "id": 0,
                                                                           "state": {}}}, run / "checkpoint.pt")
     line = _one_error(capsys, main(["track", "--resume", str(run)]))
     assert "a damaged or foreign checkpoint" in line and "os.system" in line
