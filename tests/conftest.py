@@ -40,6 +40,28 @@ def synth_smooth(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory) -> Path:
+    """A tiny RGB-D sequence (5 frames at 40x30, with its video) for the bad-input and hostile-input tests; a module
+    may define its own ``seq``."""
+    from rrto_slam.synthetic import write_sequence
+
+    out = tmp_path_factory.mktemp("tiny_seq")
+    write_sequence(out, frames=5, width=40, height=30, seed=1, motion="smooth")
+    return out
+
+
+@pytest.fixture(scope="module")
+def done(seq, tmp_path_factory) -> Path:
+    """A finished run of ``seq`` (the fast preset, a few iterations)."""
+    from rrto_slam.cli import main
+
+    run = tmp_path_factory.mktemp("tiny_done") / "run"
+    assert main(["track", str(seq), "--out", str(run), "--config", "fast", "--no-progress", "--set",
+                 "local.max_iters=3", "--set", "mapping.replay_iters=1"]) == 0
+    return run
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)

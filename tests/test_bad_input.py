@@ -37,23 +37,6 @@ def _error_line(capsys) -> str:
     return err[0]
 
 
-@pytest.fixture(scope="module")
-def seq(tmp_path_factory) -> Path:
-    from rrto_slam.synthetic import write_sequence
-
-    out = tmp_path_factory.mktemp("bad_input_seq")
-    write_sequence(out, frames=5, width=40, height=30, seed=1, motion="smooth")
-    return out
-
-
-@pytest.fixture(scope="module")
-def done(seq, tmp_path_factory) -> Path:
-    """A finished run of ``seq``."""
-    run = tmp_path_factory.mktemp("done") / "run"
-    assert main(["track", str(seq), "--out", str(run), *FAST]) == 0
-    return run
-
-
 @pytest.fixture
 def finished(done, tmp_path) -> Path:
     """A copy of the finished run the test may try to damage."""

@@ -54,22 +54,6 @@ def _plant_checkpoint(folder: Path, marker: Path, **keys) -> None:
                folder / "checkpoint.pt")
 
 
-@pytest.fixture(scope="module")
-def seq(tmp_path_factory) -> Path:
-    from rrto_slam.synthetic import write_sequence
-
-    out = tmp_path_factory.mktemp("hostile_seq")
-    write_sequence(out, frames=5, width=40, height=30, seed=1, motion="smooth")
-    return out
-
-
-@pytest.fixture(scope="module")
-def done(seq, tmp_path_factory) -> Path:
-    run = tmp_path_factory.mktemp("hostile_done") / "run"
-    assert main(["track", str(seq), "--out", str(run), *FAST]) == 0
-    return run
-
-
 @pytest.fixture
 def run(done, tmp_path) -> Path:
     """A copy of the finished run that the test damages."""
