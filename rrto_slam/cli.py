@@ -211,7 +211,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         from rrto_slam.errors import InputError
 
         raise InputError("--variants needs at least one variant name")
-    configs = {name: _track_config(args, name) for name in names}
+    configs = {}
+    for name in names:  # a row (and its run folder) is named by its variant preset's name, never by a file's path
+        cfg = _track_config(args, name)
+        if cfg.variant in configs:
+            from rrto_slam.errors import InputError
+
+            raise InputError(f"--variants: two rows are named {cfg.variant!r}")
+        configs[cfg.variant] = cfg
     first = next(iter(configs.values()))
     src = _open_input(args, first.stride, first.max_frames, first.resolution)
     log.info("input: %s", src.describe())

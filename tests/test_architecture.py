@@ -164,3 +164,18 @@ def test_the_loop_and_its_classes_stay_small():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ClassDef):
                 assert node.end_lineno - node.lineno + 1 <= 350, (path.name, node.name)
+
+
+def test_compare_takes_a_variant_preset_file_and_names_its_row_by_it(tmp_path, capsys):
+    from rrto_slam.cli import main
+    from rrto_slam.synthetic import write_sequence
+
+    write_sequence(tmp_path / "s", frames=4, width=40, height=30, seed=2, video=False)
+    own = tmp_path / "presets" / "v.yaml"
+    own.parent.mkdir()
+    own.write_text("variant: no-gate\nstages: {gate: false, graph: false, features: false}\n")
+    out = tmp_path / "cmp"
+    assert main(["compare", str(tmp_path / "s"), "--variants", f"photometric,{own}", "--out", str(out), "--config",
+                 "fast", "--no-progress", "--set", "local.max_iters=3", "--set", "mapping.replay_iters=1"]) == 0
+    assert (out / "no-gate" / "run.json").is_file() and "| no-gate |" in (out / "compare.md").read_text()
+    assert sorted(p.name for p in own.parent.iterdir()) == ["v.yaml"]
