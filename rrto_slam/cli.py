@@ -83,7 +83,10 @@ def _cmd_track(args: argparse.Namespace) -> int:
         print(f"rrto-slam: watch the run at {viewer.url}", flush=True)
     try:
         if args.resume is not None:
-            given = _given_options(args, TRACK_SETTINGS)
+            from rrto_slam.api import TRACK_OPTIONS
+
+            # the options that set what a run tracks: refused beside --resume, which continues a run with its own
+            given = _given_options(args, (*TRACK_OPTIONS, "variant"))
             if args.input is not None or args.out is not None or args.overwrite or given:
                 extra = f" (got {given[0]})" if given else ""
                 raise InputError(f"--resume RUN continues RUN with its own input and settings; give --resume "
@@ -115,12 +118,6 @@ def _cmd_track(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
     return 0
-
-
-# the options that set what a run tracks: refused beside --resume, which continues a run with its own
-TRACK_SETTINGS = ("config", "set", "stride", "max_frames", "keyframe_every", "resolution", "intrinsics",
-                  "intrinsics_file", "distortion", "rolling_shutter", "depth", "raw_depth", "device", "seed",
-                  "eval_views", "refine_iters", "variant", "checkpoint_every")
 
 
 def _given_options(args: argparse.Namespace, names: tuple[str, ...]) -> list[str]:

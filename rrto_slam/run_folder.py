@@ -217,7 +217,10 @@ class RunFolder:
         """What a user can do with a killed run: resume it from its checkpoint, or track it again."""
         if self.file(CHECKPOINT).is_file():
             return f"continue it with `rrto-slam track --resume {self.path}`"
-        return (f"it was killed before its first checkpoint, so it cannot be resumed: track the input again with "
+        return f"it was {self._killed_early()}"
+
+    def _killed_early(self) -> str:
+        return (f"killed before its first checkpoint, so it cannot be resumed: track the input again with "
                 f"`--out {self.path} --overwrite`")
 
     def why_no_checkpoint(self) -> str:
@@ -227,8 +230,7 @@ class RunFolder:
         if meta is None:
             return " (not an rrto-slam run folder)"
         if meta["status"] == "running":
-            return (" (it was killed before its first checkpoint; track the input again with "
-                    f"`--out {self.path} --overwrite`)")
+            return f" (it was {self._killed_early()})"
         if meta["status"] == "complete":
             return " (the run is complete)"
         return f" (run.json says the run is {meta['status']}; track the input again with `--overwrite`)"
@@ -335,6 +337,7 @@ class RunFolder:
         if not self.is_run():  # checked before the lock, which would leave a file in somebody's folder
             raise InputError(f"{self.path}: not an rrto-slam run folder (no {RUN_JSON}); nothing to resume")
         self._lock()
+        self._drop_links(NOVEL_VIEWS, PREVIOUS)
         return self
 
     def finish(self, frames_tracked: int, complete: bool) -> None:
@@ -358,6 +361,14 @@ class RunFolder:
     # -- helpers ----------------------------------------------------------------------------------------------
     def _contents(self) -> list[Path]:
         return [q for q in self.path.iterdir() if q.name not in _BOOKKEEPING]
+
+    def _drop_links(self, *names: str) -> None:
+        """Remove links standing at the names of folders this tool creates and writes into (under the lock): a
+        link planted there is removed, never written through, as the rename of a file replaces one."""
+        for name in names:
+            if self.file(name).is_symlink():
+                log.warning("%s: a link where rrto-slam keeps its own folder; removed", self.file(name))
+                self.file(name).unlink()
 
     def _lock(self) -> None:
         path = self.file(LOCK)
@@ -384,6 +395,7 @@ class RunFolder:
 
     def _set_aside(self) -> None:
         previous = self.file(PREVIOUS)
+        self._drop_links(PREVIOUS)
         shutil.rmtree(previous, ignore_errors=True)
         previous.mkdir()
         for q in self._contents():

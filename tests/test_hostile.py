@@ -474,3 +474,16 @@ def test_figures_and_held_out_views_are_written_without_following_links(tmp_path
     os.symlink(tmp_path, run / "novel_views")
     with pytest.raises(InputError, match="novel_views is a symbolic link"):
         evaluate_views(None, None, [], {}, load_config("fast"), run)
+
+
+def test_links_at_the_names_of_the_tools_own_folders_are_removed_not_followed(run, seq, tmp_path, capsys):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "keep.txt").write_text("precious\n")
+    os.symlink(victim, run / ".previous")  # where a replaced run is set aside
+    assert main(["track", str(seq), "--out", str(run), "--overwrite", *FAST]) == 0
+    assert sorted(p.name for p in victim.iterdir()) == ["keep.txt"] and not (run / ".previous").exists()
+    _edit_meta(run, lambda m: m.update(status="interrupted"))
+    os.symlink(victim, run / "novel_views")  # where --eval-views writes its images
+    RunFolder(run).claim_existing().release()
+    assert not (run / "novel_views").exists() and sorted(p.name for p in victim.iterdir()) == ["keep.txt"]
