@@ -8,18 +8,17 @@ import torch
 import torch.nn.functional as F
 
 from rrto_slam.losses_cpu import TAPS, gaussian_window, ssim_map_cpu
-from rrto_slam.render import compiled_kernels
 
 Tensor = torch.Tensor
 
 
-def ssim_map(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+def ssim_map(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5, compiled: bool = True) -> Tensor:
     """Per-pixel SSIM (H, W) of two (H, W, C) images: Gaussian window 11x11, sigma 1.5 (Wang et al. 2004).
 
     Borders use zero padding, as the 3DGS training loss does. On the CPU with the compiled kernels on (and no
     gradient wanted for ``b``) the compiled map of :mod:`rrto_slam.losses_cpu`, else :func:`ssim_map_torch`.
     """
-    if (a.device.type == "cpu" and compiled_kernels() and window == TAPS
+    if (a.device.type == "cpu" and compiled and window == TAPS
             and not (torch.is_grad_enabled() and b.requires_grad)):
         return ssim_map_cpu(a, b, window, sigma)
     return ssim_map_torch(a, b, window, sigma)
@@ -47,15 +46,17 @@ def ssim_map_torch(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -
     return s[0].mean(0)
 
 
-def ssim(a: Tensor, b: Tensor) -> Tensor:
-    return ssim_map(a, b).mean()
+def ssim(a: Tensor, b: Tensor, compiled: bool = True) -> Tensor:
+    return ssim_map(a, b, compiled=compiled).mean()
 
 
-def photometric_loss(render: Tensor, target: Tensor, lambda_ssim: float = 0.2, mask: Tensor | None = None) -> Tensor:
-    """``L_photo = (1 - lambda) L1 + lambda (1 - SSIM)`` (docs/design.md section 1, step 2), optionally over a mask."""
+def photometric_loss(render: Tensor, target: Tensor, lambda_ssim: float = 0.2, mask: Tensor | None = None,
+                     compiled: bool = True) -> Tensor:
+    """``L_photo = (1 - lambda) L1 + lambda (1 - SSIM)`` (docs/design.md section 1, step 2), optionally over a mask
+    (``compiled``: :func:`ssim_map`'s)."""
     d = (render - target).abs().mean(-1)
     if lambda_ssim:
-        d = (1 - lambda_ssim) * d + lambda_ssim * (1 - ssim_map(render, target))
+        d = (1 - lambda_ssim) * d + lambda_ssim * (1 - ssim_map(render, target, compiled=compiled))
     if mask is None:
         return d.mean()
     m = mask.to(d.dtype)

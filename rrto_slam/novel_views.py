@@ -93,10 +93,13 @@ def evaluate_views(cloud: GaussianCloud, camera: Intrinsics, held: list[tuple[in
         else:
             init = tracked[before[-1] if before else after[0]]
         rgb = torch.from_numpy(frame.rgb)
-        res = track_pose(cloud, camera, rgb, None, init, cfg.tracking, cfg.backend, median_depth)
+        res = track_pose(cloud, camera, rgb, None, init, cfg.tracking, cfg.backend, median_depth,
+                         compiled=cfg.compiled_kernels)
         with torch.no_grad():
-            out = render(cloud, camera, res.delta.to(rgb.dtype), backend=cfg.backend).rgb.clamp(0, 1)
-        view = {"position": pos, "index": frame.index, "psnr": psnr(out, rgb), "ssim": float(ssim(out, rgb)),
+            out = render(cloud, camera, res.delta.to(rgb.dtype), backend=cfg.backend,
+                         compiled=cfg.compiled_kernels).rgb.clamp(0, 1)
+        view = {"position": pos, "index": frame.index, "psnr": psnr(out, rgb),
+                "ssim": float(ssim(out, rgb, cfg.compiled_kernels)),
                 "lpips": lp(out, rgb) if lp is not None else None}
         views.append(view)
         if folder is not None:

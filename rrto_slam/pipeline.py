@@ -33,7 +33,6 @@ from rrto_slam.evaluation import evaluate_frames
 from rrto_slam.novel_views import evaluate_views, is_held_out
 from rrto_slam.progress import peak_rss_mb, progress_bar
 from rrto_slam.records import FRAME_COLUMNS, RunResult  # noqa: F401 - FRAME_COLUMNS: frames.csv's, re-exported
-from rrto_slam.render import set_compiled_kernels
 from rrto_slam.run_folder import (  # noqa: F401 - read_frames_csv: re-exported for readers of a run's frames
     RunFolder,
     read_frames_csv,
@@ -148,7 +147,6 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
               progress: bool, on_frame=None) -> RunResult:
     """Track from ``loop.next_position`` to the end of ``source``, then write the outputs; ``folder`` (locked) is
     released at the end, however the run ends."""
-    set_compiled_kernels(getattr(tracker.cfg, "compiled_kernels", True))
     t_start = time.perf_counter() - loop.elapsed
     resumed_at = loop.next_position  # 0 for a new run
     complete = False

@@ -254,7 +254,7 @@ def _starting_model(setup: _Setup, frames: list) -> tuple[GlobalMap, Tensor, dic
     """The model training starts from (see the module's docstring), the pose updates (zero) and how it was made;
     ``frames``: the training frames, in order."""
     cam, s = setup.camera, setup.settings
-    gmap = GlobalMap(cam, _map_config(setup), setup.cfg.backend, setup.cfg.seed)
+    gmap = GlobalMap(cam, _map_config(setup), setup.cfg.backend, setup.cfg.seed, setup.cfg.compiled_kernels)
     gmap.strategy.grad_scale = (cam.width / 2, cam.height / 2)  # 3DGS's threshold is in NDC units
     run_map = read_gaussian_ply(setup.run_dir / GAUSSIANS)
     if setup.source.has_depth and setup.meta.get("depth") == "sensor":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import Future, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 
 import numpy as np
@@ -27,10 +26,10 @@ from rrto_slam.depth.monocular import keyframes_ahead, make_depth_source
 from rrto_slam.devices import identity_pose, to_host
 from rrto_slam.errors import InputError
 from rrto_slam.geometry import invert, se3_log
+from rrto_slam.mapping.feed import MapFeed
 from rrto_slam.mapping.global_map import GlobalMap
 from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord, RunResult
-from rrto_slam.render.gaussians import GaussianCloud
 from rrto_slam.threads import SecondThread
 from rrto_slam.tracking import FeatureEstimate, LocalModel, build_local_model, feature_delta, track_pose
 from rrto_slam.tracking.forward import track_checked
@@ -71,7 +70,8 @@ class Tracker:
         # back end's
         self.forward_solver = forward_solver or track_pose
         self.depth_source = make_depth_source(depth, camera, cfg)  # monocular input's depth; None with a sensor
-        self.gmap = GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed) if cfg.mapping.enabled else None
+        self.gmap = (GlobalMap(camera, cfg.mapping, cfg.backend, cfg.seed, cfg.compiled_kernels)
+                     if cfg.mapping.enabled else None)
         self.records: list[FrameRecord] = []  # the keyframes (every tracked frame with ``keyframe_every`` 1)
         self.between: list[FrameRecord] = []  # the frames between keyframes (``FrameRecord.anchor``)
         self.local = None
@@ -79,9 +79,20 @@ class Tracker:
                         "window": 0.0, "graph": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
         self.backend = Backend(camera, cfg, self.variant, self.counts, self._timed, backward_solver)
-        self.beside = SecondThread(cfg.overlap_stages)  # where independent stages overlap
-        self._map_pool: ThreadPoolExecutor | None = None  # the map's own thread (:meth:`_maps_beside`)
-        self._map_job: Future | None = None  # the frame the map is taking in there
+        self._threads()
+
+    def _threads(self) -> None:
+        self.beside = SecondThread(self.cfg.overlap_stages)  # where independent stages overlap
+        # the map takes frame k in beside frame k+1 where nothing before the next frame's own map update reads the
+        # map: without the window refinement (it aligns to the map the frame has just updated) and with a depth
+        # sensor (monocular depth and an empty depth frame are taken from the map: :meth:`_map_depth` waits)
+        beside = self.cfg.overlap_stages and not self.variant.window and self.depth_source is None
+        self.feed = MapFeed(self.gmap, beside, self._timed) if self.gmap is not None else None
+
+    def wait_for_map(self, raise_errors: bool = True) -> None:
+        """Until the map has taken in every committed frame (:class:`~rrto_slam.mapping.feed.MapFeed`)."""
+        if self.feed is not None:
+            self.feed.wait(raise_errors)
 
     @property
     def smoother(self):
@@ -110,8 +121,7 @@ class Tracker:
         for key in cls.STATE_KEYS:
             if key != "counts":
                 setattr(tracker, key, state.get(key, []) if key == "between" else state[key])  # "between": newer
-        tracker.beside = SecondThread(cfg.overlap_stages)
-        tracker._map_pool = tracker._map_job = None
+        tracker._threads()
         return tracker
 
     # -- one frame ------------------------------------------------------------------------------------------------
@@ -190,7 +200,8 @@ class Tracker:
             if extra is not None:
                 candidates.append(extra)
             res, retried, failed = track_checked(self.forward_solver, self.local, self.cam, rgb, depth, init,
-                                                 self.cfg.tracking, self.cfg.backend, candidates)
+                                                 self.cfg.tracking, self.cfg.backend, candidates,
+                                                 self.cfg.compiled_kernels)
             self.counts["retries"] += retried
             self.counts["failures"] += failed
         rec.update(delta=res.delta, pose=res.delta @ self.records[-1].pose, tracking_loss=res.loss,
@@ -255,7 +266,7 @@ class Tracker:
             filled = torch.from_numpy(fill_invalid(lift_depth, measured)).to(self.device)
             return build_local_model(rgb, filled, self.cam, self.cfg.local, self.cfg.backend,
                                      torch.from_numpy(measured).to(self.device)
-                                     if self.cfg.tracking.measured_depth_only else None)
+                                     if self.cfg.tracking.measured_depth_only else None, self.cfg.compiled_kernels)
 
     def _set_local(self, local: LocalModel, rec: FrameRecord) -> None:
         self.local = local
@@ -263,8 +274,7 @@ class Tracker:
 
     def _commit(self, rec: FrameRecord, lift_depth: np.ndarray, need_local: bool) -> None:
         """docs/design.md section 1, step 5: append the record (older frames' depth is dropped: the window no
-        longer reaches them) and
-        grow the global model from the frame."""
+        longer reaches them) and grow the global model from the frame."""
         self.records.append(rec)
         keep = max(self.cfg.window.size, 2)
         if len(self.records) > keep:
@@ -274,42 +284,7 @@ class Tracker:
             return
         local = self.local.cloud if need_local else None  # frame k's own fitted local model
         depth = torch.from_numpy(np.where(valid_mask(lift_depth), lift_depth, 0)).float().to(self.device)
-        job = (rec, self._map_frames(), depth, local)
-        if self._maps_beside():
-            self.wait_for_map()  # one frame in flight at most, taken in order
-            if self._map_pool is None:
-                self._map_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrto-map")
-            self._map_job = self._map_pool.submit(self._map_in, *job)
-        else:
-            self._map_in(*job)
-
-    def _map_in(self, rec: FrameRecord, frames: list[tuple[Tensor, Tensor]], depth: Tensor,
-                local: GaussianCloud | None) -> None:
-        with self._timed("mapping"):
-            rec.inserted = self.gmap.add_frame(frames, depth, local)
-        rec.gaussians = len(self.gmap)
-
-    def _maps_beside(self) -> bool:
-        """Whether the map takes frame k in on a thread of its own while frame k+1 is tracked (``overlap_stages``):
-        where nothing before the next frame's own map update reads the map, i.e. without the window refinement
-        (which aligns to the map the frame has just updated) and with a depth sensor (monocular depth and a depth
-        frame without a valid pixel are taken from the map, and :meth:`_map_depth` waits for it)."""
-        return self.cfg.overlap_stages and not self.variant.window and self.depth_source is None
-
-    def wait_for_map(self, raise_errors: bool = True) -> None:
-        """Until the map has taken in every committed frame (:meth:`_maps_beside`); re-raises what stopped it
-        (``raise_errors`` false: a run already ending on another error only waits)."""
-        job, self._map_job = self._map_job, None
-        if job is None:
-            return
-        if raise_errors:
-            job.result()
-        else:
-            wait([job])
-
-    def _map_frames(self) -> list[tuple[Tensor, Tensor]]:
-        """What the global map replays: each committed frame's image at the pose the map holds it at."""
-        return [(r.rgb, r.map_pose) for r in self.records]
+        self.feed.add(rec, [(r.rgb, r.map_pose) for r in self.records], depth, local)  # replayed at the map's poses
 
     def _map_depth(self, pose: Tensor, frame) -> np.ndarray:
         """Depth for the local model of a frame whose sensor depth is empty: the global model's, rendered at the

@@ -349,7 +349,8 @@ class LiveViewer(RunViewer):
                 self._aim(poses[0], np.median(to_host(cloud.means), axis=0), 1.0)
         if cloud is not None:
             with torch.no_grad():
-                out = render(cloud.detach(), cam, rec.pose.to(torch.float32), backend=tracker.cfg.backend)
+                out = render(cloud.detach(), cam, rec.pose.to(torch.float32), backend=tracker.cfg.backend,
+                             compiled=tracker.cfg.compiled_kernels)
             side = _thumbnail(to_host(out.rgb.clamp(0, 1)))
             if side.shape == self.thumbs[-1].shape:
                 self._show_frame(np.concatenate([self.thumbs[-1], side], axis=1))

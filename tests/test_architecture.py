@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "rrto_slam"
@@ -163,7 +164,16 @@ def test_the_loop_and_its_classes_stay_small():
     for path in PACKAGE.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ClassDef):
-                assert node.end_lineno - node.lineno + 1 <= 350, (path.name, node.name)
+                limit = 310 if node.name == "Tracker" else 350  # the sequencer: about 300 lines
+                assert node.end_lineno - node.lineno + 1 <= limit, (path.name, node.name)
+
+
+def test_the_kernel_choice_is_an_argument_not_a_process_wide_switch():
+    """No module keeps a switch that one run sets and every later one inherits (tests/test_kernels.py checks that a
+    run with ``compiled_kernels: false`` runs no compiled kernel)."""
+    for path in PACKAGE.rglob("*.py"):
+        text = path.read_text()
+        assert not re.search(r"\bset_compiled_kernels\b|\bcompiled_kernels\(\)", text), path
 
 
 def test_compare_takes_a_variant_preset_file_and_names_its_row_by_it(tmp_path, capsys):

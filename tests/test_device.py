@@ -21,7 +21,7 @@ from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.errors import InputError
 from rrto_slam.pipeline import Tracker, depth_mode, track_sequence
-from rrto_slam.render import resolve_backend, set_compiled_kernels
+from rrto_slam.render import resolve_backend
 
 # the render backend and kernels of a run: the CPU's own, and what a CUDA device without gsplat runs
 CPU_KERNELS = ["backend=cpu"]
@@ -85,14 +85,10 @@ def test_the_solvers_copy_nothing_to_the_host(synth_smooth):
     binning, on the host per render: gsplat bins on the device."""
     src = open_source(synth_smooth, max_frames=4, resolution=(40, 30))
     cfg = _cfg(REFERENCE)
-    set_compiled_kernels(cfg.compiled_kernels)
-    try:
-        tracker = Tracker(src.intrinsics, cfg, n_frames=len(src), depth=depth_mode(src, cfg))
-        with HostCopies() as copies:
-            for i in range(len(src)):
-                tracker.step(src[i], i)
-    finally:
-        set_compiled_kernels(True)
+    tracker = Tracker(src.intrinsics, cfg, n_frames=len(src), depth=depth_mode(src, cfg))
+    with HostCopies() as copies:
+        for i in range(len(src)):
+            tracker.step(src[i], i)
     binning = copies.sites.pop("render/__init__.py:render")
     assert binning > 100 * len(src)  # the probe is live: every render of every solve bins on the host
     assert copies.sites and max(copies.sites.values()) <= 3 * len(src), copies.sites

@@ -10,19 +10,11 @@ from test_render import CAM, random_cloud
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.geometry import se3_exp
-from rrto_slam.render import compiled_kernels, project, render, set_compiled_kernels
+from rrto_slam.render import project, render
 from rrto_slam.render.projection_cpu import project_cpu
 from rrto_slam.tracking import build_local_model, track_pose
 
 POSE = se3_exp(torch.tensor([0.02, -0.01, 0.03, 0.05, -0.02, 0.1]))
-
-
-@pytest.fixture
-def reference_kernels():
-    """Runs the body with the PyTorch reference code, then restores the compiled kernels."""
-    set_compiled_kernels(False)
-    yield
-    set_compiled_kernels(True)
 
 
 @pytest.mark.parametrize("seed, sh", [(0, False), (1, False), (2, True)])
@@ -45,17 +37,13 @@ def test_compiled_projection_gradients_match_autograd(seed, sh):
                torch.rand(48, 64, generator=gen))
     grads = {}
     for compiled in (False, True):
-        set_compiled_kernels(compiled)
-        try:
-            cloud = random_cloud(400, seed, sh=sh)
-            names = tuple(k for k in cloud.tensors() if not (sh and k == "means"))
-            cloud.requires_grad_(True, names=names)
-            out = render(cloud, CAM, POSE, backend="cpu")
-            loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
-            loss.backward()
-            grads[compiled] = {k: getattr(cloud, k).grad for k in names}
-        finally:
-            set_compiled_kernels(True)
+        cloud = random_cloud(400, seed, sh=sh)
+        names = tuple(k for k in cloud.tensors() if not (sh and k == "means"))
+        cloud.requires_grad_(True, names=names)
+        out = render(cloud, CAM, POSE, backend="cpu", compiled=compiled)
+        loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
+        loss.backward()
+        grads[compiled] = {k: getattr(cloud, k).grad for k in names}
     for name, g in grads[False].items():
         rel = (g - grads[True][name]).norm() / g.norm()
         assert g.norm() > 0 and rel <= 1e-5, (name, float(rel))
@@ -83,14 +71,10 @@ def _depth_level(synth, compiled: bool):
     cfg = load_config("default").tracking
     lm = build_local_model(torch.from_numpy(f0.rgb), torch.from_numpy(f0.depth), src.intrinsics,
                            load_config("default").local)
-    set_compiled_kernels(compiled)
-    try:
-        level = AlignmentLevel(lm.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), 1,
-                               cfg, "cpu")
-        delta = torch.from_numpy(np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w)
-        return level.linearize(delta, fd_steps(cfg, lm.median_depth)), level._depth_residuals(delta)
-    finally:
-        set_compiled_kernels(True)
+    level = AlignmentLevel(lm.cloud, src.intrinsics, torch.from_numpy(f1.rgb), torch.from_numpy(f1.depth), 1,
+                           cfg, "cpu", compiled=compiled)
+    delta = torch.from_numpy(np.linalg.inv(f1.pose_c2w) @ f0.pose_c2w)
+    return level.linearize(delta, fd_steps(cfg, lm.median_depth)), level._depth_residuals(delta)
 
 
 def test_compiled_depth_lookups_match_grid_sample(synth_smooth):
@@ -137,13 +121,39 @@ def test_fused_normal_equations_match_the_pytorch_ones(synth_smooth, factor, lam
     ref_trial = level.cost(level.residuals_at(probe, fused.aux), fused.aux)[0]
     assert abs(trial - ref_trial) <= 1e-12 * ref_trial
 
-def test_reference_kernels_switch(reference_kernels):
-    assert not compiled_kernels()
+def test_reference_kernels_switch():
     cloud = random_cloud(100, 1)
     with torch.no_grad():
-        out = render(cloud, CAM, POSE, backend="cpu")
-    assert out.splats.means2d.dtype == torch.float32  # the PyTorch projection, in the cloud's dtype
+        ref = render(cloud, CAM, POSE, backend="cpu", compiled=False)
+        fast = render(cloud, CAM, POSE, backend="cpu")
+    assert ref.splats.means2d.dtype == torch.float32  # the PyTorch projection, in the cloud's dtype
+    assert fast.splats.means2d.dtype == torch.float64  # the compiled projection works in float64
 
+
+
+def test_a_tracker_told_no_compiled_kernels_runs_none(seq, tmp_path, monkeypatch):
+    """The kernel choice is each run's own argument (``compiled_kernels`` in its config), not a process-wide switch:
+    a run with it off calls no compiled projection, SSIM or map update, and one with it on, run after it in the
+    same process, calls them again."""
+    import rrto_slam.losses as losses
+    import rrto_slam.optim.adam as adam
+    import rrto_slam.render as render_mod
+    from rrto_slam.api import track
+
+    calls = []
+
+    def counted(module, name):
+        real = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, **k: calls.append(name) or real(*a, **k))
+
+    counted(render_mod, "project_cpu")
+    counted(losses, "ssim_map_cpu")
+    counted(adam, "adam_update")
+    fast = ["mapping.replay_iters=2"]
+    track(seq, tmp_path / "reference", overrides=["compiled_kernels=false", *fast], max_frames=3, progress=False)
+    assert calls == []
+    track(seq, tmp_path / "compiled", overrides=fast, max_frames=3, progress=False)
+    assert {"project_cpu", "ssim_map_cpu", "adam_update"} <= set(calls), sorted(set(calls))
 
 def test_levenberg_marquardt_core_solves_a_least_squares_problem():
     """The shared core converges, and linearises each accepted point from its trial evaluation: one evaluation of
@@ -303,11 +313,7 @@ def test_compiled_turned_fits_match_the_pytorch_ones(synth_smooth, factor):
     target = _pool(torch.from_numpy(f1.rgb), factor)
     fits = {}
     for on in (False, True):
-        set_compiled_kernels(on)
-        try:
-            fits[on] = turned_fits(at, src.intrinsics, target, turns, factor, 0.5)
-        finally:
-            set_compiled_kernels(True)
+        fits[on] = turned_fits(at, src.intrinsics, target, turns, factor, 0.5, compiled=on)
     assert torch.isfinite(fits[False]).sum() >= len(turns) // 2 and torch.isinf(fits[False]).any()
     assert torch.equal(torch.isinf(fits[True]), torch.isinf(fits[False]))
     finite = torch.isfinite(fits[False])

@@ -3,7 +3,6 @@ import torch
 
 from rrto_slam.losses import photometric_loss, psnr, ssim, ssim_map_torch
 from rrto_slam.losses_cpu import ssim_map_cpu
-from rrto_slam.render import set_compiled_kernels
 
 
 def test_ssim_identity_and_degradation():
@@ -61,9 +60,5 @@ def test_ssim_takes_the_compiled_map_on_the_cpu(monkeypatch):
     ssim(a, b)
     assert calls == [1]
     ssim(a, b.requires_grad_(True))
-    try:
-        set_compiled_kernels(False)
-        ssim(a, b.detach())
-    finally:
-        set_compiled_kernels(True)
+    ssim(a, b.detach(), compiled=False)
     assert calls == [1]

@@ -263,16 +263,16 @@ def test_without_a_window_the_map_takes_a_frame_in_beside_the_next_one(synth_smo
     stages one after the other give, to the bit."""
     import threading
 
-    from rrto_slam.pipeline import Tracker
+    from rrto_slam.mapping.feed import MapFeed
 
     where = []
-    real = Tracker._map_in
+    real = MapFeed.take
 
     def spy(self, *args):
         where.append(threading.current_thread() is threading.main_thread())
         return real(self, *args)
 
-    monkeypatch.setattr(Tracker, "_map_in", spy)
+    monkeypatch.setattr(MapFeed, "take", spy)
     src = open_source(synth_smooth, max_frames=5)
     runs = []
     for on in ("true", "false"):

@@ -29,7 +29,7 @@ from rrto_slam.config import load_config  # noqa: E402
 from rrto_slam.depth import fill_invalid, valid_mask  # noqa: E402
 from rrto_slam.geometry import se3_exp  # noqa: E402
 from rrto_slam.losses import photometric_loss  # noqa: E402
-from rrto_slam.render import DEFAULT_TILE_SIZE, bin_splats, project, render, set_compiled_kernels  # noqa: E402
+from rrto_slam.render import DEFAULT_TILE_SIZE, bin_splats, project, render  # noqa: E402
 from rrto_slam.render.composite import depth_order  # noqa: E402
 from rrto_slam.render.composite_cpu import _pack  # noqa: E402
 from rrto_slam.render.gaussians import lift_rgbd  # noqa: E402
@@ -78,8 +78,8 @@ def main(argv=None):
                                        args.runs))
     grad_cloud = cloud.clone().requires_grad_(True, names=("colors", "opacity_logits", "log_scales"))
 
-    def fit_step():
-        out = render(grad_cloud, cam, pose, backend="cpu")
+    def fit_step(compiled: bool):
+        out = render(grad_cloud, cam, pose, backend="cpu", compiled=compiled)
         (out.rgb - rgb).abs().mean().backward()
 
     with torch.no_grad():  # the mapping's replay loss, on a render against the frame
@@ -87,7 +87,6 @@ def main(argv=None):
     image.requires_grad_(True)
 
     # linearised a small step away from the frame's own pose, against the frame itself
-    level = AlignmentLevel(cloud, cam, rgb, torch.from_numpy(depth), 1, cfg, "cpu")
     steps = fd_steps(cfg, float(torch.from_numpy(depth)[torch.from_numpy(depth) > 0].median()))
     delta = se3_exp(torch.tensor([0.005, -0.003, 0.002, 0.01, 0.0, -0.01], dtype=torch.float64))
     with torch.no_grad():  # the gaze search's pre-selection: the default's 24 turns, at its coarsest level
@@ -95,20 +94,22 @@ def main(argv=None):
     turns = torch.stack([c[:3, :3] for c in turned_starts(pose.double(), cfg.start_search_deg)])
     coarse_target = _pool(rgb, 4)
     for kernels in ("reference", "compiled"):
-        set_compiled_kernels(kernels == "compiled")
+        on = kernels == "compiled"
+        level = AlignmentLevel(cloud, cam, rgb, torch.from_numpy(depth), 1, cfg, "cpu", compiled=on)
         with torch.no_grad():
-            emit("render", kernels, timed(lambda: render(cloud, cam, pose, backend="cpu"), args.runs))
-        emit("render + backward (local fit step)", kernels, timed(fit_step, args.runs))
+            emit("render", kernels,
+                 timed(lambda on=on: render(cloud, cam, pose, backend="cpu", compiled=on), args.runs))
+        emit("render + backward (local fit step)", kernels, timed(lambda on=on: fit_step(on), args.runs))
         emit("L1 + SSIM loss, forward + backward", kernels,
-             timed(lambda: photometric_loss(image, rgb, 0.2).backward(), args.runs))
+             timed(lambda on=on: photometric_loss(image, rgb, 0.2, compiled=on).backward(), args.runs))
         with torch.no_grad():
             emit("linearise (colour JVP + depth differences)", kernels,
-                 timed(lambda: level.linearize(delta, steps), args.runs))
+                 timed(lambda level=level: level.linearize(delta, steps), args.runs))
             emit("depth residuals at 13 poses", kernels,
-                 timed(lambda: level._depth_residuals(torch.stack([delta] * 13)), args.runs))
+                 timed(lambda level=level: level._depth_residuals(torch.stack([delta] * 13)), args.runs))
             emit("gaze search: 24 warped turns", kernels,
-                 timed(lambda: turned_fits(at_pose, cam, coarse_target, turns, 4, cfg.min_alpha), args.runs))
-    set_compiled_kernels(True)
+                 timed(lambda on=on: turned_fits(at_pose, cam, coarse_target, turns, 4, cfg.min_alpha, on),
+                       args.runs))
     local_cfg = load_config("default").local
     filled = torch.from_numpy(fill_invalid(depth, valid_mask(depth)))
     model = build_local_model(rgb, filled, cam, local_cfg, backend="cpu")  # warm-up, and the steps it takes

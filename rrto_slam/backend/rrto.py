@@ -102,7 +102,8 @@ class Backend:
         candidates = [invert(torch.from_numpy(features.delta))] if features is not None else []
         with self.timed("backward_tracking"):
             back = self.backward_solver(local.cloud, self.cam, prev.rgb, prev.depth, start, self._backward_settings,
-                                        self.cfg.backend, local.median_depth, local.measured, candidates=candidates)
+                                        self.cfg.backend, local.median_depth, local.measured, candidates=candidates,
+                                        compiled=self.cfg.compiled_kernels)
         # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
         eps_px = rel.eps_px if self.variant.features else 0.0
         eps = normaliser_floor(rel.eps, eps_px, local.median_depth, self.cam.focal)
@@ -174,7 +175,7 @@ class Backend:
                 res = refine_window(cloud, self.cam, [r.rgb for r in window], [r.depth for r in window],
                                     [r.pose for r in window], [r.delta for r in window[1:]], weights,
                                     self.cfg.window, self._window_settings, self.cfg.backend, median_depth,
-                                    self.cfg.reliability.eps, pool)
+                                    self.cfg.reliability.eps, pool, self.cfg.compiled_kernels)
             iters += res.iters
             done += 1
             for r, p in zip(window[1:], res.poses[1:]):

@@ -76,7 +76,7 @@ def consistency_loss(poses: Tensor, measured: Tensor, weights: Tensor, eps: floa
 def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor], depths: list[Tensor | None],
                   poses: list[Tensor], measured: list[Tensor], weights: list[float] | None, cfg: WindowConfig,
                   tracking: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
-                  eps: float = 1e-3, beside: Executor | None = None) -> WindowResult:
+                  eps: float = 1e-3, beside: Executor | None = None, compiled: bool = True) -> WindowResult:
     """Refine ``poses[1:]`` of a window against the frozen ``cloud``; ``poses[0]`` is the anchor.
 
     Args:
@@ -86,6 +86,7 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
         weights: c_i for the consistency loss, or ``None`` for the photometric-only variant (no consistency term).
         beside: a second thread (``gn``): the poses' renders and systems, independent of each other, are shared
             between it and this one (the same results; ``overlap_stages`` in the pipeline).
+        compiled: the host's compiled kernels (:func:`~rrto_slam.render.render`'s argument).
     """
     n = len(poses) - 1
     poses = [p.detach().double() for p in poses]
@@ -96,28 +97,32 @@ def refine_window(cloud: GaussianCloud, camera: Intrinsics, images: list[Tensor]
     lam_cons = cfg.lambda_cons if weights is not None else 0.0
     w = torch.tensor(weights if weights is not None else [1.0] * n, dtype=torch.float64, device=HOST)
     if tracking.solver == "adam":
-        return _refine_adam(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend, eps)
+        return _refine_adam(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend, eps,
+                            compiled)
     if tracking.solver == "gn":
         return _refine_gn(frozen, camera, images, depths, poses, meas, w, lam_cons, cfg, tracking, backend,
-                          median_depth, eps, beside)
+                          median_depth, eps, beside, compiled)
     raise ValueError(f"unknown tracking solver {tracking.solver!r} (choose 'gn' or 'adam')")
 
 
 # -- adam (the paper's protocol) ------------------------------------------------------------------------------------
 
 
-def _paper_photo(cloud, camera, images, depths, poses: Tensor, tracking: TrackingConfig, backend) -> Tensor:
+def _paper_photo(cloud, camera, images, depths, poses: Tensor, tracking: TrackingConfig, backend,
+                 compiled: bool = True) -> Tensor:
     """The photometric part of ``L_window`` as the paper writes it (L1 / SSIM, + the depth L1 when enabled), the
     mean over |W| frames; the anchor's term is constant and counted as zero."""
-    renders = [render(cloud, camera, poses[i].to(images[i].dtype), backend=backend) for i in range(1, len(poses))]
-    return _paper_photo_of(renders, images, depths, tracking)
+    renders = [render(cloud, camera, poses[i].to(images[i].dtype), backend=backend, compiled=compiled)
+               for i in range(1, len(poses))]
+    return _paper_photo_of(renders, images, depths, tracking, compiled)
 
 
-def _paper_photo_of(renders: list[RenderOutput], images, depths, tracking: TrackingConfig) -> Tensor:
+def _paper_photo_of(renders: list[RenderOutput], images, depths, tracking: TrackingConfig,
+                    compiled: bool = True) -> Tensor:
     """:func:`_paper_photo` from the renders (rgb, depth, alpha) of the free poses, already made."""
     photo = 0.0
     for out, image, depth in zip(renders, images[1:], depths[1:]):
-        term = photometric_loss(out.rgb.to(image.dtype), image, tracking.lambda_ssim)
+        term = photometric_loss(out.rgb.to(image.dtype), image, tracking.lambda_ssim, compiled=compiled)
         if tracking.lambda_depth > 0 and depth is not None:
             valid = (depth > 0) & (out.alpha > tracking.min_alpha)
             term = term + tracking.lambda_depth * depth_l1(out.expected_depth().to(depth.dtype), depth, valid)
@@ -125,7 +130,8 @@ def _paper_photo_of(renders: list[RenderOutput], images, depths, tracking: Track
     return photo / len(images)
 
 
-def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps):
+def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend, eps,
+                 compiled: bool = True):
     n = len(poses) - 1
     base = torch.stack(poses)
     xi = torch.zeros(n, 6, dtype=torch.float64, device=HOST, requires_grad=True)
@@ -133,7 +139,7 @@ def _refine_adam(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: W
 
     def loss_at(xi_):
         cur = torch.cat([base[:1], se3_exp(xi_) @ base[1:]])
-        total = _paper_photo(cloud, camera, images, depths, cur, tracking, backend)
+        total = _paper_photo(cloud, camera, images, depths, cur, tracking, backend, compiled)
         if lam_cons > 0:
             total = total + lam_cons * consistency_loss(cur, meas, w, eps)
         return total
@@ -216,7 +222,7 @@ class _Consistency:
 
 
 def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: WindowConfig, tracking, backend,
-               median_depth, eps, beside=None):
+               median_depth, eps, beside=None, compiled: bool = True):
     n = len(poses) - 1
     steps = fd_steps(tracking, median_depth)
     paper = None
@@ -227,12 +233,12 @@ def _refine_gn(cloud, camera, images, depths, poses, meas, w, lam_cons, cfg: Win
     schedule = list(zip(cfg.pyramid, cfg.gn_iters))
     for li, (factor, cap) in enumerate(schedule):
         level_cfg = level_config(tracking, factor)
-        levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend)
+        levels = [AlignmentLevel(cloud, camera, images[i], depths[i], factor, level_cfg, backend, compiled=compiled)
                   for i in range(1, n + 1)]
         probes = kept or _shared(AlignmentLevel.probe, [(lvl, poses[i + 1], steps) for i, lvl in enumerate(levels)],
                                  beside)
         if paper is None and lam_cons > 0:  # at the poses the window came with, from the first level's renders
-            paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking))
+            paper = float(_paper_photo_of([_as_render(p) for p in probes], images, depths, tracking, compiled))
         first = _linearize(levels, poses, steps, n, probes, beside)
         # lambda_cons weighs L_cons against the paper's photometric loss; the robust least-squares cost here is of
         # another magnitude (halved squared residuals, orders of magnitude below L1 + SSIM + depth L1), so the

@@ -106,8 +106,9 @@ def _quat_mul(a: Tensor, b: Tensor) -> Tensor:
 class GlobalMap:
     """World-frame Gaussians grown from committed frames and trained by replaying them with frozen poses."""
 
-    def __init__(self, camera: Intrinsics, cfg: MappingConfig, backend: str = "auto", seed: int = 0):
-        self.camera, self.cfg, self.backend = camera, cfg, backend
+    def __init__(self, camera: Intrinsics, cfg: MappingConfig, backend: str = "auto", seed: int = 0,
+                 compiled: bool = True):
+        self.camera, self.cfg, self.backend, self.compiled = camera, cfg, backend, compiled
         self.cloud: GaussianCloud | None = None
         self.born = torch.zeros(0, dtype=torch.long, device=HOST)  # per Gaussian: the frame that inserted it
         self.gen = torch.Generator(HOST).manual_seed(seed)
@@ -154,7 +155,7 @@ class GlobalMap:
             self.strategy.split_scale = 0.01 * self.extent
         else:
             with torch.no_grad():
-                out = render(self.cloud, self.camera, w2c, backend=self.backend)
+                out = render(self.cloud, self.camera, w2c, backend=self.backend, compiled=self.compiled)
             rendered = out.expected_depth()
             new_mask = valid & ((out.alpha < self.cfg.insert_alpha)
                                 | (depth < rendered * (1 - self.cfg.insert_depth_ratio)))
@@ -234,7 +235,7 @@ class GlobalMap:
         if self.opt is not None:  # a schedule may have moved the rates since (refinement's decaying means)
             lr.update({g["name"]: g["lr"] for g in self.opt.param_groups})
         self.opt = MapAdam([{"params": [getattr(self.cloud, k)], "lr": lr[k], "name": k}
-                            for k in self._params(self.cloud)], eps=1e-15)
+                            for k in self._params(self.cloud)], eps=1e-15, compiled=self.compiled)
         for name, st in moments.items():
             self.opt.state[getattr(self.cloud, name)] = st
         self.strategy.reset(len(self.cloud), self.cloud.means.device)
@@ -246,7 +247,7 @@ class GlobalMap:
     def render_depth(self, world_to_camera: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """The model's expected depth and alpha (H, W) at a pose, as arrays."""
         with torch.no_grad():
-            out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
+            out = render(self.cloud, self.camera, world_to_camera, backend=self.backend, compiled=self.compiled)
         return to_host(out.expected_depth()), to_host(out.alpha)
 
     def depth_at(self, world_to_camera: Tensor) -> np.ndarray | None:
@@ -311,10 +312,10 @@ class GlobalMap:
         self.opt.zero_grad(set_to_none=True)
         if extra is not None:
             extra.zero_grad(set_to_none=True)
-        out = render(self.cloud, self.camera, world_to_camera, backend=self.backend)
+        out = render(self.cloud, self.camera, world_to_camera, backend=self.backend, compiled=self.compiled)
         if out.splats is not None:
             out.splats.means2d.retain_grad()
-        loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim)
+        loss = photometric_loss(out.rgb, rgb, self.cfg.lambda_ssim, compiled=self.compiled)
         loss.backward()
         self.opt.step()
         if extra is not None:

@@ -12,7 +12,6 @@ import torch
 
 from rrto_slam import restore_torch_threads
 from rrto_slam.devices import HOST, is_host
-from rrto_slam.render import compiled_kernels
 
 Tensor = torch.Tensor
 ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which the autograd loop uses
@@ -44,10 +43,11 @@ class MapAdam:
     frame of every run here. On the host with the compiled kernels the update is one compiled pass over each tensor
     (the local fit's, in PyTorch's order of operations), elsewhere PyTorch's in-place operations."""
 
-    def __init__(self, groups: list[dict], eps: float, betas: tuple[float, float] = (0.9, 0.999)):
+    def __init__(self, groups: list[dict], eps: float, betas: tuple[float, float] = (0.9, 0.999),
+                 compiled: bool = True):
         self.param_groups = groups
         self.state: dict[Tensor, dict] = {}
-        self.eps, self.betas = eps, betas
+        self.eps, self.betas, self.compiled = eps, betas, compiled
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         for group in self.param_groups:
@@ -69,7 +69,7 @@ class MapAdam:
                 n = float(st["step"])
                 step_size, bias2_sqrt = group["lr"] / (1 - b1**n), math.sqrt(1 - b2**n)
                 m, v, g = st["exp_avg"], st["exp_avg_sq"], p.grad
-                if compiled_kernels() and is_host(p) and all(t.is_contiguous() for t in (p, g, m, v)):
+                if self.compiled and is_host(p) and all(t.is_contiguous() for t in (p, g, m, v)):
                     adam_update(p.numpy().reshape(-1), g.numpy().reshape(-1), m.numpy().reshape(-1),
                                 v.numpy().reshape(-1), step_size, bias2_sqrt, b1, b2, self.eps)
                 else:

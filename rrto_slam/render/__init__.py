@@ -28,21 +28,6 @@ Tensor = torch.Tensor
 BACKENDS = RENDER_BACKENDS
 DEFAULT_TILE_SIZE = {"torch": 16, "cpu": 32}  # cpu: tools/bench_tiles.py
 
-# Whether ``cpu`` renders project with the compiled kernels (:mod:`rrto_slam.render.projection_cpu`; every render
-# but those that need pose gradients) and the tracker's depth look-ups run compiled. Off, both run the PyTorch
-# reference code: the same results to float rounding, slower (``compiled_kernels: false`` in a config;
-# ``configs/default-v1.yaml`` measures against it).
-_COMPILED = {"on": True}
-
-
-def set_compiled_kernels(on: bool) -> None:
-    _COMPILED["on"] = bool(on)
-
-
-def compiled_kernels() -> bool:
-    return _COMPILED["on"]
-
-
 @dataclass
 class RenderOutput:
     """What :func:`render` returns.
@@ -98,6 +83,7 @@ def render(
     near: float = 0.01,
     tile_size: int | None = None,
     sort_depths: Tensor | None = None,
+    compiled: bool = True,
 ) -> RenderOutput:
     """Render ``cloud`` seen by ``camera`` at ``world_to_camera`` (4, 4), differentiably.
 
@@ -108,6 +94,11 @@ def render(
     ``sort_depths`` (N,) replaces the camera depths as the compositing order (``torch`` and ``cpu`` backends).
     Finite differences need it: near-equal depths (a fronto-parallel wall) swap order under any tiny rotation,
     which makes the image jump where the autograd derivative, taken at a fixed order, sees nothing.
+
+    ``compiled``: ``cpu`` renders project with the compiled kernels (:mod:`rrto_slam.render.projection_cpu`;
+    every render but those that need pose gradients). Off, they project with the PyTorch reference: the same
+    results to float rounding, slower (``compiled_kernels: false`` in a config; ``configs/default-v1.yaml``
+    measures against it). Every part that has a compiled kernel takes the same argument.
     """
     name = resolve_backend(backend, cloud.means.device)
     world_to_camera = world_to_camera.to(cloud.means.device)  # a host pose (:mod:`rrto_slam.devices`)
@@ -116,7 +107,7 @@ def render(
             raise ValueError("the gsplat backend sorts by camera depth itself; sort_depths is not supported")
         out = _render_gsplat(cloud, camera, world_to_camera, near)
     else:
-        fast = name == "cpu" and _COMPILED["on"] and not _needs_pytorch_projection(cloud, world_to_camera)
+        fast = name == "cpu" and compiled and not _needs_pytorch_projection(cloud, world_to_camera)
         splats = (project_cpu if fast else project)(cloud, camera, world_to_camera, near=near)
         order = splats.depths if sort_depths is None else sort_depths[splats.index]
         bins = bin_splats(
@@ -148,7 +139,7 @@ def _needs_pytorch_projection(cloud: GaussianCloud, world_to_camera: Tensor) -> 
 
 def render_pose_jacobian(
     cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Tensor, *, sort_depths: Tensor | None = None,
-    near: float = 0.01, tile_size: int | None = None,
+    near: float = 0.01, tile_size: int | None = None, compiled: bool = True,
 ) -> tuple[RenderOutput, Tensor]:
     """The render (colour, depth and alpha, float64, no splats) and the colour's Jacobian (H, W, 3, 6) w.r.t. a left
     perturbation ``exp(xi) @ world_to_camera``, xi = [omega, v], in one forward-mode pass of the ``cpu`` compositor.
@@ -160,7 +151,7 @@ def render_pose_jacobian(
     from rrto_slam.render.composite_cpu import composite_cpu_pose_jvp
 
     with torch.no_grad():
-        if _COMPILED["on"]:
+        if compiled:  # else the projection and tangents in PyTorch (:func:`render`)
             splats = project_cpu(cloud, camera, world_to_camera, near=near)
             tangents = torch.from_numpy(pose_tangents(cloud, camera, world_to_camera, splats.index))
         else:
@@ -216,6 +207,6 @@ def _render_gsplat(cloud: GaussianCloud, camera: Intrinsics, world_to_camera: Te
 
 
 __all__ = [
-    "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats", "compiled_kernels",
-    "gsplat_available", "project", "render", "render_pose_jacobian", "resolve_backend", "set_compiled_kernels",
+    "BACKENDS", "GaussianCloud", "RenderOutput", "Splats", "TileBins", "bin_splats",
+    "gsplat_available", "project", "render", "render_pose_jacobian", "resolve_backend",
 ]

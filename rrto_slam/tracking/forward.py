@@ -19,7 +19,8 @@ Tensor = torch.Tensor
 
 
 def track_checked(solver, local: LocalModel, cam: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
-                  tc: TrackingConfig, backend: str, candidates=()) -> tuple[TrackResult, bool, bool]:
+                  tc: TrackingConfig, backend: str, candidates=(), compiled: bool = True
+                  ) -> tuple[TrackResult, bool, bool]:
     """``solver`` (:func:`~rrto_slam.tracking.track_pose`'s signature) from ``init`` (world-to-camera
     ``Delta_{k-1->k}``, (4, 4) float64), with failure handling: NaN / Inf, a rising loss, an implausible jump.
 
@@ -28,19 +29,21 @@ def track_checked(solver, local: LocalModel, cam: Intrinsics, rgb: Tensor, depth
     gives it c = 0. Returns ``(result, retried, failed)``.
     """
     model, median_depth, splats = local.cloud, local.median_depth, local.measured
-    res = solver(model, cam, rgb, depth, init, tc, backend, median_depth, splats, candidates=candidates)
-    if plausible(res, model, cam, rgb, init, median_depth, tc, backend):
+    res = solver(model, cam, rgb, depth, init, tc, backend, median_depth, splats, candidates=candidates,
+                 compiled=compiled)
+    if plausible(res, model, cam, rgb, init, median_depth, tc, backend, compiled):
         return res, False, False
     careful = dataclasses.replace(tc, lm_lambda=tc.lm_lambda * 100, lr=tc.lr / 10)
     eye = identity_pose()
-    res = solver(model, cam, rgb, depth, eye, careful, backend, median_depth, splats, candidates=candidates)
-    if plausible(res, model, cam, rgb, eye, median_depth, tc, backend):
+    res = solver(model, cam, rgb, depth, eye, careful, backend, median_depth, splats, candidates=candidates,
+                 compiled=compiled)
+    if plausible(res, model, cam, rgb, eye, median_depth, tc, backend, compiled):
         return res, True, False
     return TrackResult(eye, float("nan"), res.iters, False), True, True
 
 
 def plausible(res: TrackResult, model, cam: Intrinsics, rgb: Tensor, init: Tensor, median_depth: float,
-              tc: TrackingConfig, backend: str) -> bool:
+              tc: TrackingConfig, backend: str, compiled: bool = True) -> bool:
     """Finite, no larger a step than ``tracking.max_jump_*``, and no worse a fit than the starting pose."""
     if not (np.isfinite(res.loss) and bool(torch.isfinite(res.delta).all())):
         return False
@@ -50,5 +53,5 @@ def plausible(res: TrackResult, model, cam: Intrinsics, rgb: Tensor, init: Tenso
         return False
     start = res.init_loss
     if start is None:
-        start = photometric_fit(model, cam, rgb, init, backend, tc.min_alpha)
+        start = photometric_fit(model, cam, rgb, init, backend, tc.min_alpha, compiled)
     return not (np.isfinite(start) and res.loss > tc.max_loss_rise * start + 1e-6)

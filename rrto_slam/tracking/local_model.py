@@ -12,7 +12,7 @@ from rrto_slam.camera import Intrinsics
 from rrto_slam.config import LocalModelConfig
 from rrto_slam.losses import psnr
 from rrto_slam.optim.adam import adam_step
-from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, compiled_kernels, render, resolve_backend
+from rrto_slam.render import DEFAULT_TILE_SIZE, GaussianCloud, bin_splats, render, resolve_backend
 from rrto_slam.render.composite_cpu import composite_arrays, composite_backward_arrays, pack_records
 from rrto_slam.render.gaussians import lift_rgbd
 from rrto_slam.render.projection_cpu import frozen_geometry, project_frozen, project_frozen_backward
@@ -33,7 +33,7 @@ class LocalModel:
 
 
 def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: LocalModelConfig,
-                      backend: str = "auto", measured: Tensor | None = None) -> LocalModel:
+                      backend: str = "auto", measured: Tensor | None = None, compiled: bool = True) -> LocalModel:
     """Lift one Gaussian per pixel and fit colours, opacities and scales to the frame, positions frozen.
 
     Args:
@@ -42,29 +42,31 @@ def build_local_model(rgb: Tensor, depth: Tensor, camera: Intrinsics, cfg: Local
             so tracking can compare geometry on measured splats only.
     Stops when the render reaches ``cfg.psnr_target`` dB or after ``cfg.max_iters`` Adam steps (on the L1 colour
     loss; colours clamped to [0, 1] after each step). On the ``cpu`` backend with the compiled kernels the loop runs
-    on them directly (:func:`_fit_compiled`), else through autograd.
+    on them directly (:func:`_fit_compiled`; ``compiled`` off: through autograd on any backend), else through
+    autograd.
     """
     cloud = lift_rgbd(rgb, depth, camera, opacity=cfg.opacity, scale_factor=cfg.scale_factor)
-    if resolve_backend(backend, cloud.means.device) == "cpu" and compiled_kernels() and cloud.sh_rest is None:
+    if resolve_backend(backend, cloud.means.device) == "cpu" and compiled and cloud.sh_rest is None:
         cloud, iters, quality = _fit_compiled(cloud, rgb, camera, cfg)
     else:
-        cloud, iters, quality = _fit_autograd(cloud, rgb, camera, cfg, backend)
+        cloud, iters, quality = _fit_autograd(cloud, rgb, camera, cfg, backend, compiled)
     kept = measured.reshape(-1)[(depth > 0).reshape(-1)] if measured is not None else None
     return LocalModel(cloud, iters, quality, float(depth.median()), kept)
 
 
-def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig, backend: str):
+def _fit_autograd(cloud: GaussianCloud, rgb: Tensor, camera: Intrinsics, cfg: LocalModelConfig, backend: str,
+                  compiled: bool = True):
     eye = torch.eye(4, dtype=rgb.dtype, device=rgb.device)
     iters = 0
     with torch.no_grad():
-        quality = psnr(render(cloud, camera, eye, backend=backend).rgb, rgb)
+        quality = psnr(render(cloud, camera, eye, backend=backend, compiled=compiled).rgb, rgb)
     if cfg.max_iters > 0 and quality < cfg.psnr_target:
         cloud.requires_grad_(True, names=FITTED)
         opt = torch.optim.Adam([{"params": [getattr(cloud, name)], "lr": lr} for name, lr in _rates(cfg)])
         while iters < cfg.max_iters:
             stop_point()
             opt.zero_grad(set_to_none=True)
-            out = render(cloud, camera, eye, backend=backend)
+            out = render(cloud, camera, eye, backend=backend, compiled=compiled)
             loss = (out.rgb - rgb).abs().mean()
             loss.backward()
             opt.step()

@@ -29,7 +29,7 @@ from rrto_slam.devices import HOST, identity_pose, is_host
 from rrto_slam.geometry import rotation_angle, se3_exp, so3_exp
 from rrto_slam.losses import depth_l1, photometric_loss
 from rrto_slam.optim.lm import Linearization, levenberg_marquardt, step_pixels
-from rrto_slam.render import GaussianCloud, compiled_kernels, render, render_pose_jacobian, resolve_backend
+from rrto_slam.render import GaussianCloud, render, render_pose_jacobian, resolve_backend
 from rrto_slam.stopping import stop_point
 from rrto_slam.tracking.kernels import depth_residuals, normal_equations_kernel, turned_fits_compiled
 
@@ -65,32 +65,35 @@ class TrackResult:
 
 def track_pose(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, init: Tensor,
                cfg: TrackingConfig, backend: str = "auto", median_depth: float = 1.0,
-               depth_splats: Tensor | None = None, candidates=()) -> TrackResult:
+               depth_splats: Tensor | None = None, candidates=(), compiled: bool = True) -> TrackResult:
     """Estimate ``Delta_{ref->k}`` for target image ``rgb`` (H, W, 3) and optional sensor ``depth`` (H, W, 0 =
     invalid), starting from ``init`` (4, 4). ``median_depth`` sets the translation scale of the GN steps.
     ``depth_splats`` (N,) bool: the splats whose centres the GN depth term compares (all when omitted); the
     tracker passes the ones lifted from measured depth, since a hole filled from its neighbours is not geometry.
     ``candidates``: further starts (4, 4) for ``gn`` (:func:`search_start`: one replaces ``init`` where it fits
-    better); the ``adam`` protocol starts from ``init`` only."""
+    better); the ``adam`` protocol starts from ``init`` only. ``compiled``: the host's compiled kernels (render
+    projection, cost and depth look-ups) where they apply, else the PyTorch reference code (the same results to
+    float rounding, slower)."""
     if cfg.solver == "adam":
-        return _track_adam(model, camera, rgb, depth, init, cfg, backend)
+        return _track_adam(model, camera, rgb, depth, init, cfg, backend, compiled)
     if cfg.solver == "gn":
-        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth, depth_splats, candidates)
+        return _track_gn(model, camera, rgb, depth, init, cfg, backend, median_depth, depth_splats, candidates,
+                         compiled)
     raise ValueError(f"unknown tracking solver {cfg.solver!r} (choose 'gn' or 'adam')")
 
 
 def photometric_fit(model: GaussianCloud, camera: Intrinsics, rgb: Tensor, delta: Tensor, backend: str = "auto",
-                    min_alpha: float = 0.5) -> float:
+                    min_alpha: float = 0.5, compiled: bool = True) -> float:
     """L1 between the model rendered at ``delta`` and ``rgb`` over the pixels it covers (the reported loss)."""
-    return _colour_fit(model, camera, rgb, delta, backend, min_alpha)[0]
+    return _colour_fit(model, camera, rgb, delta, backend, min_alpha, compiled=compiled)[0]
 
 
 def _colour_fit(model, camera, target: Tensor, delta: Tensor, backend, min_alpha: float,
-                factor: int = 1) -> tuple[float, int]:
+                factor: int = 1, compiled: bool = True) -> tuple[float, int]:
     """Mean absolute colour error over the pixels the model covers, render and ``target`` (already pooled)
     area-averaged by ``factor``; and how many pixels that is."""
     with torch.no_grad():
-        out = render(model, camera, delta.to(target.dtype), backend=backend)
+        out = render(model, camera, delta.to(target.dtype), backend=backend, compiled=compiled)
     return _render_fit(out, target, min_alpha, factor)
 
 
@@ -103,7 +106,7 @@ def _render_fit(out, target: Tensor, min_alpha: float, factor: int) -> tuple[flo
 # -- adam (paper protocol) -----------------------------------------------------------------------------------------
 
 
-def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -> TrackResult:
+def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, compiled: bool) -> TrackResult:
     xi = torch.zeros(6, dtype=rgb.dtype, device=HOST, requires_grad=True)
     opt = torch.optim.Adam([xi], lr=cfg.lr)
     base = init.to(rgb.dtype)
@@ -111,14 +114,15 @@ def _track_adam(model, camera, rgb, depth, init, cfg: TrackingConfig, backend) -
     for _ in range(cfg.iters):
         stop_point()
         opt.zero_grad(set_to_none=True)
-        out = render(model, camera, se3_exp(xi) @ base, backend=backend)
-        loss = photometric_loss(out.rgb, rgb, cfg.lambda_ssim)
+        out = render(model, camera, se3_exp(xi) @ base, backend=backend, compiled=compiled)
+        loss = photometric_loss(out.rgb, rgb, cfg.lambda_ssim, compiled=compiled)
         if cfg.lambda_depth > 0 and valid is not None:
             loss = loss + cfg.lambda_depth * depth_l1(out.expected_depth(), depth, valid & (out.alpha > cfg.min_alpha))
         loss.backward()
         opt.step()
     delta = (se3_exp(xi.detach().double()) @ init.double())
-    return TrackResult(delta, photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha), cfg.iters, True)
+    return TrackResult(delta, photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha, compiled), cfg.iters,
+                       True)
 
 
 # -- coarse-to-fine Levenberg-Marquardt ---------------------------------------------------------------------------
@@ -176,8 +180,8 @@ class AlignmentLevel:
     a solve keeps the order of its first render throughout."""
 
     def __init__(self, model, camera: Intrinsics, rgb: Tensor, depth: Tensor | None, factor: int,
-                 cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None):
-        self.factor = factor
+                 cfg: TrackingConfig, backend: str, depth_splats: Tensor | None = None, compiled: bool = True):
+        self.factor, self.compiled = factor, compiled
         self.camera, self.model, self.cfg, self.backend = camera, model, cfg, backend
         self._fd = None  # (steps, their perturbations)
         self.rgb = _pool(rgb, factor).double()
@@ -189,7 +193,7 @@ class AlignmentLevel:
         # with the default's (tests/test_device.py), so on gsplat the solves render with the PyTorch reference, on
         # the same device (the other renders stay gsplat's)
         self.render_backend = "torch" if resolved == "gsplat" else backend
-        self.host_kernels = is_host(model.means) and compiled_kernels()  # the compiled cost and depth look-ups
+        self.host_kernels = is_host(model.means) and compiled  # the compiled cost and depth look-ups
         if self.use_depth:
             # target depth and the splat centres, for bilinear look-ups of the one at the other
             self.target_depth = compared_depth(depth, cfg.depth_edge, camera.width)
@@ -221,10 +225,10 @@ class AlignmentLevel:
         with torch.no_grad():
             if steps is not None and self.forward_mode:
                 out, jac = render_pose_jacobian(self.model, self.camera, delta.to(self.model.means.dtype),
-                                                sort_depths=order)
+                                                sort_depths=order, compiled=self.compiled)
             else:
                 out = render(self.model, self.camera, delta.to(self.model.means.dtype), backend=self.render_backend,
-                             sort_depths=order)
+                             sort_depths=order, compiled=self.compiled)
         probe = Probe(delta, order, out.rgb.double(), out.alpha, out.depth, steps, jac)
         if self.use_depth:
             poses = delta.double()[None]
@@ -313,7 +317,7 @@ class AlignmentLevel:
         reference)."""
         if probe is None or probe.steps is None:
             probe = self.probe(delta, steps)
-        if probe.jac is not None and compiled_kernels():
+        if probe.jac is not None and self.compiled:
             mask = self.masks(probe)
             return Linearization(*self._fused(probe, mask, with_jac=True), mask, _per_residual(mask))
         r, mask, jac = self.linearize(delta, steps, probe)
@@ -479,7 +483,7 @@ def turned_starts(init: Tensor, angles_deg, roll_deg=()) -> list[Tensor]:
 
 
 def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, backend,
-                 candidates=()) -> tuple[Tensor, float, int, float | None]:
+                 candidates=(), compiled: bool = True) -> tuple[Tensor, float, int, float | None]:
     """The start for the pyramid. First the base: ``init``, or the candidate start (e.g. the feature estimate)
     whose colour fit at the coarsest level is better than every other; then the base, or its turned start
     (:func:`turned_starts`) whose fit beats it by ``cfg.start_search_margin`` and every other turned start.
@@ -504,7 +508,7 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
     best, at_best, best_fit, from_candidate, init_loss = init, None, float("inf"), 0, None
     for i, start in enumerate([init, *(c.double() for c in candidates)]):
         with torch.no_grad():
-            out = render(model, camera, start.to(target.dtype), backend=backend)
+            out = render(model, camera, start.to(target.dtype), backend=backend, compiled=compiled)
         f = fit(_render_fit(out, target, cfg.min_alpha, factor))
         if i == 0:
             init_loss = _render_fit(out, rgb, cfg.min_alpha, 1)[0]
@@ -515,12 +519,12 @@ def search_start(model, camera, rgb: Tensor, init: Tensor, cfg: TrackingConfig, 
     base = best
     cands = turned_starts(base, cfg.start_search_deg, cfg.start_search_roll_deg)
     turns = torch.stack([c[:3, :3] @ base[:3, :3].T for c in cands])
-    warped = turned_fits(at_best, camera, target, turns, factor, cfg.min_alpha)
+    warped = turned_fits(at_best, camera, target, turns, factor, cfg.min_alpha, compiled)
     bar = (1 - cfg.start_search_margin) * best_fit
     for i in torch.argsort(warped, stable=True)[:SEARCH_RESCORE].tolist():
         if not warped[i] < (1 + WARP_TOLERANCE) * bar:
             break  # sorted: no later one can pass either
-        f = fit(_colour_fit(model, camera, target, cands[i], backend, cfg.min_alpha, factor))
+        f = fit(_colour_fit(model, camera, target, cands[i], backend, cfg.min_alpha, factor, compiled))
         if f < bar and f < best_fit:
             best, best_fit = cands[i], f
     if best is base:
@@ -535,7 +539,8 @@ SEARCH_RESCORE = 3  # turned starts re-scored from their own renders after the w
 WARP_TOLERANCE = 0.15
 
 
-def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: int, min_alpha: float) -> Tensor:
+def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: int, min_alpha: float,
+                compiled: bool = True) -> Tensor:
     """Colour fit (as :func:`_colour_fit`: mean absolute error over the covered pixels; inf where none is) of the
     model seen from ``turns[i] @ pose`` for each rotation ``turns`` (B, 3, 3) about the camera centre, against
     ``target`` (pooled by ``factor``), from its render ``out`` at ``pose`` resampled by the homography
@@ -545,7 +550,7 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
     k = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=torch.float64,
                      device=HOST)
     homographies = k @ turns.to(torch.float64).transpose(1, 2) @ torch.linalg.inv(k)
-    if compiled_kernels() and is_host(out.rgb):  # one compiled pass of the same samples, pooling and fit as below
+    if compiled and is_host(out.rgb):  # one compiled pass of the same samples, pooling and fit as below
         image = torch.cat([out.rgb, out.alpha[..., None]], -1).to(torch.float64)
         return torch.from_numpy(turned_fits_compiled(np.ascontiguousarray(image.numpy()), homographies.numpy(),
                                                      np.ascontiguousarray(target.to(torch.float64).numpy()), factor,
@@ -575,8 +580,9 @@ def turned_fits(out, camera: Intrinsics, target: Tensor, turns: Tensor, factor: 
 
 
 def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, median_depth,
-              depth_splats=None, candidates=()) -> TrackResult:
-    delta, turned, from_candidate, init_loss = search_start(model, camera, rgb, init, cfg, backend, candidates)
+              depth_splats=None, candidates=(), compiled: bool = True) -> TrackResult:
+    delta, turned, from_candidate, init_loss = search_start(model, camera, rgb, init, cfg, backend, candidates,
+                                                            compiled)
     steps = fd_steps(cfg, median_depth)
     total_iters = 0
     converged = True
@@ -584,7 +590,8 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
     levels = list(zip(cfg.pyramid, cfg.gn_iters))
     fresh = fresh_finest_order(cfg, depth) and len(levels) > 1
     for i, (factor, cap) in enumerate(levels):
-        level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats)
+        level = AlignmentLevel(model, camera, rgb, depth, factor, level_config(cfg, factor), backend, depth_splats,
+                               compiled)
         res = levenberg_marquardt(delta, lambda d, probe, lvl=level: lvl.normal_equations(d, steps, probe),
                                   lambda d, lin, full, lvl=level: lvl.trial(d, lin.aux, steps if full else None),
                                   lambda d, step: se3_exp(step) @ d, level_tolerance(cfg, camera, factor, median_depth),
@@ -598,5 +605,5 @@ def _track_gn(model, camera, rgb, depth, init, cfg: TrackingConfig, backend, med
         covered = kept.alpha > cfg.min_alpha
         loss = float(photometric_loss(kept.rgb, rgb.double(), 0.0, covered))
     else:
-        loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha)
+        loss = photometric_fit(model, camera, rgb, delta, backend, cfg.min_alpha, compiled)
     return TrackResult(delta, loss, total_iters, converged, turned, from_candidate, init_loss)
