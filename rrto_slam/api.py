@@ -51,16 +51,71 @@ def make_config(config: str | None = None, overrides: list[str] | tuple[str, ...
     return cfg
 
 
-def open_input(path: str | Path, stride: int = 1, max_frames: int | None = None, resolution: str | None = None, *,
-               intrinsics: str | None = None, intrinsics_file: str | Path | None = None,
-               distortion: str | None = None, rolling_shutter: float | None = None, raw_depth: bool = False):
+def open_input(path: str | Path, stride: int | str = 1, max_frames: int | None = None,
+               resolution: str | None = None, *, intrinsics: str | None = None,
+               intrinsics_file: str | Path | None = None, distortion: str | None = None,
+               rolling_shutter: float | None = None, raw_depth: bool = False):
     """The :class:`~rrto_slam.data.FrameSource` for ``path`` with the given stride, frame cap, resolution (``WxH``)
     and camera: ``intrinsics`` (``fx,fy,cx,cy`` at the tracking resolution) or ``intrinsics_file`` (at native
-    size), ``distortion`` (``k1,k2,p1,p2[,k3]``), a rolling-shutter readout in seconds, 7-Scenes' ``raw_depth``."""
+    size), ``distortion`` (``k1,k2,p1,p2[,k3]``), a rolling-shutter readout in seconds, 7-Scenes' ``raw_depth``.
+    ``stride`` and ``resolution`` may be ``auto``: chosen from the input (:mod:`rrto_slam.choices`); the source's
+    ``choices`` then says what was chosen and why (``None`` where nothing was left to choose)."""
+    from rrto_slam.choices import AUTO, choose
+    from rrto_slam.data import open_source
+
+    options = dict(intrinsics=intrinsics, intrinsics_file=intrinsics_file, distortion=distortion,
+                   rolling_shutter=rolling_shutter, raw_depth=raw_depth)
+    picked = None
+    if AUTO in (stride, resolution):
+        with _no_guess_warning():  # the input's size and rate first; the source itself is opened below
+            probe = open_source(path, raw_depth=True) if raw_depth else open_source(path)
+        native = probe.native_intrinsics
+        picked = choose((native.width, native.height), getattr(probe, "fps", None), probe.kind == "video", stride,
+                        resolution, len(probe))
+        stride, resolution = picked.stride, "{}x{}".format(*picked.resolution)
+    with _no_guess_warning():  # a field-of-view guess is the last resort: the camera is estimated first
+        src = _open(path, stride, max_frames, resolution, **options)
+    if src.intrinsics_guessed:
+        src = _self_calibrated(src, path, stride, max_frames, resolution, options)
+    src.choices = picked
+    return src
+
+
+def _self_calibrated(src, path, stride, max_frames, resolution, options):
+    """``src`` with the focal length :func:`~rrto_slam.self_calibration.estimate_focal` finds in its first frames
+    (still marked ``intrinsics_guessed``: not a calibration, so the bundle adjustment refines it), or as it is, with
+    the field-of-view guess's warning, where the frames do not give one."""
+    from rrto_slam.data.sources import DEFAULT_FOV_DEG
+    from rrto_slam.self_calibration import CALIBRATION_FRAMES, CALIBRATION_WIDTH, estimate_focal
+
+    src.check_frames()  # a frame that does not decode is named as `track` names it, before any is read here
+    small = src.at_width(min(CALIBRATION_WIDTH, src.native_intrinsics.width))
+    est = estimate_focal([small[k].rgb for k in range(min(len(small), CALIBRATION_FRAMES))])
+    if est is None:
+        log.warning("%s: no intrinsics given or found, and the first frames do not give a focal length; guessing a "
+                    "%.0f degree horizontal field of view (pass --intrinsics fx,fy,cx,cy or --intrinsics-file for a "
+                    "calibrated camera)", path, DEFAULT_FOV_DEG)
+        src.camera_note = {"from": "guess", "fov_deg": DEFAULT_FOV_DEG}
+        return src
+    w, h = src.resolution
+    cam = est.camera(w, h)
+    log.warning("%s: no intrinsics given or found; the focal length estimated from the first frames: %.1f px at "
+                "%dx%d (a %.1f degree field of view, +- %.1f px), refined by the bundle adjustment (pass --intrinsics "
+                "or --intrinsics-file for a calibrated camera)", path, cam.fx, w, h, est.fov_deg,
+                est.spread * w / est.width)
+    calibrated = _open(path, stride, max_frames, resolution,
+                       **{**options, "intrinsics": f"{cam.fx},{cam.fy},{cam.cx},{cam.cy}"})
+    calibrated.intrinsics_guessed = True  # an estimate, not a calibration
+    calibrated.camera_note = {"from": "self-calibration", **est.summary()}
+    return calibrated
+
+
+def _open(path, stride: int, max_frames: int | None, resolution: str | None, *, intrinsics=None,
+          intrinsics_file=None, distortion=None, rolling_shutter=None, raw_depth=False):
     from rrto_slam.camera import Intrinsics, parse_distortion, read_calibration
     from rrto_slam.data import open_source, parse_resolution
 
-    res = parse_resolution(resolution) if resolution else None
+    res = parse_resolution(resolution) if resolution not in (None, "native") else None
     extra: dict = {"raw_depth": True} if raw_depth else {}
     if distortion is not None:
         extra["distortion"] = parse_distortion(distortion) or ()

@@ -35,7 +35,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     distortion = parse_distortion(args.distortion) if args.distortion else None
     meta = write_sequence(args.out, args.frames, args.width, args.height, args.seed, args.motion,
                           video=not args.no_video, distortion=distortion, speed=args.speed, room=args.room,
-                          texture=args.texture, rolling_shutter=args.rolling_shutter, overwrite=args.overwrite)
+                          texture=args.texture, rolling_shutter=args.rolling_shutter, overwrite=args.overwrite,
+                          fov_deg=args.fov, fps=args.fps)
     print(json.dumps({"out": str(args.out), **meta}))
     return 0
 
@@ -52,8 +53,23 @@ def _cmd_info(args: argparse.Namespace) -> int:
         "depth_registered": src.registration is not None,
         "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
+        "stride": src.stride, "choices": src.choices.summary() if src.choices is not None else None,
+        "camera": getattr(src, "camera_note", None) or {"from": "given" if not src.intrinsics_guessed else "guess"},
     }))
     return 0
+
+
+def _stride(text: str):
+    """``--stride``: ``auto`` or a whole number of frames >= 1."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither auto nor a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: at least 1")
+    return value
 
 
 def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, resolution: str | None):
@@ -99,6 +115,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
             cfg = _track_config(args, args.variant)
             src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
             log.info("input: %s", src.describe())
+            if src.choices is not None:
+                log.info("%s", src.choices.line())
             result = track_sequence(src, cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
                                     on_frame=viewer)
             out = args.out
@@ -219,6 +237,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     first = next(iter(configs.values()))
     src = _open_input(args, first.stride, first.max_frames, first.resolution)
     log.info("input: %s", src.describe())
+    if src.choices is not None:
+        log.info("%s", src.choices.line())
     reference = None
     if args.gt is not None:
         from rrto_slam.report import load_reference
@@ -293,15 +313,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "k1,k2,p1,p2[,k3] (OpenCV's order); the intrinsics files carry it")
     p.add_argument("--rolling-shutter", type=float, default=0.0, metavar="SECONDS", help="render through a "
                    "rolling shutter with this readout time: each row from the pose at its own time")
+    p.add_argument("--fov", type=float, default=None, metavar="DEG", help="the camera's horizontal field of view "
+                   "(default 60; square pixels, centred)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the timestamps and the video (default 30)")
     p.add_argument("--overwrite", action="store_true", help="replace a sequence synth wrote in --out (a folder "
                    "of other files is never touched)")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("info", help="describe what an input path holds (source kind, frames, intrinsics)")
     p.add_argument("input", type=Path)
-    p.add_argument("--stride", type=int, default=1)
+    p.add_argument("--stride", type=_stride, default="auto", help="every N-th frame, or auto (default: what track "
+                   "would choose)")
     p.add_argument("--max-frames", type=int, default=None)
-    p.add_argument("--resolution", default=None, help="WxH tracking resolution")
+    p.add_argument("--resolution", default="auto", help="WxH tracking resolution, native, or auto (default: "
+                   "what track would choose)")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
     p.add_argument("--distortion", default=None, help="lens distortion k1,k2,p1,p2[,k3] (OpenCV's order)")
     p.add_argument("--rolling-shutter", type=float, default=None, metavar="SECONDS", help=ROLLING_SHUTTER_HELP)
@@ -409,13 +434,15 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="preset name in configs/ or a YAML file (default: default)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. "
                    "tracking.lambda_depth=0 (repeatable)")
-    p.add_argument("--stride", type=int, default=None)
+    p.add_argument("--stride", type=_stride, default=None, help="track every N-th frame (default auto: a "
+                   "video's frame rate decides, about 6 tracked frames a second; images: every one)")
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--keyframe-every", type=int, default=None, metavar="N",
                    help="every N-th tracked frame is a keyframe, tracked by every stage of the variant; the frames "
                    "between are tracked against the last keyframe alone (default 1: every frame; 5 suits 30 fps "
                    "input at --stride 1)")
-    p.add_argument("--resolution", default=None, help="tracking resolution WxH, e.g. 160x120")
+    p.add_argument("--resolution", default=None, help="tracking resolution WxH (e.g. 160x120), native, or auto "
+                   "(default: 160 px across where the input is wider)")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy at the tracking resolution")
     p.add_argument("--intrinsics-file", default=None, type=Path, help="3x3 K or 'fx fy cx cy' (native size), "
                    "optionally a last line of distortion coefficients k1 k2 p1 p2 [k3]")

@@ -34,6 +34,7 @@ class ColmapResult:
     seconds_per_frame: float  # extraction, matching and mapping, over all frames
     size: tuple[int, int]  # the image size COLMAP saw
     fixed_intrinsics: bool
+    focal: float | None = None  # the focal length of COLMAP's camera (pixels at ``size``), None without a model
 
     @property
     def registered(self) -> int:
@@ -77,7 +78,8 @@ def run_colmap(source: FrameSource, workdir: Path, width: int | None = None) -> 
     best, poses = reconstruction_poses(models, names)
     if best is not None:
         _keep_only(sparse, best)
-    result = ColmapResult(poses, seconds / max(len(names), 1), src.resolution, fixed)
+    focal = float(next(iter(models[best].cameras.values())).mean_focal_length()) if best is not None else None
+    result = ColmapResult(poses, seconds / max(len(names), 1), src.resolution, fixed, focal)
     log.info("COLMAP: %d of %d frames registered, %.2f s/frame", result.registered, len(names),
              result.seconds_per_frame)
     return result

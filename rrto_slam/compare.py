@@ -29,7 +29,7 @@ COLUMNS = [("variant", "variant", "{}"), ("psnr", "PSNR", "{:.2f}"), ("ssim", "S
            ("rpe_rot_rmse_deg", "RPE_r (deg)", "{:.3f}"), ("paper_ate", "paper ATE", "{:.4f}"),
            ("paper_rpe_t", "paper RPE_t", "{:.3f}"), ("paper_rpe_r", "paper RPE_r", "{:.3f}"),
            ("confidence_spearman_trans", "Spearman(c, e_t)", "{:.2f}"), ("registered", "registered", "{}"),
-           ("seconds_per_frame", "s/frame", "{:.2f}")]
+           ("focal_px", "focal (px, native)", "{:.1f}"), ("seconds_per_frame", "s/frame", "{:.2f}")]
 BASELINES = ("open3d", "colmap")  # folders of the reference rows beside the run folders
 
 
@@ -73,7 +73,7 @@ def compare(source: FrameSource, configs: dict[str, Config], out: Path, with_ope
             doc = refine_after_tracking(out / name, cfg.refine, progress=progress)
             summary = {**summary, "novel_views": doc.get("novel_views"), "refined": doc["refine"]}
         estimates[name], ref_tracked = _per_frame(source, res, ref)
-        rows.append(_row(name, res.poses_c2w, ref_tracked, summary))
+        rows.append(_row(name, res.poses_c2w, ref_tracked, {**summary, "native_width": source.native_intrinsics.width}))
     if with_open3d:
         rows.append(_baseline("open3d-hybrid", estimates, lambda: _open3d_row(source, ref, out / "open3d")))
     if with_colmap:
@@ -128,6 +128,9 @@ def _row(name: str, poses: np.ndarray, ref: list, summary: dict) -> dict:
         row["failed"] = f"{m['evaluated_frames']} of {m['frames']} frames have a pose to score (3 are needed)"
     row["seconds_per_frame"] = summary.get("seconds_per_frame")
     row["confidence_spearman_trans"] = summary.get("confidence_spearman_trans")
+    bundle = summary.get("bundle") or {}
+    if bundle.get("applied") and bundle.get("intrinsics") not in (None, "fixed"):  # the focal length it found
+        row["focal_px"] = bundle["camera"]["fx"] * summary["native_width"] / bundle["size"][0]
     nv = summary.get("novel_views")
     for k in ("psnr", "ssim", "lpips"):
         row[k] = nv.get(k) if nv else None
@@ -176,10 +179,13 @@ def _colmap_row(source: FrameSource, ref: list, folder: Path, width: int | None)
     poses = np.stack([p if p is not None else np.eye(4) for p in res.poses_c2w])
     scored = [r if res.poses_c2w[k] is not None else None for k, r in enumerate(ref)]
     row = _row("colmap", poses, scored, {"seconds_per_frame": res.seconds_per_frame})
+    if not res.fixed_intrinsics and res.focal is not None:
+        row["focal_px"] = res.focal * source.native_intrinsics.width / res.size[0]
     row["frames"] = len(ref)  # evaluated_frames counts what COLMAP registered and the reference has
     row["registered"] = f"{res.registered}/{len(res.poses_c2w)}"
     row["colmap"] = {"size": list(res.size), "fixed_intrinsics": res.fixed_intrinsics,
-                     "registered": res.registered}
+                     "registered": res.registered,
+                     "focal_px": round(res.focal, 2) if res.focal is not None else None}
     return row, res.poses_c2w
 
 
@@ -207,7 +213,7 @@ def format_markdown(rows: list[dict], source: FrameSource) -> str:
             lines += ["", f"colmap: pycolmap {_pycolmap_version()}, CPU SIFT, sequential matching, incremental "
                       f"mapping on the same frames at {c['size'][0]}x{c['size'][1]}, "
                       + ("the input's intrinsics as a fixed PINHOLE camera" if c["fixed_intrinsics"] else
-                         "intrinsics estimated by COLMAP")
+                         f"intrinsics estimated by COLMAP (focal length {c['focal_px']} px)")
                       + f". It registered {c['registered']} of {r['frames']} frames"
                       + ("; the others are missing from its scores" if c["registered"] < r["frames"] else "")
                       + ". COLMAP is monocular: its scale comes from the Sim(3) alignment."]

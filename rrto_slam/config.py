@@ -222,25 +222,22 @@ class BundleConfig:
 
     # monocular input only: the stage runs after the last frame (the variant presets set it: rrto-graph has it)
     enabled: bool = True
-    width: int | None = None  # image width the features are found at; None = the input's native size
-    features: str = "colmap"  # the front end: "colmap" (pycolmap's SIFT, sequential matching, verification) or
-    # "opencv" (OpenCV's SIFT matched to the next `span` frames, an essential matrix per pair)
-    max_features: int = 4000  # SIFT keypoints per frame (both front ends)
-    min_matches: int = 20  # a pair with fewer verified matches adds none (both)
-    # COLMAP's front end: where the solution from the tracked poses explains less than this share of the tracks'
-    # observations, COLMAP's incremental reconstruction over the same matches is a second start, and the solution
-    # that explains more is kept (a tracked start far off leads the solve astray); 0: never, 1: always
-    colmap_start_below: float = 0.85
-    # the OpenCV front end only (COLMAP's uses its own defaults: sequential overlap 10, its verification)
-    contrast_threshold: float = 0.04  # OpenCV's SIFT contrast threshold (COLMAP's peak threshold is about 0.02 here)
+    width: int | None = 640  # the features are found at this width, or native where that is narrower (None: native)
+    # OpenCV's SIFT, matched to the next `span` frames, an essential matrix per pair
+    max_features: int = 4000  # SIFT keypoints per frame
+    min_matches: int = 20  # a pair with fewer verified matches adds none
+    contrast_threshold: float = 0.04  # OpenCV's SIFT contrast threshold
+    root_sift: bool = True  # RootSIFT descriptors (matched by the Hellinger kernel)
+    mutual: bool = True  # a match must be each keypoint's nearest neighbour both ways
     ratio: float = 0.8  # Lowe's ratio test
     span: int = 4  # each frame is matched to the next `span` frames
+    quadratic: bool = True  # ... and to the frames 2^m ahead beyond them (COLMAP's quadratic overlap)
     verify_px: float = 1.0  # essential-matrix inlier threshold (pixels at the feature size)
     min_track: int = 3  # frames a track must be seen in
     init_px: float = 8.0  # a track whose triangulation at the tracked poses reprojects worse (median) is dropped
     min_parallax_deg: float = 1.0  # a track seen under less parallax fixes no depth, hence no scale: dropped
     min_tracks: int = 50  # fewer usable tracks: the tracked poses stand
-    min_frame_tracks: int = 20  # so do they where any frame sees fewer usable tracks than this
+    min_frame_tracks: int = 20  # a frame that sees fewer is chained from its neighbours (half of them: no solve)
     huber_px: float = 2.0  # Huber threshold of the projection factors (pixels)
     rotation_sigma: float = 0.005  # rad; a tracked transition's rotation sigma is this / sqrt(c_k)
     min_confidence: float = 0.05  # c_k below this counts as this
@@ -333,9 +330,10 @@ class Config:
     backend: str = "auto"
     depth: str = "auto"  # "auto" (sensor when the input has depth, else geometric), "sensor", "geometric",
     # "network:NAME" (a transformers depth model from the local cache or a folder)
-    stride: int = 1
+    # "auto": chosen from the input (rrto_slam/choices.py: a video's frame rate, the input's size), else the value
+    stride: int | str = "auto"  # "auto" or every N-th frame
     max_frames: int | None = None
-    resolution: str | None = None  # "WxH"; None keeps the source's size
+    resolution: str | None = "auto"  # "auto", "WxH", or null / "native" for the source's own size
     checkpoint_every: int = 10  # tracked frames between checkpoints of a run with --out (0: none)
     eval_views: bool = False  # hold out every 8th frame (4, 12, 20, ...) and score novel views after the run
     # renders without gradients (tracking, the Gauss-Newton window, candidate scores) project with a compiled kernel,
@@ -418,7 +416,15 @@ def _apply(obj: Any, key: str, value: Any, where: str) -> None:
     setattr(target, name, _coerce(current, value, key, where))
 
 
+AUTO_KEYS = ("stride", "resolution")  # settings that take "auto" beside their own kind of value
+
+
 def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
+    if key in AUTO_KEYS:
+        if value == "auto" or (key == "resolution" and (value is None or isinstance(value, str))):
+            return value
+        if current == "auto":
+            current = 1  # stride: a number of frames from here on
     if isinstance(value, str) and not isinstance(current, str):
         try:
             value = yaml.safe_load(value)
@@ -547,7 +553,7 @@ RULES: dict[str, tuple | str] = {
     "network.input_size": ">= 14",
     "bundle.enabled": (True, False), "stages.consistency": CONSISTENCY,
     "bundle.intrinsics": (None, "fixed", "focal", "radial"),
-    "bundle.features": ("colmap", "opencv"), "bundle.colmap_start_below": "[0, 1]",
+    "bundle.root_sift": (True, False), "bundle.mutual": (True, False), "bundle.quadratic": (True, False),
     "bundle.width": ">= 16 or null", "bundle.max_features": ">= 8", "bundle.contrast_threshold": "> 0",
     "bundle.ratio": "(0, 1]", "bundle.span": ">= 1", "bundle.min_matches": ">= 8", "bundle.verify_px": "> 0",
     "bundle.min_track": ">= 2", "bundle.init_px": "> 0", "bundle.min_parallax_deg": ">= 0",
@@ -574,6 +580,8 @@ def validate(cfg: Config) -> None:
             raise InputError(f"stages.{name}: {getattr(cfg.stages, name)!r} is not true or false")
     for key, rule in RULES.items():
         value = _get(cfg, key)
+        if key in AUTO_KEYS and value == "auto":
+            continue
         if isinstance(rule, tuple):
             if value not in rule:
                 raise InputError(f"{key}: {value!r} is not one of {', '.join(rule)}")
@@ -584,7 +592,7 @@ def validate(cfg: Config) -> None:
         if len(_get(cfg, f"{section}.gn_iters")) < len(levels) or not levels:  # caps pair with levels in order
             raise InputError(f"{section}.gn_iters: an iteration cap for each level of {section}.pyramid "
                              f"({len(levels)} levels), got {_get(cfg, f'{section}.gn_iters')}")
-    if cfg.resolution is not None:
+    if cfg.resolution not in (None, "auto", "native"):
         from rrto_slam.data.sources import parse_resolution
 
         parse_resolution(str(cfg.resolution))

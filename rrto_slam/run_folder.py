@@ -58,8 +58,12 @@ def source_spec(source) -> dict:
                                     "distortion": list(source.distortion)}
     if source.readout:  # reopened with the same rolling-shutter readout: the same frames
         spec["rolling_shutter"] = source.readout
-    if source.intrinsics_guessed:  # "intrinsics" is a field-of-view guess: the bundle adjustment refines it
+    if source.intrinsics_guessed:  # "intrinsics" is a guess or an estimate: the bundle adjustment refines it
         spec["intrinsics_guessed"] = True
+    if getattr(source, "camera_note", None):  # where an uncalibrated camera's intrinsics came from
+        spec["camera"] = dict(source.camera_note)
+    if getattr(source, "choices", None) is not None:  # what `track` chose where no option said (choices.py)
+        spec["choices"] = source.choices.summary()
     return spec
 
 
@@ -140,6 +144,14 @@ def reopen_source(spec: dict, where: str = "run.json"):
         raise InputError(f"{spec['path']}: the input now has {len(src)} frames, the run tracked from "
                          f"{spec['frames']}; it changed since")
     src.intrinsics_guessed = bool(spec.get("intrinsics_guessed", False))  # given back, it was still a guess
+    src.camera_note = spec.get("camera") if isinstance(spec.get("camera"), dict) else None
+    picked = spec.get("choices")
+    if isinstance(picked, dict):
+        from rrto_slam.choices import InputChoices
+
+        src.choices = InputChoices(src.stride, tuple(src.resolution), [str(r) for r in picked.get("reasons", [])])
+    else:
+        src.choices = None
     return src
 
 

@@ -323,7 +323,8 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
 def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: int = 120, seed: int = 0,
                    motion: str = "smooth", video: bool = True, distortion: tuple[float, ...] | None = None,
                    camera: Intrinsics | None = None, speed: int = 1, room: str = "default",
-                   texture: str = "rich", rolling_shutter: float = 0.0, overwrite: bool = False) -> dict:
+                   texture: str = "rich", rolling_shutter: float = 0.0, overwrite: bool = False,
+                   fov_deg: float | None = None, fps: float = FPS) -> dict:
     """Render a sequence into ``out`` in TUM RGB-D layout (+ video.mp4, intrinsics.txt, scene.json).
 
     ``out`` must be new or empty, or (with ``overwrite``) hold a sequence this generator wrote and nothing else,
@@ -335,7 +336,8 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     ``speed`` times as long): faster motion, wider baselines, at the cost of ``frames`` renders. ``room`` and
     ``texture``: see :func:`make_scene`. ``rolling_shutter``: a readout time in seconds: row r of frame k is seen
     from the path's pose at ``t_k + (r / (H - 1) - 1/2) * rolling_shutter`` (colour and depth alike; the ground
-    truth is the pose at ``t_k``, the middle row's).
+    truth is the pose at ``t_k``, the middle row's). ``fov_deg``: the horizontal field of view of a square-pixel
+    camera centred on the image (instead of ``camera``); ``fps``: the frame rate of the timestamps and the video.
     Returns the metadata written to scene.json (intrinsics, distortion, path length, frames, seed, motion).
     """
     from rrto_slam.errors import InputError
@@ -355,7 +357,15 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     if room not in ROOMS or texture not in TEXTURES:
         raise InputError(f"--room {room} --texture {texture}: rooms are {', '.join(ROOMS)}, textures "
                          f"{', '.join(TEXTURES)}")
+    if fov_deg is not None and not 1.0 <= fov_deg <= 170.0:
+        raise InputError(f"--fov {fov_deg}: a horizontal field of view in degrees, 1 to 170")
+    if not (np.isfinite(fps) and 0 < fps <= 1000):
+        raise InputError(f"--fps {fps}: frames per second, above 0 and at most 1000")
+    if fov_deg is not None and camera is not None:
+        raise InputError("give either a camera or a field of view, not both")
     scene = make_scene(seed, room, texture)
+    if fov_deg is not None:
+        camera = Intrinsics.from_fov(width, height, fov_deg=fov_deg)
     cam = camera.scaled(width, height) if camera is not None else default_intrinsics(width, height)
     if speed < 1:
         raise InputError(f"--speed {speed}: at least 1")
@@ -363,15 +373,15 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     poses = path[::speed]
     if rolling_shutter < 0:
         raise InputError(f"--rolling-shutter {rolling_shutter}: a readout time in seconds, at least 0")
-    stamps = np.round(np.arange(frames) / FPS, 6)  # as rgb.txt writes them: every file gives the same stamp
+    stamps = np.round(np.arange(frames) / fps, 6)  # as rgb.txt writes them: every file gives the same stamp
     writer = None
     if video:
-        writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
+        writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
     rgb_lines, depth_lines = ["# timestamp filename"], ["# timestamp filename"]
     for k, pose in enumerate(poses):
         rows = None
         if rolling_shutter:  # path index of each row's time: speed path frames per frame period
-            rows = np.stack([pose_at(path, k * speed + (r / max(height - 1, 1) - 0.5) * rolling_shutter * FPS * speed)
+            rows = np.stack([pose_at(path, k * speed + (r / max(height - 1, 1) - 0.5) * rolling_shutter * fps * speed)
                              for r in range(height)])
         rgb, depth = render_view(scene, cam, pose, distortion=distortion, row_poses=rows)
         bgr = cv2.cvtColor((rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
@@ -393,7 +403,7 @@ def write_sequence(out: str | Path, frames: int = 30, width: int = 160, height: 
     meta = {"frames": frames, "width": width, "height": height, "seed": seed, "motion": motion, "speed": speed,
             "room": room, "texture": texture, "rolling_shutter": rolling_shutter,
             "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy], "distortion": list(distortion) if distortion else None,
-            "path_length_m": path_length(poses), "fps": FPS}
+            "path_length_m": path_length(poses), "fps": fps}
     write_text_atomic(out / SCENE_JSON, json.dumps({"generator": GENERATOR, **meta}, indent=2) + "\n")
     return meta
 

@@ -29,13 +29,12 @@ def drifted(ref: np.ndarray, shrink: float, noise: float, seed: int = 0) -> np.n
     return est
 
 
-@pytest.mark.parametrize("features", ["colmap", "opencv"])
-def test_bundle_adjustment_removes_a_scale_drift(fast_pass, features):
+def test_bundle_adjustment_removes_a_scale_drift(fast_pass):
     src, images, ref = fast_pass
     est = drifted(ref, shrink=0.04, noise=0.002)  # the last step is 44 % short
     before = ate_rmse(est, ref)
     res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                        BundleConfig(features=features))
+                        BundleConfig())
     assert res is not None and res.tracks > 200 and res.rmse_px_after < 0.5 < res.rmse_px_before
     after = np.stack([np.linalg.inv(p) for p in res.poses])
     assert ate_rmse(after, ref) < 0.1 * before
@@ -68,14 +67,16 @@ def test_a_guessed_focal_length_is_refined_and_a_given_one_held(fast_pass):
     guess = dataclasses.replace(true, fx=1.15 * true.fx, fy=1.15 * true.fy)
     est = [np.linalg.inv(p) for p in drifted(ref, shrink=0.02, noise=0.002)]
     conf = [0.9] * (len(ref) - 1)
-    cfg = BundleConfig(features="opencv")  # the quicker front end: the camera's handling is the same for both
+    cfg = BundleConfig()
     refined = bundle_adjust(images, est, guess, conf, cfg, camera_guessed=True)
     held = bundle_adjust(images, est, guess, conf, cfg, camera_guessed=False)
     assert refined.intrinsics == "focal" and held.intrinsics == "fixed" and held.camera["fx"] == guess.fx
     assert refined.camera["fx"] == pytest.approx(true.fx, rel=0.03)
     ate = {name: ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) for name, res in
            (("refined", refined), ("held", held))}
-    assert ate["refined"] < 0.5 * ate["held"]
+    # the wrong focal length held costs accuracy (measured: 0.70 mm refined, 0.98 mm held; with the front end
+    # before RootSIFT, mutual matches and the long pairs the held one was twice as far off)
+    assert ate["refined"] < ate["held"]
     # a setting decides over the guess
     assert camera_mode(BundleConfig(intrinsics="fixed"), True) == "fixed"
     assert camera_mode(BundleConfig(intrinsics="focal"), False) == "focal"
@@ -146,8 +147,7 @@ def test_a_monocular_run_with_the_stage_on_is_adjusted_at_native_size(tmp_path):
     assert doc["stage_seconds"]["bundle"] > 0
     _, est = read_tum_trajectory(run / "trajectory.txt")
     _, ref = read_tum_trajectory(seq / "groundtruth.txt")
-    # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path); adjusted over COLMAP's 160x120 features 0.0086 m
-    # (2.1 %; OpenCV's front end: 0.0035 m)
+    # tracked at 80x60 alone: 0.029 m (7.1 % of the 0.41 m path)
     assert ate_rmse(est, ref) < 0.03 * path_length(ref)
 
 
@@ -173,7 +173,7 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
 
     monkeypatch.setattr(bundle, "detect", terminated_while_detecting)
     argv = ["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--resolution", "80x60",
-            "--variant", "photometric", "--set", "bundle.enabled=true", "--set", "bundle.features=opencv"]
+            "--variant", "photometric", "--set", "bundle.enabled=true"]
     assert main(argv) == 143
     doc = json.loads((run / "run.json").read_text())
     assert doc["status"] == "interrupted" and doc["error"] == "Terminated during the bundle adjustment"
@@ -193,7 +193,7 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
 
 
 def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplog):
-    """GTSAM refusing a singular system (or COLMAP failing) at the end of a long run must not lose the run."""
+    """GTSAM refusing a singular system at the end of a long run must not lose the run."""
     import rrto_slam.backend.rrto as backend
     import rrto_slam.pipeline as pipeline
     from rrto_slam.config import load_config
@@ -210,79 +210,45 @@ def test_a_failing_stage_leaves_the_tracked_run(synth_smooth, monkeypatch, caplo
     assert "the tracked poses stand" in caplog.text
 
 
-@pytest.fixture(scope="module")
-def faster_pass(tmp_path_factory):
-    """12 frames at 240x180 covering the path four times as fast as the default: baseline enough for COLMAP's
-    incremental mapping to start (it creates no model from ``fast_pass``)."""
-    seq = tmp_path_factory.mktemp("bundle4") / "seq"
-    write_sequence(seq, frames=12, width=240, height=180, seed=0, speed=4, video=False)
-    src = open_source(seq)
-    return src, [f.rgb for f in src], np.stack([f.pose_c2w for f in src])
-
-
-def test_a_start_far_off_gives_way_to_colmaps_reconstruction(faster_pass):
-    """Tracked poses turned by up to 12 degrees and drifting: the solve from them settles far from the reference,
-    the one from COLMAP's incremental reconstruction over the same matches does not, and explains more of the
-    observations, so it is kept; its output is still in the tracked poses' gauge (the first pose where it was)."""
-    from scipy.spatial.transform import Rotation
-
-    src, images, ref = faster_pass
-    rng = np.random.default_rng(1)
-    est = drifted(ref, shrink=0.04, noise=0.01)
-    turns = Rotation.from_rotvec(np.cumsum(rng.normal(0, np.radians(2.5), (len(ref), 3)), axis=0)).as_matrix()
-    turns[0] = np.eye(3)
-    est[:, :3, :3] = turns @ est[:, :3, :3]
-    w2c, conf = [np.linalg.inv(p) for p in est], [0.9] * (len(ref) - 1)
-    alone = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig(colmap_start_below=0.0))
-    both = bundle_adjust(images, w2c, src.intrinsics, conf, BundleConfig())
-    # from the tracked poses alone the solve is refused (too few tracks triangulate at them: the poses stand) or
-    # lands off, explaining little; either way far from where COLMAP's start, tried for that reason, leads
-    alone_poses = est if alone is None else np.stack([np.linalg.inv(p) for p in alone.poses])
-    assert alone is None or (alone.start == "tracked" and alone.starts.keys() == {"tracked"})
-    assert both.start == "colmap" and both.starts["colmap"] > (both.starts["tracked"] or 0)
-    after = np.stack([np.linalg.inv(p) for p in both.poses])
-    assert ate_rmse(after, ref) < 0.005 * path_length(ref) < 0.2 * ate_rmse(alone_poses, ref)
-    assert np.allclose(after[0], est[0], atol=1e-6)
-
-
-def test_where_both_starts_agree_the_tracked_one_is_kept(faster_pass):
-    """Turned by a degree a frame, the tracked poses lead the solve to the solution COLMAP's start reaches: the same
-    observations, and the tie goes to the tracked start; a solution that explains this much is not second-guessed
-    by default."""
-    from scipy.spatial.transform import Rotation
-
-    src, images, ref = faster_pass
-    rng = np.random.default_rng(1)
-    est = drifted(ref, shrink=0.04, noise=0.01)
-    est[1:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, np.radians(1.0), (len(ref) - 1, 3)),
-                                                     axis=0)).as_matrix() @ est[1:, :3, :3]
-    res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                        BundleConfig(colmap_start_below=1.0))  # COLMAP's start tried whatever the tracked one gives
-    assert res.start == "tracked" and res.starts["tracked"] == res.starts["colmap"] == res.observations
-    assert res.observations >= 0.85 * res.observed  # so by default the second start is not tried at all
-    default = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                            BundleConfig())
-    assert default.starts.keys() == {"tracked"}
-    # the same solution as the tracked start's above, up to COLMAP's matching, which moves a few of the ~15000
-    # observations from one run to the next (its threads)
-    centres = [np.stack([np.linalg.inv(p)[:3, 3] for p in r.poses]) for r in (default, res)]
-    assert np.abs(centres[0] - centres[1]).max() < 1e-4 * path_length(ref)
-    assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)
-
-
-def test_colmaps_reconstruction_failing_leaves_the_tracked_solution(faster_pass, monkeypatch):
-    """COLMAP's mapping raising (its own errors come as RuntimeError) costs the second start, not the first's
-    solution, which is kept with a warning."""
-    import rrto_slam.backend.bundle as B
-
-    src, images, ref = faster_pass
-
-    def broken(*args):
-        raise RuntimeError("no initial pair")
-
-    monkeypatch.setattr(B, "colmap_start", broken)
+def test_a_frame_few_tracks_reach_is_chained_not_a_veto(fast_pass):
+    """One frame without texture (a lens cap, a white wall) sees no track: the stage still adjusts every other
+    frame, and puts that one at its solved neighbour's pose composed with the tracked transition between them."""
+    src, images, ref = fast_pass
+    images = list(images)
+    images[6] = np.full_like(images[6], 0.5)
     est = drifted(ref, shrink=0.04, noise=0.002)
     res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
-                        BundleConfig(colmap_start_below=1.0))
-    assert res is not None and res.start == "tracked" and res.starts == {"tracked": res.observations, "colmap": None}
-    assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.005 * path_length(ref)
+                        BundleConfig())
+    assert res is not None and res.chained == [6] and res.summary()["chained"] == [6]
+    after = np.stack([np.linalg.inv(p) for p in res.poses])
+    assert ate_rmse(np.delete(after, 6, 0), np.delete(ref, 6, 0)) < 0.1 * ate_rmse(est, ref)
+    neighbour = after[5] @ np.linalg.inv(est[5]) @ est[6]  # the earlier neighbour on a tie
+    assert np.allclose(after[6], neighbour, atol=1e-9)
+    # half the frames blank: nothing left to hold the trajectory, so the tracked poses stand
+    for k in range(0, len(images), 2):
+        images[k] = np.full_like(images[k], 0.5)
+    assert bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                         BundleConfig()) is None
+
+
+def test_track_on_a_video_calls_no_colmap_function(tmp_path, monkeypatch):
+    """COLMAP is a baseline and a file format, never a part of ``track``: the default variant on a bare video,
+    bundle stage included, touches no attribute of pycolmap (each access would be recorded)."""
+    import sys
+
+    import rrto_slam.file_interface as fi
+    from rrto_slam.api import track
+
+    touched = []
+
+    class Recorder:
+        def __getattr__(self, name):
+            touched.append(name)
+            raise AssertionError(f"track used pycolmap.{name}")
+
+    monkeypatch.setattr(fi, "pycolmap", Recorder())
+    monkeypatch.setitem(sys.modules, "pycolmap", Recorder())
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=8, width=160, height=120, seed=0, speed=2)
+    res = track(seq / "video.mp4", tmp_path / "run", resolution="80x60", progress=False)
+    assert res.summary["bundle"]["applied"] and touched == []

@@ -128,7 +128,7 @@ def test_monocular_video_with_a_still_stretch_and_a_turn_keeps_its_scale(tmp_pat
     seq = tmp_path / "seq"
     write_sequence(seq, frames=24, width=80, height=60, seed=1, motion="pauses")
     run = tmp_path / "run"
-    assert main(["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress",
+    assert main(["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--stride", "1",
                  "--variant", "photometric"]) == 0
     doc = json.loads((run / "run.json").read_text())
     assert doc["status"] == "complete" and doc["depth"] == "geometric" and doc["initial_pair"]["partner_position"] > 1

@@ -3,7 +3,7 @@
 
 Before code is moved (a refactor that must not change behaviour), ``record`` tracks each reference command in a
 fresh process and stores its trajectory and ATE in ``tools/reference_runs.json``; after the move, ``check`` tracks
-them again and compares. A run without COLMAP's or OpenCV's matching must equal its record to 1e-9 in every pose
+them again and compares. A run without feature matching must equal its record to 1e-9 in every pose
 entry (tracking is deterministic on the CPU); a run through a feature matcher, whose matches can move the last digit
 from run to run, must keep its ATE within 1 %. One JSON line per run; ``check`` exits 1 when any run differs.
 
@@ -39,7 +39,7 @@ RUNS = {
     "7scenes-photometric": ("7scenes", ["--stride", "5", "--resolution", "160x120", "--variant", "photometric"],
                             False),
     "7scenes-rrto": ("7scenes", ["--stride", "5", "--resolution", "160x120", "--variant", "rrto"], False),
-    "synthetic-video-opencv": ("synth-video", ["--set", "bundle.features=opencv"], True),
+    "synthetic-video": ("synth-video", ["--stride", "1"], True),
 }
 
 

@@ -3,29 +3,28 @@
 A monocular tracker holds its scale only through its own map: the depth of every new reference frame is the
 model's, rendered at a pose that was itself tracked against that model, so the scale can slide a little with every
 frame and never come back. Sparse feature tracks do not slide: a point seen in many frames ties all of them to
-one 3D position. After tracking, SIFT features of every tracked frame (at the input's native size: the finest
-geometry there is) are matched along the sequence and verified pair by pair (COLMAP's front end through pycolmap,
-or OpenCV's: ``bundle.features``), and chained into tracks. Each track is triangulated from the tracked poses, and
-Levenberg-Marquardt solves (GTSAM) move poses and points together: a projection factor (Huber, in pixels) per
-observation, and the tracked transitions as between factors whose rotation information is scaled by c_k as in the
-smoother and whose translation is loose (it carries the drift being removed: it only keeps a frame no track
-reaches from moving freely). Observations a solve cannot explain leave; every track is then triangulated again at
-the refined poses and solved again. The gauge: the first pose is fixed, and the distance from it to the farthest
-pose keeps the tracked value (one range factor), so the output is in the tracker's scene units and ``eval``'s
-Sim(3) is still the only scale it needs. Too few tracks, or a frame that sees too few: the tracked poses stand.
+one 3D position. After tracking, SIFT features of every tracked frame (at ``bundle.width``, 640 pixels at most by
+default) are matched to the next ``bundle.span`` frames (Lowe's ratio and a mutual nearest-neighbour check),
+verified pair by pair with an essential matrix (OpenCV), and chained into tracks. Each track is triangulated from
+the tracked poses, and Levenberg-Marquardt solves (GTSAM) move poses and points together: a projection factor
+(Huber, in pixels) per observation, and the tracked transitions as between factors whose rotation information is
+scaled by c_k as in the smoother and whose translation is loose (it carries the drift being removed: it only keeps
+a frame no track reaches from moving freely). Observations a solve cannot explain leave; every track is then
+triangulated again at the refined poses and solved again. The gauge: the first pose is fixed, and the distance
+from it to the farthest pose keeps the tracked value (one range factor), so the output is in the tracker's scene
+units and ``eval``'s Sim(3) is still the only scale it needs.
 
-The tracked poses are the solve's start. A tracked start far off keeps only the tracks that agree with it (the
-tracks' gates), and the solve settles near it, leaving many observations unexplained. So where the solution from
-the tracked poses explains less than ``bundle.colmap_start_below`` of the tracks' observations (and COLMAP's
-front end found them), COLMAP's incremental reconstruction over the same matches is a second start, moved into the
-tracked poses' gauge. The solution that explains more observations is kept; on a tie it is the tracked one.
+A frame that sees fewer than ``bundle.min_frame_tracks`` usable tracks does not veto the stage: its observations
+leave the solve and its pose is chained from its nearest solved neighbour with the tracked transition between them
+(as COLMAP leaves an image it cannot register out of its model). Too few tracks overall, or half the frames or
+more chained: the tracked poses stand. No COLMAP function runs here: COLMAP is the baseline of
+``compare --with-colmap`` (:mod:`rrto_slam.colmap_baseline`), never a part of ``track``.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import cv2
 import gtsam
@@ -53,40 +52,48 @@ class BundleResult:
     seconds: float
     camera: dict  # the camera the solution holds: fx, fy, cx, cy, k1, k2 (refined with ``bundle.intrinsics``)
     intrinsics: str = "fixed"  # what the solve did with the camera (``bundle.intrinsics`` resolved)
-    start: str = "tracked"  # the poses the kept solution started from: "tracked" or "colmap" (:func:`colmap_start`)
-    starts: dict | None = None  # observations each start tried explains (None: too few tracks at its poses, or
-    # COLMAP registered under half the frames)
     observed: int = 0  # observations in all the tracks
+    chained: list[int] | None = None  # frames too few tracks reach, chained from a solved neighbour
 
     def summary(self) -> dict:
         return {"tracks": self.tracks, "observations": self.observations, "intrinsics": self.intrinsics,
-                "start": self.start, "starts": self.starts, "observed": self.observed,
+                "observed": self.observed, "chained": list(self.chained or []),
                 "rmse_px_before": round(self.rmse_px_before, 3), "rmse_px_after": round(self.rmse_px_after, 3),
                 "seconds": round(self.seconds, 2), "camera": {k: round(v, 6) for k, v in self.camera.items()}}
 
 
 def detect(images, cfg: BundleConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """SIFT keypoints (K, 2) in OpenCV pixel coordinates and descriptors (K, 128) of each (H, W, 3) image of the
-    iterable ``images`` (read once: only the features are kept)."""
+    iterable ``images`` (read once: only the features are kept). With ``cfg.root_sift`` the descriptors are
+    RootSIFT's (L1-normalised, square-rooted: Arandjelovic and Zisserman 2012, as COLMAP normalises them), whose
+    Euclidean distance is the Hellinger kernel's."""
     sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
     out = []
     for rgb in images:
         stop_point()
         kp, des = sift.detectAndCompute(gray_u8(rgb), None)
         uv = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
-        out.append((uv, des if des is not None else np.zeros((0, 128), np.float32)))
+        des = des if des is not None else np.zeros((0, 128), np.float32)
+        if cfg.root_sift and len(des):
+            des = np.sqrt(des / np.maximum(des.sum(1, keepdims=True), 1e-12)).astype(np.float32)
+        out.append((uv, des))
     return out
 
 
 def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
-    """(M, 2) keypoint indices (in a, in b): ratio-test matches that an essential matrix keeps."""
+    """(M, 2) keypoint indices (in a, in b): ratio-test matches (with ``cfg.mutual``, only those that are each
+    other's nearest neighbour both ways) that an essential matrix keeps."""
     stop_point()
     (uv_a, des_a), (uv_b, des_b) = a, b
     if len(uv_a) < 8 or len(uv_b) < 8:
         return np.zeros((0, 2), np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_a, des_b, k=2)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = matcher.knnMatch(des_a, des_b, k=2)
     pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
                       if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance], np.int64).reshape(-1, 2)
+    if cfg.mutual and len(pairs):
+        back = np.array([m[0].trainIdx for m in matcher.knnMatch(des_b, des_a, k=1)], np.int64)
+        pairs = pairs[back[pairs[:, 1]] == pairs[:, 0]]
     if len(pairs) < cfg.min_matches:
         return np.zeros((0, 2), np.int64)
     cv2.setRNGSeed(0)
@@ -98,76 +105,26 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
     return kept if len(kept) >= cfg.min_matches else np.zeros((0, 2), np.int64)
 
 
-def opencv_matches(images, camera: Intrinsics, cfg: BundleConfig, workdir: Path | None = None):
-    """OpenCV's front end: SIFT keypoints of each image and the verified matches of each frame with the next
-    ``cfg.span``. Returns (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices}, None: no start of its
-    own); ``workdir`` is not used."""
+def match_partners(n: int, cfg: BundleConfig) -> list[tuple[int, int]]:
+    """The frame pairs matched: each frame with the next ``cfg.span``, and with ``cfg.quadratic`` also with the
+    frames ``2^m`` ahead beyond that (COLMAP's sequential matcher's quadratic overlap): the long pairs give the
+    long tracks, seen under wide parallax, that hold the scale over the whole sequence."""
+    pairs = set()
+    for i in range(n):
+        ahead = set(range(1, cfg.span + 1))
+        if cfg.quadratic:
+            ahead |= {2**m for m in range(1, n.bit_length() + 1) if 2**m > cfg.span}
+        pairs |= {(i, i + d) for d in ahead if i + d < n}
+    return sorted(pairs)
+
+
+def find_matches(images, camera: Intrinsics, cfg: BundleConfig):
+    """SIFT keypoints of each image and the verified matches of the pairs :func:`match_partners` gives. Returns
+    (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices})."""
     features = detect(images, cfg)
     matches = {(i, j): match_pair(features[i], features[j], camera, cfg)
-               for i in range(len(features)) for j in range(i + 1, min(len(features), i + 1 + cfg.span))}
-    return [uv for uv, _ in features], matches, None
-
-
-def colmap_matches(images, camera: Intrinsics, cfg: BundleConfig, workdir: Path):
-    """COLMAP's front end through pycolmap (the one ``compare --with-colmap`` runs): SIFT on the CPU with the
-    camera as one fixed PINHOLE camera, sequential matching (each frame against the next 10, plus COLMAP's
-    quadratic overlap), two-view geometric verification, in ``workdir`` (images and database, kept there until the
-    caller is done). Returns what :func:`opencv_matches` returns (keypoints in the OpenCV pixel convention), with in
-    place of None a function that runs COLMAP's incremental reconstruction over the same matches
-    (:func:`colmap_start`)."""
-    from rrto_slam.colmap_baseline import colmap_options
-    from rrto_slam.file_interface import pycolmap, write_rgb_image
-
-    if not log.isEnabledFor(logging.DEBUG):  # COLMAP's own progress lines only with --debug
-        pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
-    folder, db_path = workdir / "images", workdir / "database.db"
-    folder.mkdir()
-    names = []
-    for k, rgb in enumerate(images):
-        stop_point()
-        names.append(f"{k:06d}.png")
-        write_rgb_image(folder / names[-1], rgb)
-    reader, extraction, _ = colmap_options(camera)
-    extraction.sift.max_num_features = cfg.max_features
-    pycolmap.extract_features(db_path, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = 0  # the same matches for the same frames (COLMAP seeds from time else)
-    stop_point()  # between COLMAP's calls: each is one call into C++, which no signal interrupts
-    pycolmap.match_sequential(db_path, verification_options=verification, device=pycolmap.Device.cpu)
-    stop_point()
-    db = pycolmap.Database.open(db_path)
-    try:
-        frame_of = {im.image_id: int(im.name.split(".")[0]) for im in db.read_all_images()}
-        keypoints = [np.zeros((0, 2))] * len(names)
-        for image_id, k in frame_of.items():
-            keypoints[k] = np.asarray(db.read_keypoints(image_id), np.float64)[:, :2] - 0.5
-        matches = {}
-        for pair, geometry in zip(*db.read_two_view_geometries()):
-            a, b = pycolmap.pair_id_to_image_pair(pair)
-            inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
-            if len(inliers) >= cfg.min_matches:
-                i, j = frame_of[a], frame_of[b]
-                matches[(i, j) if i < j else (j, i)] = inliers if i < j else inliers[:, ::-1]
-    finally:
-        db.close()
-    return keypoints, matches, lambda: colmap_start(db_path, folder, names, camera, cfg)
-
-
-def colmap_start(db_path: Path, folder: Path, names: list[str], camera: Intrinsics, cfg: BundleConfig):
-    """Camera-to-world poses of COLMAP's incremental mapping over the database its front end wrote (its largest
-    reconstruction; ``None`` for a frame it leaves out), or ``None`` where it registers fewer than half the frames:
-    a start for the solve that owes nothing to the tracked poses."""
-    from rrto_slam.colmap_baseline import colmap_options, reconstruction_poses
-    from rrto_slam.file_interface import pycolmap
-
-    stop_point()
-    _, _, options = colmap_options(camera)  # the camera held, as the database has it
-    options.ba_refine_focal_length = cfg.intrinsics in ("focal", "radial")
-    sparse = folder.parent / "sparse"
-    sparse.mkdir(exist_ok=True)
-    _, poses = reconstruction_poses(pycolmap.incremental_mapping(db_path, folder, sparse, options=options), names)
-    return poses if 2 * sum(p is not None for p in poses) >= len(poses) else None
+               for i, j in match_partners(len(features), cfg)}
+    return [uv for uv, _ in features], matches
 
 
 def build_tracks(keypoints, matches, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
@@ -259,7 +216,6 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     ``camera_guessed``: ``camera`` is a field-of-view guess, not a calibration; with ``cfg.intrinsics`` null the
     solve then refines its focal length (as COLMAP does for an uncalibrated camera), else holds it.
     """
-    import tempfile
     import time
 
     t0 = time.perf_counter()
@@ -267,99 +223,64 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    front_end = colmap_matches if cfg.features == "colmap" else opencv_matches
-    with tempfile.TemporaryDirectory(prefix="rrto-bundle-") as tmp:
-        keypoints, matches, reconstruct = front_end(images, camera, cfg, Path(tmp))
-        if len(keypoints) != n:
-            raise ValueError(f"{len(keypoints)} images for {n} poses")
-        tracks = build_tracks(keypoints, matches, cfg)
-        tracked = [np.linalg.inv(p) for p in poses]
-        tried = ["tracked"]
-        solved = {"tracked": _adjust_from(tracked, tracks, keypoints, camera, confidences, cfg, "tracked")}
-        observed = sum(len(obs) for obs in tracks)
-        if reconstruct is not None and _explained(solved["tracked"]) < cfg.colmap_start_below * observed:
-            # the tracked start's solution leaves too much unexplained: COLMAP's reconstruction as a second start
-            tried.append("colmap")
-            try:
-                independent = reconstruct()
-            except (RuntimeError, ValueError) as exc:  # COLMAP's own failure: the tracked start's solution stands
-                log.warning("bundle adjustment: COLMAP's reconstruction failed (%s: %s); no second start",
-                            type(exc).__name__, exc)
-                independent = None
-            if independent is not None:
-                solved["colmap"] = _adjust_from(_into_tracked_frame(independent, tracked), tracks, keypoints,
-                                                camera, confidences, cfg, "colmap")
-    solved = {name: sol for name, sol in solved.items() if sol is not None}
-    if not solved:
+    keypoints, matches = find_matches(images, camera, cfg)
+    if len(keypoints) != n:
+        raise ValueError(f"{len(keypoints)} images for {n} poses")
+    tracks = build_tracks(keypoints, matches, cfg)
+    observed = sum(len(obs) for obs in tracks)
+    solved = _adjust_from([np.linalg.inv(p) for p in poses], tracks, keypoints, camera, confidences, cfg)
+    if solved is None:
         return None
-    observations = {name: _explained(sol) for name, sol in solved.items()}
-    # the solution that explains more of the observations, the tracked start on a tie
-    start = max(solved, key=lambda name: (observations[name], name == "tracked"))
-    kept, c2w, points, lens, before = solved[start]
+    kept, c2w, points, lens, before, chained = solved
     refined = [np.linalg.inv(c) for c in c2w]
     after = [_reprojection(x, uv, [refined[f] for f, _ in obs], lens)[0] for (obs, uv, _), x in zip(kept, points)]
     rms = lambda e: float(np.sqrt(np.mean(np.concatenate(e) ** 2)))  # noqa: E731
     out = BundleResult(refined, _depth_scales(kept, points, poses, camera, refined), len(kept),
-                       observations[start], rms(before), rms(after), time.perf_counter() - t0,
+                       sum(len(obs) for obs, _, _ in kept), rms(before), rms(after), time.perf_counter() - t0,
                        dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), (float(v) for v in lens))), cfg.intrinsics,
-                       start, {name: observations.get(name) for name in tried}, observed)
-    log.info("bundle adjustment: %d tracks, %d observations from the %s start, reprojection RMSE %.2f -> %.2f px, "
-             "%.1f s", out.tracks, out.observations, start, out.rmse_px_before, out.rmse_px_after, out.seconds)
+                       observed, chained)
+    log.info("bundle adjustment: %d tracks, %d observations, reprojection RMSE %.2f -> %.2f px, %d frames chained, "
+             "%.1f s", out.tracks, out.observations, out.rmse_px_before, out.rmse_px_after, len(chained), out.seconds)
     return out
 
 
-def _explained(solution) -> int:
-    """Observations a solution of :func:`_adjust_from` keeps (0 for none)."""
-    return sum(len(obs) for obs, _, _ in solution[0]) if solution is not None else 0
-
-
-def _adjust_from(c2w: list[np.ndarray], tracks, keypoints, camera: Intrinsics, confidences, cfg: BundleConfig,
-                 name: str):
+def _adjust_from(c2w: list[np.ndarray], tracks, keypoints, camera: Intrinsics, confidences, cfg: BundleConfig):
     """The solve cycles from the camera-to-world poses ``c2w``: (tracks kept, poses, points, lens parameters,
-    the kept observations' reprojection errors at the start), or None where too few tracks triangulate at them."""
+    the kept observations' reprojection errors at the start, the frames chained), or None where too few tracks
+    triangulate at them or no more than half the frames see ``cfg.min_frame_tracks`` of them."""
     n = len(c2w)
     lens = np.array([camera.fx, camera.fy, camera.cx, camera.cy, 0.0, 0.0])
+    tracked = [np.asarray(c, np.float64) for c in c2w]
     w2c = [np.linalg.inv(c) for c in c2w]
     kept = _usable(tracks, keypoints, w2c, lens, cfg)
     per_frame = np.bincount([f for obs, _, _ in kept for f, _ in obs], minlength=n)
-    if len(kept) < cfg.min_tracks or per_frame.min() < cfg.min_frame_tracks:
-        log.warning("bundle adjustment from the %s poses: %d usable tracks, %d in the frame with fewest (%d needed "
-                    "in every frame); no solve from them", name, len(kept), per_frame.min(), cfg.min_frame_tracks)
+    weak = set(np.flatnonzero(per_frame < cfg.min_frame_tracks).tolist())
+    if weak:  # their observations leave; the tracks are triangulated again without them
+        tracks = [t for t in ([o for o in obs if o[0] not in weak] for obs in tracks) if len(t) >= cfg.min_track]
+        kept = _usable(tracks, keypoints, w2c, lens, cfg)
+    if len(kept) < cfg.min_tracks or 2 * len(weak) >= n:
+        log.warning("bundle adjustment: %d usable tracks, %d of %d frames see %d or more; no solve (the tracked "
+                    "poses stand)", len(kept), n - len(weak), n, cfg.min_frame_tracks)
         return None
-    log.info("bundle adjustment from the %s poses: %d usable tracks, %d to %d per frame", name, len(kept),
-             per_frame.min(), per_frame.max())
+    log.info("bundle adjustment: %d usable tracks, %d to %d per solved frame, %d frames with fewer than %d chained",
+             len(kept), per_frame[per_frame >= cfg.min_frame_tracks].min(), per_frame.max(), len(weak),
+             cfg.min_frame_tracks)
     before = [_reprojection(x, uv, [w2c[f] for f, _ in obs], camera)[0] for obs, uv, x in kept]
     for cycle in range(cfg.retriangulations + 1):
         if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
             kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
         kept, c2w, points, lens = solve_rounds(kept, c2w, lens, confidences, cfg)
-    return kept, c2w, points, lens, before
+    return kept, _chain(c2w, tracked, weak), points, lens, before, sorted(weak)
 
 
-def _into_tracked_frame(independent: list[np.ndarray | None], tracked: list[np.ndarray]) -> list[np.ndarray]:
-    """Camera-to-world poses of an independent reconstruction (``None`` where it has none) in the tracked poses'
-    frame: the similarity that puts its first posed frame exactly onto the tracked one and the distance from there
-    to the farthest posed frame at the tracked distance (the solve's gauge); a frame without a pose chained from
-    its nearest posed neighbour with the tracked transition between them."""
-    posed = [k for k, p in enumerate(independent) if p is not None]
-    r = posed[0]
-    far = max(posed, key=lambda k: np.linalg.norm(tracked[k][:3, 3] - tracked[r][:3, 3]))
-    own = np.linalg.norm(independent[far][:3, 3] - independent[r][:3, 3])
-    scale = np.linalg.norm(tracked[far][:3, 3] - tracked[r][:3, 3]) / own if own > 1e-12 else 1.0
-    rot = tracked[r][:3, :3] @ independent[r][:3, :3].T
-    out: list[np.ndarray | None] = []
-    for p in independent:
-        if p is None:
-            out.append(None)
-            continue
-        q = np.eye(4)
-        q[:3, :3] = rot @ p[:3, :3]
-        q[:3, 3] = tracked[r][:3, 3] + scale * rot @ (p[:3, 3] - independent[r][:3, 3])
-        out.append(q)
-    for k in range(len(out)):
-        if out[k] is None:
-            m = min(posed, key=lambda j: abs(j - k))
-            out[k] = out[m] @ np.linalg.inv(tracked[m]) @ tracked[k]
+def _chain(c2w: list[np.ndarray], tracked: list[np.ndarray], weak: set[int]) -> list[np.ndarray]:
+    """Camera-to-world ``c2w`` with each frame of ``weak`` put at its nearest solved frame's pose composed with the
+    tracked transition between the two (the earlier one on a tie)."""
+    solved = [k for k in range(len(c2w)) if k not in weak]
+    out = list(c2w)
+    for k in sorted(weak):
+        m = min(solved, key=lambda j: (abs(j - k), j))
+        out[k] = c2w[m] @ np.linalg.inv(tracked[m]) @ tracked[k]
     return out
 
 

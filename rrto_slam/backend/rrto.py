@@ -220,20 +220,21 @@ class Backend:
 
     def bundle_adjust(self, records: list[FrameRecord], gmap, source, depth: str) -> dict | None:
         """After the last frame, on monocular input with ``bundle.enabled``: every keyframe pose of ``records``
-        refined by a global bundle adjustment over feature tracks found at
-        ``bundle.width`` (native by default); the map's Gaussians follow their frames (pose and depth scale).
-        Returns what run.json records, ``None`` where the stage does not apply."""
+        refined by a global bundle adjustment over feature tracks found at ``bundle.width`` pixels across (or
+        native, where that is narrower); the map's Gaussians follow their frames (pose and depth scale). Returns
+        what run.json records, ``None`` where the stage does not apply."""
         if not self.adjusts(depth):
             return None
         with self.timed("bundle"):
-            src = source.at_width(self.cfg.bundle.width)
+            width = self.cfg.bundle.width
+            src = source.at_width(width if width is not None and width < source.native_intrinsics.width else None)
             images = (src[r.position].rgb for r in records)
             try:
                 res = bundle_adjust(images, [r.pose.numpy() for r in records], src.intrinsics,
                                     [r.confidence for r in records[1:]], self.cfg.bundle,
                                     camera_guessed=source.intrinsics_guessed)
-            except (RuntimeError, ValueError, OSError) as exc:  # a solve GTSAM cannot factor, COLMAP's own errors:
-                # the run's tracking stands, and keeps its outputs
+            except (RuntimeError, ValueError, OSError) as exc:  # a solve GTSAM cannot factor: the run's tracking
+                # stands, and keeps its outputs
                 log.warning("bundle adjustment failed (%s: %s); the tracked poses stand", type(exc).__name__, exc)
                 return {"applied": False, "error": f"{type(exc).__name__}: {exc}"}
             if res is None:

@@ -1,0 +1,154 @@
+"""What `track` picks with no options (rrto_slam/choices.py), and the camera it finds where none is given
+(rrto_slam/self_calibration.py)."""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from rrto_slam.choices import choose
+from rrto_slam.synthetic import write_sequence
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.mark.parametrize("native, fps, video, size, stride", [
+    ((1920, 1080), 60.0, True, (160, 90), 10),
+    ((640, 480), 30.0, True, (160, 120), 5),
+    ((160, 120), None, False, (160, 120), 1),
+])
+def test_the_automatic_choices_are_the_readmes(native, fps, video, size, stride):
+    """The three inputs the README names: a 1080p 60 fps video, a 640x480 30 fps one, a 160x120 folder of frames;
+    its table says what each is tracked at, and so does the one line ``track`` logs."""
+    picked = choose(native, fps, video)
+    assert (picked.resolution, picked.stride) == (size, stride)
+    kind = f"{native[0]}x{native[1]} " + (f"{fps:g} fps video" if video else "folder of frames")
+    every = "every frame" if stride == 1 else f"every {stride}th frame"
+    row = f"| {kind} | {size[0]}x{size[1]}, {every} |"
+    assert row in README.read_text(), row
+    assert picked.line().startswith(f"tracking {size[0]}x{size[1]}, {every}")
+    # an option stands over its automatic choice
+    assert choose(native, fps, video, stride=2, resolution="80x60").resolution == (80, 60)
+    assert choose(native, fps, video, stride=2, resolution="native").stride == 2
+
+
+def test_track_and_info_say_what_they_chose_and_run_json_keeps_it(tmp_path, caplog):
+    """A 60 fps video at 192x108 with no options: every 10th frame at 160x90, said in one line and recorded in
+    run.json; `--stride` and `--resolution` still decide. A clip too short for that stride keeps 12 frames."""
+    import logging
+
+    from rrto_slam.cli import main
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=120, width=192, height=108, seed=2, fps=60.0)
+    caplog.set_level(logging.INFO, logger="rrto_slam")
+    run = tmp_path / "run"
+    assert main(["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--variant", "photometric"]) == 0
+    assert "tracking 160x90, every 10th frame (the input is 192x108" in caplog.text
+    doc = json.loads((run / "run.json").read_text())
+    assert doc["source"]["stride"] == 10 and doc["source"]["resolution"] == [160, 90] and doc["frames_tracked"] == 12
+    assert doc["source"]["choices"]["stride"] == 10 and len(doc["source"]["choices"]["reasons"]) == 2
+    own = tmp_path / "own"
+    assert main(["track", str(seq / "video.mp4"), "--out", str(own), "--no-progress", "--variant", "photometric",
+                 "--stride", "6", "--resolution", "80x45", "--max-frames", "4"]) == 0
+    doc = json.loads((own / "run.json").read_text())
+    assert (doc["source"]["stride"], doc["source"]["resolution"], doc["source"].get("choices")) == (6, [80, 45], None)
+    short = choose((192, 108), 60.0, True, frames=60)
+    assert short.stride == 5 and short.reasons[1] == "a short 60 fps video (60 frames): at least 12 tracked"
+
+
+def test_info_prints_the_choices_track_makes(tmp_path, capsys):
+    from rrto_slam.cli import main
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=60, width=200, height=150, seed=1, fps=30.0)
+    assert main(["info", str(seq / "video.mp4")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["stride"], out["resolution"], out["frames"]) == (5, [160, 120], 12)
+    assert out["choices"]["reasons"][1] == "a 30 fps video: about 6 tracked frames per second"
+    assert out["camera"] == {"from": "given"}  # the generator's video.intrinsics.txt, found beside the video
+    assert main(["info", str(seq / "video.mp4"), "--stride", "1", "--resolution", "native"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["stride"], out["resolution"], out["choices"]) == (1, [200, 150], None)
+
+
+@pytest.mark.parametrize("fov", [40.0, 90.0])
+def test_the_first_frames_give_the_focal_length(tmp_path, fov):
+    """The focal length that makes the first pairs' fundamental matrices essential, at a narrow and a wide lens:
+    within 4 % before any bundle adjustment (1.8 % and 2.3 % when measured)."""
+    from rrto_slam.data import open_source
+    from rrto_slam.self_calibration import estimate_focal
+
+    seq = tmp_path / "seq"
+    meta = write_sequence(seq, frames=36, width=320, height=240, seed=0, fov_deg=fov)
+    src = open_source(seq, stride=5)
+    est = estimate_focal([src[k].rgb for k in range(len(src))])
+    assert est is not None and est.pairs >= 10
+    assert est.focal == pytest.approx(meta["intrinsics"][0], rel=0.04)
+    assert est.fov_deg == pytest.approx(fov, rel=0.04)
+
+
+def test_a_video_without_intrinsics_is_self_calibrated(tmp_path, caplog):
+    """`track video.mp4` with its intrinsics file hidden: the focal length is estimated from the first frames
+    (said in the log, recorded in run.json), then refined by the bundle adjustment to the true one within 3 %."""
+    from rrto_slam.cli import main
+
+    seq = tmp_path / "seq"
+    meta = write_sequence(seq, frames=40, width=320, height=240, seed=0, fov_deg=70.0)
+    bare = tmp_path / "bare.mp4"
+    shutil.copy(seq / "video.mp4", bare)  # without video.intrinsics.txt beside it
+    run = tmp_path / "run"
+    assert main(["track", str(bare), "--out", str(run), "--no-progress"]) == 0
+    assert re.search(r"the focal length estimated from the first frames: [\d.]+ px at 160x120", caplog.text)
+    assert "guessing a 79 degree" not in caplog.text
+    doc = json.loads((run / "run.json").read_text())
+    true = meta["intrinsics"][0]  # at 320x240, the size the bundle's features are found at
+    assert doc["source"]["camera"]["from"] == "self-calibration" and doc["source"]["intrinsics_guessed"]
+    assert doc["source"]["camera"]["focal_px"] == pytest.approx(true, rel=0.05)
+    assert doc["bundle"]["applied"] and doc["bundle"]["intrinsics"] == "focal"
+    assert doc["bundle"]["camera"]["fx"] == pytest.approx(true, rel=0.03)
+
+
+def test_a_camera_that_does_not_move_falls_back_on_the_guess(tmp_path, caplog):
+    """No parallax, no fundamental matrix: the field-of-view guess, said as before."""
+    import numpy as np
+
+    from rrto_slam.api import open_input
+    from rrto_slam.self_calibration import estimate_focal
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=12, width=160, height=120, seed=0, fov_deg=60.0)
+    from rrto_slam.data import open_source
+
+    still = [open_source(seq)[0].rgb] * 6
+    assert estimate_focal(still) is None
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    import cv2
+
+    for k in range(6):
+        cv2.imwrite(str(flat / f"{k:03d}.png"), np.full((120, 160, 3), 128, np.uint8))
+    src = open_input(flat)
+    assert src.intrinsics_guessed and src.camera_note == {"from": "guess", "fov_deg": 79.0}
+    assert "guessing a 79 degree horizontal field of view" in caplog.text
+
+
+def test_the_eta_leaves_the_first_frame_out(monkeypatch):
+    """The first frame costs ten later ones (the kernels compile, the first models are built): the bar's rate, and
+    so its ETA, is the mean over the frames after it, exact here after 10 frames where counting the first would
+    put it 90 % off."""
+    from rrto_slam.progress import progress_bar
+
+    clock = [0.0]
+    bar = progress_bar(100, True)
+    bar._time = lambda: clock[0]
+    bar.start_t = bar.last_print_t = 0.0
+    for k in range(10):
+        clock[0] += 10.0 if k == 0 else 1.0
+        bar.update(1)
+    d = bar.format_dict
+    rate = (d["n"] - d["initial"]) / d["elapsed"]
+    bar.close()
+    assert (d["total"] - d["n"]) / rate == pytest.approx(90.0)  # 90 frames left at 1 s each
