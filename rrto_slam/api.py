@@ -51,6 +51,29 @@ def make_config(config: str | None = None, overrides: list[str] | tuple[str, ...
     return cfg
 
 
+MONOCULAR_PRESET = "monocular"  # configs/monocular.yaml: a monocular input's preset where none is given
+
+
+def config_for(source, config: str | None = None, overrides: list[str] | tuple[str, ...] = (),
+               variant: str | None = None, **settings):
+    """:func:`make_config` for a run on ``source``: where no ``config`` is given and the run is monocular (no depth
+    sensor in the input, or ``depth`` other than sensor) and ends with the bundle adjustment (``bundle.enabled``,
+    as the default variant has it), the ``monocular`` preset in place of ``default``; the choice is added to
+    ``source.choices``."""
+    from rrto_slam.choices import InputChoices
+    from rrto_slam.pipeline import depth_mode
+
+    cfg = make_config(config, overrides, variant, **settings)
+    if config is not None or depth_mode(source, cfg) == "sensor" or not cfg.bundle.enabled:
+        return cfg  # without the bundle adjustment (the paper's variants) the tracker's iterations are the result
+    reason = f"no depth sensor: the {MONOCULAR_PRESET} preset (the tracker at the fast preset's iterations)"
+    if source.choices is None:
+        source.choices = InputChoices(source.stride, tuple(source.resolution), [])
+    if reason not in source.choices.reasons:  # one line for all of compare's rows
+        source.choices.reasons.append(reason)
+    return make_config(MONOCULAR_PRESET, overrides, variant, **settings)
+
+
 def open_input(path: str | Path, stride: int | str = 1, max_frames: int | None = None,
                resolution: str | None = None, *, intrinsics: str | None = None,
                intrinsics_file: str | Path | None = None, distortion: str | None = None,
@@ -165,9 +188,13 @@ def track(path: str | Path, out: str | Path, *, config: str | None = None,
     unknown = set(options) - set(INPUT_OPTIONS) - set(SETTING_OPTIONS)
     if unknown:
         raise InputError(f"unknown track option {sorted(unknown)[0]!r} (options: {', '.join(TRACK_OPTIONS)})")
-    cfg = make_config(config, overrides, variant, **{k: v for k, v in options.items() if k in SETTING_OPTIONS})
+    settings = {k: v for k, v in options.items() if k in SETTING_OPTIONS}
+    cfg = make_config(config, overrides, variant, **settings)
     src = open_for(path, cfg, **{k: v for k, v in options.items() if k in INPUT_OPTIONS})
+    cfg = config_for(src, config, overrides, variant, **settings)
     log.info("input: %s", src.describe())
+    if src.choices is not None:
+        log.info("%s", src.choices.line())
     return track_sequence(src, cfg, Path(out), progress=progress, overwrite=overwrite, on_frame=on_frame)
 
 

@@ -80,11 +80,15 @@ def _open_input(args: argparse.Namespace, stride: int, max_frames: int | None, r
                       **{k: getattr(args, k) for k in INPUT_OPTIONS if hasattr(args, k)})
 
 
-def _track_config(args: argparse.Namespace, variant: str | None):
-    from rrto_slam.api import SETTING_OPTIONS, make_config
+def _track_config(args: argparse.Namespace, variant: str | None, source=None):
+    """The run's config from the command line; with ``source``, as :func:`rrto_slam.api.config_for` picks it for
+    that input (the monocular preset where no --config is given)."""
+    from rrto_slam.api import SETTING_OPTIONS, config_for, make_config
 
-    return make_config(args.config, args.set or [], variant,
-                       **{k: getattr(args, k, None) for k in SETTING_OPTIONS})
+    settings = {k: getattr(args, k, None) for k in SETTING_OPTIONS}
+    if source is not None:
+        return config_for(source, args.config, args.set or [], variant, **settings)
+    return make_config(args.config, args.set or [], variant, **settings)
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
@@ -114,6 +118,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
                 raise InputError("track needs INPUT and --out RUN (or --resume RUN)")
             cfg = _track_config(args, args.variant)
             src = _open_input(args, cfg.stride, cfg.max_frames, cfg.resolution)
+            cfg = _track_config(args, args.variant, src)
             log.info("input: %s", src.describe())
             if src.choices is not None:
                 log.info("%s", src.choices.line())
@@ -236,6 +241,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         configs[cfg.variant] = cfg
     first = next(iter(configs.values()))
     src = _open_input(args, first.stride, first.max_frames, first.resolution)
+    configs = {key: _track_config(args, name, src) for key, name in zip(list(configs), names)}
     log.info("input: %s", src.describe())
     if src.choices is not None:
         log.info("%s", src.choices.line())

@@ -135,7 +135,7 @@ def estimate_focal(images: list[np.ndarray], gaps=(1, 2, 3), max_features: int =
     own = grid[np.argmin(per_pair, axis=1)]
     spread = float(np.median(np.abs(own - np.median(own))) * 1.4826 / math.sqrt(len(own)))
     est = FocalEstimate(focal, spread, len(found), w, h)
-    log.info("self-calibration: focal length %.1f px (%.1f degree field of view) +- %.1f px from %d image pairs",
+    log.debug("self-calibration: focal length %.1f px (%.1f degree field of view) +- %.1f px from %d image pairs",
              est.focal, est.fov_deg, est.spread, est.pairs)
     return est
 

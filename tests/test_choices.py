@@ -152,3 +152,23 @@ def test_the_eta_leaves_the_first_frame_out(monkeypatch):
     rate = (d["n"] - d["initial"]) / d["elapsed"]
     bar.close()
     assert (d["total"] - d["n"]) / rate == pytest.approx(90.0)  # 90 frames left at 1 s each
+
+
+def test_a_monocular_run_with_the_bundle_stage_takes_the_monocular_preset(tmp_path):
+    """No --config: a video tracked by rrto-graph (which ends with the bundle adjustment) takes the monocular
+    preset's tracker iterations; the paper's variants (no bundle stage), an RGB-D input and a given --config keep
+    what they name."""
+    from rrto_slam.api import config_for, open_input
+    from rrto_slam.config import load_config
+
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=4, width=64, height=48, seed=0)
+    video, rgbd = open_input(seq / "video.mp4"), open_input(seq)
+    fast, default = load_config("fast"), load_config("default")
+    mono = config_for(video)
+    assert mono.tracking.gn_iters == fast.tracking.gn_iters != default.tracking.gn_iters
+    assert any("monocular preset" in r for r in video.choices.reasons)
+    assert config_for(open_input(seq / "video.mp4"), variant="photometric").tracking.gn_iters == \
+        default.tracking.gn_iters
+    assert config_for(rgbd).tracking.gn_iters == default.tracking.gn_iters
+    assert config_for(open_input(seq / "video.mp4"), "default").tracking.gn_iters == default.tracking.gn_iters

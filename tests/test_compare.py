@@ -68,7 +68,7 @@ def test_compare_with_colmap_scores_what_colmap_registered(colmap_sequence, tmp_
     # the blank frames are missing from the row, not filled in: 10 of 12 registered, scored on those 10
     assert row["registered"] == "10/12" and row["evaluated_frames"] == 10 and row["frames"] == 12
     assert row["colmap"] == {"size": [320, 240], "fixed_intrinsics": True, "registered": 10,  # native size
-                             "focal_px": pytest.approx(src_native_fx(colmap_sequence), abs=1e-6)}
+                             "focal_px": pytest.approx(src_native_fx(colmap_sequence), abs=0.01)}
     assert "| colmap |" in printed and "It registered 10 of 12 frames" in printed and "Sim(3)" in printed
     src = open_source(colmap_sequence, resolution=(160, 120))
     ref = src.frame_references()

@@ -87,13 +87,7 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
     (uv_a, des_a), (uv_b, des_b) = a, b
     if len(uv_a) < 8 or len(uv_b) < 8:
         return np.zeros((0, 2), np.int64)
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(des_a, des_b, k=2)
-    pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
-                      if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance], np.int64).reshape(-1, 2)
-    if cfg.mutual and len(pairs):
-        back = np.array([m[0].trainIdx for m in matcher.knnMatch(des_b, des_a, k=1)], np.int64)
-        pairs = pairs[back[pairs[:, 1]] == pairs[:, 0]]
+    pairs = nearest_pairs(des_a, des_b, cfg.ratio, cfg.mutual)
     if len(pairs) < cfg.min_matches:
         return np.zeros((0, 2), np.int64)
     cv2.setRNGSeed(0)
@@ -103,6 +97,23 @@ def match_pair(a, b, camera: Intrinsics, cfg: BundleConfig) -> np.ndarray:
         return np.zeros((0, 2), np.int64)
     kept = pairs[mask.ravel().astype(bool)]
     return kept if len(kept) >= cfg.min_matches else np.zeros((0, 2), np.int64)
+
+
+def nearest_pairs(des_a: np.ndarray, des_b: np.ndarray, ratio: float, mutual: bool) -> np.ndarray:
+    """(M, 2) indices (in a, in b) of each descriptor of ``des_a``'s nearest neighbour in ``des_b`` (Euclidean)
+    where it is nearer than ``ratio`` times the second nearest (Lowe's test), and with ``mutual`` where it is that
+    neighbour's nearest in ``des_a`` too. One matrix product gives both directions."""
+    import torch
+
+    a, b = torch.from_numpy(np.ascontiguousarray(des_a, np.float32)), torch.from_numpy(np.ascontiguousarray(
+        des_b, np.float32))
+    d2 = ((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)).clamp_min_(0.0)
+    best, index = torch.topk(d2, 2, dim=1, largest=False)
+    keep = best[:, 0].sqrt() < ratio * best[:, 1].sqrt()
+    if mutual:
+        keep &= d2.argmin(0)[index[:, 0]] == torch.arange(len(a))
+    rows = torch.nonzero(keep).ravel()
+    return torch.stack([rows, index[rows, 0]], 1).numpy().astype(np.int64).reshape(-1, 2)
 
 
 def match_partners(n: int, cfg: BundleConfig) -> list[tuple[int, int]]:
