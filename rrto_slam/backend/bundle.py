@@ -386,6 +386,11 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
             graph.add(factor(gtsam.Point2(*p), f, j))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.iterations)
+    # damping scaled by the Hessian's diagonal (Marquardt's, as Ceres and so COLMAP use it): with GTSAM's default,
+    # lambda times the identity, poses, points and the focal length of very different scales made the solve from a
+    # poor tracked start give up at its first iteration, raising the error at every lambda (a 40-degree synthetic
+    # video: 0.25 m ATE left as tracked; with this 0.035 m)
+    params.setDiagonalDamping(True)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     if refine:
         k = result.atCal3Bundler(key)
