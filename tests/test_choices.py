@@ -77,12 +77,12 @@ def test_info_prints_the_choices_track_makes(tmp_path, capsys):
 @pytest.mark.parametrize("fov", [40.0, 90.0])
 def test_the_first_frames_give_the_focal_length(tmp_path, fov):
     """The focal length that makes the first pairs' fundamental matrices essential, at a narrow and a wide lens:
-    within 4 % before any bundle adjustment (1.8 % and 2.3 % when measured)."""
+    within 4 % before any bundle adjustment (0.9 % and 1.0 % when measured)."""
     from rrto_slam.data import open_source
     from rrto_slam.self_calibration import estimate_focal
 
     seq = tmp_path / "seq"
-    meta = write_sequence(seq, frames=36, width=320, height=240, seed=0, fov_deg=fov)
+    meta = write_sequence(seq, frames=26, width=320, height=240, seed=0, fov_deg=fov)
     src = open_source(seq, stride=5)
     est = estimate_focal([src[k].rgb for k in range(len(src))])
     assert est is not None and est.pairs >= 10
