@@ -252,3 +252,33 @@ def test_track_on_a_video_calls_no_colmap_function(tmp_path, monkeypatch):
     write_sequence(seq, frames=8, width=160, height=120, seed=0, speed=2)
     res = track(seq / "video.mp4", tmp_path / "run", resolution="80x60", progress=False)
     assert res.summary["bundle"]["applied"] and touched == []
+
+
+def test_the_batched_triangulation_is_the_per_track_one():
+    """:func:`_usable` triangulates the tracks of one length at once; each point is :func:`triangulate`'s for its
+    track, and the gates drop what they should: a track seen under no parallax and one behind a camera."""
+    import torch
+
+    from rrto_slam.backend.bundle import _usable, triangulate
+    from rrto_slam.camera import Intrinsics
+    from rrto_slam.geometry import se3_exp
+
+    rng = np.random.default_rng(0)
+    cam = Intrinsics(200.0, 200.0, 80.0, 60.0, 160, 120)
+    poses = [se3_exp(torch.tensor([*rng.normal(0, 0.05, 3), 0.1 * k, 0.0, 0.0], dtype=torch.float64)).numpy()
+             for k in range(6)]
+    points = rng.uniform([-1, -1, 3], [1, 1, 6], (40, 3))
+    keypoints = [np.array([cam.K @ (p[:3, :3] @ x + p[:3, 3]) for x in points]) for p in poses]
+    keypoints = [kp[:, :2] / kp[:, 2:] + rng.normal(0, 0.3, (len(points), 2)) for kp in keypoints]
+    tracks = [[(f, j) for f in range(int(rng.integers(0, 3)), 6)] for j in range(len(points))]
+    far = np.array([0.0, 0.0, 1e7])  # no parallax at all
+    keypoints = [np.vstack([kp, (cam.K @ (p[:3, :3] @ far + p[:3, 3]))[:2] / (p[:3, :3] @ far + p[:3, 3])[2]])
+                 for kp, p in zip(keypoints, poses)]
+    tracks.append([(f, len(points)) for f in range(6)])
+    lens = np.array([cam.fx, cam.fy, cam.cx, cam.cy, 0.0, 0.0])
+    kept = _usable(tracks, keypoints, poses, lens, BundleConfig())
+    assert [obs for obs, _, _ in kept] == tracks[:-1]  # all but the one without parallax
+    for obs, uv, x in kept:
+        ref = triangulate(uv, [poses[f] for f, _ in obs], lens)
+        assert np.allclose(x, ref, rtol=1e-9, atol=1e-9)
+        assert np.linalg.norm(x - points[obs[0][1]]) < 0.1 * points[obs[0][1]][2]  # 0.3 px noise, short baseline

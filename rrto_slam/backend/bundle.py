@@ -208,15 +208,6 @@ def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], ca
     return np.linalg.norm(proj - uv, axis=1), z
 
 
-def _parallax_deg(point: np.ndarray, poses: list[np.ndarray]) -> float:
-    """The widest angle (degrees) between two of the rays from the cameras' centres to ``point``."""
-    p = np.asarray(poses)
-    centres = -np.einsum("nji,nj->ni", p[:, :3, :3], p[:, :3, 3])  # -R^T t per pose
-    rays = point - centres
-    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-    return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
-
-
 def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidences: list[float | None],
                   cfg: BundleConfig, camera_guessed: bool = False) -> BundleResult | None:
     """Refine world-to-camera ``poses`` (one per image of the iterable ``images``, at ``camera``'s size) with
@@ -308,18 +299,43 @@ def camera_mode(cfg: BundleConfig, camera_guessed: bool) -> str:
 def _usable(tracks, keypoints, poses, lens, cfg: BundleConfig) -> list:
     """(observations, pixels, point) of each track that triangulates at ``poses``: in front of every camera, median
     reprojection error within ``cfg.init_px``, seen under at least ``cfg.min_parallax_deg``."""
-    kept = []
-    for obs in tracks:
-        uv = np.array([keypoints[f][i] for f, i in obs])
-        ps = [poses[f] for f, _ in obs]
-        x = triangulate(uv, ps, lens)
-        if not np.isfinite(x).all():
-            continue
-        err, z = _reprojection(x, uv, ps, lens)
-        if (z <= 0).any() or np.median(err) > cfg.init_px or _parallax_deg(x, ps) < cfg.min_parallax_deg:
-            continue
-        kept.append((obs, uv, x))
-    return kept
+    fx, fy, cx, cy, k1, k2 = _lens(lens)
+    pose_array = np.asarray(poses, np.float64)
+    centres = -np.einsum("nji,nj->ni", pose_array[:, :3, :3], pose_array[:, :3, 3])  # -R^T t per pose
+    by_length: dict[int, list[int]] = {}
+    for t, obs in enumerate(tracks):
+        by_length.setdefault(len(obs), []).append(t)
+    found: dict[int, tuple] = {}
+    for length, members in by_length.items():  # the tracks of one length at once: :func:`triangulate` batched
+        frames = np.array([[f for f, _ in tracks[t]] for t in members])  # (G, L)
+        uv = np.array([[keypoints[f][i] for f, i in tracks[t]] for t in members], np.float64)  # (G, L, 2)
+        xy = (uv - [cx, cy]) / [fx, fy]
+        distorted = xy.copy()
+        for _ in range(10 if (k1 or k2) else 0):
+            r2 = (xy**2).sum(-1, keepdims=True)
+            xy = distorted / (1.0 + k1 * r2 + k2 * r2 * r2)
+        p = pose_array[frames]  # (G, L, 4, 4)
+        rows = np.stack([xy[..., :1] * p[:, :, 2] - p[:, :, 0], xy[..., 1:] * p[:, :, 2] - p[:, :, 1]], 2)
+        _, _, vt = np.linalg.svd(rows.reshape(len(members), 2 * length, 4))
+        h = vt[:, -1]
+        ok = np.abs(h[:, 3]) > 1e-12
+        x = np.where(ok[:, None], h[:, :3] / np.where(ok, h[:, 3], 1.0)[:, None], np.nan)  # (G, 3)
+        cam = np.einsum("glij,gj->gli", p[:, :, :3, :3], x) + p[:, :, :3, 3]
+        z = cam[..., 2]
+        safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
+        u, v = cam[..., 0] / safe, cam[..., 1] / safe
+        r2 = u * u + v * v
+        radial = 1.0 + k1 * r2 + k2 * r2 * r2
+        err = np.hypot(fx * u * radial + cx - uv[..., 0], fy * v * radial + cy - uv[..., 1])
+        rays = x[:, None, :] - centres[frames]
+        rays /= np.maximum(np.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
+        cosine = np.einsum("gai,gbi->gab", rays, rays).reshape(len(members), -1).min(1)
+        parallax = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        good = (np.isfinite(x).all(1) & ~(z <= 0).any(1) & ~(np.median(err, axis=1) > cfg.init_px)
+                & ~(parallax < cfg.min_parallax_deg))
+        for g in np.flatnonzero(good):
+            found[members[g]] = (tracks[members[g]], uv[g], x[g])
+    return [found[t] for t in sorted(found)]
 
 
 def solve_rounds(kept, c2w, lens: np.ndarray, confidences, cfg: BundleConfig):
