@@ -451,10 +451,26 @@ def _coerce(current: Any, value: Any, key: str, where: str) -> Any:
     raise InputError(f"{where}: {key!r} expects {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {value!r}")
 
 
-def config_from_dict(data: dict[str, Any], where: str = "run.json") -> Config:
-    """The :class:`Config` a run recorded (``run.json``'s ``config``); keys added since keep their defaults."""
-    cfg = Config()
+# keys a run recorded before they were removed: read back as nothing (COLMAP's front end left the bundle stage)
+REMOVED_KEYS = ("bundle.features", "bundle.colmap_start_below")
+
+
+def without_removed(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``data`` (a config as a nested dict) without the :data:`REMOVED_KEYS`."""
+    out = {}
     for k, v in data.items():
+        key = f"{prefix}{k}"
+        if key in REMOVED_KEYS:
+            continue
+        out[k] = without_removed(v, f"{key}.") if isinstance(v, dict) else v
+    return out
+
+
+def config_from_dict(data: dict[str, Any], where: str = "run.json") -> Config:
+    """The :class:`Config` a run recorded (``run.json``'s ``config``); keys added since keep their defaults, keys
+    removed since (:data:`REMOVED_KEYS`) are dropped."""
+    cfg = Config()
+    for k, v in without_removed(data).items():
         _apply(cfg, k, v, where)
     validate(cfg)
     return cfg

@@ -101,3 +101,18 @@ def test_default_v1_keeps_the_settings_it_measures_against():
     assert (now.tracking.step_stretch, now.window.hold_converged) == (2.0, True)
     assert (v1.graph.settle_px, now.graph.settle_px) == (None, 0.2)
     assert (v1.reliability.backward_tol_px, now.reliability.backward_tol_px) == (None, 0.2)
+
+
+def test_a_run_recorded_with_a_key_since_removed_still_reads():
+    """A run.json from before COLMAP's front end left the bundle stage names ``bundle.features`` and
+    ``bundle.colmap_start_below``: read back, they are dropped (resume, refine and view still open the run); a key
+    that never existed is still refused."""
+    from rrto_slam.config import Config, config_from_dict
+    from rrto_slam.errors import InputError
+
+    old = Config().to_dict()
+    old["bundle"] = {**old["bundle"], "features": "colmap", "colmap_start_below": 0.85}
+    assert config_from_dict(old).bundle == Config().bundle
+    old["bundle"]["no_such_key"] = 1
+    with pytest.raises(InputError, match="no_such_key"):
+        config_from_dict(old)

@@ -101,7 +101,7 @@ def cmd_bundle(args) -> int:
     import time
 
     from rrto_slam.backend.bundle import bundle_adjust
-    from rrto_slam.config import load_config
+    from rrto_slam.config import load_config, without_removed
     from rrto_slam.evaluation import ate_rmse
     from rrto_slam.pipeline import read_frames_csv
     from rrto_slam.report import load_reference
@@ -110,7 +110,7 @@ def cmd_bundle(args) -> int:
 
     run = Path(args.run)
     doc = json.loads((run / "run.json").read_text())
-    recorded = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in _flat(doc["config"])
+    recorded = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in _flat(without_removed(doc["config"]))
                 if k.startswith("bundle.")]  # the run's own bundle settings, then --set
     cfg = load_config(None, recorded + list(args.set or []))
     src = RunFolder(run).reopen_source()
