@@ -54,7 +54,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         "depth_source": "sensor" if src.has_depth else "geometric", "poses": src.has_poses,
         "first_timestamp": first.timestamp,
         "stride": src.stride, "choices": src.choices.summary() if src.choices is not None else None,
-        "camera": getattr(src, "camera_note", None) or {"from": "given" if not src.intrinsics_guessed else "guess"},
+        "camera": src.camera_note or {"from": "given" if not src.intrinsics_guessed else "guess"},
     }))
     return 0
 

@@ -60,9 +60,9 @@ def source_spec(source) -> dict:
         spec["rolling_shutter"] = source.readout
     if source.intrinsics_guessed:  # "intrinsics" is a guess or an estimate: the bundle adjustment refines it
         spec["intrinsics_guessed"] = True
-    if getattr(source, "camera_note", None):  # where an uncalibrated camera's intrinsics came from
+    if source.camera_note:  # where an uncalibrated camera's intrinsics came from
         spec["camera"] = dict(source.camera_note)
-    if getattr(source, "choices", None) is not None:  # what `track` chose where no option said (choices.py)
+    if source.choices is not None:  # what `track` chose where no option said (choices.py)
         spec["choices"] = source.choices.summary()
     return spec
 

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rrto_slam.backend.bundle import detect, nearest_pairs
 from rrto_slam.camera import Intrinsics
-from rrto_slam.images import gray_u8
+from rrto_slam.config import BundleConfig
 
 log = logging.getLogger(__name__)
 
@@ -60,32 +61,11 @@ def essential_cost(fundamental: np.ndarray, focal: float, cx: float, cy: float) 
     return float((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
 
 
-def _features(images, max_features: int):
-    sift = cv2.SIFT_create(nfeatures=max_features)
-    out = []
-    for rgb in images:
-        kp, des = sift.detectAndCompute(gray_u8(rgb), None)
-        uv = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
-        if des is None or len(des) < 8:
-            out.append((uv[:0], np.zeros((0, 128), np.float32)))
-            continue
-        des = np.sqrt(des / np.maximum(des.sum(1, keepdims=True), 1e-12)).astype(np.float32)  # RootSIFT
-        out.append((uv, des))
-    return out
-
-
 def _fundamental(a, b, min_inliers: int, threshold_px: float) -> tuple[np.ndarray, int] | None:
     (uv_a, des_a), (uv_b, des_b) = a, b
     if len(uv_a) < min_inliers or len(uv_b) < min_inliers:
         return None
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(des_a, des_b, k=2)
-    pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
-                      if len(m) == 2 and m[0].distance < 0.8 * m[1].distance], np.int64).reshape(-1, 2)
-    if len(pairs) < min_inliers:
-        return None
-    back = np.array([m[0].trainIdx for m in matcher.knnMatch(des_b, des_a, k=1)], np.int64)
-    pairs = pairs[back[pairs[:, 1]] == pairs[:, 0]]
+    pairs = nearest_pairs(des_a, des_b, 0.8, mutual=True)
     if len(pairs) < min_inliers:
         return None
     pa, pb = uv_a[pairs[:, 0]], uv_b[pairs[:, 1]]
@@ -112,7 +92,7 @@ def estimate_focal(images: list[np.ndarray], gaps=(1, 2, 3), max_features: int =
     matrix (too little texture, or a camera that does not move)."""
     h, w = images[0].shape[:2]
     cx, cy = (w - 1) / 2, (h - 1) / 2
-    feats = _features(images, max_features)
+    feats = detect(images, BundleConfig(max_features=max_features, root_sift=True))  # the bundle's own features
     found = []
     for gap in gaps:
         for i in range(len(images) - gap):

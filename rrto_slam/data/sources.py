@@ -138,6 +138,8 @@ class FrameSource:
     has_poses = False
     registration = None  # a DepthRegistration where the source registers its depth to the colour camera
     intrinsics_guessed = False  # True where no calibration was given or found (a field-of-view guess)
+    camera_note: dict | None = None  # where an uncalibrated camera's intrinsics came from (rrto_slam.api.open_input)
+    choices = None  # what `track` chose where no option said (rrto_slam.choices.InputChoices), or None
     known_readout: float | None = None  # the rolling-shutter readout (s) measured for the source's camera, if any
 
     def __init__(
