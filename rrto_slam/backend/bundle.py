@@ -405,7 +405,7 @@ def _solve(kept, c2w, points, lens: np.ndarray, confidences, cfg: BundleConfig):
     # damping scaled by the Hessian's diagonal (Marquardt's, as Ceres and so COLMAP use it): with GTSAM's default,
     # lambda times the identity, poses, points and the focal length of very different scales made the solve from a
     # poor tracked start give up at its first iteration, raising the error at every lambda (a 40-degree synthetic
-    # video: 0.25 m ATE left as tracked; with this 0.035 m)
+    # video, `python tools/bench_selfcal.py --fov 40`: 0.28 m ATE without this, 0.0052 m with it)
     params.setDiagonalDamping(True)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     if refine:
