@@ -143,22 +143,25 @@ def test_resume_in_process_keeps_the_random_state(small_sequence, tmp_path):
     assert len(clone.gmap.opt.state) == len(tracker.gmap.opt.state) > 0
 
 
-def test_resume_errors_are_one_line(small_sequence, tmp_path):
-    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
-    assert res.returncode == 2 and "not an rrto-slam run folder" in res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / ".lock").exists()
+def test_resume_errors_are_one_line(small_sequence, tmp_path, capfd):
+    """Each refusal of ``track --resume`` is one line on stderr (the process's own descriptor: a library's line
+    would show) and exit code 2."""
+    from rrto_slam.cli import main
+
+    def resume(*extra) -> str:
+        assert main(["track", *extra, "--resume", str(tmp_path)]) == 2
+        return capfd.readouterr().err
+
+    err = resume()
+    assert "not an rrto-slam run folder" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / ".lock").exists()
     (tmp_path / "run.json").write_text(json.dumps({"status": "interrupted"}))
-    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
-    assert res.returncode == 2 and "no checkpoint.pt to resume from" in res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
-    res = subprocess.run(CLI + ["track", str(small_sequence), "--resume", str(tmp_path)], capture_output=True,
-                         text=True)
-    assert res.returncode == 2 and "give --resume alone" in res.stderr
+    err = resume()
+    assert "no checkpoint.pt to resume from" in err and len(err.strip().splitlines()) == 1
+    assert "give --resume alone" in resume(str(small_sequence))
     torch.save({"format": 1, "tracker": None}, tmp_path / "checkpoint.pt")  # the layout before frame records
-    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
-    assert res.returncode == 2 and "a checkpoint of format 1 (an earlier rrto-slam)" in res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
+    err = resume()
+    assert "a checkpoint of format 1 (an earlier rrto-slam)" in err and len(err.strip().splitlines()) == 1
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
-    res = subprocess.run(CLI + ["track", "--resume", str(tmp_path)], capture_output=True, text=True)
-    assert res.returncode == 2 and "not an rrto-slam checkpoint" in res.stderr
+    assert "not an rrto-slam checkpoint" in resume()
     assert os.path.getsize(tmp_path / "checkpoint.pt") == len(b"not a checkpoint")  # left for the user to inspect

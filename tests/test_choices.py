@@ -12,6 +12,26 @@ from rrto_slam.choices import choose
 from rrto_slam.synthetic import write_sequence
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+FAST = ["--config", "fast", "--set", "local.max_iters=3", "--set", "mapping.replay_iters=1"]
+
+
+def held_video(seq: Path, out: Path, fps: float, hold: int) -> Path:
+    """``seq``'s frames as a video at ``fps`` with each frame held for ``hold`` frames (a long video of few
+    renders: what the choices read is its size, rate and length), its intrinsics file beside it."""
+    import cv2
+
+    from rrto_slam.data import open_source
+
+    src = open_source(seq)
+    w, h = src.intrinsics.width, src.intrinsics.height
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for k in range(len(src)):
+        bgr = cv2.cvtColor((src[k].rgb * 255).round().astype("uint8"), cv2.COLOR_RGB2BGR)
+        for _ in range(hold):
+            writer.write(bgr)
+    writer.release()
+    shutil.copy(seq / "video.intrinsics.txt", out.with_suffix(".intrinsics.txt"))
+    return out
 
 
 @pytest.mark.parametrize("native, fps, video, size, stride", [
@@ -42,16 +62,17 @@ def test_track_and_info_say_what_they_chose_and_run_json_keeps_it(tmp_path, capl
     from rrto_slam.cli import main
 
     seq = tmp_path / "seq"
-    write_sequence(seq, frames=120, width=192, height=108, seed=2, fps=60.0)
+    write_sequence(seq, frames=12, width=192, height=108, seed=2, speed=10)
+    video = held_video(seq, tmp_path / "video.mp4", 60.0, hold=10)  # 120 frames, 12 of them new
     caplog.set_level(logging.INFO, logger="rrto_slam")
     run = tmp_path / "run"
-    assert main(["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--variant", "photometric"]) == 0
+    assert main(["track", str(video), "--out", str(run), "--no-progress", "--variant", "photometric", *FAST]) == 0
     assert "tracking 160x90, every 10th frame (the input is 192x108" in caplog.text
     doc = json.loads((run / "run.json").read_text())
     assert doc["source"]["stride"] == 10 and doc["source"]["resolution"] == [160, 90] and doc["frames_tracked"] == 12
     assert doc["source"]["choices"]["stride"] == 10 and len(doc["source"]["choices"]["reasons"]) == 2
     own = tmp_path / "own"
-    assert main(["track", str(seq / "video.mp4"), "--out", str(own), "--no-progress", "--variant", "photometric",
+    assert main(["track", str(video), "--out", str(own), "--no-progress", "--variant", "photometric", *FAST,
                  "--stride", "6", "--resolution", "80x45", "--max-frames", "4"]) == 0
     doc = json.loads((own / "run.json").read_text())
     assert (doc["source"]["stride"], doc["source"]["resolution"], doc["source"].get("choices")) == (6, [80, 45], None)
@@ -63,13 +84,14 @@ def test_info_prints_the_choices_track_makes(tmp_path, capsys):
     from rrto_slam.cli import main
 
     seq = tmp_path / "seq"
-    write_sequence(seq, frames=60, width=200, height=150, seed=1, fps=30.0)
-    assert main(["info", str(seq / "video.mp4")]) == 0
+    write_sequence(seq, frames=2, width=200, height=150, seed=1)
+    video = held_video(seq, tmp_path / "video.mp4", 30.0, hold=30)  # 60 frames
+    assert main(["info", str(video)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert (out["stride"], out["resolution"], out["frames"]) == (5, [160, 120], 12)
     assert out["choices"]["reasons"][1] == "a 30 fps video: about 6 tracked frames per second"
     assert out["camera"] == {"from": "given"}  # the generator's video.intrinsics.txt, found beside the video
-    assert main(["info", str(seq / "video.mp4"), "--stride", "1", "--resolution", "native"]) == 0
+    assert main(["info", str(video), "--stride", "1", "--resolution", "native"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert (out["stride"], out["resolution"], out["choices"]) == (1, [200, 150], None)
 
@@ -82,8 +104,8 @@ def test_the_first_frames_give_the_focal_length(tmp_path, fov):
     from rrto_slam.self_calibration import estimate_focal
 
     seq = tmp_path / "seq"
-    meta = write_sequence(seq, frames=26, width=320, height=240, seed=0, fov_deg=fov)
-    src = open_source(seq, stride=5)
+    meta = write_sequence(seq, frames=6, width=320, height=240, seed=0, fov_deg=fov, speed=5)  # every 5th of 30
+    src = open_source(seq)
     est = estimate_focal([src[k].rgb for k in range(len(src))])
     assert est is not None and est.pairs >= 10
     assert est.focal == pytest.approx(meta["intrinsics"][0], rel=0.04)
@@ -96,7 +118,8 @@ def test_a_video_without_intrinsics_is_self_calibrated(tmp_path, caplog):
     from rrto_slam.cli import main
 
     seq = tmp_path / "seq"
-    meta = write_sequence(seq, frames=40, width=320, height=240, seed=0, fov_deg=70.0)
+    # every 3rd frame of a 40-frame path, at 6 fps: tracked frame by frame (the 14 a 30 fps render would give)
+    meta = write_sequence(seq, frames=14, width=320, height=240, seed=0, fov_deg=70.0, speed=3, fps=6.0)
     bare = tmp_path / "bare.mp4"
     shutil.copy(seq / "video.mp4", bare)  # without video.intrinsics.txt beside it
     run = tmp_path / "run"

@@ -13,14 +13,38 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def run_tool(script: str, *argv) -> tuple[int, str, str]:
+    """``python tools/SCRIPT ARGV...``, run in this process (a new interpreter and torch's import cost seconds a
+    call): (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+    import runpy
+
+    out, err = io.StringIO(), io.StringIO()
+    argv_before, path_before = sys.argv, list(sys.path)
+    sys.argv = [str(ROOT / "tools" / script), *map(str, argv)]
+    sys.path.insert(0, str(ROOT / "tools"))
+    code = 0
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                runpy.run_path(sys.argv[0], run_name="__main__")
+            except SystemExit as exc:
+                if isinstance(exc.code, str):
+                    print(exc.code, file=sys.stderr)
+                code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    finally:
+        sys.argv, sys.path[:] = argv_before, path_before
+    return code, out.getvalue(), err.getvalue()
+
+
 def test_frames_to_video_writes_the_colour_frames_only(tmp_path, synth_smooth):
     from rrto_slam.data import open_source
 
     out = tmp_path / "seq.mp4"
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "frames_to_video.py"), str(synth_smooth), str(out),
-                          "--first", "2", "--last", "9"], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    meta = json.loads(res.stdout.strip().splitlines()[-1])
+    code, stdout, err = run_tool("frames_to_video.py", synth_smooth, out, "--first", 2, "--last", 9)
+    assert code == 0, err
+    meta = json.loads(stdout.strip().splitlines()[-1])
     assert meta["frames"] == 8 and meta["size"] == [80, 60]
     video = open_source(out)
     assert len(video) == 8 and not video.has_depth and not video.has_poses
@@ -30,10 +54,7 @@ def test_frames_to_video_writes_the_colour_frames_only(tmp_path, synth_smooth):
 
 
 def _tool(*argv):
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_monocular.py"), *map(str, argv)],
-                         capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
+    return _json_lines("bench_monocular.py", *argv)
 
 
 def test_bench_monocular_steps_reads_the_scale_of_each_segment(tmp_path, synth_smooth):
@@ -58,18 +79,15 @@ def test_bench_monocular_pair_prefers_magsac():
 
 
 def test_depth_registration_tool_prefers_registered_depth(seven_scenes):
-    tool = ROOT / "tools" / "depth_registration.py"
-    out = subprocess.run([sys.executable, str(tool), str(seven_scenes), "--frames", "1"], capture_output=True,
-                         text=True, check=True).stdout
-    lines = [json.loads(x) for x in out.splitlines()]
+    lines = _json_lines("depth_registration.py", seven_scenes, "--frames", 1)
     assert [x["stage"] for x in lines] == ["recorded", "coarse", "fine"]
     assert lines[2]["score"] > lines[0]["score"] + 0.03
     assert 500 < lines[2]["focal_at_640"] < 560
 
 
 def _reference_tool(*argv) -> list[dict]:
-    out = subprocess.run([sys.executable, str(ROOT / "tools" / "reference_check.py"), *map(str, argv)],
-                         capture_output=True, text=True, check=True).stdout
+    code, out, err = run_tool("reference_check.py", *argv)
+    assert code == 0, err
     return [json.loads(x) for x in out.splitlines()]
 
 
@@ -124,11 +142,10 @@ def test_reference_check_scale_noise_reads_the_scale_translation_noise_gives(syn
     assert all(r["p10"] <= r["sim3_scale_median"] <= r["p90"] for r in rows)
 
 
-def _json_lines(script, *argv, timeout=300):
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / script), *map(str, argv)], capture_output=True,
-                         text=True, timeout=timeout)
-    assert res.returncode == 0, res.stderr
-    return [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
+def _json_lines(script, *argv):
+    code, out, err = run_tool(script, *argv)
+    assert code == 0, err
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
 def test_stage_timeline_puts_each_stage_on_the_thread_it_ran_on(synth_smooth):
@@ -160,8 +177,11 @@ def test_bench_stages_times_each_part_compiled_and_reference():
 
 
 def test_bench_render_background_load_runs_beside_a_competing_process():
-    lines = _json_lines("bench_render.py", "--backends", "cpu", "--width", 48, "--height", 36, "--runs", 2,
-                        "--background-load", 1)
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_render.py"), "--backends", "cpu", "--width",
+                          "48", "--height", "36", "--runs", "2", "--background-load", "1"], capture_output=True,
+                         text=True, timeout=300)  # a process of its own: it sets torch's threads
+    assert res.returncode == 0, res.stderr
+    lines = [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
     assert len(lines) == 1 and lines[0]["background_load"] == 1 and lines[0]["torch_threads"] == 1
     assert not [pid for pid in _pids_with("--load-loop")]  # the competing process ends with the benchmark
 
@@ -178,11 +198,8 @@ def _pids_with(arg: str) -> list[int]:
 
 
 def test_bench_distortion_prints_a_line_per_sequence():
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_distortion.py"), "--width", "96", "--height",
-                          "72", "--track", "48x36", "--frames", "3", "--runs", "pinhole,ignored"],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr
-    lines = [json.loads(x) for x in res.stdout.splitlines()]
+    lines = _json_lines("bench_distortion.py", "--width", 96, "--height", 72, "--track", "48x36", "--frames", 3,
+                        "--runs", "pinhole,ignored")
     assert [x["sequence"] for x in lines] == ["pinhole", "ignored"]
     assert all(x["ate_rmse"] < 0.01 and x["seconds_per_frame"] > 0 for x in lines)
     assert lines[0]["fx"] < lines[1]["fx"]  # the undistortion's pinhole camera zooms out from the lens's centre
@@ -192,9 +209,8 @@ def test_bench_tracking_refuses_an_out_folder_that_holds_a_run(tmp_path, synth_s
     """A run folder left by an earlier benchmark stops it before the first preset, not after minutes of it."""
     (tmp_path / "default").mkdir()
     (tmp_path / "default" / "run.json").write_text("{}")
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
-                          "fast,default", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2 and "already hold a run" in res.stderr and res.stdout == ""
+    code, out, err = run_tool("bench_tracking.py", synth_smooth, "--presets", "fast,default", "--out", tmp_path)
+    assert code == 2 and "already hold a run" in err and out == ""
     assert not (tmp_path / "fast").exists()
 
 
@@ -203,9 +219,8 @@ def test_bench_tracking_runs_a_preset_named_twice_in_a_folder_of_its_own(tmp_pat
     planned (and checked for an earlier run) before anything runs."""
     (tmp_path / "default-2").mkdir()
     (tmp_path / "default-2" / "run.json").write_text("{}")
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
-                          "default,default", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2 and res.stderr.startswith(f"bench_tracking.py: {tmp_path / 'default-2'} already")
+    code, _, err = run_tool("bench_tracking.py", synth_smooth, "--presets", "default,default", "--out", tmp_path)
+    assert code == 2 and err.startswith(f"bench_tracking.py: {tmp_path / 'default-2'} already")
     assert not (tmp_path / "default").exists()
 
 
@@ -214,10 +229,9 @@ def test_bench_tracking_repeat_plans_each_round_and_summarises_the_ratio_within_
     anything runs), and its summary's speed-up is the median of each round's own ratio."""
     (tmp_path / "fast-2").mkdir()
     (tmp_path / "fast-2" / "run.json").write_text("{}")
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_tracking.py"), str(synth_smooth), "--presets",
-                          "default,fast", "--repeat", "2", "--out", str(tmp_path)], capture_output=True, text=True,
-                         timeout=60)
-    assert res.returncode == 2 and "fast-2" in res.stderr and not (tmp_path / "default").exists()
+    code, _, err = run_tool("bench_tracking.py", synth_smooth, "--presets", "default,fast", "--repeat", 2, "--out",
+                            tmp_path)
+    assert code == 2 and "fast-2" in err and not (tmp_path / "default").exists()
     tool = _bench_tracking_module()
     # round 1: 6.0 and 1.0 s/frame; round 2 (a slower machine): 9.0 and 2.0; round 3: 6.0 and 1.2
     lines = tool.summarise(["default-v1", "default"], [6.0, 1.0, 9.0, 2.0, 6.0, 1.2], 2)
@@ -392,9 +406,8 @@ def test_reference_check_corrected_track_divides_the_sensor_depth_by_the_map(tmp
     # the run's own frames at its own poses (no reference): a well tracked synthetic run leaves little residual
     (own,) = _reference_tool("depth-bias", "--run", tmp_path / "plain", "--stride", 1)
     assert own["pairs"] == 3 and own["pixels_compared"] > 10000 and np.abs(own["grid_pct"]).max() < 0.5
-    both = subprocess.run([sys.executable, str(ROOT / "tools" / "reference_check.py"), "depth-bias",
-                           str(synth_smooth), "--run", str(tmp_path / "plain")], capture_output=True, text=True)
-    assert both.returncode == 2 and "one of the two" in both.stderr
+    code, _, err = run_tool("reference_check.py", "depth-bias", synth_smooth, "--run", tmp_path / "plain")
+    assert code == 2 and "one of the two" in err
     assert path_length(quarter) == pytest.approx(path_length(plain) / 1.25, rel=0.05)
     np.save(tmp_path / "small.npy", np.zeros((30, 40), np.float32))
     with pytest.raises(SystemExit, match="a 40x30 map for 80x60 depth frames"):
