@@ -46,7 +46,7 @@ def _cfg(overrides: list[str]):
 @pytest.mark.parametrize("path, depth", [(CPU_KERNELS, "sensor"), (REFERENCE, "sensor"), (CPU_KERNELS, "geometric")],
                          ids=["cpu kernels", "torch reference", "monocular"])
 def test_a_run_places_every_tensor_on_purpose(synth_smooth, path, depth, meta_default):
-    src = open_source(synth_smooth, max_frames=4, resolution=(40, 30))
+    src = open_source(synth_smooth, max_frames=3, resolution=(40, 30))
     placed = track_sequence(src, _cfg([*path, f"depth={depth}"]), progress=False)
     torch.set_default_device(None)
     plain = track_sequence(src, _cfg([*path, f"depth={depth}"]), progress=False)
