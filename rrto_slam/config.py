@@ -254,6 +254,22 @@ class BundleConfig:
 
 
 @dataclass
+class LandmarkConfig:
+    """Feature landmarks online in the fixed-lag smoother (:mod:`rrto_slam.backend.landmarks`): monocular
+    ``rrto-graph`` runs; features found and matched with the bundle adjustment's settings."""
+
+    enabled: bool = False
+    width: int | None = 640  # the features are found at this width, or native where that is narrower
+    span: int = 3  # each keyframe is matched with the last `span` keyframes
+    min_obs: int = 3  # held keyframes a track must be seen in to become a landmark
+    min_parallax_deg: float = 2.0  # the widest angle between its rays
+    init_px: float = 2.0  # its triangulation reprojects within this everywhere (pixels at the feature size)
+    max_new: int = 200  # landmarks started per keyframe, the most observed first
+    sigma_px: float = 1.0  # projection factors' sigma (pixels at the feature size)
+    huber_px: float = 2.0  # and their Huber threshold
+
+
+@dataclass
 class GeometricDepthConfig:
     """Monocular depth from flow and triangulation (:mod:`rrto_slam.depth.geometric`)."""
 
@@ -363,6 +379,7 @@ class Config:
     window: WindowConfig = field(default_factory=WindowConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     bundle: BundleConfig = field(default_factory=BundleConfig)
+    landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
     network: NetworkDepthConfig = field(default_factory=NetworkDepthConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -578,6 +595,9 @@ RULES: dict[str, tuple | str] = {
     "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
     "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
     "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
+    "landmarks.enabled": (True, False), "landmarks.width": ">= 16 or null", "landmarks.span": ">= 1",
+    "landmarks.min_obs": ">= 2", "landmarks.min_parallax_deg": ">= 0", "landmarks.init_px": "> 0",
+    "landmarks.max_new": ">= 0", "landmarks.sigma_px": "> 0", "landmarks.huber_px": "> 0",
     "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),
     "refine.sh_degree": "[0, 3]", "refine.sh_every": ">= 1", "refine.lr_means": ">= 0", "refine.lr_means_final": ">= 0",
     "refine.lr_color": ">= 0", "refine.lr_opacity": ">= 0", "refine.lr_scale": ">= 0", "refine.lr_quat": ">= 0",

@@ -18,7 +18,8 @@ Tensor = torch.Tensor
 FRAME_COLUMNS = ["index", "timestamp", "keyframe", "turn_rate_deg_s", "tracking_loss", "iterations", "converged",
                  "retried", "failed", "gate", "turned_start_deg", "feature_inliers", "feature_start",
                  "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "feature_agreement", "confidence", "factor",
-                 "window_rounds", "window_iters", "window_loss", "graph_px", "graph_px_last", "depth_model",
+                 "window_rounds", "window_iters", "window_loss", "graph_px", "graph_px_last", "landmarks_seen",
+                 "landmarks_new", "depth_model",
                  "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 """frames.csv, in column order; a value the frame does not have (frame 0's confidence, ...) is left empty."""
 
@@ -76,6 +77,9 @@ class FrameRecord:
     # pixels of a ``tracking.tol_px_width``-wide image (the last empty after one round)
     graph_px: float | None = None
     graph_px_last: float | None = None
+    # feature landmarks (monocular, ``landmarks.enabled``): those the frame sees again, those it starts
+    landmarks_seen: int | None = None
+    landmarks_new: int | None = None
     # the frame's depth (monocular: share from the rendered model / triangulated) and local model
     depth_model: float | None = None
     depth_tri: float | None = None

@@ -36,6 +36,7 @@ from rrto_slam.tracking.forward import track_checked
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
+NEWER = {"between": [], "landmark_front": None}  # state keys some checkpoints predate, and what they stand for
 KEYFRAME_PX_WIDTH = 160  # ``keyframe_px`` counts pixels of an image this wide (Intrinsics.pixels_of_width)
 
 
@@ -56,7 +57,8 @@ class Tracker:
     The tracker and its back end are the only writers of poses; the map reads them from the records.
     """
 
-    STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "depth_source", "timings", "counts")
+    STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "landmark_front", "depth_source", "timings",
+                  "counts")
     COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
               "failures", "turned_starts", "feature_starts", "between_frames", "promoted_keyframes")
 
@@ -76,7 +78,7 @@ class Tracker:
         self.between: list[FrameRecord] = []  # the frames between keyframes (``FrameRecord.anchor``)
         self.local = None
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
-                        "window": 0.0, "graph": 0.0, "bundle": 0.0}
+                        "window": 0.0, "graph": 0.0, "landmarks": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
         self.backend = Backend(camera, cfg, self.variant, self.counts, self._timed, backward_solver)
         self._threads()
@@ -94,14 +96,14 @@ class Tracker:
         if self.feed is not None:
             self.feed.wait(raise_errors)
 
-    @property
-    def smoother(self):
-        """The back end's fixed-lag smoother (None for the variants without the factor graph)."""
-        return self.backend.smoother
+    smoother = property(lambda self: self.backend.smoother, lambda self, v: setattr(self.backend, "smoother", v),
+                        doc="The back end's fixed-lag smoother (None for the variants without the factor graph).")
+    landmark_front = property(lambda self: self.backend.front, lambda self, v: setattr(self.backend, "front", v),
+                              doc="The feature landmarks' front end (None where they do not run).")
 
-    @smoother.setter
-    def smoother(self, value) -> None:
-        self.backend.smoother = value
+    def use_landmarks(self, source) -> bool:
+        """Feature landmarks from ``source``'s frames (:meth:`Backend.start_landmarks`); whether they run."""
+        return self.backend.start_landmarks(source, self.depth)
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -119,8 +121,8 @@ class Tracker:
         tracker.counts = {**dict.fromkeys(cls.COUNTS, 0), **state["counts"]}  # a count newer than the checkpoint
         tracker.backend = Backend(camera, cfg, tracker.variant, tracker.counts, tracker._timed)
         for key in cls.STATE_KEYS:
-            if key != "counts":
-                setattr(tracker, key, state.get(key, []) if key == "between" else state[key])  # "between": newer
+            if key != "counts":  # "between" and "landmark_front": newer than some checkpoints
+                setattr(tracker, key, state[key] if key not in NEWER else state.get(key, NEWER[key]))
         tracker._threads()
         return tracker
 
@@ -176,6 +178,8 @@ class Tracker:
         if confidence_job is not None:
             rec.confidence = confidence_job.result()
         self.backend.insert(k, rec)
+        if self.backend.landmark_images is not None and position is not None:
+            self.backend.add_landmarks(k, self.records, position)
         if k > 0 and self.variant.window and self.gmap is not None:
             self.backend.refine(self.records, self.gmap, self.local.median_depth, self.beside.executor())
         rec.update(ms=(time.perf_counter() - t0) * 1000)
@@ -335,7 +339,7 @@ class Tracker:
         try:
             yield
         finally:
-            self.timings[stage] += time.perf_counter() - t
+            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t
 
     def transition_counts(self) -> dict:
         return {**self.counts, **self.backend.factor_counts()}

@@ -23,6 +23,14 @@ def key(k: int) -> int:
     return gtsam.symbol("x", k)
 
 
+def landmark_key(j: int) -> int:
+    return gtsam.symbol("l", j)
+
+
+def _is_pose(k: int) -> bool:
+    return gtsam.Symbol(k).chr() == ord("x")
+
+
 @dataclass
 class NoiseConfig:
     """Standard deviations, [rotation (rad) x3, translation (scene units) x3]."""
@@ -61,7 +69,8 @@ class PoseSmoother:
     calls (:attr:`REPLAYED`) are replayed; a stored state naming any other is refused.
     """
 
-    REPLAYED = ("add_first", "add_transition", "add_relative", "set_window", "solve")
+    REPLAYED = ("add_first", "add_transition", "add_relative", "set_window", "add_landmark", "add_observation",
+                "solve")
 
     def __init__(self, lag: float, noise: NoiseConfig | None = None, insert_threshold: float = 0.5):
         self._init_args = (lag, noise, insert_threshold)
@@ -71,6 +80,7 @@ class PoseSmoother:
         self.smoother = gtsam.BatchFixedLagSmoother(float(lag))
         self.weak_factors = 0
         self.between_factors = 0
+        self.landmarks = 0
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps: dict[int, float] = {}
@@ -136,6 +146,31 @@ class PoseSmoother:
             for i, p_i in sorted(world_to_camera.items()) if i != anchor
         }
 
+    def add_landmark(self, j: int, point: np.ndarray, observations: list[tuple[int, np.ndarray]], lens,
+                     sigma_px: float, huber_px: float) -> None:
+        """Feature landmark j at world ``point`` with its observations [(pose k, pixel (2,)), ...]: a projection
+        factor each (Huber, ``sigma_px``; ``lens`` = [fx, fy, cx, cy] of the image the pixels are in). The landmark's
+        timestamp is its first observation's: it is marginalised together with the first pose that saw it, so a
+        marginal ties the poses left and never the landmarks (a dense block over hundreds of landmarks would cost
+        the solve seconds)."""
+        self._log("add_landmark", j, np.asarray(point, np.float64), [(int(k), np.asarray(uv, np.float64))
+                                                                      for k, uv in observations],
+                  list(lens), sigma_px, huber_px)
+        self._values.insert(landmark_key(j), np.asarray(point, np.float64))
+        for k, uv in observations:
+            self._graph.add(_projection(k, j, uv, lens, sigma_px, huber_px))
+        self._stamps[landmark_key(j)] = float(min(k for k, _ in observations))
+        self.landmarks += 1
+
+    def add_observation(self, j: int, k: int, uv: np.ndarray, lens, sigma_px: float, huber_px: float) -> None:
+        """Landmark j (still in the smoother: :meth:`holds_landmark`) seen again, by pose k."""
+        self._log("add_observation", j, k, np.asarray(uv, np.float64), list(lens), sigma_px, huber_px)
+        self._graph.add(_projection(k, j, uv, lens, sigma_px, huber_px))
+
+    def holds_landmark(self, j: int) -> bool:
+        """Whether landmark j is in the smoother, or waits for its next solve (not marginalised)."""
+        return landmark_key(j) in self._stamps or landmark_key(j) in self.smoother.timestamps()
+
     def _add_pose(self, k: int, world_to_camera: np.ndarray) -> None:
         if k in self._known:
             raise ValueError(f"pose {k} was already added")
@@ -159,11 +194,17 @@ class PoseSmoother:
             self._window_factors.update(self._staged_window)
             self._staged_window = {}
         self.smoother.update(self._graph, self._values, stamps, remove)
-        held = {gtsam.Symbol(kk).index() for kk in self.smoother.timestamps()}
+        held = {gtsam.Symbol(kk).index() for kk in self.smoother.timestamps() if _is_pose(kk)}
         self._window_factors = {i: f for i, f in self._window_factors.items() if i in held}  # drop marginalised
         self._graph, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         est = self.smoother.calculateEstimate()
-        return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()}
+        return {gtsam.Symbol(kk).index(): np.linalg.inv(est.atPose3(kk).matrix()) for kk in est.keys()
+                if _is_pose(kk)}
+
+    def landmark_positions(self) -> dict[int, np.ndarray]:
+        """World positions of the landmarks the smoother holds, by landmark index."""
+        est = self.smoother.calculateEstimate()
+        return {gtsam.Symbol(kk).index(): np.asarray(est.atPoint3(kk)) for kk in est.keys() if not _is_pose(kk)}
 
     def _factor_indices(self, factors: list) -> list[int]:
         graph = self.smoother.getFactors()
@@ -179,6 +220,15 @@ class PoseSmoother:
         """Factors held by the smoother (marginals included)."""
         graph = self.smoother.getFactors()
         return sum(graph.at(i) is not None for i in range(graph.size()))
+
+
+def _projection(k: int, j: int, uv, lens, sigma_px: float, huber_px: float):
+    """Pose k (camera-to-world) sees landmark j at pixel ``uv``: a pinhole projection factor, Huber in pixels."""
+    fx, fy, cx, cy = (float(v) for v in lens)
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_px / sigma_px),
+                                           gtsam.noiseModel.Isotropic.Sigma(2, sigma_px))
+    return gtsam.GenericProjectionFactorCal3_S2(np.asarray(uv, np.float64), noise, key(k), landmark_key(j),
+                                                gtsam.Cal3_S2(fx, fy, 0.0, cx, cy))
 
 
 def pose3(matrix: np.ndarray) -> gtsam.Pose3:

@@ -29,6 +29,7 @@ import torch
 
 from rrto_slam.backend.bundle import bundle_adjust
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
+from rrto_slam.backend.landmarks import LandmarkFront
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior, normaliser_floor
 from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
@@ -69,6 +70,8 @@ class Backend:
         self.timed = timed or _untimed
         self.backward_solver = backward_solver or track_pose
         self.smoother: PoseSmoother | None = None
+        self.front: LandmarkFront | None = None  # the feature landmarks' front end (:meth:`start_landmarks`)
+        self.landmark_images = None  # the source at the landmarks' feature size
         if variant.graph:
             g = cfg.graph
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
@@ -136,6 +139,40 @@ class Backend:
             confident = self.smoother.add_transition(k - 1, k, rec.delta.numpy(), rec.confidence, rec.pose.numpy())
             rec.factor = "between" if confident else "weak"
             self.counts["between_factors" if confident else "weak_factors"] += 1
+
+    # -- feature landmarks ------------------------------------------------------------------------------------------
+    def start_landmarks(self, source, depth: str) -> bool:
+        """Feature landmarks in the smoother (:mod:`rrto_slam.backend.landmarks`) from ``source``'s frames at
+        ``landmarks.width`` (or native, where that is narrower), on monocular input with the factor graph and
+        ``landmarks.enabled``. Returns whether they run."""
+        if self.smoother is None or depth == "sensor" or not self.cfg.landmarks.enabled:
+            return False
+        width = self.cfg.landmarks.width
+        self.landmark_images = source.at_width(width if width is not None and width < source.native_intrinsics.width
+                                               else None)
+        if self.front is None:  # a resumed run's comes from its checkpoint
+            self.front = LandmarkFront(self.landmark_images.intrinsics, self.cfg.landmarks, self.cfg.bundle)
+        return True
+
+    def add_landmarks(self, k: int, records: list[FrameRecord], position: int) -> None:
+        """Keyframe k (the source's frame ``position``) into the landmarks' front end; the landmarks it sees again
+        get its observations, and the tracks that now qualify enter the smoother at the records' poses."""
+        lm, front = self.cfg.landmarks, self.front
+        lag = self.cfg.window.size - 1
+        with self.timed("landmarks"):
+            touched = front.add(k, self.landmark_images[position].rgb, keep=lag)
+            seen = 0
+            for t in touched:
+                if t in front.landmarks and self.smoother.holds_landmark(t):
+                    self.smoother.add_observation(t, k, front.observation(t, k), front.lens, lm.sigma_px, lm.huber_px)
+                    seen += 1
+            held_from = max(0, k - lag)
+            poses = {f: records[f].pose.numpy() for f in range(held_from, k + 1)}
+            new = front.candidates(touched, held_from, poses)
+            for t, x, obs in new:
+                self.smoother.add_landmark(t, x, obs, front.lens, lm.sigma_px, lm.huber_px)
+                front.landmarks[t] = None
+        records[k].update(landmarks_seen=seen, landmarks_new=len(new))
 
     # -- step 6: retrospective correction ----------------------------------------------------------------------------
     def window_weights(self, window: list[FrameRecord]) -> list[float] | None:

@@ -1,0 +1,113 @@
+"""Feature landmarks online, in the fixed-lag smoother (monocular input; docs/design.md section 1, step 6).
+
+The photometric tracker of a monocular run holds its scale only through its own map; sparse features seen over
+several keyframes hold it by geometry. Each keyframe's SIFT features (the bundle adjustment's detector and matcher,
+at ``landmarks.width``) are matched with the last ``landmarks.span`` keyframes' and chained into tracks. A track
+seen by ``landmarks.min_obs`` keyframes the smoother still holds, under ``landmarks.min_parallax_deg`` of parallax,
+is triangulated at the current poses and, where it reprojects within ``landmarks.init_px`` in every view, enters the
+smoother as a landmark: a 3D point with a projection factor per observation (Huber, ``landmarks.sigma_px``); later
+keyframes that see it add theirs while it is held. A landmark's timestamp is its latest observation, so it outlives
+the poses that first saw it (a lag of its own), and what leaves is marginalised with the rest of the smoother.
+
+The front end keeps the features of the last ``span`` keyframes only, and the tracks that a pose still in the
+smoother observes: its memory is bounded whatever the sequence's length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rrto_slam.backend.bundle import detect, match_pair, triangulate
+from rrto_slam.camera import Intrinsics
+from rrto_slam.config import BundleConfig, LandmarkConfig
+
+
+@dataclass
+class LandmarkFront:
+    """Keyframe features and the tracks they chain into (docs above). ``camera``: the features' image."""
+
+    camera: Intrinsics
+    cfg: LandmarkConfig
+    features: BundleConfig  # the detector's and matcher's settings (the bundle adjustment's)
+    recent: dict = field(default_factory=dict)  # keyframe -> (keypoints (K, 2), descriptors (K, 128)), last span
+    pixels: dict = field(default_factory=dict)  # keyframe -> keypoints, while a held pose may need them
+    tracks: dict = field(default_factory=dict)  # track -> {keyframe: keypoint}
+    track_at: dict = field(default_factory=dict)  # keyframe -> {keypoint: track}, for the recent keyframes
+    landmarks: dict = field(default_factory=dict)  # the tracks that entered the smoother (track -> None)
+    next_track: int = 0
+
+    @property
+    def lens(self) -> list[float]:
+        return [self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy]
+
+    def add(self, k: int, rgb: np.ndarray, keep: int) -> list[int]:
+        """Keyframe k's features, matched with the recent keyframes'; returns the tracks frame k extends or starts.
+        ``keep``: how many keyframes back a pose is still held (older frames' tracks are forgotten)."""
+        uv, des = detect([rgb], self.features)[0]
+        touched = set()
+        mine = self.track_at.setdefault(k, {})
+        for j in sorted(self.recent):
+            theirs = self.track_at.setdefault(j, {})
+            for a, b in match_pair(self.recent[j], (uv, des), self.camera, self.features):
+                a, b = int(a), int(b)
+                t = theirs.get(a)
+                if t is None:
+                    t, self.next_track = self.next_track, self.next_track + 1
+                    self.tracks[t] = {j: a}
+                    theirs[a] = t
+                obs = self.tracks[t]
+                if k in obs or mine.get(b, t) != t:
+                    continue  # ambiguous: keypoint b already in another track, or the track has one in frame k
+                obs[k] = b
+                mine[b] = t
+                touched.add(t)
+        self.recent[k], self.pixels[k] = (uv, des), uv
+        for j in [j for j in self.recent if j <= k - self.cfg.span]:
+            del self.recent[j]
+        oldest = k - keep
+        for j in [j for j in self.pixels if j < oldest]:
+            del self.pixels[j]
+        self.track_at = {j: m for j, m in self.track_at.items() if j in self.recent}
+        self.tracks = {t: obs for t, obs in self.tracks.items() if max(obs) >= oldest}
+        self.landmarks = {t: None for t in self.landmarks if t in self.tracks}
+        return sorted(touched)
+
+    def observation(self, t: int, k: int) -> np.ndarray:
+        return self.pixels[k][self.tracks[t][k]]
+
+    def candidates(self, touched: list[int], held_from: int, poses: dict[int, np.ndarray]) -> list[tuple]:
+        """Tracks of ``touched`` that are not landmarks yet and triangulate well from the held poses (frame >=
+        ``held_from``; ``poses``: world-to-camera by keyframe): [(track, point, [(frame, pixel), ...])], the most
+        observed first, at most ``max_new``."""
+        c = self.cfg
+        out = []
+        for t in touched:
+            if t in self.landmarks:
+                continue
+            frames = sorted(f for f in self.tracks[t] if f >= held_from and f in self.pixels)
+            if len(frames) < c.min_obs:
+                continue
+            uv = np.stack([self.observation(t, f) for f in frames])
+            ps = [poses[f] for f in frames]
+            x = triangulate(uv, ps, self.camera)
+            if not np.all(np.isfinite(x)) or not _fits(x, uv, ps, self.camera, c):
+                continue
+            out.append((len(frames), t, x, list(zip(frames, uv))))
+        out.sort(key=lambda r: (-r[0], r[1]))
+        return [(t, x, obs) for _, t, x, obs in out[:c.max_new]]
+
+
+def _fits(x: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics, c: LandmarkConfig) -> bool:
+    """In front of every camera, reprojected within ``init_px`` everywhere, and seen under enough parallax."""
+    cam = np.stack([p[:3, :3] @ x + p[:3, 3] for p in poses])
+    if np.any(cam[:, 2] <= 1e-6):
+        return False
+    proj = np.stack([camera.fx * cam[:, 0] / cam[:, 2] + camera.cx, camera.fy * cam[:, 1] / cam[:, 2] + camera.cy], 1)
+    if np.max(np.linalg.norm(proj - uv, axis=1)) > c.init_px:
+        return False
+    centres = [-p[:3, :3].T @ p[:3, 3] for p in poses]
+    rays = [(x - o) / np.linalg.norm(x - o) for o in centres]
+    cos = min(float(np.dot(rays[0], r)) for r in rays[1:])
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= c.min_parallax_deg
