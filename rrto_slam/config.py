@@ -258,13 +258,17 @@ class LandmarkConfig:
     """Feature landmarks online in the fixed-lag smoother (:mod:`rrto_slam.backend.landmarks`): monocular
     ``rrto-graph`` runs; features found and matched with the bundle adjustment's settings."""
 
-    enabled: bool = False
+    enabled: bool = True
     width: int | None = 640  # the features are found at this width, or native where that is narrower
+    # photometric refinement / factor solve alternations per frame where landmarks run (graph.rounds elsewhere): their
+    # solve moves the window by about a pixel every frame, so a second round would always run, for no accuracy
+    rounds: int = 1
     span: int = 3  # each keyframe is matched with the last `span` keyframes
     min_obs: int = 3  # held keyframes a track must be seen in to become a landmark
     min_parallax_deg: float = 2.0  # the widest angle between its rays
     init_px: float = 2.0  # its triangulation reprojects within this everywhere (pixels at the feature size)
     max_new: int = 200  # landmarks started per keyframe, the most observed first
+    gate_px: float = 8.0  # a later keyframe's match enters where the landmark reprojects within this of it
     sigma_px: float = 1.0  # projection factors' sigma (pixels at the feature size)
     huber_px: float = 2.0  # and their Huber threshold
 
@@ -596,6 +600,7 @@ RULES: dict[str, tuple | str] = {
     "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
     "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
     "landmarks.enabled": (True, False), "landmarks.width": ">= 16 or null", "landmarks.span": ">= 1",
+    "landmarks.rounds": ">= 1", "landmarks.gate_px": "> 0",
     "landmarks.min_obs": ">= 2", "landmarks.min_parallax_deg": ">= 0", "landmarks.init_px": "> 0",
     "landmarks.max_new": ">= 0", "landmarks.sigma_px": "> 0", "landmarks.huber_px": "> 0",
     "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),

@@ -144,6 +144,7 @@ class Tracker:
             self.counts["between_frames"] -= 1
             self.counts["promoted_keyframes"] += 1
             promoted = None if between.failed else between.delta
+        features_job = self.backend.landmark_features(position, self.beside)  # beside the tracking; None: no landmarks
         rec = FrameRecord(frame.index, k + len(self.between) if position is None else position, frame.timestamp,
                           identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w,
                           turn_rate_deg_s=frame.turn_rate)
@@ -178,8 +179,8 @@ class Tracker:
         if confidence_job is not None:
             rec.confidence = confidence_job.result()
         self.backend.insert(k, rec)
-        if self.backend.landmark_images is not None and position is not None:
-            self.backend.add_landmarks(k, self.records, position)
+        if features_job is not None:
+            self.backend.add_landmarks(k, self.records, features_job.result())
         if k > 0 and self.variant.window and self.gmap is not None:
             self.backend.refine(self.records, self.gmap, self.local.median_depth, self.beside.executor())
         rec.update(ms=(time.perf_counter() - t0) * 1000)

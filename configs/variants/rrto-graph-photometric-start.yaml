@@ -10,3 +10,5 @@ stages:
   features: false
 bundle:
   enabled: true  # monocular input: the bundle adjustment after the last frame
+landmarks:
+  enabled: true  # monocular input: feature landmarks in the fixed-lag smoother

@@ -11,3 +11,5 @@ stages:
   features: true
 bundle:
   enabled: true  # monocular input: the bundle adjustment after the last frame
+landmarks:
+  enabled: true  # monocular input: feature landmarks in the fixed-lag smoother

@@ -157,6 +157,11 @@ class PoseSmoother:
                                                                       for k, uv in observations],
                   list(lens), sigma_px, huber_px)
         self._values.insert(landmark_key(j), np.asarray(point, np.float64))
+        # a loose prior keeps the point determinate where a solve step puts it behind the cameras (GTSAM's projection
+        # factors then give no gradient): a hundred times the distance to its first camera
+        far = 100.0 * float(np.linalg.norm(np.asarray(point) - self._centre(observations[0][0])))
+        self._graph.add(gtsam.PriorFactorPoint3(landmark_key(j), np.asarray(point, np.float64),
+                                                gtsam.noiseModel.Isotropic.Sigma(3, max(far, 1e-6))))
         for k, uv in observations:
             self._graph.add(_projection(k, j, uv, lens, sigma_px, huber_px))
         self._stamps[landmark_key(j)] = float(min(k for k, _ in observations))
@@ -166,6 +171,12 @@ class PoseSmoother:
         """Landmark j (still in the smoother: :meth:`holds_landmark`) seen again, by pose k."""
         self._log("add_observation", j, k, np.asarray(uv, np.float64), list(lens), sigma_px, huber_px)
         self._graph.add(_projection(k, j, uv, lens, sigma_px, huber_px))
+
+    def _centre(self, k: int) -> np.ndarray:
+        """Pose k's camera centre: pending, else the smoother's estimate."""
+        if self._values.exists(key(k)):
+            return np.asarray(self._values.atPose3(key(k)).translation())
+        return np.asarray(self.smoother.calculateEstimatePose3(key(k)).translation())
 
     def holds_landmark(self, j: int) -> bool:
         """Whether landmark j is in the smoother, or waits for its next solve (not marginalised)."""

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rrto_slam.backend.bundle import detect, match_pair, triangulate
+from rrto_slam.backend.bundle import match_pair, triangulate
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import BundleConfig, LandmarkConfig
 
@@ -35,17 +35,18 @@ class LandmarkFront:
     pixels: dict = field(default_factory=dict)  # keyframe -> keypoints, while a held pose may need them
     tracks: dict = field(default_factory=dict)  # track -> {keyframe: keypoint}
     track_at: dict = field(default_factory=dict)  # keyframe -> {keypoint: track}, for the recent keyframes
-    landmarks: dict = field(default_factory=dict)  # the tracks that entered the smoother (track -> None)
+    landmarks: dict = field(default_factory=dict)  # the tracks that entered the smoother -> point at entry
     next_track: int = 0
 
     @property
     def lens(self) -> list[float]:
         return [self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy]
 
-    def add(self, k: int, rgb: np.ndarray, keep: int) -> list[int]:
-        """Keyframe k's features, matched with the recent keyframes'; returns the tracks frame k extends or starts.
-        ``keep``: how many keyframes back a pose is still held (older frames' tracks are forgotten)."""
-        uv, des = detect([rgb], self.features)[0]
+    def add(self, k: int, features: tuple[np.ndarray, np.ndarray], keep: int) -> list[int]:
+        """Keyframe k's ``features`` (keypoints, descriptors: :func:`~rrto_slam.backend.bundle.detect`'s), matched
+        with the recent keyframes'; returns the tracks frame k extends or starts. ``keep``: how many keyframes back
+        a pose is still held (older frames' tracks are forgotten)."""
+        uv, des = features
         touched = set()
         mine = self.track_at.setdefault(k, {})
         for j in sorted(self.recent):
@@ -71,11 +72,16 @@ class LandmarkFront:
             del self.pixels[j]
         self.track_at = {j: m for j, m in self.track_at.items() if j in self.recent}
         self.tracks = {t: obs for t, obs in self.tracks.items() if max(obs) >= oldest}
-        self.landmarks = {t: None for t in self.landmarks if t in self.tracks}
+        self.landmarks = {t: x for t, x in self.landmarks.items() if t in self.tracks}
         return sorted(touched)
 
     def observation(self, t: int, k: int) -> np.ndarray:
         return self.pixels[k][self.tracks[t][k]]
+
+    def explains(self, t: int, k: int, pose: np.ndarray) -> bool:
+        """Whether landmark t's point (as it entered) reprojects at ``pose`` (world-to-camera) within
+        ``landmarks.gate_px`` of its keypoint in keyframe k: a match that jumped to another point does not."""
+        return _fits(self.landmarks[t], self.observation(t, k)[None], [pose], self.camera, self.cfg.gate_px, 0.0)
 
     def candidates(self, touched: list[int], held_from: int, poses: dict[int, np.ndarray]) -> list[tuple]:
         """Tracks of ``touched`` that are not landmarks yet and triangulate well from the held poses (frame >=
@@ -92,22 +98,25 @@ class LandmarkFront:
             uv = np.stack([self.observation(t, f) for f in frames])
             ps = [poses[f] for f in frames]
             x = triangulate(uv, ps, self.camera)
-            if not np.all(np.isfinite(x)) or not _fits(x, uv, ps, self.camera, c):
+            if not np.all(np.isfinite(x)) or not _fits(x, uv, ps, self.camera, c.init_px, c.min_parallax_deg):
                 continue
             out.append((len(frames), t, x, list(zip(frames, uv))))
         out.sort(key=lambda r: (-r[0], r[1]))
         return [(t, x, obs) for _, t, x, obs in out[:c.max_new]]
 
 
-def _fits(x: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics, c: LandmarkConfig) -> bool:
-    """In front of every camera, reprojected within ``init_px`` everywhere, and seen under enough parallax."""
+def _fits(x: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics, within_px: float,
+          parallax_deg: float) -> bool:
+    """In front of every camera, reprojected within ``within_px`` everywhere, and seen under ``parallax_deg``."""
     cam = np.stack([p[:3, :3] @ x + p[:3, 3] for p in poses])
     if np.any(cam[:, 2] <= 1e-6):
         return False
     proj = np.stack([camera.fx * cam[:, 0] / cam[:, 2] + camera.cx, camera.fy * cam[:, 1] / cam[:, 2] + camera.cy], 1)
-    if np.max(np.linalg.norm(proj - uv, axis=1)) > c.init_px:
+    if np.max(np.linalg.norm(proj - uv, axis=1)) > within_px:
         return False
+    if parallax_deg <= 0:
+        return True
     centres = [-p[:3, :3].T @ p[:3, 3] for p in poses]
     rays = [(x - o) / np.linalg.norm(x - o) for o in centres]
     cos = min(float(np.dot(rays[0], r)) for r in rays[1:])
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= c.min_parallax_deg
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= parallax_deg

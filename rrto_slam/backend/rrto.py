@@ -27,7 +27,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from rrto_slam.backend.bundle import bundle_adjust
+from rrto_slam.backend.bundle import bundle_adjust, detect
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.landmarks import LandmarkFront
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior, normaliser_floor
@@ -154,16 +154,30 @@ class Backend:
             self.front = LandmarkFront(self.landmark_images.intrinsics, self.cfg.landmarks, self.cfg.bundle)
         return True
 
-    def add_landmarks(self, k: int, records: list[FrameRecord], position: int) -> None:
-        """Keyframe k (the source's frame ``position``) into the landmarks' front end; the landmarks it sees again
-        get its observations, and the tracks that now qualify enter the smoother at the records' poses."""
+    def landmark_features(self, position: int | None, beside):
+        """The features of the source's frame ``position`` at the landmarks' size, found on ``beside`` (a
+        :class:`~rrto_slam.threads.SecondThread`): a future of :func:`~rrto_slam.backend.bundle.detect`'s result,
+        or None where landmarks do not run."""
+        if self.landmark_images is None or position is None:
+            return None
+
+        def find():
+            with self.timed("landmarks"):
+                return detect([self.landmark_images[position].rgb], self.cfg.bundle)[0]
+
+        return beside.run(find)
+
+    def add_landmarks(self, k: int, records: list[FrameRecord], features) -> None:
+        """Keyframe k's ``features`` (:meth:`landmark_features`) into the landmarks' front end; the landmarks it sees
+        again get its observations, and the tracks that now qualify enter the smoother at the records' poses."""
         lm, front = self.cfg.landmarks, self.front
         lag = self.cfg.window.size - 1
         with self.timed("landmarks"):
-            touched = front.add(k, self.landmark_images[position].rgb, keep=lag)
+            touched = front.add(k, features, keep=lag)
             seen = 0
+            pose = records[k].pose.numpy()
             for t in touched:
-                if t in front.landmarks and self.smoother.holds_landmark(t):
+                if t in front.landmarks and self.smoother.holds_landmark(t) and front.explains(t, k, pose):
                     self.smoother.add_observation(t, k, front.observation(t, k), front.lens, lm.sigma_px, lm.huber_px)
                     seen += 1
             held_from = max(0, k - lag)
@@ -171,7 +185,7 @@ class Backend:
             new = front.candidates(touched, held_from, poses)
             for t, x, obs in new:
                 self.smoother.add_landmark(t, x, obs, front.lens, lm.sigma_px, lm.huber_px)
-                front.landmarks[t] = None
+                front.landmarks[t] = x
         records[k].update(landmarks_seen=seen, landmarks_new=len(new))
 
     # -- step 6: retrospective correction ----------------------------------------------------------------------------
@@ -201,7 +215,8 @@ class Backend:
         s = max(0, k - self.cfg.window.size + 1)
         window = records[s:]
         weights = self.window_weights(window)
-        rounds = self.cfg.graph.rounds if self.smoother is not None else 1
+        rounds = (1 if self.smoother is None else self.cfg.landmarks.rounds if self.landmark_images is not None
+                  else self.cfg.graph.rounds)
         iters = done = 0
         cloud = gmap.geometry_before(s) if self.cfg.window.older_geometry else gmap.cloud
         focal, settle_px = max(self.cam.fx, self.cam.fy), settle_pixels(self.cfg, self.cam)
