@@ -256,10 +256,9 @@ class BundleConfig:
 @dataclass
 class LandmarkConfig:
     """Feature landmarks online in the fixed-lag smoother (:mod:`rrto_slam.backend.landmarks`): monocular
-    ``rrto-graph`` runs; features found and matched with the bundle adjustment's settings."""
+    ``rrto-graph`` runs; features found and matched with the bundle adjustment's settings (``bundle.width``, ...)."""
 
     enabled: bool = True
-    width: int | None = 640  # the features are found at this width, or native where that is narrower
     # photometric refinement / factor solve alternations per frame where landmarks run (graph.rounds elsewhere): their
     # solve moves the window by about a pixel every frame, so a second round would always run, for no accuracy
     rounds: int = 1
@@ -599,7 +598,7 @@ RULES: dict[str, tuple | str] = {
     "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
     "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
     "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
-    "landmarks.enabled": (True, False), "landmarks.width": ">= 16 or null", "landmarks.span": ">= 1",
+    "landmarks.enabled": (True, False), "landmarks.span": ">= 1",
     "landmarks.rounds": ">= 1", "landmarks.gate_px": "> 0",
     "landmarks.min_obs": ">= 2", "landmarks.min_parallax_deg": ">= 0", "landmarks.init_px": "> 0",
     "landmarks.max_new": ">= 0", "landmarks.sigma_px": "> 0", "landmarks.huber_px": "> 0",

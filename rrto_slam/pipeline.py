@@ -90,7 +90,7 @@ def track_sequence(source: FrameSource, cfg: Config, out_dir: Path | None = None
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     tracker = Tracker(source.intrinsics, cfg, n_frames=len(source), depth=depth_mode(source, cfg), **tracker_options)
-    tracker.use_landmarks(source)
+    tracker.use_features(source)
     folder = RunFolder(out_dir).claim_new(overwrite) if out_dir is not None else None
     return _run_loop(source, tracker, LoopState(), folder, progress, on_frame)
 
@@ -138,7 +138,7 @@ def resume_run(run_dir: Path, progress: bool = True, on_frame=None) -> RunResult
         folder.release()
         raise
     tracker = Tracker.restore(source.intrinsics, cfg, len(source), state["depth"], state["tracker"])
-    tracker.use_landmarks(source)
+    tracker.use_features(source)
     restore_random_state(state)
     log.info("resuming %s at source position %d of %d (%s)", run_dir, state["loop"].next_position, len(source),
              source.describe())

@@ -78,7 +78,7 @@ class Tracker:
         self.between: list[FrameRecord] = []  # the frames between keyframes (``FrameRecord.anchor``)
         self.local = None
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
-                        "window": 0.0, "graph": 0.0, "landmarks": 0.0, "bundle": 0.0}
+                        "window": 0.0, "graph": 0.0, "features": 0.0, "landmarks": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
         self.backend = Backend(camera, cfg, self.variant, self.counts, self._timed, backward_solver)
         self._threads()
@@ -101,9 +101,10 @@ class Tracker:
     landmark_front = property(lambda self: self.backend.front, lambda self, v: setattr(self.backend, "front", v),
                               doc="The feature landmarks' front end (None where they do not run).")
 
-    def use_landmarks(self, source) -> bool:
-        """Feature landmarks from ``source``'s frames (:meth:`Backend.start_landmarks`); whether they run."""
-        return self.backend.start_landmarks(source, self.depth)
+    def use_features(self, source) -> bool:
+        """Keyframe features from ``source``'s frames, for the landmarks and the bundle adjustment
+        (:meth:`Backend.start_features`); whether they are found."""
+        return self.backend.start_features(source, self.depth)
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -144,7 +145,7 @@ class Tracker:
             self.counts["between_frames"] -= 1
             self.counts["promoted_keyframes"] += 1
             promoted = None if between.failed else between.delta
-        features_job = self.backend.landmark_features(position, self.beside)  # beside the tracking; None: no landmarks
+        features_job = self.backend.keyframe_features(position, self.beside)  # beside the tracking (or None)
         rec = FrameRecord(frame.index, k + len(self.between) if position is None else position, frame.timestamp,
                           identity_pose(), identity_pose().float(), rgb, depth, gt_c2w=frame.pose_c2w,
                           turn_rate_deg_s=frame.turn_rate)
@@ -180,7 +181,7 @@ class Tracker:
             rec.confidence = confidence_job.result()
         self.backend.insert(k, rec)
         if features_job is not None:
-            self.backend.add_landmarks(k, self.records, features_job.result())
+            self.backend.add_features(k, self.records, features_job.result())
         if k > 0 and self.variant.window and self.gmap is not None:
             self.backend.refine(self.records, self.gmap, self.local.median_depth, self.beside.executor())
         rec.update(ms=(time.perf_counter() - t0) * 1000)

@@ -165,13 +165,13 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
     seq = tmp_path / "seq"
     write_sequence(seq, frames=10, width=160, height=120, seed=0, speed=2)
     run = tmp_path / "run"
-    detect = bundle.detect
+    match_pair = bundle.match_pair  # the stage's first step (each keyframe's features are found while tracking)
 
-    def terminated_while_detecting(images, cfg):
-        signal.raise_signal(signal.SIGTERM)  # recorded; raised at the stage's next stop point (the next image)
-        return detect(images, cfg)
+    def terminated_while_matching(*args):
+        signal.raise_signal(signal.SIGTERM)  # recorded; raised at the stage's next stop point (the next pair)
+        return match_pair(*args)
 
-    monkeypatch.setattr(bundle, "detect", terminated_while_detecting)
+    monkeypatch.setattr(bundle, "match_pair", terminated_while_matching)
     argv = ["track", str(seq / "video.mp4"), "--out", str(run), "--no-progress", "--resolution", "80x60",
             "--variant", "photometric", "--set", "bundle.enabled=true"]
     assert main(argv) == 143
@@ -182,7 +182,7 @@ def test_a_run_stopped_in_the_stage_keeps_its_tracked_poses_and_resumes_there(tm
     assert len(stamps) == 10
     assert load_checkpoint(run)["loop"].next_position == 10  # every frame tracked: only the stage is left
 
-    monkeypatch.setattr(bundle, "detect", detect)
+    monkeypatch.setattr(bundle, "match_pair", match_pair)
     assert main(["track", "--resume", str(run), "--no-progress"]) == 0
     doc = json.loads((run / "run.json").read_text())
     assert doc["status"] == "complete" and doc["bundle"]["applied"] and doc["resumed_at_position"] == 10

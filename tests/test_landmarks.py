@@ -113,7 +113,7 @@ def test_a_monocular_run_adds_landmarks_its_memory_bounded_and_resumes_as_the_un
     torch.manual_seed(0)
     np.random.seed(0)
     whole = Tracker(src.intrinsics, cfg, n_frames=len(src), depth="geometric")
-    assert whole.use_landmarks(src)
+    assert whole.use_features(src)
     run(whole, 0, len(src))
     front = whole.landmark_front
     assert front.camera.width == 320  # the features' own size, not the tracker's
@@ -127,18 +127,28 @@ def test_a_monocular_run_adds_landmarks_its_memory_bounded_and_resumes_as_the_un
     torch.manual_seed(0)
     np.random.seed(0)
     part = Tracker(src.intrinsics, cfg, n_frames=len(src), depth="geometric")
-    part.use_landmarks(src)
+    part.use_features(src)
     run(part, 0, 5)
     save_checkpoint(tmp_path, part, LoopState(5, [], 0.0), src)
     state = load_checkpoint(tmp_path)
     restore_random_state(state)
     resumed = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
-    assert resumed.use_landmarks(src) and resumed.landmark_front.next_track == part.landmark_front.next_track
+    assert resumed.use_features(src) and resumed.landmark_front.next_track == part.landmark_front.next_track
     again = run(resumed, 5, len(src)).result()
     assert np.abs(again.poses_c2w - result.poses_c2w).max() <= 1e-9
 
 
-def test_landmarks_stay_off_with_a_depth_sensor_and_by_default(video):
+def test_keyframe_features_are_found_where_landmarks_or_the_bundle_adjustment_use_them(video):
+    """Monocular rrto-graph: landmarks and features; landmarks off: features for the bundle adjustment alone; both
+    off, or a depth sensor, or a variant without the factor graph and its bundle adjustment: none."""
     src = open_source(video, resolution=(80, 60))
-    assert not Tracker(src.intrinsics, load_config("fast", SETTINGS), depth="sensor").use_landmarks(src)
-    assert not Tracker(src.intrinsics, load_config("fast"), depth="geometric").use_landmarks(src)
+
+    def found(overrides, depth="geometric", variant=None):
+        tracker = Tracker(src.intrinsics, load_config("fast", overrides, variant=variant), depth=depth)
+        return tracker.use_features(src), tracker.landmark_front is not None, tracker.backend.keep_features
+
+    assert found([]) == (True, True, True)
+    assert found(["landmarks.enabled=false"]) == (True, False, True)
+    assert found(["landmarks.enabled=false", "bundle.enabled=false"]) == (False, False, False)
+    assert found([], depth="sensor") == (False, False, False)
+    assert found([], variant="rrto") == (False, False, False)

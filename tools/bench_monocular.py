@@ -23,6 +23,15 @@ from a run's (``--init``, points re-triangulated there); the frames' timestamps 
 the whole run is free, so it is the ratio's drift that matters), matched by timestamp.
 
     python tools/bench_monocular.py steps RUN --gt $DATA/7scenes-redkitchen-dev --segment 6
+
+``synthetic``: the generator's monocular scenes (``forward``: forward motion; ``large``: a room three times as
+large; ``weak``: walls nearly without texture; ``turns``: hand-held turns; ``deep``: forward motion through the
+large room, walls up to 9 m off) rendered at ``--size`` and tracked at ``--track``: the RGB-D folder, then its
+video (``--stride 1``, the camera given, no bundle adjustment: the tracker alone) with the feature landmarks and
+without. Per run: ATE (Sim(3)) and the scale drift, the largest over the smallest step-length ratio (estimated /
+reference) of the three thirds, minus one.
+
+    python tools/bench_monocular.py synthetic [--scenes forward,large,weak,turns,deep] [--frames 30]
 """
 
 from __future__ import annotations
@@ -208,6 +217,53 @@ def cmd_steps(args) -> int:
     return 0
 
 
+SCENES = {"forward": {"motion": "forward"}, "large": {"room": "large"}, "weak": {"texture": "weak"},
+          "turns": {"motion": "turns"}, "deep": {"motion": "forward", "room": "large"}}
+
+
+def scale_drift(est: np.ndarray, ref: np.ndarray) -> float:
+    """The largest over the smallest of the three thirds' step-length ratios (estimated / reference), minus one."""
+    step_est = np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)
+    step_ref = np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1)
+    thirds = np.array_split(np.arange(len(step_est)), 3)
+    ratios = [step_est[t].sum() / max(step_ref[t].sum(), 1e-12) for t in thirds]
+    return float(max(ratios) / max(min(ratios), 1e-12) - 1.0)
+
+
+def cmd_synthetic(args) -> int:
+    import subprocess
+    import time
+
+    from rrto_slam.evaluation import associate_trajectories, ate_rmse
+    from rrto_slam.file_interface import read_tum_trajectory
+    from rrto_slam.synthetic import write_sequence
+
+    w, h = (int(v) for v in args.size.split("x"))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.scenes.split(","):
+            seq = Path(tmp) / name
+            write_sequence(seq, frames=args.frames, width=w, height=h, seed=args.seed, speed=args.speed,
+                           **SCENES[name])
+            ref_ts, ref = read_tum_trajectory(seq / "groundtruth.txt")
+            runs = {"rgbd": (seq, []), "video": (seq / "video.mp4", ["--stride", "1"]),
+                    "video-no-landmarks": (seq / "video.mp4", ["--stride", "1", "--set", "landmarks.enabled=false"])}
+            for run, (src, extra) in runs.items():
+                out = Path(tmp) / f"{name}-{run}"
+                t0 = time.perf_counter()
+                res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(src), "--out", str(out),
+                                      "--resolution", args.track, "--set", "bundle.enabled=false", "--no-progress",
+                                      *extra], capture_output=True, text=True)
+                line = {"scene": name, "run": run, "frames": args.frames, "size": args.size, "track": args.track}
+                if res.returncode != 0:
+                    print(json.dumps({**line, "error": res.stderr.strip().splitlines()[-1:]}), flush=True)
+                    continue
+                ts, est = read_tum_trajectory(out / "trajectory.txt")
+                e, r = associate_trajectories(ts, est, ref_ts, ref, 0.01)
+                print(json.dumps({**line, "ate": round(ate_rmse(e, r), 5), "scale_drift": round(scale_drift(e, r), 4),
+                                  "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -235,6 +291,14 @@ def main(argv=None) -> int:
     p.add_argument("--init", default=None, help="start from this run's poses instead of COLMAP's")
     p.add_argument("--max-diff", type=float, default=0.01)
     p.set_defaults(func=cmd_colmap_model)
+    p = sub.add_parser("synthetic")
+    p.add_argument("--scenes", default=",".join(SCENES))
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--speed", type=int, default=2, help="path frames per rendered frame (wider baselines)")
+    p.add_argument("--size", default="320x240", help="the rendered size (the landmarks' features are found here)")
+    p.add_argument("--track", default="160x120")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_synthetic)
     p = sub.add_parser("steps")
     p.add_argument("run")
     p.add_argument("--gt", required=True)

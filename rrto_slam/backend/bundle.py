@@ -129,13 +129,26 @@ def match_partners(n: int, cfg: BundleConfig) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def find_matches(images, camera: Intrinsics, cfg: BundleConfig):
-    """SIFT keypoints of each image and the verified matches of the pairs :func:`match_partners` gives. Returns
-    (keypoints (K_i, 2) per frame, {(i, j): (M, 2) keypoint indices})."""
-    features = detect(images, cfg)
-    matches = {(i, j): match_pair(features[i], features[j], camera, cfg)
-               for i, j in match_partners(len(features), cfg)}
-    return [uv for uv, _ in features], matches
+def find_matches(images, camera: Intrinsics, cfg: BundleConfig, features: dict | None = None,
+                 matches: dict | None = None, n: int | None = None):
+    """SIFT keypoints of each of n frames and the verified matches of the pairs :func:`match_partners` gives.
+    ``features`` ({frame: :func:`detect`'s (keypoints, descriptors)}) and ``matches`` ({(i, j): pairs}) are those
+    found already (during tracking); ``images`` yields the images of the other frames, in order (every frame's
+    without them); ``n``: how many frames (None: as many as ``images`` yields). Returns (keypoints (K_i, 2) per
+    frame, {(i, j): (M, 2) keypoint indices})."""
+    features, matches = features or {}, matches or {}
+    images, found = iter(images), []
+    while n is None or len(found) < n:
+        if len(found) in features:
+            found.append(features[len(found)])
+            continue
+        rgb = next(images, None)
+        if rgb is None:
+            break
+        found.append(detect([rgb], cfg)[0])
+    pairs = {(i, j): matches[(i, j)] if (i, j) in matches else match_pair(found[i], found[j], camera, cfg)
+             for i, j in match_partners(len(found), cfg)}
+    return [uv for uv, _ in found], pairs
 
 
 def build_tracks(keypoints, matches, cfg: BundleConfig) -> list[list[tuple[int, int]]]:
@@ -209,9 +222,11 @@ def _reprojection(point: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], ca
 
 
 def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidences: list[float | None],
-                  cfg: BundleConfig, camera_guessed: bool = False) -> BundleResult | None:
+                  cfg: BundleConfig, camera_guessed: bool = False, features: dict | None = None,
+                  matches: dict | None = None) -> BundleResult | None:
     """Refine world-to-camera ``poses`` (one per image of the iterable ``images``, at ``camera``'s size) with
-    feature tracks.
+    feature tracks. ``features`` and ``matches``: what was found during tracking (:func:`find_matches`); ``images``
+    then yields only the images of the frames ``features`` lacks.
 
     ``confidences[k]``: c_k of the transition into pose k+1 (``None`` where it was not measured). Returns
     ``None`` where too few tracks survive to constrain the trajectory (the tracked poses then stand).
@@ -225,7 +240,7 @@ def bundle_adjust(images, poses: list[np.ndarray], camera: Intrinsics, confidenc
     n = len(poses)
     if n < 3:
         return None
-    keypoints, matches = find_matches(images, camera, cfg)
+    keypoints, matches = find_matches(images, camera, cfg, features, matches, n)
     if len(keypoints) != n:
         raise ValueError(f"{len(keypoints)} images for {n} poses")
     tracks = build_tracks(keypoints, matches, cfg)

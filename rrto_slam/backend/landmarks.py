@@ -2,12 +2,13 @@
 
 The photometric tracker of a monocular run holds its scale only through its own map; sparse features seen over
 several keyframes hold it by geometry. Each keyframe's SIFT features (the bundle adjustment's detector and matcher,
-at ``landmarks.width``) are matched with the last ``landmarks.span`` keyframes' and chained into tracks. A track
+at ``bundle.width``) are matched with the last ``landmarks.span`` keyframes' and chained into tracks. A track
 seen by ``landmarks.min_obs`` keyframes the smoother still holds, under ``landmarks.min_parallax_deg`` of parallax,
 is triangulated at the current poses and, where it reprojects within ``landmarks.init_px`` in every view, enters the
-smoother as a landmark: a 3D point with a projection factor per observation (Huber, ``landmarks.sigma_px``); later
-keyframes that see it add theirs while it is held. A landmark's timestamp is its latest observation, so it outlives
-the poses that first saw it (a lag of its own), and what leaves is marginalised with the rest of the smoother.
+smoother as a landmark: a 3D point with a projection factor per observation (Huber, ``landmarks.sigma_px``); a
+later keyframe that sees it adds its observation while it is held, where the point reprojects within
+``landmarks.gate_px`` of it. A landmark's timestamp is its first observation's: it is marginalised with the first
+pose that saw it, so the marginal ties poses only.
 
 The front end keeps the features of the last ``span`` keyframes only, and the tracks that a pose still in the
 smoother observes: its memory is bounded whatever the sequence's length.
@@ -42,16 +43,18 @@ class LandmarkFront:
     def lens(self) -> list[float]:
         return [self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy]
 
-    def add(self, k: int, features: tuple[np.ndarray, np.ndarray], keep: int) -> list[int]:
+    def add(self, k: int, features: tuple[np.ndarray, np.ndarray], keep: int) -> tuple[list[int], dict]:
         """Keyframe k's ``features`` (keypoints, descriptors: :func:`~rrto_slam.backend.bundle.detect`'s), matched
-        with the recent keyframes'; returns the tracks frame k extends or starts. ``keep``: how many keyframes back
-        a pose is still held (older frames' tracks are forgotten)."""
+        with the recent keyframes'; returns the tracks frame k extends or starts, and the verified matches of each
+        pair ({(j, k): (M, 2) keypoint indices}). ``keep``: how many keyframes back a pose is still held (older
+        frames' tracks are forgotten)."""
         uv, des = features
-        touched = set()
+        touched, matches = set(), {}
         mine = self.track_at.setdefault(k, {})
         for j in sorted(self.recent):
             theirs = self.track_at.setdefault(j, {})
-            for a, b in match_pair(self.recent[j], (uv, des), self.camera, self.features):
+            matches[(j, k)] = match_pair(self.recent[j], (uv, des), self.camera, self.features)
+            for a, b in matches[(j, k)]:
                 a, b = int(a), int(b)
                 t = theirs.get(a)
                 if t is None:
@@ -73,7 +76,7 @@ class LandmarkFront:
         self.track_at = {j: m for j, m in self.track_at.items() if j in self.recent}
         self.tracks = {t: obs for t, obs in self.tracks.items() if max(obs) >= oldest}
         self.landmarks = {t: x for t, x in self.landmarks.items() if t in self.tracks}
-        return sorted(touched)
+        return sorted(touched), matches
 
     def observation(self, t: int, k: int) -> np.ndarray:
         return self.pixels[k][self.tracks[t][k]]

@@ -70,8 +70,13 @@ class Backend:
         self.timed = timed or _untimed
         self.backward_solver = backward_solver or track_pose
         self.smoother: PoseSmoother | None = None
-        self.front: LandmarkFront | None = None  # the feature landmarks' front end (:meth:`start_landmarks`)
-        self.landmark_images = None  # the source at the landmarks' feature size
+        # keyframe features found during tracking (:meth:`start_features`): the source at their size, what is kept
+        # for the bundle adjustment (not checkpointed: a resumed run's bundle adjustment finds those it lacks), the
+        # landmarks' front end (checkpointed with the tracker)
+        self.feature_images, self.keep_features = None, False
+        self.features: dict[int, tuple] = {}
+        self.matches: dict[tuple[int, int], np.ndarray] = {}
+        self.front: LandmarkFront | None = None
         if variant.graph:
             g = cfg.graph
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
@@ -140,40 +145,49 @@ class Backend:
             rec.factor = "between" if confident else "weak"
             self.counts["between_factors" if confident else "weak_factors"] += 1
 
-    # -- feature landmarks ------------------------------------------------------------------------------------------
-    def start_landmarks(self, source, depth: str) -> bool:
-        """Feature landmarks in the smoother (:mod:`rrto_slam.backend.landmarks`) from ``source``'s frames at
-        ``landmarks.width`` (or native, where that is narrower), on monocular input with the factor graph and
-        ``landmarks.enabled``. Returns whether they run."""
-        if self.smoother is None or depth == "sensor" or not self.cfg.landmarks.enabled:
+    # -- keyframe features and landmarks ------------------------------------------------------------------------------
+    def start_features(self, source, depth: str) -> bool:
+        """Keyframe features found during tracking, on monocular input (SIFT at ``bundle.width`` pixels across, or
+        native where that is narrower; found beside each keyframe's tracking): for the feature landmarks in the
+        smoother (:mod:`rrto_slam.backend.landmarks`: with the factor graph and ``landmarks.enabled``), and kept for
+        the bundle adjustment after the last frame (``bundle.enabled``), which then matches only the pairs the
+        landmarks have not. Returns whether they are found."""
+        landmarks = self.smoother is not None and depth != "sensor" and self.cfg.landmarks.enabled
+        self.keep_features = self.adjusts(depth)
+        if not (landmarks or self.keep_features):
             return False
-        width = self.cfg.landmarks.width
-        self.landmark_images = source.at_width(width if width is not None and width < source.native_intrinsics.width
-                                               else None)
-        if self.front is None:  # a resumed run's comes from its checkpoint
-            self.front = LandmarkFront(self.landmark_images.intrinsics, self.cfg.landmarks, self.cfg.bundle)
+        self.feature_images = _at_width(source, self.cfg.bundle.width)
+        if landmarks and self.front is None:  # a resumed run's comes from its checkpoint
+            self.front = LandmarkFront(self.feature_images.intrinsics, self.cfg.landmarks, self.cfg.bundle)
         return True
 
-    def landmark_features(self, position: int | None, beside):
-        """The features of the source's frame ``position`` at the landmarks' size, found on ``beside`` (a
+    def keyframe_features(self, position: int | None, beside):
+        """The features of the source's frame ``position`` (:meth:`start_features`), found on ``beside`` (a
         :class:`~rrto_slam.threads.SecondThread`): a future of :func:`~rrto_slam.backend.bundle.detect`'s result,
-        or None where landmarks do not run."""
-        if self.landmark_images is None or position is None:
+        or None where none are found."""
+        if self.feature_images is None or position is None:
             return None
 
         def find():
-            with self.timed("landmarks"):
-                return detect([self.landmark_images[position].rgb], self.cfg.bundle)[0]
+            with self.timed("features"):
+                return detect([self.feature_images[position].rgb], self.cfg.bundle)[0]
 
         return beside.run(find)
 
-    def add_landmarks(self, k: int, records: list[FrameRecord], features) -> None:
-        """Keyframe k's ``features`` (:meth:`landmark_features`) into the landmarks' front end; the landmarks it sees
-        again get its observations, and the tracks that now qualify enter the smoother at the records' poses."""
+    def add_features(self, k: int, records: list[FrameRecord], features) -> None:
+        """Keyframe k's ``features`` (:meth:`keyframe_features`): kept for the bundle adjustment, and into the
+        landmarks' front end, where they run: the landmarks it sees again get its observations, and the tracks that
+        now qualify enter the smoother at the records' poses."""
+        if self.keep_features:
+            self.features[k] = features
+        if self.front is None:
+            return
         lm, front = self.cfg.landmarks, self.front
         lag = self.cfg.window.size - 1
         with self.timed("landmarks"):
-            touched = front.add(k, features, keep=lag)
+            touched, matches = front.add(k, features, keep=lag)
+            if self.keep_features:
+                self.matches.update(matches)
             seen = 0
             pose = records[k].pose.numpy()
             for t in touched:
@@ -215,7 +229,7 @@ class Backend:
         s = max(0, k - self.cfg.window.size + 1)
         window = records[s:]
         weights = self.window_weights(window)
-        rounds = (1 if self.smoother is None else self.cfg.landmarks.rounds if self.landmark_images is not None
+        rounds = (1 if self.smoother is None else self.cfg.landmarks.rounds if self.front is not None
                   else self.cfg.graph.rounds)
         iters = done = 0
         cloud = gmap.geometry_before(s) if self.cfg.window.older_geometry else gmap.cloud
@@ -278,13 +292,13 @@ class Backend:
         if not self.adjusts(depth):
             return None
         with self.timed("bundle"):
-            width = self.cfg.bundle.width
-            src = source.at_width(width if width is not None and width < source.native_intrinsics.width else None)
-            images = (src[r.position].rgb for r in records)
+            src = _at_width(source, self.cfg.bundle.width)
+            images = (src[r.position].rgb for k, r in enumerate(records) if k not in self.features)
             try:
                 res = bundle_adjust(images, [r.pose.numpy() for r in records], src.intrinsics,
                                     [r.confidence for r in records[1:]], self.cfg.bundle,
-                                    camera_guessed=source.intrinsics_guessed)
+                                    camera_guessed=source.intrinsics_guessed, features=self.features,
+                                    matches=self.matches)
             except (RuntimeError, ValueError, OSError) as exc:  # a solve GTSAM cannot factor: the run's tracking
                 # stands, and keeps its outputs
                 log.warning("bundle adjustment failed (%s: %s); the tracked poses stand", type(exc).__name__, exc)
@@ -305,6 +319,11 @@ class Backend:
         if self.smoother is None:
             return {}
         return {"weak_factors": self.smoother.weak_factors, "between_factors": self.smoother.between_factors}
+
+
+def _at_width(source, width: int | None):
+    """``source`` at ``width`` pixels across, or native where that is narrower (or ``width`` is None)."""
+    return source.at_width(width if width is not None and width < source.native_intrinsics.width else None)
 
 
 @contextmanager
