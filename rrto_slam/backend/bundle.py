@@ -111,7 +111,7 @@ def nearest_pairs(des_a: np.ndarray, des_b: np.ndarray, ratio: float, mutual: bo
     best, index = torch.topk(d2, 2, dim=1, largest=False)
     keep = best[:, 0].sqrt() < ratio * best[:, 1].sqrt()
     if mutual:
-        keep &= d2.t().contiguous().argmin(1)[index[:, 0]] == torch.arange(len(a))  # contiguous: 1.6x faster
+        keep &= d2.t().contiguous().argmin(1)[index[:, 0]] == torch.arange(len(a), device=a.device)
     rows = torch.nonzero(keep).ravel()
     return torch.stack([rows, index[rows, 0]], 1).numpy().astype(np.int64).reshape(-1, 2)
 
