@@ -412,3 +412,25 @@ def test_reference_check_corrected_track_divides_the_sensor_depth_by_the_map(tmp
     np.save(tmp_path / "small.npy", np.zeros((30, 40), np.float32))
     with pytest.raises(SystemExit, match="a 40x30 map for 80x60 depth frames"):
         tool.main(["corrected-track", str(tmp_path / "small.npy"), "--", *args, "--out", str(tmp_path / "small")])
+
+
+def test_bench_monocular_synthetic_scores_each_scene_and_its_scale_drift():
+    """A line per run (RGB-D, the video with and without landmarks) of each scene; the scale drift is zero for
+    steps in proportion to the reference's and one where the last third's steps are twice as long."""
+    import importlib.util
+
+    lines = _json_lines("bench_monocular.py", "synthetic", "--scenes", "deep", "--frames", 4, "--size", "96x72",
+                        "--track", "48x36")
+    assert [(d["scene"], d["run"]) for d in lines] == [("deep", "rgbd"), ("deep", "video"),
+                                                       ("deep", "video-no-landmarks")]
+    assert all(d["ate"] >= 0 and d["scale_drift"] >= 0 for d in lines)
+    spec = importlib.util.spec_from_file_location("bench_monocular", ROOT / "tools" / "bench_monocular.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    ref = np.tile(np.eye(4), (10, 1, 1))
+    ref[:, 0, 3] = np.arange(10) * 0.1
+    est = ref.copy()
+    est[:, :3, 3] *= 2.0  # one scale for the whole run is free
+    assert tool.scale_drift(est, ref) == pytest.approx(0.0)
+    est[:, 0, 3] = np.r_[np.arange(7) * 0.1, 0.6 + np.arange(1, 4) * 0.2]  # the last third's 3 steps twice as long
+    assert tool.scale_drift(est, ref) == pytest.approx(1.0)
