@@ -264,7 +264,9 @@ class LandmarkConfig:
     rounds: int = 1
     span: int = 3  # each keyframe is matched with the last `span` keyframes
     min_obs: int = 3  # held keyframes a track must be seen in to become a landmark
-    min_parallax_deg: float = 2.0  # the widest angle between its rays
+    # the widest angle between its rays: at 2 degrees a 40-degree lens's landmarks pulled a synthetic video off (ATE
+    # 0.005 -> 0.38 m), at 5 it tracks as without them; the 7-Scenes video's tracker alone 0.038 -> 0.046 m
+    min_parallax_deg: float = 5.0
     init_px: float = 2.0  # its triangulation reprojects within this everywhere (pixels at the feature size)
     max_new: int = 200  # landmarks started per keyframe, the most observed first
     gate_px: float = 8.0  # a later keyframe's match enters where the landmark reprojects within this of it
