@@ -95,8 +95,9 @@ def video(tmp_path_factory):
     return out / "video.mp4"
 
 
-SETTINGS = ["landmarks.enabled=true", "bundle.enabled=false", "mapping.replay_iters=2", "local.max_iters=5",
-            "overlap_stages=false"]
+# 2 degrees of parallax: this short video's baselines give the default 5 no landmark to start
+SETTINGS = ["landmarks.enabled=true", "landmarks.min_parallax_deg=2", "bundle.enabled=false",
+            "mapping.replay_iters=2", "local.max_iters=5", "overlap_stages=false"]
 
 
 def test_a_monocular_run_adds_landmarks_its_memory_bounded_and_resumes_as_the_uninterrupted_one(video, tmp_path):
