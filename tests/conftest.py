@@ -83,3 +83,22 @@ def chain(n: int, seed: int = 0) -> list[np.ndarray]:
 def relative(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
     """The transition ``Delta`` with ``pb = Delta pa`` (world-to-camera poses)."""
     return pb @ np.linalg.inv(pa)
+
+
+def track_frames(tracker, src, first: int, last: int):
+    """``tracker`` stepped through source positions first..last-1; returns it."""
+    for p in range(first, last):
+        tracker.step(src[p], p)
+    return tracker
+
+
+def through_checkpoint(tracker, src, position: int, folder: Path):
+    """``tracker`` (stopped before source ``position``) written to a checkpoint in ``folder`` and restored from it,
+    with the process's random state, as ``track --resume`` restores it."""
+    from rrto_slam.checkpoint import LoopState, load_checkpoint, restore_random_state, save_checkpoint
+    from rrto_slam.pipeline import Tracker
+
+    save_checkpoint(folder, tracker, LoopState(position, [], 0.0), src)
+    state = load_checkpoint(folder)
+    restore_random_state(state)
+    return Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])

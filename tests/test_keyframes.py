@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import through_checkpoint, track_frames
 
-from rrto_slam.checkpoint import LoopState, load_checkpoint, restore_random_state, save_checkpoint
 from rrto_slam.cli import main
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
@@ -82,25 +82,15 @@ def test_frames_between_keyframes_follow_their_keyframe(seq, tmp_path, monkeypat
 def test_a_keyframed_run_resumed_from_a_checkpoint_ends_as_the_uninterrupted_one(seq, tmp_path):
     src = open_source(seq)
     cfg = load_config("default", SETTINGS + ["keyframe_every=3"])
-
-    def run(tracker, first, last):
-        for p in range(first, last):
-            tracker.step(src[p], p)
-        return tracker
+    torch.manual_seed(0)
+    np.random.seed(0)
+    whole = track_frames(Tracker(src.intrinsics, cfg, n_frames=len(src)), src, 0, len(src)).result()
 
     torch.manual_seed(0)
     np.random.seed(0)
-    whole = run(Tracker(src.intrinsics, cfg, n_frames=len(src)), 0, len(src)).result()
-
-    torch.manual_seed(0)
-    np.random.seed(0)
-    part = run(Tracker(src.intrinsics, cfg, n_frames=len(src)), 0, 5)  # stopped on a frame between keyframes
+    part = track_frames(Tracker(src.intrinsics, cfg, n_frames=len(src)), src, 0, 5)  # stopped between keyframes
     assert len(part.between) == 3
-    save_checkpoint(tmp_path, part, LoopState(5, [], 0.0), src)
-    state = load_checkpoint(tmp_path)
-    restore_random_state(state)
-    resumed = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
-    result = run(resumed, 5, len(src)).result()
+    result = track_frames(through_checkpoint(part, src, 5, tmp_path), src, 5, len(src)).result()
     np.testing.assert_array_equal(result.timestamps, whole.timestamps)
     assert np.abs(result.poses_c2w - whole.poses_c2w).max() <= 1e-9
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import torch
+from conftest import through_checkpoint, track_frames
 
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.camera import Intrinsics
-from rrto_slam.checkpoint import LoopState, load_checkpoint, restore_random_state, save_checkpoint
 from rrto_slam.config import load_config
 from rrto_slam.data import open_source
 from rrto_slam.geometry import se3_exp
@@ -105,17 +105,11 @@ def test_a_monocular_run_adds_landmarks_its_memory_bounded_and_resumes_as_the_un
     recent keyframes, and a run checkpointed part-way and resumed ends with the uninterrupted run's poses."""
     src = open_source(video, resolution=(80, 60))
     cfg = load_config("fast", SETTINGS)
-
-    def run(tracker, first, last):
-        for p in range(first, last):
-            tracker.step(src[p], p)
-        return tracker
-
     torch.manual_seed(0)
     np.random.seed(0)
     whole = Tracker(src.intrinsics, cfg, n_frames=len(src), depth="geometric")
     assert whole.use_features(src)
-    run(whole, 0, len(src))
+    track_frames(whole, src, 0, len(src))
     front = whole.landmark_front
     assert front.camera.width == 320  # the features' own size, not the tracker's
     new = [r.landmarks_new for r in whole.records]
@@ -129,13 +123,10 @@ def test_a_monocular_run_adds_landmarks_its_memory_bounded_and_resumes_as_the_un
     np.random.seed(0)
     part = Tracker(src.intrinsics, cfg, n_frames=len(src), depth="geometric")
     part.use_features(src)
-    run(part, 0, 5)
-    save_checkpoint(tmp_path, part, LoopState(5, [], 0.0), src)
-    state = load_checkpoint(tmp_path)
-    restore_random_state(state)
-    resumed = Tracker.restore(src.intrinsics, state["config"], len(src), state["depth"], state["tracker"])
+    track_frames(part, src, 0, 5)
+    resumed = through_checkpoint(part, src, 5, tmp_path)
     assert resumed.use_features(src) and resumed.landmark_front.next_track == part.landmark_front.next_track
-    again = run(resumed, 5, len(src)).result()
+    again = track_frames(resumed, src, 5, len(src)).result()
     assert np.abs(again.poses_c2w - result.poses_c2w).max() <= 1e-9
 
 

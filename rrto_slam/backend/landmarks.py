@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rrto_slam.backend.bundle import match_pair, triangulate
+from rrto_slam.backend.bundle import _reprojection, match_pair, triangulate
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import BundleConfig, LandmarkConfig
 
@@ -111,11 +111,8 @@ class LandmarkFront:
 def _fits(x: np.ndarray, uv: np.ndarray, poses: list[np.ndarray], camera: Intrinsics, within_px: float,
           parallax_deg: float) -> bool:
     """In front of every camera, reprojected within ``within_px`` everywhere, and seen under ``parallax_deg``."""
-    cam = np.stack([p[:3, :3] @ x + p[:3, 3] for p in poses])
-    if np.any(cam[:, 2] <= 1e-6):
-        return False
-    proj = np.stack([camera.fx * cam[:, 0] / cam[:, 2] + camera.cx, camera.fy * cam[:, 1] / cam[:, 2] + camera.cy], 1)
-    if np.max(np.linalg.norm(proj - uv, axis=1)) > within_px:
+    err, z = _reprojection(x, uv, poses, camera)
+    if np.any(z <= 1e-6) or np.max(err) > within_px:
         return False
     if parallax_deg <= 0:
         return True
