@@ -27,6 +27,7 @@ import torch
 from rrto_slam import __version__, config
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.landmarks import LandmarkFront
+from rrto_slam.backend.loops import LoopCloser
 from rrto_slam.camera import Intrinsics
 from rrto_slam.depth.monocular import GeometricDepthSource, NetworkDepthSource
 from rrto_slam.depth.network import NetworkDepth
@@ -56,7 +57,7 @@ CONFIG_CLASSES = class_table(*(c for c in vars(config).values() if isinstance(c,
                                and dataclasses.is_dataclass(c) and c.__module__ == config.__name__))
 STATE_CLASSES = {**CONFIG_CLASSES, **class_table(
     Intrinsics, LoopState, FrameRecord, GlobalMap, MapAdam, DensifyStrategy, GaussianCloud, LocalModel, PoseSmoother,
-    LandmarkFront,
+    LandmarkFront, LoopCloser,
     NoiseConfig, GeometricDepthSource, NetworkDepthSource, NetworkDepth, StagesConfig)}
 """Every class a tracking run's checkpoint may hold (:mod:`rrto_slam.state`): nothing else is ever built from one."""
 

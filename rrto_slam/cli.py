@@ -307,11 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--motion", choices=MOTIONS, default="smooth",
                    help="pauses: a still stretch and a turn on the spot (no parallax) in a smooth path; forward: the "
-                   "camera looks where it goes")
+                   "camera looks where it goes; loop: a circle about the room's centre, looking outwards (a closed "
+                   "loop every 209 frames)")
     p.add_argument("--room", choices=tuple(ROOMS), default="default",
                    help="large: a hall three times the size (distant walls, little parallax)")
     p.add_argument("--texture", choices=TEXTURES, default="rich",
-                   help="weak: walls, floor and ceiling nearly flat; only the objects carry detail")
+                   help="weak: walls, floor and ceiling nearly flat; only the objects carry detail; mirrored: "
+                   "the scene the same after a half turn (every view has a twin: a trap for loop closure)")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--speed", type=int, default=1, help="path frames covered per frame: faster motion, wider "
                    "baselines (e.g. for COLMAP)")

@@ -275,6 +275,21 @@ class LandmarkConfig:
 
 
 @dataclass
+class LoopConfig:
+    """Loop closure (:mod:`rrto_slam.backend.loops`): RGB-D runs of the variants with the factor graph."""
+
+    enabled: bool = True
+    min_gap: int = 15  # a loop candidate is at least this many keyframes older (and older than the window)
+    candidates: int = 3  # the older keyframes most like a keyframe that are checked
+    min_similarity: float = 0.8  # their thumbnails' correlation, at least
+    min_inliers: int = 30  # PnP inliers of the geometric check, at least
+    max_drift: float = 0.1  # the shift an edge asks, at most this fraction of the path between its keyframes
+    max_turn_deg: float = 15.0  # and the turn it asks, at most
+    kernel: float = 3.0  # the Cauchy kernel on loop edges, in sigmas
+    max_chi2: float = 22.5  # after the solve, a loop edge farther than this (whitened squared error) is dropped
+
+
+@dataclass
 class GeometricDepthConfig:
     """Monocular depth from flow and triangulation (:mod:`rrto_slam.depth.geometric`)."""
 
@@ -385,6 +400,7 @@ class Config:
     graph: GraphConfig = field(default_factory=GraphConfig)
     bundle: BundleConfig = field(default_factory=BundleConfig)
     landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
     geometric: GeometricDepthConfig = field(default_factory=GeometricDepthConfig)
     network: NetworkDepthConfig = field(default_factory=NetworkDepthConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -604,6 +620,9 @@ RULES: dict[str, tuple | str] = {
     "landmarks.rounds": ">= 1", "landmarks.gate_px": "> 0",
     "landmarks.min_obs": ">= 2", "landmarks.min_parallax_deg": ">= 0", "landmarks.init_px": "> 0",
     "landmarks.max_new": ">= 0", "landmarks.sigma_px": "> 0", "landmarks.huber_px": "> 0",
+    "loops.enabled": (True, False), "loops.min_gap": ">= 1", "loops.candidates": ">= 1",
+    "loops.min_similarity": "[-1, 1]", "loops.min_inliers": ">= 4", "loops.max_drift": ">= 0",
+    "loops.max_turn_deg": ">= 0", "loops.kernel": "> 0", "loops.max_chi2": "> 0",
     "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),
     "refine.sh_degree": "[0, 3]", "refine.sh_every": ">= 1", "refine.lr_means": ">= 0", "refine.lr_means_final": ">= 0",
     "refine.lr_color": ">= 0", "refine.lr_opacity": ">= 0", "refine.lr_scale": ">= 0", "refine.lr_quat": ">= 0",

@@ -221,6 +221,8 @@ def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder
                 postfix = {"frame": frame.index, "ms": f"{rec.ms:.0f}", "loss": f"{rec.tracking_loss:.4f}"}
                 if rec.c is not None:
                     postfix["c"] = f"{rec.c:.2f}"
+                if tracker.loops is not None:
+                    postfix["loops"] = len(tracker.loops.edges)
                 bar.set_postfix(**postfix)
                 if every and rec.keyframe and len(tracker.records) % every == 0 and position + 1 < len(source):
                     state = LoopState(position + 1, list(loop.held), time.perf_counter() - t_start)
@@ -330,6 +332,8 @@ def _summarise(source: FrameSource, tracker: Tracker, loop: LoopState, status: s
         "transitions": tracker.transition_counts(), "held_out": len(held), "held_out_positions": list(held),
         "depth": tracker.depth,
     }
+    if tracker.loops is not None:
+        result.summary["loops"] = tracker.loops.summary()
     if getattr(tracker.depth_source, "init_pair", None) is not None:
         result.summary["initial_pair"] = tracker.depth_source.init_pair
     result.summary.update({key: value for key, value in finals.items() if value is not None})

@@ -19,7 +19,7 @@ FRAME_COLUMNS = ["index", "timestamp", "keyframe", "turn_rate_deg_s", "tracking_
                  "retried", "failed", "gate", "turned_start_deg", "feature_inliers", "feature_start",
                  "backward_iters", "c", "e_t", "e_t_norm", "e_r_deg", "feature_agreement", "confidence", "factor",
                  "window_rounds", "window_iters", "window_loss", "graph_px", "graph_px_last", "landmarks_seen",
-                 "landmarks_new", "depth_model",
+                 "landmarks_new", "loop_candidates", "loop_to", "depth_model",
                  "depth_tri", "local_fit_iters", "local_psnr", "gaussians", "inserted", "ms"]
 """frames.csv, in column order; a value the frame does not have (frame 0's confidence, ...) is left empty."""
 
@@ -80,6 +80,9 @@ class FrameRecord:
     # feature landmarks (monocular, ``landmarks.enabled``): those the frame sees again, those it starts
     landmarks_seen: int | None = None
     landmarks_new: int | None = None
+    # loop closure: older keyframes like this one that were checked, and the one a loop edge was accepted to
+    loop_candidates: int | None = None
+    loop_to: int | None = None
     # the frame's depth (monocular: share from the rendered model / triangulated) and local model
     depth_model: float | None = None
     depth_tri: float | None = None

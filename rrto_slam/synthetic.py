@@ -26,7 +26,7 @@ from rrto_slam.evaluation import path_length
 
 ROOM_HALF = np.array([3.0, 1.5, 3.0])  # half extents of the room box (m)
 ROOMS = {"default": 1.0, "large": 3.0}  # room sizes: the factor on ROOM_HALF (and on where the objects stand)
-TEXTURES = ("rich", "weak")
+TEXTURES = ("rich", "weak", "mirrored")
 STEP_M = 0.03  # nominal camera travel per frame (m)
 TEXTURE_FREQS = (0.6, 12.0)  # grating frequencies, cycles per metre: band-limited for 2 cm pixels at 2 m
 DEPTH_FACTOR = 5000.0  # TUM RGB-D depth PNG scale
@@ -47,11 +47,15 @@ class Scene:
     boxes: np.ndarray  # (B, 6) min xyz, max xyz
     surfaces: list[_Surface]  # 6 room faces, then spheres, then boxes
     half: np.ndarray = field(default_factory=lambda: ROOM_HALF.copy())  # the room box's half extents (m)
+    mirrored: bool = False  # the scene is the same after a half turn about the room's vertical axis
 
 
 def make_scene(seed: int, room: str = "default", texture: str = "rich") -> Scene:
-    """The scene of ``seed``: ``room`` one of ROOMS, ``texture`` ``rich`` or ``weak`` (room faces nearly flat:
-    a twentieth of the contrast, nothing finer than 1.5 cycles per metre; the objects keep their texture)."""
+    """The scene of ``seed``: ``room`` one of ROOMS, ``texture`` ``rich``, ``weak`` (room faces nearly flat:
+    a twentieth of the contrast, nothing finer than 1.5 cycles per metre; the objects keep their texture) or
+    ``mirrored`` (rich, and the whole scene, objects and textures, the same after a half turn about the room's
+    vertical axis: every view has a twin seen from the opposite side of the room, a trap for loop closure; the
+    objects' twins stand in the near half, so only a path within 1.5 m of the centre, such as ``loop``, is clear)."""
     if room not in ROOMS:
         raise ValueError(f"room must be one of {', '.join(ROOMS)}, got {room!r}")
     if texture not in TEXTURES:
@@ -88,7 +92,16 @@ def make_scene(seed: int, room: str = "default", texture: str = "rich") -> Scene
             mix = mix * np.where(f <= 1.5, 0.05, 0.0)[:, None]
         surfaces.append(_Surface(rng.uniform(0.25, 0.75, size=3), d * (2 * np.pi * f)[:, None],
                                  rng.uniform(0, 2 * np.pi, size=k), mix))
-    return Scene(np.array(spheres), np.array(boxes), surfaces, half)
+    if texture != "mirrored":
+        return Scene(np.array(spheres), np.array(boxes), surfaces, half)
+    # the half turn (x, y, z) -> (-x, y, -z) swaps the walls +x / -x and +z / -z: each pair shares one texture, and
+    # each object's twin its texture (shading sums each texture at a point and at its half-turned image)
+    faces = [surfaces[0], surfaces[0], surfaces[2], surfaces[3], surfaces[4], surfaces[4]]
+    objects = surfaces[6:]
+    twin_spheres = [[-x, y, -z, r] for x, y, z, r in spheres]
+    twin_boxes = [[-b[3], b[1], -b[5], -b[0], b[4], -b[2]] for b in boxes]
+    surfaces = faces + objects[:3] + objects[:3] + objects[3:] + objects[3:]
+    return Scene(np.array(spheres + twin_spheres), np.array(boxes + twin_boxes), surfaces, half, mirrored=True)
 
 
 def _shade(scene: Scene, surf_id: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -98,6 +111,9 @@ def _shade(scene: Scene, surf_id: np.ndarray, points: np.ndarray) -> np.ndarray:
         if not sel.any():
             continue
         waves = np.sin(points[sel] @ surf.dirs.T + surf.phases)  # (P, K)
+        if scene.mirrored:
+            turned = points[sel] * np.array([-1.0, 1.0, -1.0])
+            waves = (waves + np.sin(turned @ surf.dirs.T + surf.phases)) / np.sqrt(2.0)
         out[sel] = surf.base + waves @ surf.mix
     return np.clip(out, 0.02, 0.98)
 
@@ -202,7 +218,8 @@ def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
     return pose
 
 
-MOTIONS = ("smooth", "jerky", "pauses", "forward", "turns")
+MOTIONS = ("smooth", "jerky", "pauses", "forward", "turns", "loop")
+LOOP_RADIUS = 1.0  # the ``loop`` motion's circle about the room's centre (m)
 
 
 def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
@@ -217,7 +234,9 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
     the room and looks along its way, its gaze swinging by 2 degrees: forward motion, whose parallax vanishes at the
     focus of expansion in the middle of the image. ``turns``: a hand-held camera turned about its own axes, as in
     TUM RGB-D freiburg1_rpy: yaw, pitch and roll swing by up to 30, 15 and 10 degrees (at most 3, 1.5 and 1 degrees
-    a frame) while the camera drifts by 4 mm a frame.
+    a frame) while the camera drifts by 4 mm a frame. ``loop``: the camera circles the room's centre (radius 1 m,
+    ``STEP_M`` a frame: 209 frames a lap) looking outwards, 20 degrees towards its way, its height and gaze gently
+    swinging: after a lap it sees again what it saw first, a closed loop.
     """
     if motion not in MOTIONS:
         raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
@@ -229,6 +248,8 @@ def camera_path(n_frames: int, seed: int, motion: str = "smooth") -> np.ndarray:
         return _forward_path(n_frames, rng)
     if motion == "turns":
         return _turns_path(n_frames, pos, yaw, rng)
+    if motion == "loop":
+        return _loop_path(n_frames, rng)
     if motion in ("smooth", "pauses"):
         phase = rng.uniform(0, 2 * np.pi, size=4)
         travel, turn = _pause_schedule(n_frames) if motion == "pauses" else (np.arange(n_frames) * STEP_M,
@@ -284,6 +305,17 @@ def _forward_path(n_frames: int, rng: np.random.Generator) -> np.ndarray:
         tangent = sense * np.array([-radii[0] * np.sin(u), 0.0, radii[1] * np.cos(u)])
         a = np.arctan2(tangent[0], tangent[2]) + np.radians(2.0) * np.sin(k * STEP_M / 0.5 + sway[1])
         poses.append(look_at(p, p + np.array([np.sin(a), 0.03, np.cos(a)])))
+    return np.stack(poses)
+
+
+def _loop_path(n_frames: int, rng: np.random.Generator) -> np.ndarray:
+    phase0, sway = rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi, size=2)
+    poses = []
+    for k in range(n_frames):
+        u = phase0 + k * STEP_M / LOOP_RADIUS
+        p = np.array([LOOP_RADIUS * np.sin(u), -0.1 + 0.05 * np.sin(u * 3 + sway[0]), LOOP_RADIUS * np.cos(u)])
+        a = u + np.radians(20.0) + np.radians(5.0) * np.sin(u * 2 + sway[1])  # the gaze's yaw: outwards, ahead
+        poses.append(look_at(p, p + np.array([np.sin(a), 0.05 * np.sin(u * 2), np.cos(a)])))
     return np.stack(poses)
 
 

@@ -36,7 +36,7 @@ from rrto_slam.tracking.forward import track_checked
 
 Tensor = torch.Tensor
 log = logging.getLogger("rrto_slam")
-NEWER = {"between": [], "landmark_front": None}  # state keys some checkpoints predate, and what they stand for
+NEWER = {"between": [], "landmark_front": None, "loops": None}  # state keys some checkpoints predate: their default
 KEYFRAME_PX_WIDTH = 160  # ``keyframe_px`` counts pixels of an image this wide (Intrinsics.pixels_of_width)
 
 
@@ -45,6 +45,11 @@ def _no_depth(frame) -> str:
     if frame.depth_name is None:
         return f"{frame.name}: no depth frame is associated with the frame (none listed near its timestamp)"
     return f"{frame.depth_name}: the depth frame has no valid pixel"
+
+
+def _backend_part(name: str, doc: str) -> property:
+    """A tracker attribute that is the back end's ``name`` (the checkpoint stores it with the tracker's state)."""
+    return property(lambda self: getattr(self.backend, name), lambda self, v: setattr(self.backend, name, v), doc=doc)
 
 
 class Tracker:
@@ -57,8 +62,8 @@ class Tracker:
     The tracker and its back end are the only writers of poses; the map reads them from the records.
     """
 
-    STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "landmark_front", "depth_source", "timings",
-                  "counts")
+    STATE_KEYS = ("records", "between", "gmap", "local", "smoother", "landmark_front", "loops", "depth_source",
+                  "timings", "counts")
     COUNTS = ("warm_started", "fell_back", "between_factors", "weak_factors", "window_refinements", "retries",
               "failures", "turned_starts", "feature_starts", "between_frames", "promoted_keyframes")
 
@@ -78,9 +83,10 @@ class Tracker:
         self.between: list[FrameRecord] = []  # the frames between keyframes (``FrameRecord.anchor``)
         self.local = None
         self.timings = {"depth": 0.0, "local_model": 0.0, "tracking": 0.0, "backward_tracking": 0.0, "mapping": 0.0,
-                        "window": 0.0, "graph": 0.0, "features": 0.0, "landmarks": 0.0, "bundle": 0.0}
+                        "window": 0.0, "graph": 0.0, "features": 0.0, "landmarks": 0.0, "loops": 0.0, "bundle": 0.0}
         self.counts = dict.fromkeys(self.COUNTS, 0)
         self.backend = Backend(camera, cfg, self.variant, self.counts, self._timed, backward_solver)
+        self.backend.start_loops(depth)
         self._threads()
 
     def _threads(self) -> None:
@@ -96,10 +102,9 @@ class Tracker:
         if self.feed is not None:
             self.feed.wait(raise_errors)
 
-    smoother = property(lambda self: self.backend.smoother, lambda self, v: setattr(self.backend, "smoother", v),
-                        doc="The back end's fixed-lag smoother (None for the variants without the factor graph).")
-    landmark_front = property(lambda self: self.backend.front, lambda self, v: setattr(self.backend, "front", v),
-                              doc="The feature landmarks' front end (None where they do not run).")
+    smoother = _backend_part("smoother", "The back end's fixed-lag smoother (None without the factor graph).")
+    landmark_front = _backend_part("front", "The feature landmarks' front end (None where they do not run).")
+    loops = _backend_part("loops", "The back end's loop closer (None where loop closure does not run).")
 
     def use_features(self, source) -> bool:
         """Keyframe features from ``source``'s frames, for the landmarks and the bundle adjustment
@@ -184,6 +189,7 @@ class Tracker:
             self.backend.add_features(k, self.records, features_job.result())
         if k > 0 and self.variant.window and self.gmap is not None:
             self.backend.refine(self.records, self.gmap, self.local.median_depth, self.beside.executor())
+        self.backend.close_loops(self.records, self.gmap, self.local if need_local else None, self._fit_local)
         rec.update(ms=(time.perf_counter() - t0) * 1000)
         return rec
 

@@ -70,7 +70,7 @@ class PoseSmoother:
     """
 
     REPLAYED = ("add_first", "add_transition", "add_relative", "set_window", "add_landmark", "add_observation",
-                "solve")
+                "solve", "restart")
 
     def __init__(self, lag: float, noise: NoiseConfig | None = None, insert_threshold: float = 0.5):
         self._init_args = (lag, noise, insert_threshold)
@@ -188,6 +188,24 @@ class PoseSmoother:
         self._known.add(k)
         self._values.insert(key(k), pose3(np.linalg.inv(world_to_camera)))
         self._stamps[key(k)] = float(k)
+
+    def restart(self, world_to_camera: dict[int, np.ndarray], confidences: dict[int, float],
+                counts: tuple[int, int, int] | None = None) -> None:
+        """Start afresh from the consecutive poses ``world_to_camera`` (a loop closure moved them): a tight prior on
+        the first, each next one tied to the one before by its current relative pose with its transition's c_k
+        (``confidences``), then one solve. What the smoother held before is let go, the factor counts stay, and the
+        stored calls become this one alone (a checkpoint replays it)."""
+        counts = counts or (self.between_factors, self.weak_factors, self.landmarks)
+        poses = {int(k): np.array(p, np.float64) for k, p in world_to_camera.items()}
+        confidences = {int(k): float(c) for k, c in confidences.items()}
+        self.__init__(*self._init_args)
+        ks = sorted(poses)
+        self.add_first(ks[0], poses[ks[0]])
+        for a, b in zip(ks, ks[1:]):
+            self.add_transition(a, b, poses[b] @ np.linalg.inv(poses[a]), confidences[b], poses[b])
+        self.solve()
+        self.between_factors, self.weak_factors, self.landmarks = counts
+        self._calls = [("restart", (poses, confidences, tuple(counts)))]
 
     # -- solving ---------------------------------------------------------------------------------------------
     def solve(self) -> dict[int, np.ndarray]:

@@ -10,6 +10,7 @@ transitions ``Delta_hat_{k-1->k}``) and
   information scales with c_k, or as a deliberately weak one below the insertion threshold (Eq. 6.4);
 - step 6, :meth:`Backend.refine`: photometric window refinement over the last |W| poses with the Gaussians frozen
   (Eq. 6.1-6.3), alternating with the factor solve until the solve moves no pose by more than ``graph.settle_px``;
+- step 7, :meth:`Backend.close_loops`: loop closure over a global keyframe pose graph (RGB-D input);
 - after the last frame, :meth:`Backend.bundle_adjust`: the monocular bundle adjustment over feature tracks.
 
 Poses in and out are world-to-camera (4, 4) float64 tensors, written into the records it is given; it owns no
@@ -30,15 +31,16 @@ import torch
 from rrto_slam.backend.bundle import bundle_adjust, detect
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.landmarks import LandmarkFront
+from rrto_slam.backend.loops import LoopCloser, relative
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior, normaliser_floor
 from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
-from rrto_slam.devices import identity_pose
+from rrto_slam.devices import identity_pose, to_host
 from rrto_slam.geometry import invert, se3_log
 from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord
-from rrto_slam.tracking import FeatureEstimate, LocalModel, track_pose
+from rrto_slam.tracking import FeatureEstimate, LocalModel, feature_delta, track_pose
 from rrto_slam.variants import StagesConfig
 
 Tensor = torch.Tensor
@@ -77,6 +79,7 @@ class Backend:
         self.features: dict[int, tuple] = {}
         self.matches: dict[tuple[int, int], np.ndarray] = {}
         self.front: LandmarkFront | None = None
+        self.loops: LoopCloser | None = None  # :meth:`start_loops`
         if variant.graph:
             g = cfg.graph
             noise = NoiseConfig(base_sigmas=list(g.base_sigmas), weak_scale=g.weak_scale, huber=g.huber)
@@ -201,6 +204,85 @@ class Backend:
                 self.smoother.add_landmark(t, x, obs, front.lens, lm.sigma_px, lm.huber_px)
                 front.landmarks[t] = x
         records[k].update(landmarks_seen=seen, landmarks_new=len(new))
+
+    # -- step 7: loop closure ----------------------------------------------------------------------------------------
+    def start_loops(self, depth: str) -> bool:
+        """Loop closure runs with the factor graph, ``loops.enabled`` and a depth sensor (:mod:`~.loops`); a
+        resumed run's loop closer comes from its checkpoint. Returns whether it runs."""
+        if self.smoother is not None and depth == "sensor" and self.cfg.loops.enabled and self.loops is None:
+            self.loops = LoopCloser(self.cfg.loops)
+        return self.loops is not None
+
+    def close_loops(self, records: list[FrameRecord], gmap, local: LocalModel, fit_local) -> None:
+        """Step 7 for the newest keyframe of ``records`` (its local model ``local``; ``fit_local(rgb, depth)`` fits
+        another keyframe's): its odometry edges and place descriptor kept, the older keyframes most like it checked
+        (:mod:`~.loops`) and, where one is accepted, the global pose graph solved and everything moved to it: the
+        keyframes, the map's Gaussians with the frame that inserted them, and the smoother (restarted from the
+        window's moved poses)."""
+        if self.loops is None:
+            return
+        k, lag = len(records) - 1, self.cfg.window.size - 1
+        rec = records[k]
+        with self.timed("loops"):
+            held = range(max(0, k - lag), k + 1)
+            self.loops.track_odometry({i: records[i].pose.numpy() for i in held},
+                                      {i: records[i].confidence or 0.0 for i in held})
+            self.loops.add_keyframe(k, to_host(rec.rgb), None if rec.depth is None else to_host(rec.depth))
+            candidates = self.loops.candidates(k) if rec.depth is not None and local is not None else []
+            if not candidates:
+                return
+            self.loops.checked += 1
+            j = self._loop_edge(k, candidates, records, local, fit_local)
+            rec.update(loop_candidates=len(candidates), loop_to=j)
+            if j is None:
+                return
+            solved = self.loops.solve({i: r.pose.numpy() for i, r in enumerate(records)}, self.smoother.noise,
+                                      self.cfg.graph.insert_threshold)
+            for i, r in enumerate(records):
+                new = torch.from_numpy(solved[i])
+                if gmap is not None:
+                    gmap.move_frame(i, r.map_pose, new.float())
+                r.pose, r.map_pose = new, new.float()
+            self.smoother.restart({i: solved[i] for i in held}, {i: records[i].confidence or 0.0 for i in held})
+
+    def _loop_edge(self, k: int, candidates: list[tuple[int, float]], records: list[FrameRecord], local: LocalModel,
+                   fit_local) -> int | None:
+        """The checks of :mod:`~.loops` on keyframe k's ``candidates``: the one with most PnP inliers goes through the
+        photometric check and the drift check; returns the older keyframe of the edge accepted, or None."""
+        lc, rel, rec = self.cfg.loops, self.cfg.reliability, records[k]
+        rgb_k = to_host(rec.rgb)
+        best = None
+        for j, _ in candidates:
+            est = feature_delta(to_host(records[j].rgb), self.loops.depths[j], rgb_k, self.cam, self.cfg.features)
+            if est is not None and est.inliers >= lc.min_inliers and (best is None or est.inliers > best[1].inliers):
+                best = (j, est)
+        if best is None:
+            return None
+        j, est = best
+        depth_j = torch.from_numpy(self.loops.depths[j]).to(rec.depth.device)
+        model_j = fit_local(records[j].rgb, self.loops.depths[j])
+        start = torch.from_numpy(est.delta)
+        settings, backend, compiled = self._backward_settings, self.cfg.backend, self.cfg.compiled_kernels
+        fwd = track_pose(model_j.cloud, self.cam, rec.rgb, rec.depth, start, settings, backend, model_j.median_depth,
+                         model_j.measured, compiled=compiled)
+        bwd = self.backward_solver(local.cloud, self.cam, records[j].rgb, depth_j, invert(start), settings, backend,
+                                   local.median_depth, local.measured, compiled=compiled)
+        eps = normaliser_floor(rel.eps, rel.eps_px if self.variant.features else 0.0, local.median_depth,
+                               self.cam.focal)
+        cc = cycle_confidence(fwd.delta.numpy(), bwd.delta.numpy(), rel.theta0_deg, eps)
+        c = (cc.c if np.isfinite(cc.c) else 0.0) * est.agreement(fwd.delta.numpy(), self.cam, rel.feature_sigma_px)
+        if c < self.cfg.graph.insert_threshold:
+            self.loops.reject(j, k, c, f"c {c:.2f} below the insertion threshold")
+            return None
+        centres = np.stack([invert(r.pose)[:3, 3].numpy() for r in records[j:k + 1]])
+        path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+        why = self.loops.drift_allows(fwd.delta.numpy(), relative(records[j].pose.numpy(), rec.pose.numpy()), path,
+                                      local.median_depth)
+        if why is not None:
+            self.loops.reject(j, k, c, why)
+            return None
+        self.loops.accept(j, k, fwd.delta.numpy(), c, est.inliers)
+        return j
 
     # -- step 6: retrospective correction ----------------------------------------------------------------------------
     def window_weights(self, window: list[FrameRecord]) -> list[float] | None:
