@@ -7,6 +7,7 @@ What it shows (node names in viser's scene tree):
 - ``/cameras/<k>``: each tracked camera as a frustum with its frame as a thumbnail, coloured by c_k (red = not
   reliable, green = reliable; grey: the first frame, which has no transition); a click shows the frame in the
   panel;
+- ``/loops``: the loop edges run.json accepts (``loops.edges``), each a segment between its two cameras;
 - ``/trajectory`` and, where the run's input has reference poses, ``/reference``: the reference after the same
   Sim(3) alignment ``eval`` uses, brought into the run's frame (the splats stay where the run put them);
 - a panel with the run's numbers (ATE, s/frame, between and weak factors), the c_k colour bar with the factor
@@ -54,6 +55,7 @@ class RunScene:
     born: np.ndarray | None = None  # (M,) tracked frame that inserted each Gaussian
     reference_c2w: np.ndarray | None = None  # (N, 4, 4) aligned into the run's frame, where it has one
     thumbnails: list = field(default_factory=list)  # (h, w, 3) uint8 per frame, or empty
+    loops: list = field(default_factory=list)  # (frame a, frame b) of each accepted loop edge
 
     def map_stretches(self) -> list[tuple[int, int]]:
         """(first, last) frames of each map node: ``MAP_NODES`` stretches at most."""
@@ -75,17 +77,22 @@ def load_run_scene(run: Path, thumbnails: bool = True) -> RunScene:
         raise InputError(f"{run}: not a run folder with a trajectory (run.json and trajectory.txt)")
     _, poses = read_tum_trajectory(folder.file(TRAJECTORY))
     conf: list = [None] * len(poses)
+    loops: list = []
     if folder.file(FRAMES_CSV).is_file():
         with open(folder.file(FRAMES_CSV), newline="") as f:
             rows = list(csv.DictReader(f))
         conf = [_number(r.get("confidence")) for r in rows][: len(poses)]
         conf += [None] * (len(poses) - len(conf))
+        keys = [i for i, r in enumerate(rows) if r.get("keyframe", "True") == "True"]
+        loops = [(keys[e["from"]], keys[e["to"]]) for e in (meta.get("loops") or {}).get("edges", [])
+                 if max(e["from"], e["to"]) < len(keys)]
     src_spec = meta.get("source", {})
     w, h = src_spec.get("resolution", [160, 120])
     fy = src_spec.get("intrinsics", [w, w, w / 2, h / 2])[1]
     cfg = meta.get("config", {})
     scene = RunScene(Path(run).name, poses, conf, float(cfg.get("graph", {}).get("insert_threshold", 0.5)),
                      int(w), int(h), float(fy), _numbers(meta))
+    scene.loops = [(a, b) for a, b in loops if max(a, b) < len(poses)]
     if folder.file(GAUSSIANS).is_file():
         cloud = read_gaussian_ply(folder.file(GAUSSIANS))
         scene.centers, scene.covariances, scene.rgbs, scene.opacities = _splats(cloud)
@@ -114,7 +121,8 @@ def _numbers(meta: dict) -> dict:
     t = meta.get("transitions", {})
     out = {"variant": meta.get("variant"), "status": meta.get("status"),
            "frames": meta.get("frames_tracked"), "s/frame": meta.get("seconds_per_frame"),
-           "between factors": t.get("between_factors"), "weak factors": t.get("weak_factors")}
+           "between factors": t.get("between_factors"), "weak factors": t.get("weak_factors"),
+           "loop edges": (meta.get("loops") or {}).get("accepted")}
     return {k: v for k, v in out.items() if v is not None}
 
 
@@ -239,6 +247,9 @@ class RunViewer:
         if n > 1:
             self.nodes["/trajectory"] = s.add_line_segments("/trajectory", _segments(centres), (40, 90, 220),
                                                             thickness=0.03 * size)
+        if scene.loops:
+            pairs = np.array([[centres[a], centres[b]] for a, b in scene.loops], np.float32)
+            self.nodes["/loops"] = s.add_line_segments("/loops", pairs, (240, 140, 20), thickness=0.03 * size)
         if scene.reference_c2w is not None:
             ref = scene.reference_c2w[:, :3, 3]
             self.nodes["/reference"] = s.add_line_segments("/reference", _segments(ref), (20, 20, 20),

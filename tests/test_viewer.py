@@ -52,6 +52,29 @@ def test_the_scene_is_the_run(run):
     assert confidence_colour(0.0)[0] > 200 > confidence_colour(1.0)[0] and confidence_colour(1.0)[1] > 150
 
 
+def test_loop_edges_are_drawn_between_their_cameras(run, tmp_path):
+    """run.json's accepted loop edges (keyframe indices) become segments between their frames' cameras."""
+    import json
+    import shutil
+
+    from rrto_slam.viewer import RunViewer, load_run_scene
+
+    looped = tmp_path / "looped"
+    shutil.copytree(run, looped)
+    meta = json.loads((looped / "run.json").read_text())
+    meta["loops"] = {"checked": 1, "accepted": 1, "rejected": 0, "edges": [{"from": 0, "to": 5, "c": 0.9}],
+                     "rejections": []}
+    (looped / "run.json").write_text(json.dumps(meta))
+    scene = load_run_scene(looped, thumbnails=False)
+    assert scene.loops == [(0, 5)] and scene.numbers["loop edges"] == 1
+    viewer = RunViewer()
+    try:
+        viewer.show(scene)
+        assert "/loops" in viewer.node_names()
+    finally:
+        viewer.stop()
+
+
 def test_the_time_slider_shows_the_run_up_to_frame_k(run):
     from rrto_slam.viewer import RunViewer, load_run_scene
 
@@ -61,6 +84,7 @@ def test_the_time_slider_shows_the_run_up_to_frame_k(run):
         names = viewer.node_names()
         assert [n for n in names if n.startswith("/cameras/")] == [f"/cameras/{k:05d}" for k in range(6)]
         assert {"/trajectory", "/reference", "/map/00000-00000"} <= set(names)
+        assert "/loops" not in names  # six frames: no loop to close
         viewer.show_until(2)
         shown = {n for n in names if viewer.nodes[n].visible}
         assert {f"/cameras/{k:05d}" for k in range(3)} <= shown and "/cameras/00003" not in shown
