@@ -154,9 +154,9 @@ def test_a_closed_loop_is_found_the_end_meets_the_start_and_a_resume_is_bitwise(
     assert loops["accepted"] >= 3 and all(e["c"] >= 0.5 and e["to"] - e["from"] >= 15 for e in loops["edges"])
     assert loops["rejected"] == 0
     result = tracker.result()
-    for e in loops["edges"]:  # each a true loop: within 5 cm and 2 degrees of the reference's relative pose
-        shift, turn = _error(result, e["from"], e["to"])
-        assert shift < 0.05 and turn < 2.0, e
+    for e in tracker.loops.edges:  # each a true loop: within 5 cm and 2 degrees of the reference's relative pose
+        off = e["delta"] @ np.linalg.inv(np.linalg.inv(result.gt_c2w[e["to"]]) @ result.gt_c2w[e["from"]])
+        assert np.linalg.norm(off[:3, 3]) < 0.05 and np.degrees(rotation_angle(off[:3, :3])) < 2.0, e
     for k in range(42, LOOP_FRAMES):
         shift, turn = _error(result, 0, k)
         assert shift < 0.02 and turn < 0.5, k

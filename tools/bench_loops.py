@@ -28,17 +28,18 @@ FALSE_M, FALSE_DEG = 0.05, 2.0  # a loop edge farther than this from the referen
 
 
 def _false_edges(result, edges: list[dict]) -> int:
-    """Accepted edges (keyframe indices) whose relative pose is off the reference's."""
+    """Accepted edges (keyframe indices) whose measured relative pose is off the reference's."""
     from rrto_slam.geometry import rotation_angle
 
     keys = [i for i, is_key in enumerate(result.keyframes) if is_key]
-    est, ref = result.poses_c2w, result.gt_c2w
+    ref = result.gt_c2w
     false = 0
     for edge in edges:
         a, b = keys[edge["from"]], keys[edge["to"]]
         if ref[a] is None or ref[b] is None:
             continue
-        d = np.linalg.inv(np.linalg.inv(ref[a]) @ ref[b]) @ (np.linalg.inv(est[a]) @ est[b])
+        truth = np.linalg.inv(ref[b]) @ ref[a]  # Delta_{a->b}, world-to-camera
+        d = np.asarray(edge["delta"]) @ np.linalg.inv(truth)
         false += bool(np.linalg.norm(d[:3, 3]) > FALSE_M or np.degrees(rotation_angle(d[:3, :3])) > FALSE_DEG)
     return false
 

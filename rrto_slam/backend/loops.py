@@ -166,10 +166,12 @@ class LoopCloser:
 
     # -- what run.json says --------------------------------------------------------------------------------------
     def summary(self) -> dict:
-        """run.json's ``loops``: keyframes looked up, edges accepted and rejected (each with its c and why)."""
+        """run.json's ``loops``: keyframes looked up, edges accepted (each with its c, PnP inliers and measured
+        ``Delta_{from->to}``, world-to-camera, rows of 4) and rejected (each with its c and why)."""
+        edges = [{**{k: v for k, v in e.items() if k != "delta"}, "delta": np.round(e["delta"], 9).tolist()}
+                 for e in self.edges]
         return {"checked": self.checked, "accepted": len(self.edges), "rejected": len(self.rejected),
-                "edges": [{k: v for k, v in e.items() if k != "delta"} for e in self.edges],
-                "rejections": list(self.rejected)}
+                "edges": edges, "rejections": list(self.rejected)}
 
 
 def _edge_noise(noise: NoiseConfig, c: float):
