@@ -278,11 +278,16 @@ class LandmarkConfig:
 class LoopConfig:
     """Loop closure (:mod:`rrto_slam.backend.loops`): RGB-D runs of the variants with the factor graph."""
 
-    enabled: bool = True
+    # off by default (the rrto-graph-loops variant turns it on): on TUM fr1_rpy it accepted 5 true edges and moved
+    # ATE from 0.0129 to 0.0136 m; 7-Scenes unchanged (no edge accepted)
+    enabled: bool = False
     min_gap: int = 15  # a loop candidate is at least this many keyframes older (and older than the window)
     candidates: int = 3  # the older keyframes most like a keyframe that are checked
     min_similarity: float = 0.8  # their thumbnails' correlation, at least
     min_inliers: int = 30  # PnP inliers of the geometric check, at least
+    # an edge's c must reach this (and graph.insert_threshold): one edge moves the whole trajectory; on fr1_rpy an
+    # edge at c 0.66 was 3 degrees off, those above 0.89 within 1.3
+    min_confidence: float = 0.8
     max_drift: float = 0.1  # the shift an edge asks, at most this fraction of the path between its keyframes
     max_turn_deg: float = 15.0  # and the turn it asks, at most
     kernel: float = 3.0  # the Cauchy kernel on loop edges, in sigmas
@@ -621,7 +626,8 @@ RULES: dict[str, tuple | str] = {
     "landmarks.min_obs": ">= 2", "landmarks.min_parallax_deg": ">= 0", "landmarks.init_px": "> 0",
     "landmarks.max_new": ">= 0", "landmarks.sigma_px": "> 0", "landmarks.huber_px": "> 0",
     "loops.enabled": (True, False), "loops.min_gap": ">= 1", "loops.candidates": ">= 1",
-    "loops.min_similarity": "[-1, 1]", "loops.min_inliers": ">= 4", "loops.max_drift": ">= 0",
+    "loops.min_similarity": "[-1, 1]", "loops.min_inliers": ">= 4", "loops.min_confidence": "[0, 1]",
+    "loops.max_drift": ">= 0",
     "loops.max_turn_deg": ">= 0", "loops.kernel": "> 0", "loops.max_chi2": "> 0",
     "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),
     "refine.sh_degree": "[0, 3]", "refine.sh_every": ">= 1", "refine.lr_means": ">= 0", "refine.lr_means_final": ">= 0",

@@ -37,13 +37,13 @@ def test_every_design_variant_is_selectable():
 
     design = ["photometric", "mp-ungated", "mp-gated", "wj-photo", "wj-uniform", "wj-fb", "full-uniform", "rrto",
               "rrto-graph"]
-    # rrto-graph without its feature start, and without loop closure, so compare shows each on and off
-    extra = ["rrto-graph-photometric-start", "rrto-graph-no-loops"]
+    # rrto-graph without its feature start, and with loop closure, so compare shows each on and off
+    extra = ["rrto-graph-photometric-start", "rrto-graph-loops"]
     assert list(VARIANTS) == design + extra
     for name in design + extra:
         assert load_config("default", variant=name).variant == name
-    assert load_config("default").loops.enabled
-    assert not load_config("default", variant="rrto-graph-no-loops").loops.enabled
+    assert not load_config("default").loops.enabled
+    assert load_config("default", variant="rrto-graph-loops").loops.enabled
     with pytest.raises(InputError, match="unknown variant 'nope'; choose one of photometric"):
         load_config("default", variant="nope")
 

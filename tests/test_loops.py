@@ -15,7 +15,8 @@ from rrto_slam.pipeline import Tracker
 from rrto_slam.synthetic import make_scene, write_sequence
 
 SIZE = dict(width=64, height=48)
-FAST = ["local.max_iters=3", "mapping.replay_iters=1"]  # with the fast preset: the mechanism, not the accuracy
+# loop closure on, with the fast preset: the mechanism, not the accuracy
+FAST = ["loops.enabled=true", "local.max_iters=3", "mapping.replay_iters=1"]
 SPEED = 5  # the loop motion's 209 frames a lap in 42
 LOOP_FRAMES = 48  # 1.15 laps: frames 42 on see frames 0 on again
 CHECKPOINT_AT = 44  # after the first loop edges (frames 42, 43)
@@ -151,8 +152,8 @@ def test_a_closed_loop_is_found_the_end_meets_the_start_and_a_resume_is_bitwise(
     restore_random_state(state)
     track_frames(again, src, CHECKPOINT_AT, LOOP_FRAMES)
     loops = tracker.loops.summary()
-    assert loops["accepted"] >= 3 and all(e["c"] >= 0.5 and e["to"] - e["from"] >= 15 for e in loops["edges"])
-    assert loops["rejected"] == 0
+    assert loops["accepted"] >= 3 and all(e["c"] >= 0.8 and e["to"] - e["from"] >= 15 for e in loops["edges"])
+    assert all("below" in r["reason"] for r in loops["rejections"])  # a true loop: none refused by the drift check
     result = tracker.result()
     for e in tracker.loops.edges:  # each a true loop: within 5 cm and 2 degrees of the reference's relative pose
         off = e["delta"] @ np.linalg.inv(np.linalg.inv(result.gt_c2w[e["to"]]) @ result.gt_c2w[e["from"]])

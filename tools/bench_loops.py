@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Loop closure benchmarks; one JSON line per run.
 
-Each scene is tracked twice with the same flags, loop closure on (the default) and off (``--set
-loops.enabled=false``): ATE (Sim(3)), and of the loop edges run.json lists, how many were accepted, rejected, and
-false (an accepted edge whose relative pose is off the reference's by more than 5 cm or 2 degrees).
+Each scene is tracked twice with the same flags (rrto-graph), loop closure on (``--set loops.enabled=true``, as
+``--variant rrto-graph-loops`` has it) and off (the default): ATE (Sim(3)), and of the loop edges run.json lists,
+how many were accepted, rejected, and false (an accepted edge whose measured relative pose is off the reference's
+by more than 5 cm or 2 degrees).
 
 Scenes: ``loop``: the generator's closed loop (``synth --motion loop``, weak texture: walls nearly flat), ``--frames``
 frames (209 a lap); ``trap``: the mirrored room (every view has a twin half a turn away), half a lap (no true loop);
@@ -89,7 +90,7 @@ def main(argv=None) -> int:
                 stride = 5
             for loops in (True, False):
                 out = tmp / f"{scene}-{'loops' if loops else 'no-loops'}"
-                overrides = [*args.set, *([] if loops else ["loops.enabled=false"])]
+                overrides = [*args.set, f"loops.enabled={'true' if loops else 'false'}"]
                 res = _track(source, out, stride, args.resolution, overrides)
                 print(json.dumps({"scene": scene, "loops": loops, **res, "stride": stride,
                                   "resolution": args.resolution, "set": overrides}), flush=True)

@@ -10,4 +10,4 @@
 - rrto
 - rrto-graph
 - rrto-graph-photometric-start
-- rrto-graph-no-loops
+- rrto-graph-loops

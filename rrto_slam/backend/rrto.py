@@ -274,6 +274,9 @@ class Backend:
         if c < self.cfg.graph.insert_threshold:
             self.loops.reject(j, k, c, f"c {c:.2f} below the insertion threshold")
             return None
+        if c < lc.min_confidence:
+            self.loops.reject(j, k, c, f"c {c:.2f} below loops.min_confidence")
+            return None
         centres = np.stack([invert(r.pose)[:3, 3].numpy() for r in records[j:k + 1]])
         path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
         why = self.loops.drift_allows(fwd.delta.numpy(), relative(records[j].pose.numpy(), rec.pose.numpy()), path,

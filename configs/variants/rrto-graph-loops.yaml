@@ -1,6 +1,7 @@
-# Variant rrto-graph-no-loops: rrto-graph without loop closure (docs/design.md section 1, step 7): the row that
-# shows what loop closure adds. --config and --set lay over it.
-variant: rrto-graph-no-loops
+# Variant rrto-graph-loops: rrto-graph with loop closure on RGB-D input (docs/design.md section 1, step 7; off in
+# rrto-graph until it beats the run without on real data): the row that shows what it adds. --config and --set lay
+# over it.
+variant: rrto-graph-loops
 stages:
   motion_prior: true
   gate: true
@@ -13,4 +14,4 @@ bundle:
 landmarks:
   enabled: true  # monocular input: feature landmarks in the fixed-lag smoother
 loops:
-  enabled: false
+  enabled: true
