@@ -138,7 +138,7 @@ class LoopCloser:
             worst, chi2 = None, self.cfg.max_chi2
             for i, e in enumerate(self.edges):
                 plain = gtsam.BetweenFactorPose3(key(e["from"]), key(e["to"]), pose3(np.linalg.inv(e["delta"])),
-                                                 _edge_noise(noise, e["c"]))
+                                                 self._edge_noise(noise, e["c"]))
                 err = 2.0 * plain.error(result)  # the whitened squared error
                 if err > chi2:
                     worst, chi2 = i, err
@@ -161,9 +161,14 @@ class LoopCloser:
             graph.add(gtsam.BetweenFactorPose3(key(k - 1), key(k), pose3(np.linalg.inv(delta)), model))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(self.cfg.kernel)
         for e in self.edges:
-            robust = gtsam.noiseModel.Robust.Create(kernel, _edge_noise(noise, e["c"]))
+            robust = gtsam.noiseModel.Robust.Create(kernel, self._edge_noise(noise, e["c"]))
             graph.add(gtsam.BetweenFactorPose3(key(e["from"]), key(e["to"]), pose3(np.linalg.inv(e["delta"])), robust))
         return graph, values
+
+    def _edge_noise(self, noise: NoiseConfig, c: float):
+        """A loop edge's noise: ``graph.base_sigmas / sqrt(c)`` times ``loops.sigma_scale``."""
+        sigmas = np.asarray(noise.base_sigmas) * self.cfg.sigma_scale / np.sqrt(max(c, 1e-6))
+        return gtsam.noiseModel.Diagonal.Sigmas(sigmas)
 
     # -- what run.json says --------------------------------------------------------------------------------------
     def summary(self) -> dict:
@@ -175,5 +180,3 @@ class LoopCloser:
                 "edges": edges, "rejections": list(self.rejected)}
 
 
-def _edge_noise(noise: NoiseConfig, c: float):
-    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(noise.base_sigmas) / np.sqrt(max(c, 1e-6)))
