@@ -13,7 +13,8 @@ among the keyframes at least ``loops.min_gap`` before it:
    ``loops.min_inliers`` inliers; the best candidate goes on;
 3. **photometric check**, this project's own: the keyframe tracked against the candidate's local model from the PnP
    pose (forward), the candidate against the keyframe's local model from its inverse (backward), and the cycle
-   confidence c of the two, the formula of consecutive frames (Eq. 3.1-3.4, times the PnP agreement). A loop edge
+   confidence c of the two, the formula of consecutive frames (Eq. 3.1-3.4, times the PnP agreement); the edge
+   measures the midpoint of the forward solve and the inverse of the backward one. A loop edge
    whose c is below ``graph.insert_threshold`` is rejected, never inserted as a weak factor, and so is one below
    ``loops.min_confidence`` (a loop edge moves the whole trajectory);
 4. **consistency with the odometry**: the correction the edge asks for (its relative pose against the current

@@ -37,7 +37,7 @@ from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import identity_pose, to_host
-from rrto_slam.geometry import invert, se3_log
+from rrto_slam.geometry import invert, se3_exp, se3_log
 from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord
 from rrto_slam.tracking import FeatureEstimate, LocalModel, feature_delta, track_pose
@@ -284,7 +284,8 @@ class Backend:
         if why is not None:
             self.loops.reject(j, k, c, why)
             return None
-        self.loops.accept(j, k, fwd.delta.numpy(), c, est.inliers)
+        measured = fwd.delta @ se3_exp(0.5 * se3_log(invert(fwd.delta) @ invert(bwd.delta)))  # the solves' midpoint
+        self.loops.accept(j, k, measured.numpy(), c, est.inliers)
         return j
 
     # -- step 6: retrospective correction ----------------------------------------------------------------------------
