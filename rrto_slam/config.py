@@ -290,6 +290,8 @@ class LoopConfig:
     min_confidence: float = 0.8
     max_drift: float = 0.1  # the shift an edge asks, at most this fraction of the path between its keyframes
     max_turn_deg: float = 15.0  # and the turn it asks, at most
+    # both widened by this many of the odometry's own sigmas between the two keyframes (a weak factor's are 100x)
+    gate_sigmas: float = 3.0
     sigma_scale: float = 1.0  # a loop edge's sigmas: graph.base_sigmas / sqrt(c) times this
     kernel: float = 3.0  # the Cauchy kernel on loop edges, in sigmas
     max_chi2: float = 22.5  # after the solve, a loop edge farther than this (whitened squared error) is dropped
@@ -629,7 +631,8 @@ RULES: dict[str, tuple | str] = {
     "loops.enabled": (True, False), "loops.min_gap": ">= 1", "loops.candidates": ">= 1",
     "loops.min_similarity": "[-1, 1]", "loops.min_inliers": ">= 4", "loops.min_confidence": "[0, 1]",
     "loops.max_drift": ">= 0",
-    "loops.max_turn_deg": ">= 0", "loops.sigma_scale": "> 0", "loops.kernel": "> 0", "loops.max_chi2": "> 0",
+    "loops.max_turn_deg": ">= 0", "loops.gate_sigmas": ">= 0",
+    "loops.sigma_scale": "> 0", "loops.kernel": "> 0", "loops.max_chi2": "> 0",
     "refine.iters": ">= 0", "refine.poses": ("frozen", "joint"), "refine.poses_from": ("tracked", "reference"),
     "refine.sh_degree": "[0, 3]", "refine.sh_every": ">= 1", "refine.lr_means": ">= 0", "refine.lr_means_final": ">= 0",
     "refine.lr_color": ">= 0", "refine.lr_opacity": ">= 0", "refine.lr_scale": ">= 0", "refine.lr_quat": ">= 0",

@@ -60,7 +60,8 @@ def test_a_loop_edge_closes_the_circle_and_a_false_one_is_dropped():
 
 def test_the_drift_check_refuses_a_twin_place_and_passes_a_drifted_return():
     """A loop edge that says the camera is where it began, after half a circle (the twin of a mirrored room), asks a
-    half turn and is refused; one that corrects 3 cm and 2 degrees after a 12 m path passes."""
+    half turn and is refused; one that corrects 3 cm and 2 degrees after a 12 m path passes; the odometry's own
+    sigmas widen the limits, so that after a stretch of failed tracking even a half turn passes."""
     loops = LoopCloser(LoopConfig())
     turned = np.diag([-1.0, 1.0, -1.0, 1.0])
     turned[:3, 3] = [0.0, 0.0, 2.0]
@@ -69,6 +70,16 @@ def test_the_drift_check_refuses_a_twin_place_and_passes_a_drifted_return():
     assert loops.drift_allows(near, np.eye(4), path_m=12.0, median_depth=2.0) is None
     far = se3_exp(torch.tensor([0.0, 0.0, 0.0, 0.5, 0.0, 0.0])).numpy()
     assert "shift" in loops.drift_allows(far, np.eye(4), path_m=1.0, median_depth=2.0)
+    # 20 confident odometry edges widen the limits by a few degrees and centimetres: the twin is still refused;
+    # four weak edges (tracking failed there) leave the odometry unable to say where the camera is: it passes
+    for i in range(1, 21):
+        loops.odometry[i] = (np.eye(4), 0.9)
+    spread = loops.odometry_spread(0, 20, NoiseConfig(), 0.5)
+    assert 0 < spread[0] < np.radians(2.0) and 0 < spread[1] < 0.05
+    assert "turn" in loops.drift_allows(np.eye(4), turned, 3.1, 2.0, spread)
+    for i in range(10, 14):
+        loops.odometry[i] = (np.eye(4), 0.1)
+    assert loops.drift_allows(np.eye(4), turned, 3.1, 2.0, loops.odometry_spread(0, 20, NoiseConfig(), 0.5)) is None
 
 
 def test_a_restarted_smoother_holds_the_moved_poses_its_counts_and_replays():

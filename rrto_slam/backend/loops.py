@@ -20,8 +20,10 @@ among the keyframes at least ``loops.min_gap`` before it:
 4. **consistency with the odometry**: the correction the edge asks for (its relative pose against the current
    estimate's) must be a drift the path between the two keyframes could have gathered: at most
    ``loops.max_drift`` of that path's length (never less than ``loops.max_drift`` of the scene's median depth) and
-   ``loops.max_turn_deg``. Two places that look alike (a repeated texture, a symmetric room) pass 1-3 with a
-   relative pose that contradicts how far the camera has gone; this rejects them.
+   ``loops.max_turn_deg``, both widened by ``loops.gate_sigmas`` of the odometry's own sigmas between them (a
+   few weak factors, where tracking failed, allow almost any correction). Two places that look alike (a repeated
+   texture, a symmetric room) pass 1-3 with a relative pose that contradicts how far the camera has gone; this
+   rejects them.
 
 An accepted edge enters the **global keyframe pose graph** (GTSAM, solved in batch with Levenberg-Marquardt on each
 loop event): every keyframe's pose, a tight prior on the first, an odometry edge per consecutive pair (their
@@ -106,18 +108,34 @@ class LoopCloser:
         order = np.argsort(-scores, kind="stable")[: self.cfg.candidates]
         return [(older[i], float(scores[i])) for i in order if scores[i] >= self.cfg.min_similarity]
 
-    def drift_allows(self, delta: np.ndarray, estimate: np.ndarray, path_m: float, median_depth: float) -> str | None:
+    def drift_allows(self, delta: np.ndarray, estimate: np.ndarray, path_m: float, median_depth: float,
+                     spread: tuple[float, float] = (0.0, 0.0)) -> str | None:
         """Whether a loop edge's relative pose ``delta`` is a correction of ``estimate`` (the current one) that the
-        path between its keyframes (``path_m`` long) could have drifted: None, or why not."""
+        path between its keyframes (``path_m`` long) could have drifted: None, or why not. ``spread``: the odometry's
+        own sigmas between them (rotation in radians, translation; :meth:`odometry_spread`), of which
+        ``loops.gate_sigmas`` widen both limits: a stretch of failed tracking (weak factors) allows almost any
+        correction."""
         fix = relative(estimate, delta)
         moved = float(np.linalg.norm(fix[:3, 3]))
         turn = float(np.degrees(rotation_angle(fix[:3, :3])))
-        allowed = self.cfg.max_drift * max(path_m, median_depth)
-        if turn > self.cfg.max_turn_deg:
-            return f"asks a turn of {turn:.1f} deg (at most {self.cfg.max_turn_deg:g})"
+        max_turn = self.cfg.max_turn_deg + self.cfg.gate_sigmas * float(np.degrees(spread[0]))
+        allowed = self.cfg.max_drift * max(path_m, median_depth) + self.cfg.gate_sigmas * spread[1]
+        if turn > max_turn:
+            return f"asks a turn of {turn:.1f} deg (at most {max_turn:.1f})"
         if moved > allowed:
             return f"asks a shift of {moved:.3f} (at most {allowed:.3f} over a path of {path_m:.2f})"
         return None
+
+    def odometry_spread(self, j: int, k: int, noise: NoiseConfig, insert_threshold: float) -> tuple[float, float]:
+        """The odometry's sigmas from keyframe j to k, its edges' (as the pose graph has them) added in quadrature:
+        (rotation, radians; translation)."""
+        var = np.zeros(6)
+        for i in range(j + 1, k + 1):
+            c = self.odometry.get(i, (None, 0.0))[1]
+            sigmas = (np.asarray(noise.base_sigmas) / np.sqrt(c) if c >= insert_threshold
+                      else np.asarray(noise.base_sigmas) * noise.weak_scale)
+            var += sigmas ** 2
+        return float(np.sqrt(var[:3].max())), float(np.sqrt(var[3:].max()))
 
     def reject(self, j: int, k: int, c: float | None, reason: str) -> None:
         self.rejected.append({"from": int(j), "to": int(k), "c": None if c is None else float(c), "reason": reason})

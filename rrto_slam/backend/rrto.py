@@ -277,14 +277,15 @@ class Backend:
         if c < lc.min_confidence:
             self.loops.reject(j, k, c, f"c {c:.2f} below loops.min_confidence")
             return None
+        measured = fwd.delta @ se3_exp(0.5 * se3_log(invert(fwd.delta) @ invert(bwd.delta)))  # the solves' midpoint
         centres = np.stack([invert(r.pose)[:3, 3].numpy() for r in records[j:k + 1]])
         path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
-        why = self.loops.drift_allows(fwd.delta.numpy(), relative(records[j].pose.numpy(), rec.pose.numpy()), path,
-                                      local.median_depth)
+        spread = self.loops.odometry_spread(j, k, self.smoother.noise, self.cfg.graph.insert_threshold)
+        why = self.loops.drift_allows(measured.numpy(), relative(records[j].pose.numpy(), rec.pose.numpy()), path,
+                                      local.median_depth, spread)
         if why is not None:
             self.loops.reject(j, k, c, why)
             return None
-        measured = fwd.delta @ se3_exp(0.5 * se3_log(invert(fwd.delta) @ invert(bwd.delta)))  # the solves' midpoint
         self.loops.accept(j, k, measured.numpy(), c, est.inliers)
         return j
 
