@@ -43,10 +43,11 @@ from dataclasses import dataclass, field
 import cv2
 import gtsam
 import numpy as np
+import torch
 
 from rrto_slam.backend.factor_graph import NoiseConfig, key, pose3
 from rrto_slam.config import LoopConfig
-from rrto_slam.geometry import rotation_angle
+from rrto_slam.geometry import relative, rotation_angle
 from rrto_slam.images import gray_u8
 
 THUMBNAIL_WIDTH = 32  # the place descriptor's width in pixels (its height keeps the image's aspect)
@@ -64,9 +65,10 @@ def thumbnail(rgb: np.ndarray) -> np.ndarray:
     return (small / norm if norm > 0 else small).ravel()
 
 
-def relative(world_to_camera_a: np.ndarray, world_to_camera_b: np.ndarray) -> np.ndarray:
-    """``Delta_{a->b} = P_b P_a^{-1}``."""
-    return np.asarray(world_to_camera_b, np.float64) @ np.linalg.inv(np.asarray(world_to_camera_a, np.float64))
+def _relative(world_to_camera_a: np.ndarray, world_to_camera_b: np.ndarray) -> np.ndarray:
+    """:func:`rrto_slam.geometry.relative` of NumPy poses: ``Delta_{a->b} = P_b P_a^{-1}``."""
+    return relative(torch.as_tensor(world_to_camera_a, dtype=torch.float64),
+                    torch.as_tensor(world_to_camera_b, dtype=torch.float64)).numpy()
 
 
 @dataclass
@@ -95,7 +97,7 @@ class LoopCloser:
         longer updated: it keeps the smoother's last word."""
         for k in sorted(poses):
             if k - 1 in poses:
-                self.odometry[k] = (relative(poses[k - 1], poses[k]), float(confidences[k]))
+                self.odometry[k] = (_relative(poses[k - 1], poses[k]), float(confidences[k]))
 
     # -- place recognition --------------------------------------------------------------------------------------------
     def candidates(self, k: int) -> list[tuple[int, float]]:
@@ -115,7 +117,7 @@ class LoopCloser:
         own sigmas between them (rotation in radians, translation; :meth:`odometry_spread`), of which
         ``loops.gate_sigmas`` widen both limits: a stretch of failed tracking (weak factors) allows almost any
         correction."""
-        fix = relative(estimate, delta)
+        fix = _relative(estimate, delta)
         moved = float(np.linalg.norm(fix[:3, 3]))
         turn = float(np.degrees(rotation_angle(fix[:3, :3])))
         max_turn = self.cfg.max_turn_deg + self.cfg.gate_sigmas * float(np.degrees(spread[0]))
@@ -175,7 +177,7 @@ class LoopCloser:
         for k in sorted(poses):
             if k == first:
                 continue
-            delta, c = self.odometry.get(k, (relative(poses[k - 1], poses[k]), 0.0))
+            delta, c = self.odometry.get(k, (_relative(poses[k - 1], poses[k]), 0.0))
             model = noise.between(c) if c >= insert_threshold else noise.weak()
             graph.add(gtsam.BetweenFactorPose3(key(k - 1), key(k), pose3(np.linalg.inv(delta)), model))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(self.cfg.kernel)

@@ -31,13 +31,13 @@ import torch
 from rrto_slam.backend.bundle import bundle_adjust, detect
 from rrto_slam.backend.factor_graph import NoiseConfig, PoseSmoother
 from rrto_slam.backend.landmarks import LandmarkFront
-from rrto_slam.backend.loops import LoopCloser, relative
+from rrto_slam.backend.loops import LoopCloser
 from rrto_slam.backend.reliability import cycle_confidence, motion_prior, normaliser_floor
 from rrto_slam.backend.window import refine_window
 from rrto_slam.camera import Intrinsics
 from rrto_slam.config import Config
 from rrto_slam.devices import identity_pose, to_host
-from rrto_slam.geometry import invert, se3_exp, se3_log
+from rrto_slam.geometry import invert, relative, se3_exp, se3_log
 from rrto_slam.optim.lm import step_pixels
 from rrto_slam.records import FrameRecord
 from rrto_slam.tracking import FeatureEstimate, LocalModel, feature_delta, track_pose
@@ -115,17 +115,22 @@ class Backend:
             back = self.backward_solver(local.cloud, self.cam, prev.rgb, prev.depth, start, self._backward_settings,
                                         self.cfg.backend, local.median_depth, local.measured, candidates=candidates,
                                         compiled=self.cfg.compiled_kernels)
-        # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
-        eps_px = rel.eps_px if self.variant.features else 0.0
-        eps = normaliser_floor(rel.eps, eps_px, local.median_depth, self.cam.focal)
-        cc = cycle_confidence(delta.numpy(), back.delta.numpy(), rel.theta0_deg, eps)  # Eq. 3.1-3.4
-        c = cc.c if np.isfinite(cc.c) else 0.0  # a backward solve that broke down vouches for nothing
+        cc, c = self._cycle(delta, back.delta, local.median_depth)
         rec.update(c=c, e_t=cc.e_t, e_t_norm=cc.e_t_norm, e_r_deg=np.degrees(cc.e_r), backward_iters=back.iters)
         if features is not None:
             rec.feature_agreement = features.agreement(delta.numpy(), self.cam, rel.feature_sigma_px)
             c *= rec.feature_agreement
         rec.update(confidence=c)
         return c
+
+    def _cycle(self, forward: Tensor, backward: Tensor, median_depth: float):
+        """The cycle of a forward and a backward solve (Eq. 3.1-3.4): its terms and c (0 where it is not finite)."""
+        rel = self.cfg.reliability
+        # the paper's variants keep its eps; those with the feature start floor it at a pixel's worth of translation
+        eps_px = rel.eps_px if self.variant.features else 0.0
+        eps = normaliser_floor(rel.eps, eps_px, median_depth, self.cam.focal)
+        cc = cycle_confidence(forward.numpy(), backward.numpy(), rel.theta0_deg, eps)
+        return cc, (cc.c if np.isfinite(cc.c) else 0.0)  # a backward solve that broke down vouches for nothing
 
     @property
     def _backward_settings(self):
@@ -262,15 +267,14 @@ class Backend:
         depth_j = torch.from_numpy(self.loops.depths[j]).to(rec.depth.device)
         model_j = fit_local(records[j].rgb, self.loops.depths[j])
         start = torch.from_numpy(est.delta)
-        settings, backend, compiled = self._backward_settings, self.cfg.backend, self.cfg.compiled_kernels
-        fwd = track_pose(model_j.cloud, self.cam, rec.rgb, rec.depth, start, settings, backend, model_j.median_depth,
-                         model_j.measured, compiled=compiled)
-        bwd = self.backward_solver(local.cloud, self.cam, records[j].rgb, depth_j, invert(start), settings, backend,
-                                   local.median_depth, local.measured, compiled=compiled)
-        eps = normaliser_floor(rel.eps, rel.eps_px if self.variant.features else 0.0, local.median_depth,
-                               self.cam.focal)
-        cc = cycle_confidence(fwd.delta.numpy(), bwd.delta.numpy(), rel.theta0_deg, eps)
-        c = (cc.c if np.isfinite(cc.c) else 0.0) * est.agreement(fwd.delta.numpy(), self.cam, rel.feature_sigma_px)
+        backend, compiled = self.cfg.backend, self.cfg.compiled_kernels
+        fwd = track_pose(model_j.cloud, self.cam, rec.rgb, rec.depth, start, self.cfg.tracking, backend,
+                         model_j.median_depth, model_j.measured, compiled=compiled)
+        bwd = self.backward_solver(local.cloud, self.cam, records[j].rgb, depth_j, invert(start),
+                                   self._backward_settings, backend, local.median_depth, local.measured,
+                                   compiled=compiled)
+        c = self._cycle(fwd.delta, bwd.delta, local.median_depth)[1]
+        c *= est.agreement(fwd.delta.numpy(), self.cam, rel.feature_sigma_px)
         if c < self.cfg.graph.insert_threshold:
             self.loops.reject(j, k, c, f"c {c:.2f} below the insertion threshold")
             return None
@@ -281,7 +285,7 @@ class Backend:
         centres = np.stack([invert(r.pose)[:3, 3].numpy() for r in records[j:k + 1]])
         path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
         spread = self.loops.odometry_spread(j, k, self.smoother.noise, self.cfg.graph.insert_threshold)
-        why = self.loops.drift_allows(measured.numpy(), relative(records[j].pose.numpy(), rec.pose.numpy()), path,
+        why = self.loops.drift_allows(measured.numpy(), relative(records[j].pose, rec.pose).numpy(), path,
                                       local.median_depth, spread)
         if why is not None:
             self.loops.reject(j, k, c, why)
