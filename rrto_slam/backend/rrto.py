@@ -273,14 +273,13 @@ class Backend:
         bwd = self.backward_solver(local.cloud, self.cam, records[j].rgb, depth_j, invert(start),
                                    self._backward_settings, backend, local.median_depth, local.measured,
                                    compiled=compiled)
-        c = self._cycle(fwd.delta, bwd.delta, local.median_depth)[1]
-        c *= est.agreement(fwd.delta.numpy(), self.cam, rel.feature_sigma_px)
-        if c < self.cfg.graph.insert_threshold:
-            self.loops.reject(j, k, c, f"c {c:.2f} below the insertion threshold")
-            return None
-        if c < lc.min_confidence:
-            self.loops.reject(j, k, c, f"c {c:.2f} below loops.min_confidence")
-            return None
+        c = self._cycle(fwd.delta, bwd.delta, local.median_depth)[1] * est.agreement(fwd.delta.numpy(), self.cam,
+                                                                                    rel.feature_sigma_px)
+        for floor, name in ((self.cfg.graph.insert_threshold, "the insertion threshold"),
+                            (lc.min_confidence, "loops.min_confidence")):
+            if c < floor:
+                self.loops.reject(j, k, c, f"c {c:.2f} below {name}")
+                return None
         measured = fwd.delta @ se3_exp(0.5 * se3_log(invert(fwd.delta) @ invert(bwd.delta)))  # the solves' midpoint
         centres = np.stack([invert(r.pose)[:3, 3].numpy() for r in records[j:k + 1]])
         path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
