@@ -250,6 +250,10 @@ class BundleConfig:
     iterations: int = 100  # Levenberg-Marquardt iterations per solve
     rounds: int = 2  # solves; before each but the first, observations off by more than outlier_px leave
     retriangulations: int = 1  # then every track triangulated again at the refined poses, and `rounds` more solves
+    # where a re-triangulation follows, the solves before it take at most this many tracks, evenly spread over them
+    # (0: all): from the tracked start the first solve needs tens of iterations, each one's cost grows with the
+    # tracks, and every track comes back when they are triangulated again at the poses it found
+    first_tracks: int = 1500
     outlier_px: float = 3.0
 
 
@@ -622,7 +626,8 @@ RULES: dict[str, tuple | str] = {
     "bundle.min_tracks": ">= 1", "bundle.min_frame_tracks": ">= 0", "bundle.huber_px": "> 0",
     "bundle.rotation_sigma": "> 0",
     "bundle.min_confidence": "(0, 1]", "bundle.translation_sigma": "> 0", "bundle.iterations": ">= 1",
-    "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.outlier_px": "> 0",
+    "bundle.rounds": ">= 1", "bundle.retriangulations": ">= 0", "bundle.first_tracks": ">= 0",
+    "bundle.outlier_px": "> 0",
     "bundle.focal_sigma": "> 0", "bundle.radial_sigma": "> 0",
     "landmarks.enabled": (True, False), "landmarks.span": ">= 1",
     "landmarks.rounds": ">= 1", "landmarks.gate_px": "> 0",

@@ -286,8 +286,17 @@ def _adjust_from(c2w: list[np.ndarray], tracks, keypoints, camera: Intrinsics, c
     for cycle in range(cfg.retriangulations + 1):
         if cycle:  # every track again, triangulated at the refined poses (COLMAP's re-triangulation)
             kept = _usable(tracks, keypoints, [np.linalg.inv(c) for c in c2w], lens, cfg)
-        kept, c2w, points, lens = solve_rounds(kept, c2w, lens, confidences, cfg)
+        kept, c2w, points, lens = solve_rounds(_spread(kept, cfg) if cycle < cfg.retriangulations else kept, c2w,
+                                               lens, confidences, cfg)
     return kept, _chain(c2w, tracked, weak), points, lens, before, sorted(weak)
+
+
+def _spread(kept: list, cfg: BundleConfig) -> list:
+    """At most ``cfg.first_tracks`` of ``kept`` (0: all), evenly spread over the list (tracks in the order of their
+    first frame, so over the sequence)."""
+    if not cfg.first_tracks or len(kept) <= cfg.first_tracks:
+        return kept
+    return [kept[i] for i in np.linspace(0, len(kept) - 1, cfg.first_tracks).round().astype(int)]
 
 
 def _chain(c2w: list[np.ndarray], tracked: list[np.ndarray], weak: set[int]) -> list[np.ndarray]:
