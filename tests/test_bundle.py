@@ -46,6 +46,25 @@ def test_bundle_adjustment_removes_a_scale_drift(fast_pass):
     assert ratio[:4].mean() == pytest.approx(ratio[-4:].mean(), rel=0.05)
 
 
+def test_the_solves_before_the_retriangulation_take_a_spread_of_the_tracks(fast_pass, monkeypatch):
+    """``bundle.first_tracks`` caps the solves from the tracked start (the slow ones) to tracks spread over the
+    sequence; every track comes back at the re-triangulation, and the drift is removed as with all of them."""
+    import rrto_slam.backend.bundle as bundle
+
+    src, images, ref = fast_pass
+    est = drifted(ref, shrink=0.04, noise=0.002)
+    solved = []
+    real = bundle.solve_rounds
+    monkeypatch.setattr(bundle, "solve_rounds", lambda kept, *a: solved.append(kept) or real(kept, *a))
+    res = bundle_adjust(images, [np.linalg.inv(p) for p in est], src.intrinsics, [0.9] * (len(ref) - 1),
+                        BundleConfig(first_tracks=60))
+    first, last = solved
+    assert len(first) == 60 < len(last)
+    frames = {f for obs, _, _ in first for f, _ in obs}
+    assert frames == set(range(len(ref)))  # spread: every frame keeps tracks
+    assert ate_rmse(np.stack([np.linalg.inv(p) for p in res.poses]), ref) < 0.1 * ate_rmse(est, ref)
+
+
 def test_bundle_adjustment_leaves_an_exact_trajectory_alone(fast_pass):
     src, images, ref = fast_pass
     res = bundle_adjust(images, [np.linalg.inv(p) for p in ref], src.intrinsics, [1.0] * (len(ref) - 1),
