@@ -185,12 +185,24 @@ def _run_loop(source: FrameSource, tracker: Tracker, loop: LoopState, folder: Ru
     return result
 
 
+# the bundle adjustment's seconds per second of keyframe feature detection during tracking: 1.8-2.4 on the 7-Scenes
+# video with no options, 1.8-2.5 on the synthetic self-calibration videos (`stage_seconds` in run.json)
+BUNDLE_PER_FEATURE_SECOND = 2.2
+
+
 def _track_frames(source: FrameSource, tracker: Tracker, loop: LoopState, folder: RunFolder | None,
                   progress: bool, t_start: float, on_frame=None) -> tuple[str, BaseException | None, str | None]:
     """The loop over the source's frames: ``("complete", None, None)``, or the status, the exception that ended it
     and what run.json says of it."""
     cfg = tracker.cfg
-    bar = progress_bar(len(source), progress, initial=loop.next_position)
+    adjusts = tracker.adjusts()
+
+    def bundle_left() -> float:
+        """The bundle adjustment's estimated seconds, from the keyframe features found so far: the stage matches
+        them and solves over their tracks (where none are found during tracking, none is estimated)."""
+        return BUNDLE_PER_FEATURE_SECOND * tracker.timings["features"] / max(len(tracker.records), 1) * len(source)
+
+    bar = progress_bar(len(source), progress, initial=loop.next_position, after=bundle_left if adjusts else None)
     current = None
     every = cfg.checkpoint_every if folder is not None else 0
     reader = FrameReader(source, background=cfg.overlap_stages)

@@ -175,6 +175,38 @@ def test_the_eta_leaves_the_first_frame_out(monkeypatch):
     rate = (d["n"] - d["initial"]) / d["elapsed"]
     bar.close()
     assert (d["total"] - d["n"]) / rate == pytest.approx(90.0)  # 90 frames left at 1 s each
+    assert d["eta"] == "01:30"
+
+
+def test_the_eta_adds_the_bundle_adjustments_estimate(tmp_path, monkeypatch):
+    """The bar's ETA is the frames' remaining time plus what the stage after them is estimated to take; in a
+    monocular run, the bundle adjustment's estimate grows with the keyframe features' detection time."""
+    import rrto_slam.pipeline as pipeline
+    from rrto_slam.progress import progress_bar
+
+    clock = [0.0]
+    bar = progress_bar(100, True, after=lambda: 30.0)
+    bar._time = lambda: clock[0]
+    bar.start_t = bar.last_print_t = 0.0
+    for k in range(10):
+        clock[0] += 10.0 if k == 0 else 1.0
+        bar.update(1)
+    assert bar.format_dict["eta"] == "02:00"  # 90 s of frames, 30 s after them
+    bar.close()
+    # a run: the estimate the bar is given is the features' seconds per tracked frame, times the frames, times the
+    # stage's measured ratio
+    seen = []
+    real = pipeline.progress_bar
+    monkeypatch.setattr(pipeline, "progress_bar", lambda *a, after=None, **k: seen.append(after) or real(*a, **k))
+    seq = tmp_path / "seq"
+    write_sequence(seq, frames=4, width=64, height=48, seed=0)
+    from rrto_slam.api import track
+
+    res = track(seq / "video.mp4", tmp_path / "run", progress=False, overrides=["local.max_iters=3"])
+    after = seen[0]
+    assert after is not None  # a video tracked by rrto-graph ends with the bundle adjustment
+    features = res.summary["stage_seconds"]["features"]
+    assert features > 0 and after() == pytest.approx(pipeline.BUNDLE_PER_FEATURE_SECOND * features / 4 * 4)
 
 
 def test_a_monocular_run_with_the_bundle_stage_takes_the_monocular_preset(tmp_path):
