@@ -123,7 +123,9 @@ def test_a_video_without_intrinsics_is_self_calibrated(tmp_path, caplog):
     bare = tmp_path / "bare.mp4"
     shutil.copy(seq / "video.mp4", bare)  # without video.intrinsics.txt beside it
     run = tmp_path / "run"
-    assert main(["track", str(bare), "--out", str(run), "--no-progress"]) == 0
+    # fewer tracker iterations than the monocular preset's (the bundle adjustment decides the focal length)
+    assert main(["track", str(bare), "--out", str(run), "--no-progress", "--set", "local.max_iters=3",
+                 "--set", "mapping.replay_iters=1"]) == 0
     assert re.search(r"the focal length estimated from the first frames: [\d.]+ px at 160x120", caplog.text)
     assert "guessing a 79 degree" not in caplog.text
     doc = json.loads((run / "run.json").read_text())

@@ -156,8 +156,9 @@ def test_a_readout_out_of_range_is_refused(turning, bad, capsys):
 @pytest.mark.slow
 def test_tracking_a_rolling_shutter_rectified_matches_the_global_shutter(tmp_path):
     """``synth --motion turns --rolling-shutter`` tracked with the rectification turns almost as accurately as the
-    same scene and path seen through a global shutter (RPE_r 0.035 against 0.023 degrees); tracked as recorded,
-    the turn during each readout costs 4.5 times the error (0.10). (The ATE of a 3 cm path after a Sim(3) alignment
+    same scene and path seen through a global shutter (RPE_r 0.030 against 0.024 degrees, at the fast preset's
+    iterations and fewer in the local model and the map's replay); tracked as recorded, the turn during each readout
+    costs 3.3 times the error (0.099). (The ATE of a 3 cm path after a Sim(3) alignment
     says little here.)"""
     from rrto_slam.config import load_config
     from rrto_slam.evaluation import evaluate_frames
@@ -166,7 +167,7 @@ def test_tracking_a_rolling_shutter_rectified_matches_the_global_shutter(tmp_pat
     for name, readout in (("gs", 0.0), ("rs", READOUT)):
         write_sequence(tmp_path / name, frames=10, width=160, height=120, seed=0, motion="turns", video=False,
                        rolling_shutter=readout)
-    cfg = load_config("fast", variant="rrto")
+    cfg = load_config("fast", ["local.max_iters=3", "mapping.replay_iters=1"], variant="rrto")
     scores = {}
     for name, folder, readout in (("global", "gs", 0.0), ("rectified", "rs", READOUT), ("as recorded", "rs", 0.0)):
         res = track_sequence(open_source(tmp_path / folder, rolling_shutter=readout), cfg, None, progress=False)

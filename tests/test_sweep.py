@@ -280,7 +280,8 @@ def test_resume_reuses_a_run_only_for_the_same_request(seqs, local_ray, tmp_path
 
 @pytest.mark.slow
 def test_ctrl_c_keeps_what_finished_and_resume_reruns_only_the_rest(seqs, local_ray, tmp_path):
-    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'long'}, checkpoint-every: 2}}]\n"
+    suite = _suite(tmp_path, f"sequences: [{{path: {seqs / 'long'}, checkpoint-every: 2, "
+                             "set: [local.max_iters=3, mapping.replay_iters=1]}]\n"
                              "variants: [photometric, mp-ungated]\nconfig: fast\n")
     out = tmp_path / "out"
     # Ctrl-C as at a terminal: a process started in the background of a non-interactive shell (as a test run may

@@ -434,3 +434,24 @@ def test_bench_monocular_synthetic_scores_each_scene_and_its_scale_drift():
     assert tool.scale_drift(est, ref) == pytest.approx(0.0)
     est[:, 0, 3] = np.r_[np.arange(7) * 0.1, 0.6 + np.arange(1, 4) * 0.2]  # the last third's 3 steps twice as long
     assert tool.scale_drift(est, ref) == pytest.approx(1.0)
+
+
+def test_bench_sizes_tracks_the_large_video_and_its_smaller_copy(tmp_path):
+    """Both videos tracked with no options, every rendered frame (held over the stride), the time ratio printed."""
+    (line,) = _json_lines("bench_sizes.py", "--frames", 12, "--width", 96, "--height", 54, "--small", 64,
+                          "--keep", tmp_path)
+    assert line["large"]["video"] == [96, 54] and line["small"]["video"] == [64, 36]
+    assert line["large"]["tracked"] == line["small"]["tracked"] == 12
+    assert line["time_ratio"] == pytest.approx(line["large"]["seconds"] / line["small"]["seconds"], rel=0.01)
+    assert line["large"]["ate_m"] >= 0 and line["large"]["stages"]["tracking"] > 0
+
+
+def test_bench_eta_reads_the_bar_and_the_true_remaining_time(tmp_path):
+    from rrto_slam.synthetic import write_sequence
+
+    write_sequence(tmp_path / "seq", frames=4, width=64, height=48, seed=0)
+    (line,) = _json_lines("bench_eta.py", tmp_path / "seq" / "video.mp4", "--after", 1)
+    assert line["frames"] == 4 and line["at_frame"] == 2 and line["eta_s"] is not None
+    assert 0 < line["true_remaining_s"] < line["total_s"]
+    assert line["error"] == pytest.approx((line["eta_s"] - line["true_remaining_s"]) / line["true_remaining_s"],
+                                          abs=1e-3)
