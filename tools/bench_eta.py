@@ -61,9 +61,9 @@ def main(argv=None) -> int:
                 raise SystemExit(f"{inp}: track failed or showed no bar past {args.after} frames")
             t_seen, n, total, eta = seen
             doc = json.loads((Path(tmp) / "run" / "run.json").read_text())
-            true_left = t_end - t_seen
+            true_left = max(round(t_end - t_seen, 1), 0.1)  # the error is of the two figures as printed
             print(json.dumps({"input": inp, "frames": total, "at_frame": n, "eta_s": eta,
-                              "true_remaining_s": round(true_left, 1),
+                              "true_remaining_s": true_left,
                               "error": round((eta - true_left) / true_left, 3) if eta is not None else None,
                               "bundle_s": round(doc["stage_seconds"].get("bundle", 0.0), 1),
                               "total_s": round(t_end - t0, 1)}))
