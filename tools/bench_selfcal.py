@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 
-def _track(video: Path, out: Path) -> tuple[dict, float]:
+def track_with_no_options(video: Path, out: Path) -> tuple[dict, float]:
+    """``rrto-slam track VIDEO --out OUT`` and nothing else, in a new process: (run.json, wall seconds)."""
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(video), "--out", str(out),
                           "--no-progress"], capture_output=True, text=True)
@@ -51,8 +52,8 @@ def main(argv=None) -> int:
             bare.parent.mkdir()
             shutil.copy(tmp / "seq" / "video.mp4", bare)
             gt = tmp / "seq" / "groundtruth.txt"
-            est, t_est = _track(bare, tmp / "estimated")
-            cal, t_cal = _track(tmp / "seq" / "video.mp4", tmp / "calibrated")
+            est, t_est = track_with_no_options(bare, tmp / "estimated")
+            cal, t_cal = track_with_no_options(tmp / "seq" / "video.mp4", tmp / "calibrated")
             ate_est = evaluate(tmp / "estimated", gt)["ate_rmse"]
             ate_cal = evaluate(tmp / "calibrated", gt)["ate_rmse"]
             true = meta["intrinsics"][0]

@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 
@@ -40,15 +38,6 @@ def _video(seq: Path, out: Path, width: int | None, fps: float, hold: int) -> Pa
     return out
 
 
-def _track(video: Path, out: Path) -> tuple[dict, float]:
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "rrto_slam.cli", "track", str(video), "--out", str(out),
-                          "--no-progress"], capture_output=True, text=True)
-    if res.returncode != 0:
-        raise SystemExit(f"track failed: {res.stderr.strip().splitlines()[-1:]}")
-    return json.loads((out / "run.json").read_text()), time.perf_counter() - t0
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24)
@@ -60,6 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", default=None, help="render into (and reuse) this folder instead of a temporary one")
     args = ap.parse_args(argv)
+    from bench_selfcal import track_with_no_options  # tools/ is the script's own folder
+
     from rrto_slam.report import evaluate
     from rrto_slam.synthetic import write_sequence
 
@@ -75,7 +66,7 @@ def main(argv=None) -> int:
         for name, width in (("large", None), ("small", args.small)):
             video = _video(seq, work / f"{name}.mp4", width, fps, args.hold)
             run = work / f"run-{name}"
-            doc, seconds = _track(video, run)
+            doc, seconds = track_with_no_options(video, run)
             times[name] = seconds
             ate = evaluate(run, seq / "groundtruth.txt")["ate_rmse"]
             out[name] = {"video": [width or args.width, round(args.height * (width or args.width) / args.width)],
