@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
                    *args.options.split()]
             t0 = time.perf_counter()
             proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, bufsize=1,
-                                    env={**__import__("os").environ, "COLUMNS": "200"})
+                                    env={**os.environ, "COLUMNS": "200"})
             seen, buf = None, ""
             while True:
                 ch = proc.stderr.read(1)

@@ -19,7 +19,9 @@ import tempfile
 from pathlib import Path
 
 
-def _video(seq: Path, out: Path, width: int | None, fps: float, hold: int) -> Path:
+def _video(seq: Path, out: Path, width: int | None, fps: float, hold: int) -> tuple[int, int]:
+    """``seq``'s frames as a video at ``fps``, each held for ``hold`` frames, resized to ``width`` across (None: as
+    rendered); its size."""
     import cv2
 
     from rrto_slam.data import open_source
@@ -35,7 +37,7 @@ def _video(seq: Path, out: Path, width: int | None, fps: float, hold: int) -> Pa
         for _ in range(hold):
             writer.write(bgr)
     writer.release()
-    return out
+    return size
 
 
 def main(argv=None) -> int:
@@ -64,12 +66,13 @@ def main(argv=None) -> int:
         out = {"frames": args.frames, "rendered": [args.width, args.height]}
         times = {}
         for name, width in (("large", None), ("small", args.small)):
-            video = _video(seq, work / f"{name}.mp4", width, fps, args.hold)
+            video = work / f"{name}.mp4"
+            size = _video(seq, video, width, fps, args.hold)
             run = work / f"run-{name}"
             doc, seconds = track_with_no_options(video, run)
             times[name] = seconds
             ate = evaluate(run, seq / "groundtruth.txt")["ate_rmse"]
-            out[name] = {"video": [width or args.width, round(args.height * (width or args.width) / args.width)],
+            out[name] = {"video": list(size),
                          "tracked_at": doc["source"]["resolution"], "tracked": doc["frames_tracked"],
                          "seconds": round(seconds, 1), "ate_m": round(ate, 5),
                          "focal_px": (doc.get("bundle") or {}).get("camera", {}).get("fx"),

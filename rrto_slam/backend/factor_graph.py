@@ -43,13 +43,19 @@ class NoiseConfig:
 
     def between(self, confidence: float) -> gtsam.noiseModel.Base:
         """Information proportional to the confidence: sigmas = base_sigmas / sqrt(c)."""
-        return self._wrap(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.base_sigmas) / np.sqrt(confidence)))
+        return self._wrap(gtsam.noiseModel.Diagonal.Sigmas(self.between_sigmas(confidence)))
+
+    def between_sigmas(self, confidence: float) -> np.ndarray:
+        return np.asarray(self.base_sigmas) / np.sqrt(confidence)
+
+    def weak_sigmas(self) -> np.ndarray:
+        return np.asarray(self.base_sigmas) * self.weak_scale
 
     def sigmas(self, sigmas) -> gtsam.noiseModel.Base:
         return self._wrap(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64)))
 
     def weak(self) -> gtsam.noiseModel.Base:
-        return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.base_sigmas) * self.weak_scale)
+        return gtsam.noiseModel.Diagonal.Sigmas(self.weak_sigmas())
 
     def prior(self) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(self.prior_sigmas))

@@ -134,8 +134,7 @@ class LoopCloser:
         var = np.zeros(6)
         for i in range(j + 1, k + 1):
             c = self.odometry.get(i, (None, 0.0))[1]
-            sigmas = (np.asarray(noise.base_sigmas) / np.sqrt(c) if c >= insert_threshold
-                      else np.asarray(noise.base_sigmas) * noise.weak_scale)
+            sigmas = noise.between_sigmas(c) if c >= insert_threshold else noise.weak_sigmas()
             var += sigmas ** 2
         return float(np.sqrt(var[:3].max())), float(np.sqrt(var[3:].max()))
 
